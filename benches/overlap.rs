@@ -1,0 +1,2 @@
+//! Criterion benchmark: TODO.
+fn main() {}

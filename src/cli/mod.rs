@@ -1,0 +1,72 @@
+//! The `atlasmorph` command line: one file per subcommand.
+
+mod convert;
+mod inspect;
+mod overlap;
+mod quality;
+mod register;
+
+use clap::{Parser, Subcommand};
+
+/// Atlas-based subject-specific FE meshes (LPS mm throughout).
+#[derive(Debug, Parser)]
+#[command(name = "atlasmorph", version, about, long_about = None)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Print the geometry and statistics of volumes (NIfTI files, DICOM files, folders, zips, DICOMDIRs).
+    Inspect(inspect::InspectArgs),
+    /// Print the quality of a mesh (paper Tables 1–2).
+    Quality(quality::QualityArgs),
+    /// Compare two masks on one grid: Dice, overlap, Hausdorff and mean surface distance (mm).
+    Overlap(overlap::OverlapArgs),
+    /// Convert a mesh between formats (chosen by file extension).
+    Convert(convert::ConvertArgs),
+    /// Register an atlas onto a subject and morph the atlas mesh into the subject's space.
+    Register(register::RegisterArgs),
+}
+
+/// A failed command: the one line printed on stderr, and the exit code.
+#[derive(Debug)]
+pub struct CliError {
+    /// Exit code: 2 for bad input or usage, 1 for internal failures.
+    pub code: i32,
+    /// One line saying what is wrong.
+    pub message: String,
+}
+
+impl CliError {
+    /// Bad input (exit code 2).
+    pub fn input(message: impl std::fmt::Display) -> Self {
+        Self { code: 2, message: message.to_string() }
+    }
+
+    /// Internal failure (exit code 1).
+    pub fn internal(message: impl std::fmt::Display) -> Self {
+        Self { code: 1, message: message.to_string() }
+    }
+}
+
+/// Run a parsed command line.
+pub fn run(cli: Cli) -> Result<(), CliError> {
+    match cli.command {
+        Command::Inspect(a) => inspect::run(a),
+        Command::Quality(a) => quality::run(a),
+        Command::Overlap(a) => overlap::run(a),
+        Command::Convert(a) => convert::run(a),
+        Command::Register(a) => register::run(a),
+    }
+}
+
+/// Write a JSON value to stdout, one line.
+pub(crate) fn print_json(v: &serde_json::Value) -> Result<(), CliError> {
+    let s = serde_json::to_string(v).map_err(CliError::internal)?;
+    println!("{s}");
+    Ok(())
+}

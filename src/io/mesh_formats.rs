@@ -1,0 +1,1 @@
+//! Mesh file formats. TODO: filled by the mesh issue (#3).

@@ -1,0 +1,1 @@
+//! TODO: filled by the mesh issue (#3).

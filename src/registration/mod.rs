@@ -1,0 +1,15 @@
+//! Atlas → subject registration (paper "Volume Image Registration" and "MRF-Based Optimization"):
+//! affine, then multi-level cubic B-spline FFD whose every cycle is a discrete MRF labelling.
+//!
+//! Fixed image I = subject, moving image J = atlas; a transform maps a subject point (LPS mm) to an
+//! atlas point (LPS mm), so `J ∘ T` is the atlas resampled on the subject grid.
+
+pub mod affine;
+pub mod ffd;
+pub mod labels;
+pub mod mrf;
+pub mod pairwise;
+pub mod params;
+pub mod pipeline;
+pub mod transform;
+pub mod unary;

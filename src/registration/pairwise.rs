@@ -1,0 +1,1 @@
+//! TODO: filled by the registration issue (#4).

@@ -1,0 +1,1 @@
+//! Intensity normalisation (robust percentiles, histogram matching). TODO: registration issue (#4).

@@ -1,0 +1,1 @@
+//! Image pyramids in world millimetres. TODO: registration issue (#4).
