@@ -1,1 +1,439 @@
-//! TODO: filled by the registration issue (#4).
+//! Cubic B-spline free-form deformations (paper Eqs. 1–2).
+//!
+//! A [`ControlGrid`] of control points with spacing δ (mm) is laid over the fixed (subject) image,
+//! aligned with its voxel axes, with one control point beyond the image on the low side and two on the
+//! high side so that every image point has its full 4×4×4 support. A [`BSplineFfd`] holds one LPS-mm
+//! displacement per control point; `D(x) = Σ B_l(u) B_m(v) B_n(w) d_{i+l-1, j+m-1, k+n-1}` and the
+//! elementary transform is `E(x) = x + D(x)`.
+//!
+//! Outside the grid's support the coordinates are clamped to it (the displacement is extended
+//! constantly along each axis), so `E` is defined everywhere; inside the subject image it is the
+//! exact cubic B-spline.
+
+use serde::{Deserialize, Serialize};
+
+use crate::volume::Geometry;
+
+/// Uniform cubic B-spline basis weights `B_0..B_3` at local coordinate `t ∈ [0, 1]`.
+#[inline]
+pub fn bspline_weights(t: f64) -> [f64; 4] {
+    let s = 1.0 - t;
+    let t2 = t * t;
+    let t3 = t2 * t;
+    [
+        s * s * s / 6.0,
+        (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
+        (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
+        t3 / 6.0,
+    ]
+}
+
+/// Derivatives `dB_l/dt` of the cubic B-spline basis at `t`.
+#[inline]
+pub fn bspline_derivatives(t: f64) -> [f64; 4] {
+    let s = 1.0 - t;
+    [-0.5 * s * s, 1.5 * t * t - 2.0 * t, -1.5 * t * t + t + 0.5, 0.5 * t * t]
+}
+
+/// A regular grid of control points (LPS mm), aligned with the fixed image's axes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControlGrid {
+    /// Control points along each axis.
+    pub dims: [usize; 3],
+    /// Control point spacing δ in mm (the same along every axis).
+    pub spacing: f64,
+    /// LPS position (mm) of control point (0, 0, 0).
+    pub origin: [f64; 3],
+    /// Axis directions (unit columns, row-major), the fixed image's.
+    pub direction: [[f64; 3]; 3],
+}
+
+impl ControlGrid {
+    /// The grid with spacing `delta` mm covering `image`: one control point before voxel 0 and two
+    /// past the last voxel along each axis (the cubic support).
+    pub fn covering(image: &Geometry, delta: f64) -> Self {
+        let mut dims = [0usize; 3];
+        for (a, d) in dims.iter_mut().enumerate() {
+            let extent = (image.shape[a] as f64 - 1.0) * image.spacing[a];
+            let tiles = ((extent / delta) - 1e-9).ceil().max(1.0) as usize;
+            *d = tiles + 3;
+        }
+        let dir = image.direction;
+        let mut origin = image.origin;
+        for (r, o) in origin.iter_mut().enumerate() {
+            *o -= delta * (dir[r][0] + dir[r][1] + dir[r][2]);
+        }
+        Self { dims, spacing: delta, origin, direction: dir }
+    }
+
+    /// Number of control points.
+    pub fn len(&self) -> usize {
+        self.dims.iter().product()
+    }
+
+    /// Whether the grid has no control points.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Linear index of control point (i, j, k), i fastest.
+    #[inline]
+    pub fn index(&self, i: usize, j: usize, k: usize) -> usize {
+        i + self.dims[0] * (j + self.dims[1] * k)
+    }
+
+    /// LPS position (mm) of control point (i, j, k).
+    pub fn position(&self, i: usize, j: usize, k: usize) -> [f64; 3] {
+        let d = &self.direction;
+        let (a, b, c) = (i as f64 * self.spacing, j as f64 * self.spacing, k as f64 * self.spacing);
+        [
+            self.origin[0] + d[0][0] * a + d[0][1] * b + d[0][2] * c,
+            self.origin[1] + d[1][0] * a + d[1][1] * b + d[1][2] * c,
+            self.origin[2] + d[2][0] * a + d[2][1] * b + d[2][2] * c,
+        ]
+    }
+
+    /// Continuous control-grid coordinates of an LPS point (mm): control point (i,j,k) is at (i,j,k).
+    /// Directions are orthonormal here (fixed images with sheared axes are resampled first), so the
+    /// inverse of the direction matrix is its transpose.
+    #[inline]
+    pub fn grid_coords(&self, p: [f64; 3]) -> [f64; 3] {
+        let d = &self.direction;
+        let q = [p[0] - self.origin[0], p[1] - self.origin[1], p[2] - self.origin[2]];
+        let inv = 1.0 / self.spacing;
+        [
+            (d[0][0] * q[0] + d[1][0] * q[1] + d[2][0] * q[2]) * inv,
+            (d[0][1] * q[0] + d[1][1] * q[1] + d[2][1] * q[2]) * inv,
+            (d[0][2] * q[0] + d[1][2] * q[1] + d[2][2] * q[2]) * inv,
+        ]
+    }
+
+    /// The 6-neighbour edges of the grid, each once, as pairs of linear indices (lower first).
+    pub fn edges(&self) -> Vec<[u32; 2]> {
+        let [nx, ny, nz] = self.dims;
+        let mut e = Vec::with_capacity(3 * self.len());
+        for k in 0..nz {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let p = self.index(i, j, k) as u32;
+                    if i + 1 < nx {
+                        e.push([p, self.index(i + 1, j, k) as u32]);
+                    }
+                    if j + 1 < ny {
+                        e.push([p, self.index(i, j + 1, k) as u32]);
+                    }
+                    if k + 1 < nz {
+                        e.push([p, self.index(i, j, k + 1) as u32]);
+                    }
+                }
+            }
+        }
+        e
+    }
+
+    /// Tile index (the first of the 4 supporting control points) and local coordinate along one axis,
+    /// clamped to the grid's support.
+    #[inline]
+    pub(crate) fn support(&self, u: f64, axis: usize) -> (usize, f64) {
+        // Image points have u in [1, tiles + 1]; tile starts are 1..=tiles, tiles = dims - 3.
+        let tiles = (self.dims[axis] - 3) as f64;
+        let u = if u.is_finite() { u.clamp(1.0, tiles + 1.0) } else { 1.0 };
+        let i = u.floor().min(tiles);
+        ((i as usize) - 1, u - i)
+    }
+}
+
+/// One elementary cubic B-spline transform `E(x) = x + D(x)` with LPS-mm control displacements.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BSplineFfd {
+    /// The control grid.
+    pub grid: ControlGrid,
+    /// One LPS-mm displacement per control point, in [`ControlGrid::index`] order.
+    pub coefficients: Vec<[f64; 3]>,
+}
+
+impl BSplineFfd {
+    /// The zero deformation on a grid.
+    pub fn zero(grid: ControlGrid) -> Self {
+        let n = grid.len();
+        Self { grid, coefficients: vec![[0.0; 3]; n] }
+    }
+
+    /// Largest control displacement magnitude (mm).
+    pub fn max_coefficient(&self) -> f64 {
+        self.coefficients.iter().map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()).fold(0.0, f64::max)
+    }
+
+    /// Displacement `D(p)` (mm) at an LPS point.
+    #[inline]
+    pub fn displacement(&self, p: [f64; 3]) -> [f64; 3] {
+        let u = self.grid.grid_coords(p);
+        let (i0, tx) = self.grid.support(u[0], 0);
+        let (j0, ty) = self.grid.support(u[1], 1);
+        let (k0, tz) = self.grid.support(u[2], 2);
+        let (wx, wy, wz) = (bspline_weights(tx), bspline_weights(ty), bspline_weights(tz));
+        let mut d = [0.0; 3];
+        for (c, wzc) in wz.iter().enumerate() {
+            for (b, wyb) in wy.iter().enumerate() {
+                let wyz = wzc * wyb;
+                let row = self.grid.index(i0, j0 + b, k0 + c);
+                for (a, wxa) in wx.iter().enumerate() {
+                    let w = wyz * wxa;
+                    let q = &self.coefficients[row + a];
+                    d[0] += w * q[0];
+                    d[1] += w * q[1];
+                    d[2] += w * q[2];
+                }
+            }
+        }
+        d
+    }
+
+    /// Displacement `D(p)` (mm) and its spatial derivative `∂D_r/∂x_c` (row-major, LPS) at a point.
+    pub fn displacement_and_gradient(&self, p: [f64; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+        let u = self.grid.grid_coords(p);
+        let (i0, tx) = self.grid.support(u[0], 0);
+        let (j0, ty) = self.grid.support(u[1], 1);
+        let (k0, tz) = self.grid.support(u[2], 2);
+        let w = [bspline_weights(tx), bspline_weights(ty), bspline_weights(tz)];
+        let dw = [bspline_derivatives(tx), bspline_derivatives(ty), bspline_derivatives(tz)];
+        let mut d = [0.0; 3];
+        // g[r][a]: derivative of component r along grid axis a (per grid unit).
+        let mut g = [[0.0; 3]; 3];
+        for c in 0..4 {
+            for b in 0..4 {
+                let row = self.grid.index(i0, j0 + b, k0 + c);
+                for a in 0..4 {
+                    let q = &self.coefficients[row + a];
+                    let v = w[0][a] * w[1][b] * w[2][c];
+                    let da = [
+                        dw[0][a] * w[1][b] * w[2][c],
+                        w[0][a] * dw[1][b] * w[2][c],
+                        w[0][a] * w[1][b] * dw[2][c],
+                    ];
+                    for r in 0..3 {
+                        d[r] += v * q[r];
+                        for ax in 0..3 {
+                            g[r][ax] += da[ax] * q[r];
+                        }
+                    }
+                }
+            }
+        }
+        // Chain rule: ∂u_a/∂x = direction column a / δ  ⇒  ∂D_r/∂x_c = Σ_a g[r][a] · dir[c][a] / δ.
+        let dir = &self.grid.direction;
+        let inv = 1.0 / self.grid.spacing;
+        let mut grad = [[0.0; 3]; 3];
+        for r in 0..3 {
+            for c in 0..3 {
+                grad[r][c] = (g[r][0] * dir[c][0] + g[r][1] * dir[c][1] + g[r][2] * dir[c][2]) * inv;
+            }
+        }
+        (d, grad)
+    }
+
+    /// `E(p) = p + D(p)`.
+    #[inline]
+    pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {
+        let d = self.displacement(p);
+        [p[0] + d[0], p[1] + d[1], p[2] + d[2]]
+    }
+
+    /// Solve `E(x) = y` by the fixed-point iteration `x ← y − D(x)`, which contracts because every
+    /// control displacement is below 0.4 δ. Returns `x` and the residual `|E(x) − y|` in mm.
+    pub fn invert_point(&self, y: [f64; 3], tol_mm: f64, max_iter: usize) -> ([f64; 3], f64) {
+        let mut x = y;
+        let mut residual = f64::INFINITY;
+        for _ in 0..max_iter {
+            let d = self.displacement(x);
+            let e = [x[0] + d[0] - y[0], x[1] + d[1] - y[1], x[2] + d[2] - y[2]];
+            residual = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+            if residual <= tol_mm {
+                break;
+            }
+            x = [y[0] - d[0], y[1] - d[1], y[2] - d[2]];
+        }
+        (x, residual)
+    }
+
+    /// Dense displacement on every voxel centre of `g` (i-fastest), computed separably: the B-spline
+    /// weights of each voxel row, column and slice are computed once. `g` must share the grid's axes
+    /// (any origin and spacing).
+    pub fn dense(&self, g: &Geometry) -> Vec<[f32; 3]> {
+        use rayon::prelude::*;
+        let [nx, ny, nz] = g.shape;
+        // Grid coordinate of voxel index n along axis a: u = (offset_a + n·s_a)/δ, where offset_a is
+        // the voxel-0 position relative to the grid origin along axis a.
+        let o = self.grid.grid_coords(g.origin);
+        let axis_supports = |a: usize, n: usize| -> Vec<(usize, [f64; 4])> {
+            (0..n)
+                .map(|t| {
+                    let u = o[a] + t as f64 * g.spacing[a] / self.grid.spacing;
+                    let (i0, f) = self.grid.support(u, a);
+                    (i0, bspline_weights(f))
+                })
+                .collect()
+        };
+        let (sx, sy, sz) = (axis_supports(0, nx), axis_supports(1, ny), axis_supports(2, nz));
+        let mut out = vec![[0f32; 3]; nx * ny * nz];
+        out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, slice)| {
+            let (k0, wz) = sz[k];
+            for j in 0..ny {
+                let (j0, wy) = sy[j];
+                // Contract z and y first: 4 coefficients per x control column.
+                let mut col = vec![[0f64; 3]; self.grid.dims[0]];
+                for (c, wzc) in wz.iter().enumerate() {
+                    for (b, wyb) in wy.iter().enumerate() {
+                        let w = wzc * wyb;
+                        let row = self.grid.index(0, j0 + b, k0 + c);
+                        for (i, acc) in col.iter_mut().enumerate() {
+                            let q = &self.coefficients[row + i];
+                            acc[0] += w * q[0];
+                            acc[1] += w * q[1];
+                            acc[2] += w * q[2];
+                        }
+                    }
+                }
+                for i in 0..nx {
+                    let (i0, wx) = sx[i];
+                    let mut d = [0f64; 3];
+                    for (a, wxa) in wx.iter().enumerate() {
+                        let q = &col[i0 + a];
+                        d[0] += wxa * q[0];
+                        d[1] += wxa * q[1];
+                        d[2] += wxa * q[2];
+                    }
+                    slice[i + nx * j] = [d[0] as f32, d[1] as f32, d[2] as f32];
+                }
+            }
+        });
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid() -> (Geometry, ControlGrid) {
+        let g = Geometry::new([20, 16, 6], [1.0, 1.0, 5.0], [-10.0, 4.0, 2.0]).unwrap();
+        let cg = ControlGrid::covering(&g, 8.0);
+        (g, cg)
+    }
+
+    fn random_ffd(cg: ControlGrid, amp: f64) -> BSplineFfd {
+        let mut s = 12345u64;
+        let mut rnd = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let n = cg.len();
+        BSplineFfd {
+            grid: cg,
+            coefficients: (0..n).map(|_| [amp * rnd(), amp * rnd(), amp * rnd()]).collect(),
+        }
+    }
+
+    #[test]
+    fn basis_is_partition_of_unity_and_derivative_sums_to_zero() {
+        for t in [0.0, 0.2, 0.5, 0.9, 1.0] {
+            let w = bspline_weights(t);
+            assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-14);
+            assert!(bspline_derivatives(t).iter().sum::<f64>().abs() < 1e-14);
+        }
+        assert!((bspline_weights(0.0)[1] - 4.0 / 6.0).abs() < 1e-15);
+    }
+
+    #[test]
+    fn grid_covers_image_with_cubic_support() {
+        let (g, cg) = grid();
+        // 19 mm / 8 → 3 tiles, 15/8 → 2, 25/8 → 4; plus 3.
+        assert_eq!(cg.dims, [6, 5, 7]);
+        let u = cg.grid_coords(g.origin);
+        assert!((u[0] - 1.0).abs() < 1e-12 && (u[1] - 1.0).abs() < 1e-12 && (u[2] - 1.0).abs() < 1e-12);
+        let last = cg.grid_coords(g.index_to_world([19.0, 15.0, 5.0]));
+        for (a, l) in last.iter().enumerate() {
+            assert!(*l <= (cg.dims[a] - 2) as f64 + 1e-9);
+        }
+        assert_eq!(cg.edges().len(), 5 * 5 * 7 + 6 * 4 * 7 + 6 * 5 * 6);
+    }
+
+    #[test]
+    fn constant_coefficients_give_a_translation() {
+        let (g, cg) = grid();
+        let n = cg.len();
+        let ffd = BSplineFfd { grid: cg, coefficients: vec![[1.5, -2.0, 0.25]; n] };
+        for p in [g.origin, g.center(), g.index_to_world([19.0, 15.0, 5.0])] {
+            let d = ffd.displacement(p);
+            assert!((d[0] - 1.5).abs() < 1e-12 && (d[1] + 2.0).abs() < 1e-12 && (d[2] - 0.25).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn linear_coefficients_reproduce_a_linear_field_and_its_gradient() {
+        // Cubic B-splines reproduce linear functions: coefficients sampled from A·x give D(x) = A·x.
+        let (g, cg) = grid();
+        let a = [[0.01, 0.02, 0.0], [0.0, -0.03, 0.01], [0.02, 0.0, 0.015]];
+        let mut coefficients = Vec::new();
+        for k in 0..cg.dims[2] {
+            for j in 0..cg.dims[1] {
+                for i in 0..cg.dims[0] {
+                    let p = cg.position(i, j, k);
+                    coefficients.push([0, 1, 2].map(|r| a[r][0] * p[0] + a[r][1] * p[1] + a[r][2] * p[2]));
+                }
+            }
+        }
+        let ffd = BSplineFfd { grid: cg, coefficients };
+        for p in [g.index_to_world([7.3, 3.9, 2.6]), g.index_to_world([19.0, 15.0, 5.0]), g.origin] {
+            let (d, grad) = ffd.displacement_and_gradient(p);
+            for r in 0..3 {
+                let want = a[r][0] * p[0] + a[r][1] * p[1] + a[r][2] * p[2];
+                assert!((d[r] - want).abs() < 1e-10);
+                for c in 0..3 {
+                    assert!((grad[r][c] - a[r][c]).abs() < 1e-12);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gradient_matches_finite_differences_on_oblique_grid() {
+        let a = 20f64.to_radians();
+        let dir = [[a.cos(), -a.sin(), 0.0], [a.sin(), a.cos(), 0.0], [0.0, 0.0, 1.0]];
+        let g = Geometry::with_direction([12, 12, 5], [1.5, 1.5, 4.0], [3.0, -7.0, 1.0], dir).unwrap();
+        let ffd = random_ffd(ControlGrid::covering(&g, 6.0), 2.0);
+        let p = g.index_to_world([5.2, 6.7, 2.1]);
+        let (_, grad) = ffd.displacement_and_gradient(p);
+        let h = 1e-5;
+        for c in 0..3 {
+            let mut pp = p;
+            let mut pm = p;
+            pp[c] += h;
+            pm[c] -= h;
+            let (dp, dm) = (ffd.displacement(pp), ffd.displacement(pm));
+            for r in 0..3 {
+                let fd = (dp[r] - dm[r]) / (2.0 * h);
+                assert!((fd - grad[r][c]).abs() < 1e-6, "{fd} vs {}", grad[r][c]);
+            }
+        }
+    }
+
+    #[test]
+    fn dense_matches_pointwise_and_inverse_converges() {
+        let (g, cg) = grid();
+        let ffd = random_ffd(cg, 0.4 * 8.0 * 0.9);
+        let dense = ffd.dense(&g);
+        for (i, j, k) in [(0, 0, 0), (7, 3, 2), (19, 15, 5), (11, 8, 4)] {
+            let p = g.index_to_world([i as f64, j as f64, k as f64]);
+            let d = ffd.displacement(p);
+            let q = dense[g.offset(i, j, k)];
+            for r in 0..3 {
+                assert!((d[r] - q[r] as f64).abs() < 1e-5);
+            }
+            let y = ffd.apply(p);
+            let (x, res) = ffd.invert_point(y, 1e-9, 200);
+            assert!(res < 1e-9);
+            assert!((x[0] - p[0]).abs() < 1e-8 && (x[1] - p[1]).abs() < 1e-8 && (x[2] - p[2]).abs() < 1e-8);
+        }
+    }
+}
