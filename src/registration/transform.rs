@@ -1,1 +1,275 @@
-//! TODO: filled by the registration issue (#4).
+//! The whole subject → atlas transform (paper Eqs. 4 and 12), kept exactly as its parts.
+//!
+//! `T(x) = A(E_1(E_2(… E_N(x))))`: each cycle's elementary B-spline transform `E_c` lives on a
+//! control grid over the fixed (subject) image and is composed on the fixed side of the previous
+//! transform (`T_c = T_{c-1} ∘ E_c`, the atlas is re-warped through `T_{c-1}` before cycle `c` is
+//! estimated), then the affine `A` maps into the atlas frame. Every `E_c` is a diffeomorphism
+//! (control displacements < 0.4 δ) and so is their composition.
+//!
+//! Atlas mesh nodes go the other way: `T⁻¹(y) = E_N⁻¹(… E_1⁻¹(A⁻¹(y)))`, each `E_c⁻¹` by fixed-point
+//! iteration. All points are LPS millimetres.
+
+use nalgebra::{Matrix3, Matrix4, Vector4};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::ffd::BSplineFfd;
+use crate::volume::Geometry;
+
+/// Tolerance (mm) of the point inversion of one elementary transform.
+pub const INVERSION_TOL_MM: f64 = 1e-7;
+/// Iteration cap of the fixed-point inversion.
+const INVERSION_MAX_ITER: usize = 200;
+
+/// Affine ∘ elementary FFDs: the registration result (subject LPS mm → atlas LPS mm).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Transform {
+    /// 4×4 homogeneous affine, row-major, subject-side point (after the FFDs) → atlas point (mm).
+    pub affine: [[f64; 4]; 4],
+    /// Elementary transforms in the order they were estimated (`E_1` first).
+    pub elementary: Vec<BSplineFfd>,
+}
+
+/// A point that could not be inverted to the requested precision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InverseResult {
+    /// The subject point (mm).
+    pub point: [f64; 3],
+    /// `|T(point) − y|` in mm.
+    pub residual_mm: f64,
+}
+
+impl Transform {
+    /// The identity.
+    pub fn identity() -> Self {
+        Self::from_affine(Matrix4::identity())
+    }
+
+    /// A purely affine transform.
+    pub fn from_affine(m: Matrix4<f64>) -> Self {
+        let mut affine = [[0.0; 4]; 4];
+        for (r, row) in affine.iter_mut().enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = m[(r, c)];
+            }
+        }
+        Self { affine, elementary: Vec::new() }
+    }
+
+    /// The affine as a matrix.
+    pub fn affine_matrix(&self) -> Matrix4<f64> {
+        Matrix4::from_fn(|r, c| self.affine[r][c])
+    }
+
+    /// `A(p)`.
+    #[inline]
+    pub fn apply_affine(&self, p: [f64; 3]) -> [f64; 3] {
+        let a = &self.affine;
+        [
+            a[0][0] * p[0] + a[0][1] * p[1] + a[0][2] * p[2] + a[0][3],
+            a[1][0] * p[0] + a[1][1] * p[1] + a[1][2] * p[2] + a[1][3],
+            a[2][0] * p[0] + a[2][1] * p[1] + a[2][2] * p[2] + a[2][3],
+        ]
+    }
+
+    /// The non-rigid part `E_1 ∘ … ∘ E_N` at a subject point (mm).
+    #[inline]
+    pub fn apply_nonrigid(&self, p: [f64; 3]) -> [f64; 3] {
+        self.elementary.iter().rev().fold(p, |x, e| e.apply(x))
+    }
+
+    /// `T(p)`: subject point → atlas point (mm).
+    #[inline]
+    pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {
+        self.apply_affine(self.apply_nonrigid(p))
+    }
+
+    /// `det ∇T(p)` by the chain rule over the exact parts.
+    pub fn jacobian_determinant(&self, p: [f64; 3]) -> f64 {
+        let mut x = p;
+        let mut det = 1.0;
+        for e in self.elementary.iter().rev() {
+            let (d, g) = e.displacement_and_gradient(x);
+            let m = Matrix3::from_fn(|r, c| g[r][c] + if r == c { 1.0 } else { 0.0 });
+            det *= m.determinant();
+            x = [x[0] + d[0], x[1] + d[1], x[2] + d[2]];
+        }
+        det * self.affine_matrix().fixed_view::<3, 3>(0, 0).determinant()
+    }
+
+    /// `T⁻¹(y)`: atlas point → subject point (mm), with the residual `|T(x) − y|`.
+    /// Returns `None` when the affine is singular.
+    pub fn inverse(&self, y: [f64; 3]) -> Option<InverseResult> {
+        let inv = self.affine_matrix().try_inverse()?;
+        let h = inv * Vector4::new(y[0], y[1], y[2], 1.0);
+        let mut x = [h[0], h[1], h[2]];
+        for e in &self.elementary {
+            x = e.invert_point(x, INVERSION_TOL_MM, INVERSION_MAX_ITER).0;
+        }
+        let back = self.apply(x);
+        let r = ((back[0] - y[0]).powi(2) + (back[1] - y[1]).powi(2) + (back[2] - y[2]).powi(2)).sqrt();
+        Some(InverseResult { point: x, residual_mm: r })
+    }
+
+    /// `T(x)` at every voxel centre of `g` (i-fastest), exactly (parallel over slices).
+    pub fn dense_atlas_points(&self, g: &Geometry) -> Vec<[f64; 3]> {
+        let [nx, ny, nz] = g.shape;
+        let mut out = vec![[0.0; 3]; nx * ny * nz];
+        out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, slice)| {
+            for j in 0..ny {
+                for i in 0..nx {
+                    slice[i + nx * j] = self.apply(g.index_to_world([i as f64, j as f64, k as f64]));
+                }
+            }
+        });
+        out
+    }
+
+    /// Min and max of `det ∇T` over the voxel centres of `g`, and how many are ≤ 0.
+    pub fn jacobian_stats(&self, g: &Geometry) -> JacobianStats {
+        let [nx, ny, nz] = g.shape;
+        (0..nz)
+            .into_par_iter()
+            .map(|k| {
+                let mut s = JacobianStats::empty();
+                for j in 0..ny {
+                    for i in 0..nx {
+                        s.add(self.jacobian_determinant(g.index_to_world([i as f64, j as f64, k as f64])));
+                    }
+                }
+                s
+            })
+            .reduce(JacobianStats::empty, JacobianStats::merge)
+    }
+}
+
+/// Summary of `det ∇T` over a grid.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct JacobianStats {
+    /// Smallest determinant.
+    pub min: f64,
+    /// Largest determinant.
+    pub max: f64,
+    /// Voxels with determinant ≤ 0 (folds; must be 0).
+    pub non_positive: usize,
+    /// Voxels examined.
+    pub count: usize,
+}
+
+impl JacobianStats {
+    fn empty() -> Self {
+        Self { min: f64::INFINITY, max: f64::NEG_INFINITY, non_positive: 0, count: 0 }
+    }
+
+    fn add(&mut self, d: f64) {
+        self.min = self.min.min(d);
+        self.max = self.max.max(d);
+        self.count += 1;
+        if d.is_nan() || d <= 0.0 {
+            self.non_positive += 1;
+        }
+    }
+
+    fn merge(a: Self, b: Self) -> Self {
+        Self {
+            min: a.min.min(b.min),
+            max: a.max.max(b.max),
+            non_positive: a.non_positive + b.non_positive,
+            count: a.count + b.count,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::registration::ffd::ControlGrid;
+
+    fn wavy(g: &Geometry, delta: f64, amp: f64, phase: f64) -> BSplineFfd {
+        let grid = ControlGrid::covering(g, delta);
+        let mut c = Vec::with_capacity(grid.len());
+        for k in 0..grid.dims[2] {
+            for j in 0..grid.dims[1] {
+                for i in 0..grid.dims[0] {
+                    let p = grid.position(i, j, k);
+                    c.push([
+                        amp * (p[1] * 0.11 + phase).sin(),
+                        amp * (p[2] * 0.07 + p[0] * 0.05).cos(),
+                        amp * (p[0] * 0.09 - phase).sin(),
+                    ]);
+                }
+            }
+        }
+        BSplineFfd { grid, coefficients: c }
+    }
+
+    fn transform() -> (Geometry, Transform) {
+        let g = Geometry::new([24, 20, 8], [1.0, 1.0, 5.0], [-12.0, -10.0, -20.0]).unwrap();
+        let a = 7f64.to_radians();
+        let m = Matrix4::new(
+            1.05 * a.cos(),
+            -a.sin(),
+            0.02,
+            3.0,
+            a.sin(),
+            0.97 * a.cos(),
+            0.0,
+            -2.0,
+            0.01,
+            0.0,
+            1.02,
+            1.5,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        );
+        let mut t = Transform::from_affine(m);
+        t.elementary.push(wavy(&g, 10.0, 0.4 * 10.0 * 0.8, 0.3));
+        t.elementary.push(wavy(&g, 5.0, 0.4 * 5.0 * 0.8, 1.1));
+        (g, t)
+    }
+
+    #[test]
+    fn inverse_round_trips_to_micrometres() {
+        let (g, t) = transform();
+        for ijk in [[0.0, 0.0, 0.0], [12.5, 3.2, 4.0], [23.0, 19.0, 7.0]] {
+            let x = g.index_to_world(ijk);
+            let y = t.apply(x);
+            let inv = t.inverse(y).unwrap();
+            assert!(inv.residual_mm < 1e-6, "{}", inv.residual_mm);
+            for a in 0..3 {
+                assert!((inv.point[a] - x[a]).abs() < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn jacobian_is_positive_and_matches_finite_differences() {
+        let (g, t) = transform();
+        let s = t.jacobian_stats(&g);
+        assert_eq!(s.non_positive, 0);
+        assert_eq!(s.count, g.len());
+        assert!(s.min > 0.0 && s.max > s.min);
+        let p = g.index_to_world([9.3, 7.7, 3.4]);
+        let h = 1e-4;
+        let mut j = Matrix3::zeros();
+        for c in 0..3 {
+            let (mut a, mut b) = (p, p);
+            a[c] += h;
+            b[c] -= h;
+            let (ya, yb) = (t.apply(a), t.apply(b));
+            for r in 0..3 {
+                j[(r, c)] = (ya[r] - yb[r]) / (2.0 * h);
+            }
+        }
+        assert!((j.determinant() - t.jacobian_determinant(p)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn identity_is_identity() {
+        let t = Transform::identity();
+        assert_eq!(t.apply([1.0, 2.0, 3.0]), [1.0, 2.0, 3.0]);
+        assert_eq!(t.jacobian_determinant([1.0, 2.0, 3.0]), 1.0);
+    }
+}
