@@ -1,1 +1,480 @@
-//! TODO: filled by the registration issue (#4).
+//! Unary potentials `V_p(l)` (paper Eqs. 8–9) and the projection `R(p)` (Eq. 11).
+//!
+//! With the paper's two simplifications: every voxel near control point p is moved by the label's
+//! displacement `d_l` directly, and the projection weights are linear (tent) weights normalised per
+//! control point, `η̂(x, p) = η(x, p) / Σ_y η(y, p)` with `η` the trilinear hat of one control
+//! spacing. The fixed image I and the warped atlas `J_w = J ∘ T_prev` are sampled on one working
+//! grid whose axes are the control grid's; a label displacement then is a constant voxel-index offset,
+//! and for the axis-aligned labels of the paper a 1-D interpolation along one axis (the hot loop).
+//!
+//! Projections are separable: costs are accumulated along i into control columns, then along j and k.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::ffd::ControlGrid;
+use crate::volume::Geometry;
+
+/// Matching criterion S between fixed and warped-atlas intensities.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Similarity {
+    /// Sum of absolute differences (same modality).
+    Sad,
+    /// Sum of squared differences (same modality).
+    Ssd,
+    /// 1 − normalised cross-correlation over each control point's support (robust to scale/offset).
+    Ncc,
+    /// Pointwise mutual information from the current joint histogram (MR ↔ CT).
+    Mi,
+}
+
+/// Tent weights of a working grid along one axis: for each voxel index, the lower control index and
+/// the weight `f` of the upper one (the lower gets `1 − f`).
+#[derive(Debug, Clone)]
+pub(crate) struct AxisTent {
+    pub lo: Vec<u32>,
+    pub f: Vec<f32>,
+}
+
+/// Tent weights of the voxels of `g` on `grid` along all three axes.
+#[derive(Debug, Clone)]
+pub struct Tents {
+    axes: [AxisTent; 3],
+    shape: [usize; 3],
+    dims: [usize; 3],
+}
+
+impl Tents {
+    /// Precompute, for a working grid sharing the control grid's axes.
+    pub fn new(g: &Geometry, grid: &ControlGrid) -> Self {
+        let o = grid.grid_coords(g.origin);
+        let axis = |a: usize| {
+            let n = g.shape[a];
+            let hi = (grid.dims[a] - 2) as f64;
+            let mut lo = Vec::with_capacity(n);
+            let mut f = Vec::with_capacity(n);
+            for t in 0..n {
+                let u = (o[a] + t as f64 * g.spacing[a] / grid.spacing).clamp(0.0, hi + 1.0);
+                let c = u.floor().min(hi);
+                lo.push(c as u32);
+                f.push((u - c) as f32);
+            }
+            AxisTent { lo, f }
+        };
+        Self { axes: [axis(0), axis(1), axis(2)], shape: g.shape, dims: grid.dims }
+    }
+
+    /// Project `m` voxel fields at once: `out[p·m + c] = Σ_x η(x,p) · field_c(x)` (not normalised).
+    /// `row(j, k, acc)` must add, for every i of row (j, k), `w·value_c` into `acc[cx·m + c]` using
+    /// [`Tents::scatter_row`]; it is called once per row.
+    fn project<F>(&self, m: usize, row: F) -> Vec<f64>
+    where
+        F: Fn(usize, usize, &mut [f64]) + Sync,
+    {
+        let [_, ny, nz] = self.shape;
+        let [dx, dy, dz] = self.dims;
+        // Pass 1 (per slice k, parallel): rows → control columns, then along j → (cx, cy) plane.
+        let planes: Vec<Vec<f64>> = (0..nz)
+            .into_par_iter()
+            .map(|k| {
+                let mut plane = vec![0.0f64; dx * dy * m];
+                let mut acc = vec![0.0f64; dx * m];
+                for j in 0..ny {
+                    acc.iter_mut().for_each(|v| *v = 0.0);
+                    row(j, k, &mut acc);
+                    let (cy, fy) = (self.axes[1].lo[j] as usize, self.axes[1].f[j] as f64);
+                    let (a, b) = plane.split_at_mut((cy + 1) * dx * m);
+                    let lo = &mut a[cy * dx * m..];
+                    let hi = &mut b[..dx * m];
+                    for (t, v) in acc.iter().enumerate() {
+                        lo[t] += (1.0 - fy) * v;
+                        hi[t] += fy * v;
+                    }
+                }
+                plane
+            })
+            .collect();
+        // Pass 2: along k, in slice order (deterministic).
+        let mut out = vec![0.0f64; dx * dy * dz * m];
+        let stride = dx * dy * m;
+        for (k, plane) in planes.iter().enumerate() {
+            let (cz, fz) = (self.axes[2].lo[k] as usize, self.axes[2].f[k] as f64);
+            for (t, v) in plane.iter().enumerate() {
+                out[cz * stride + t] += (1.0 - fz) * v;
+                out[(cz + 1) * stride + t] += fz * v;
+            }
+        }
+        out
+    }
+
+    /// Add `values[i]` (m per voxel, interleaved) of one row into the control columns `acc`.
+    #[inline]
+    fn scatter_row(&self, acc: &mut [f64], m: usize, i: usize, values: &[f64]) {
+        let (cx, fx) = (self.axes[0].lo[i] as usize, self.axes[0].f[i] as f64);
+        for c in 0..m {
+            acc[cx * m + c] += (1.0 - fx) * values[c];
+            acc[(cx + 1) * m + c] += fx * values[c];
+        }
+    }
+
+    /// Normalisation `Σ_x η(x, p)` of every control point.
+    pub fn weight_sums(&self) -> Vec<f64> {
+        let nx = self.shape[0];
+        self.project(1, |_, _, acc| {
+            for i in 0..nx {
+                self.scatter_row(acc, 1, i, &[1.0]);
+            }
+        })
+    }
+
+    /// `R(p) = Σ_x η̂(x,p) · D(x)` (Eq. 11) for a displacement field on the working grid (mm, i-fastest).
+    pub fn project_displacement(&self, field: &[[f32; 3]], weight_sums: &[f64]) -> Vec<[f64; 3]> {
+        let [nx, ny, _] = self.shape;
+        let raw = self.project(3, |j, k, acc| {
+            let base = nx * (j + ny * k);
+            for i in 0..nx {
+                let d = field[base + i];
+                self.scatter_row(acc, 3, i, &[d[0] as f64, d[1] as f64, d[2] as f64]);
+            }
+        });
+        weight_sums
+            .iter()
+            .enumerate()
+            .map(
+                |(p, &w)| {
+                    if w > 0.0 {
+                        [raw[3 * p] / w, raw[3 * p + 1] / w, raw[3 * p + 2] / w]
+                    } else {
+                        [0.0; 3]
+                    }
+                },
+            )
+            .collect()
+    }
+}
+
+/// A label displacement as a voxel-index offset on the working grid.
+#[derive(Debug, Clone, Copy)]
+enum Offset {
+    /// No displacement.
+    Zero,
+    /// Along one index axis by `steps` voxels (may be fractional).
+    Axis { axis: usize, steps: f64 },
+    /// General offset (sheared grids): trilinear.
+    General([f64; 3]),
+}
+
+/// Everything the unary computation needs for one cycle.
+pub struct UnaryInput<'a> {
+    /// Working grid (shares the control grid's axes).
+    pub geometry: &'a Geometry,
+    /// Fixed (subject) intensities on the working grid, i-fastest.
+    pub fixed: &'a [f32],
+    /// Warped atlas `J ∘ T_prev` on the working grid, i-fastest.
+    pub warped: &'a [f32],
+    /// The cycle's control grid.
+    pub grid: &'a ControlGrid,
+    /// Precomputed tent weights of the working grid on the control grid.
+    pub tents: &'a Tents,
+    /// `Σ_x η(x,p)` per control point.
+    pub weight_sums: &'a [f64],
+    /// Label displacements (LPS mm).
+    pub labels: &'a [[f64; 3]],
+    /// Matching criterion.
+    pub similarity: Similarity,
+}
+
+/// The unary table `V_p(l)`, node-major (`[p · L + l]`), as f32.
+pub fn unary_costs(input: &UnaryInput) -> Vec<f32> {
+    let g = input.geometry;
+    let to_idx = g.world_to_index_map();
+    let zero = to_idx.apply([0.0; 3]);
+    let offsets: Vec<Offset> = input
+        .labels
+        .iter()
+        .map(|d| {
+            let q = to_idx.apply(*d);
+            let o = [q[0] - zero[0], q[1] - zero[1], q[2] - zero[2]];
+            let big: Vec<usize> = (0..3).filter(|&a| o[a].abs() > 1e-9).collect();
+            match big.as_slice() {
+                [] => Offset::Zero,
+                [a] => Offset::Axis { axis: *a, steps: o[*a] },
+                _ => Offset::General(o),
+            }
+        })
+        .collect();
+    let n_labels = offsets.len();
+    let n_cp = input.grid.len();
+    let mi = match input.similarity {
+        Similarity::Mi => Some(PointwiseMi::estimate(input.fixed, input.warped)),
+        _ => None,
+    };
+    // Label-independent fixed-image moments for NCC.
+    let fixed_moments = match input.similarity {
+        Similarity::Ncc => Some(project_fixed_moments(input)),
+        _ => None,
+    };
+    let per_label: Vec<Vec<f64>> = offsets
+        .par_iter()
+        .map(|off| label_costs(input, *off, mi.as_ref(), fixed_moments.as_deref()))
+        .collect();
+    let mut out = vec![0f32; n_cp * n_labels];
+    for (l, costs) in per_label.iter().enumerate() {
+        for p in 0..n_cp {
+            out[p * n_labels + l] = costs[p] as f32;
+        }
+    }
+    out
+}
+
+/// Σ η·I and Σ η·I² per control point (NCC).
+fn project_fixed_moments(input: &UnaryInput) -> Vec<f64> {
+    let [nx, ny, _] = input.geometry.shape;
+    input.tents.project(2, |j, k, acc| {
+        let base = nx * (j + ny * k);
+        for i in 0..nx {
+            let v = input.fixed[base + i] as f64;
+            input.tents.scatter_row(acc, 2, i, &[v, v * v]);
+        }
+    })
+}
+
+/// Sample the warped image at voxel (i, j, k) + offset, clamping to the grid.
+#[inline]
+fn shifted(w: &[f32], shape: [usize; 3], i: usize, j: usize, k: usize, off: Offset) -> f32 {
+    let [nx, ny, nz] = shape;
+    let at = |i: usize, j: usize, k: usize| w[i + nx * (j + ny * k)];
+    match off {
+        Offset::Zero => at(i, j, k),
+        Offset::Axis { axis, steps } => {
+            let n = shape[axis];
+            let base = [i, j, k][axis] as f64 + steps;
+            let b = base.clamp(0.0, (n - 1) as f64);
+            let lo = b.floor() as usize;
+            let hi = (lo + 1).min(n - 1);
+            let f = (b - lo as f64) as f32;
+            let (a, c) = match axis {
+                0 => (at(lo, j, k), at(hi, j, k)),
+                1 => (at(i, lo, k), at(i, hi, k)),
+                _ => (at(i, j, lo), at(i, j, hi)),
+            };
+            a + f * (c - a)
+        }
+        Offset::General(o) => {
+            let p = [i as f64 + o[0], j as f64 + o[1], k as f64 + o[2]];
+            let mut lo = [0usize; 3];
+            let mut hi = [0usize; 3];
+            let mut f = [0f32; 3];
+            for a in 0..3 {
+                let n = [nx, ny, nz][a];
+                let b = p[a].clamp(0.0, (n - 1) as f64);
+                lo[a] = b.floor() as usize;
+                hi[a] = (lo[a] + 1).min(n - 1);
+                f[a] = (b - lo[a] as f64) as f32;
+            }
+            let l = |a: f32, b: f32, t: f32| a + t * (b - a);
+            let c00 = l(at(lo[0], lo[1], lo[2]), at(hi[0], lo[1], lo[2]), f[0]);
+            let c10 = l(at(lo[0], hi[1], lo[2]), at(hi[0], hi[1], lo[2]), f[0]);
+            let c01 = l(at(lo[0], lo[1], hi[2]), at(hi[0], lo[1], hi[2]), f[0]);
+            let c11 = l(at(lo[0], hi[1], hi[2]), at(hi[0], hi[1], hi[2]), f[0]);
+            l(l(c00, c10, f[1]), l(c01, c11, f[1]), f[2])
+        }
+    }
+}
+
+/// `V_p(l)` for one label, every control point (normalised by the weight sums).
+fn label_costs(
+    input: &UnaryInput,
+    off: Offset,
+    mi: Option<&PointwiseMi>,
+    fixed_moments: Option<&[f64]>,
+) -> Vec<f64> {
+    let shape = input.geometry.shape;
+    let [nx, ny, _] = shape;
+    let (fixed, warped, tents) = (input.fixed, input.warped, input.tents);
+    match input.similarity {
+        Similarity::Sad | Similarity::Ssd | Similarity::Mi => {
+            let sim = input.similarity;
+            let raw = tents.project(1, |j, k, acc| {
+                let base = nx * (j + ny * k);
+                for i in 0..nx {
+                    let a = fixed[base + i];
+                    let b = shifted(warped, shape, i, j, k, off);
+                    let c = match sim {
+                        Similarity::Sad => (a - b).abs() as f64,
+                        Similarity::Ssd => ((a - b) * (a - b)) as f64,
+                        _ => mi.map_or(0.0, |m| m.cost(a, b)),
+                    };
+                    tents.scatter_row(acc, 1, i, &[c]);
+                }
+            });
+            raw.iter().zip(input.weight_sums).map(|(v, w)| if *w > 0.0 { v / w } else { 0.0 }).collect()
+        }
+        Similarity::Ncc => {
+            let raw = tents.project(3, |j, k, acc| {
+                let base = nx * (j + ny * k);
+                for i in 0..nx {
+                    let a = fixed[base + i] as f64;
+                    let b = shifted(warped, shape, i, j, k, off) as f64;
+                    tents.scatter_row(acc, 3, i, &[b, b * b, a * b]);
+                }
+            });
+            let fm = fixed_moments.unwrap_or(&[]);
+            (0..input.weight_sums.len())
+                .map(|p| {
+                    let w = input.weight_sums[p];
+                    if w <= 0.0 || fm.len() < 2 * p + 2 {
+                        return 0.0;
+                    }
+                    let (si, sii) = (fm[2 * p] / w, fm[2 * p + 1] / w);
+                    let (sj, sjj, sij) = (raw[3 * p] / w, raw[3 * p + 1] / w, raw[3 * p + 2] / w);
+                    let vi = (sii - si * si).max(0.0);
+                    let vj = (sjj - sj * sj).max(0.0);
+                    let denom = (vi * vj).sqrt();
+                    // Flat patches carry no information: cost 1 (NCC = 0) for every label.
+                    if denom < 1e-12 {
+                        1.0
+                    } else {
+                        1.0 - ((sij - si * sj) / denom).clamp(-1.0, 1.0)
+                    }
+                })
+                .collect()
+        }
+    }
+}
+
+/// Pointwise mutual information `−log p(i,j) / (p(i) p(j))` from a Parzen-smoothed joint histogram
+/// of intensities normalised to [0, 1] (values outside are clamped).
+pub struct PointwiseMi {
+    bins: usize,
+    table: Vec<f64>,
+}
+
+impl PointwiseMi {
+    const BINS: usize = 32;
+
+    /// Estimate from the current alignment of the two images.
+    pub fn estimate(fixed: &[f32], warped: &[f32]) -> Self {
+        let b = Self::BINS;
+        let mut h = vec![1e-3f64; b * b];
+        for (&a, &c) in fixed.iter().zip(warped) {
+            let (x, y) = (Self::bin(a, b), Self::bin(c, b));
+            h[x * b + y] += 1.0;
+        }
+        // Parzen smoothing with a [1 2 1]/4 kernel along both axes.
+        let smooth = |h: &Vec<f64>, along_x: bool| {
+            let mut o = vec![0.0; b * b];
+            for x in 0..b {
+                for y in 0..b {
+                    let get = |dx: isize, dy: isize| {
+                        let (xx, yy) = (x as isize + dx, y as isize + dy);
+                        if xx < 0 || yy < 0 || xx >= b as isize || yy >= b as isize {
+                            h[x * b + y]
+                        } else {
+                            h[xx as usize * b + yy as usize]
+                        }
+                    };
+                    o[x * b + y] = if along_x {
+                        0.25 * get(-1, 0) + 0.5 * get(0, 0) + 0.25 * get(1, 0)
+                    } else {
+                        0.25 * get(0, -1) + 0.5 * get(0, 0) + 0.25 * get(0, 1)
+                    };
+                }
+            }
+            o
+        };
+        let h = smooth(&smooth(&h, true), false);
+        let total: f64 = h.iter().sum();
+        let px: Vec<f64> = (0..b).map(|x| (0..b).map(|y| h[x * b + y]).sum::<f64>() / total).collect();
+        let py: Vec<f64> = (0..b).map(|y| (0..b).map(|x| h[x * b + y]).sum::<f64>() / total).collect();
+        let table = (0..b * b).map(|t| -((h[t] / total) / (px[t / b] * py[t % b])).ln()).collect();
+        Self { bins: b, table }
+    }
+
+    #[inline]
+    fn bin(v: f32, b: usize) -> usize {
+        let v = if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
+        ((v * b as f32) as usize).min(b - 1)
+    }
+
+    /// Cost of a fixed / warped intensity pair.
+    #[inline]
+    pub fn cost(&self, fixed: f32, warped: f32) -> f64 {
+        self.table[Self::bin(fixed, self.bins) * self.bins + Self::bin(warped, self.bins)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::volume::Volume;
+
+    fn setup() -> (Geometry, ControlGrid) {
+        let g = Geometry::new([32, 28, 10], [1.0, 1.0, 3.0], [0.0, 0.0, 0.0]).unwrap();
+        let grid = ControlGrid::covering(&g, 8.0);
+        (g, grid)
+    }
+
+    fn blob(g: &Geometry, shift: [f64; 3]) -> Volume {
+        Volume::from_fn(g.clone(), |i, j, k| {
+            let p = g.index_to_world([i as f64, j as f64, k as f64]);
+            let c = [15.0 + shift[0], 13.0 + shift[1], 13.0 + shift[2]];
+            let r2 =
+                (p[0] - c[0]).powi(2) / 40.0 + (p[1] - c[1]).powi(2) / 30.0 + (p[2] - c[2]).powi(2) / 60.0;
+            (-r2).exp() as f32
+        })
+    }
+
+    #[test]
+    fn tent_weights_sum_to_voxel_count_and_project_constants_exactly() {
+        let (g, grid) = setup();
+        let tents = Tents::new(&g, &grid);
+        let w = tents.weight_sums();
+        assert!((w.iter().sum::<f64>() - g.len() as f64).abs() < 1e-6);
+        let field = vec![[1.5f32, -2.0, 0.5]; g.len()];
+        let r = tents.project_displacement(&field, &w);
+        for (p, v) in r.iter().enumerate() {
+            if w[p] > 0.0 {
+                assert!((v[0] - 1.5).abs() < 1e-6 && (v[1] + 2.0).abs() < 1e-6 && (v[2] - 0.5).abs() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn unary_minimum_is_at_the_true_shift_for_every_similarity() {
+        // The warped image is the fixed one moved by +2 mm along x: J_w(x + d) = I(x) for d = (+2, 0, 0)
+        // wherever the blob has structure, so the label d = (2,0,0) must have the lowest summed cost.
+        let (g, grid) = setup();
+        let fixed = blob(&g, [0.0; 3]);
+        let warped = blob(&g, [2.0, 0.0, 0.0]);
+        let tents = Tents::new(&g, &grid);
+        let w = tents.weight_sums();
+        let labels = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [2.0, 0.0, 0.0],
+            [-2.0, 0.0, 0.0],
+            [0.0, 2.0, 0.0],
+            [0.0, 0.0, 3.0],
+        ];
+        for sim in [Similarity::Sad, Similarity::Ssd, Similarity::Ncc, Similarity::Mi] {
+            let input = UnaryInput {
+                geometry: &g,
+                fixed: fixed.as_slice(),
+                warped: warped.as_slice(),
+                grid: &grid,
+                tents: &tents,
+                weight_sums: &w,
+                labels: &labels,
+                similarity: sim,
+            };
+            let u = unary_costs(&input);
+            let totals: Vec<f64> = (0..labels.len())
+                .map(|l| (0..grid.len()).map(|p| u[p * labels.len() + l] as f64).sum())
+                .collect();
+            let best = (0..labels.len()).min_by(|&a, &b| totals[a].total_cmp(&totals[b])).unwrap();
+            assert_eq!(best, 2, "{sim:?}: {totals:?}");
+        }
+    }
+}
