@@ -11,5 +11,6 @@ pub mod mrf;
 pub mod pairwise;
 pub mod params;
 pub mod pipeline;
+mod solve;
 pub mod transform;
 pub mod unary;

@@ -1,1 +1,240 @@
-//! TODO: filled by the registration issue (#4).
+//! Registration parameters: one struct per stage with the paper's defaults, and the presets.
+//!
+//! Every field is named after the paper's symbol where it has one and documented with its unit.
+//! The whole set serialises as JSON; a job records the parameters it ran with.
+
+use serde::{Deserialize, Serialize};
+
+use super::unary::Similarity;
+
+/// One non-rigid stage: a multi-level cubic B-spline FFD, each cycle an MRF labelling.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FfdStageParams {
+    /// Matching criterion S of the unary potentials (Eq. 9).
+    pub similarity: Similarity,
+    /// λ, the weight of the pairwise regulariser (Eq. 7), per mm of displacement difference.
+    pub lambda: f64,
+    /// δ0, the control point spacing of the first level (mm). Halved at every further level.
+    pub initial_spacing_mm: f64,
+    /// Number of grid levels (δ0, δ0/2, …).
+    pub levels: usize,
+    /// O, optimisation cycles (elementary transforms) per level.
+    pub cycles: usize,
+    /// α, the factor by which the maximum displacement shrinks from one cycle to the next.
+    pub alpha: f64,
+    /// n, displacement steps per axis direction: 6n + 1 labels.
+    pub steps: usize,
+    /// Maximum control displacement of a cycle as a fraction of δ (0.4 keeps each elementary
+    /// transform a diffeomorphism; must be < 0.4).
+    pub max_displacement_fraction: f64,
+    /// Working-grid spacing of a level as a fraction of δ (mm); never finer than the subject's voxels.
+    pub image_spacing_fraction: f64,
+}
+
+impl Default for FfdStageParams {
+    fn default() -> Self {
+        Self {
+            similarity: Similarity::Ssd,
+            lambda: 0.02,
+            initial_spacing_mm: 20.0,
+            levels: 3,
+            cycles: 5,
+            alpha: 0.67,
+            steps: 5,
+            max_displacement_fraction: 0.4,
+            image_spacing_fraction: 0.25,
+        }
+    }
+}
+
+impl FfdStageParams {
+    /// Control spacing δ (mm) of a level.
+    pub fn spacing_at(&self, level: usize) -> f64 {
+        self.initial_spacing_mm / 2f64.powi(level as i32)
+    }
+
+    /// Maximum control displacement (mm) of cycle `c` of a level with spacing δ: `f · δ · α^c`.
+    pub fn max_displacement(&self, delta: f64, cycle: usize) -> f64 {
+        self.max_displacement_fraction * delta * self.alpha.powi(cycle as i32)
+    }
+}
+
+/// Intensity normalisation before the similarity is computed (MR has no unit).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NormalizationParams {
+    /// Lower percentile mapped to 0.
+    pub lower_percentile: f64,
+    /// Upper percentile mapped to 1.
+    pub upper_percentile: f64,
+}
+
+impl Default for NormalizationParams {
+    fn default() -> Self {
+        Self { lower_percentile: 1.0, upper_percentile: 99.0 }
+    }
+}
+
+/// Which MRF solver labels each cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolverKind {
+    /// α-expansion over our own Boykov–Kolmogorov max-flow.
+    Expansion,
+    /// Sequential tree-reweighted message passing (gives a lower bound).
+    Trws,
+}
+
+/// Everything a registration runs with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RegistrationParams {
+    /// Intensity normalisation.
+    pub normalization: NormalizationParams,
+    /// Whether to run the rigid/affine stage first (off: identity affine).
+    pub affine: bool,
+    /// Non-rigid stages, run in order (the lung protocol has two).
+    pub stages: Vec<FfdStageParams>,
+    /// MRF solver.
+    pub solver: SolverKind,
+}
+
+impl Default for RegistrationParams {
+    fn default() -> Self {
+        Self::tongue()
+    }
+}
+
+/// A named parameter set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// Tongue MR (paper): δ0 = 20 mm, 3 levels, O = 5, α = 0.67, n = 5.
+    Tongue,
+    /// Thoracic CT (paper's lung protocol): SAD + high λ from 60 mm, then SSD + lower λ from 25 mm.
+    Lung,
+}
+
+impl RegistrationParams {
+    /// The tongue preset.
+    pub fn tongue() -> Self {
+        Self {
+            normalization: NormalizationParams::default(),
+            affine: true,
+            stages: vec![FfdStageParams::default()],
+            solver: SolverKind::Expansion,
+        }
+    }
+
+    /// The lung preset (two stages).
+    pub fn lung() -> Self {
+        Self {
+            normalization: NormalizationParams::default(),
+            affine: true,
+            stages: vec![
+                FfdStageParams {
+                    similarity: Similarity::Sad,
+                    lambda: 0.05,
+                    initial_spacing_mm: 60.0,
+                    levels: 2,
+                    ..FfdStageParams::default()
+                },
+                FfdStageParams {
+                    similarity: Similarity::Ssd,
+                    lambda: 0.01,
+                    initial_spacing_mm: 25.0,
+                    levels: 2,
+                    ..FfdStageParams::default()
+                },
+            ],
+            solver: SolverKind::Expansion,
+        }
+    }
+
+    /// Parameters of a preset.
+    pub fn preset(p: Preset) -> Self {
+        match p {
+            Preset::Tongue => Self::tongue(),
+            Preset::Lung => Self::lung(),
+        }
+    }
+
+    /// Check every field; the message names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        let n = &self.normalization;
+        if !(0.0..100.0).contains(&n.lower_percentile)
+            || !(n.lower_percentile < n.upper_percentile && n.upper_percentile <= 100.0)
+        {
+            return Err("normalization percentiles must satisfy 0 <= lower < upper <= 100".into());
+        }
+        for (i, s) in self.stages.iter().enumerate() {
+            let bad = |f: &str, why: &str| Err(format!("stages[{i}].{f} {why}"));
+            if !(s.lambda.is_finite() && s.lambda >= 0.0) {
+                return bad("lambda", "must be finite and >= 0");
+            }
+            if !(s.initial_spacing_mm.is_finite()
+                && s.initial_spacing_mm >= 1.0
+                && s.initial_spacing_mm <= 500.0)
+            {
+                return bad("initial_spacing_mm", "must be within 1..500 mm");
+            }
+            if s.levels == 0 || s.levels > 8 {
+                return bad("levels", "must be within 1..8");
+            }
+            if s.cycles == 0 || s.cycles > 50 {
+                return bad("cycles", "must be within 1..50");
+            }
+            if !(s.alpha > 0.0 && s.alpha <= 1.0) {
+                return bad("alpha", "must be within (0, 1]");
+            }
+            if s.steps == 0 || s.steps > 20 {
+                return bad("steps", "must be within 1..20");
+            }
+            if !(s.max_displacement_fraction > 0.0 && s.max_displacement_fraction < 0.4 + 1e-12) {
+                return bad(
+                    "max_displacement_fraction",
+                    "must be within (0, 0.4] (0.4 keeps each cycle diffeomorphic)",
+                );
+            }
+            if !(s.image_spacing_fraction > 0.0 && s.image_spacing_fraction <= 1.0) {
+                return bad("image_spacing_fraction", "must be within (0, 1]");
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_defaults_and_json_round_trip() {
+        let p = RegistrationParams::tongue();
+        let s = &p.stages[0];
+        assert_eq!(
+            (s.initial_spacing_mm, s.cycles, s.alpha, s.steps, s.max_displacement_fraction),
+            (20.0, 5, 0.67, 5, 0.4)
+        );
+        assert!((s.max_displacement(20.0, 2) - 0.4 * 20.0 * 0.67 * 0.67).abs() < 1e-12);
+        assert_eq!(s.spacing_at(2), 5.0);
+        let json = serde_json::to_string(&p).unwrap();
+        let back: RegistrationParams = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, p);
+        assert!(p.validate().is_ok());
+        let lung = RegistrationParams::lung();
+        assert_eq!(lung.stages[0].initial_spacing_mm, 60.0);
+        assert_eq!(lung.stages[0].similarity, Similarity::Sad);
+        assert!(lung.stages[0].lambda > lung.stages[1].lambda);
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let mut p = RegistrationParams::tongue();
+        p.stages[0].max_displacement_fraction = 0.6;
+        assert!(p.validate().unwrap_err().contains("max_displacement_fraction"));
+        let err = serde_json::from_str::<RegistrationParams>(r#"{"stages":[{"lamda":1}]}"#).unwrap_err();
+        assert!(err.to_string().contains("lamda"));
+    }
+}

@@ -1,1 +1,417 @@
-//! TODO: filled by the registration issue (#4).
+//! The registration loop: affine, then for every stage, level and cycle — warp the atlas through the
+//! current transform, compute the unary potentials, project the current displacement (R), label the
+//! control grid, and append the cycle's elementary B-spline transform (paper Eqs. 4, 7–12).
+//!
+//! The transform's truth is its list of parts ([`Transform`]); the dense displacement kept on each
+//! level's working grid is only a cache, rebuilt exactly from the parts at the start of every level.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::ffd::{BSplineFfd, ControlGrid};
+use super::params::{FfdStageParams, RegistrationParams};
+use super::transform::Transform;
+use super::unary::{unary_costs, Tents, UnaryInput};
+use crate::volume::{resample, Geometry, Interpolation, Volume};
+
+/// Errors of a registration run.
+#[derive(Debug, thiserror::Error)]
+pub enum RegistrationError {
+    /// The parameters are invalid.
+    #[error("invalid registration parameters: {0}")]
+    Params(String),
+    /// The run was cancelled through its cancel flag.
+    #[error("registration cancelled")]
+    Cancelled,
+    /// An image cannot be registered (empty, constant, sheared grid…).
+    #[error("{0}")]
+    Image(String),
+}
+
+/// Where a run is: reported to the progress sink.
+#[derive(Debug, Clone, Serialize)]
+pub struct ProgressStep {
+    /// `normalize`, `affine` or `ffd`.
+    pub stage: &'static str,
+    /// Non-rigid stage index (0-based).
+    pub ffd_stage: usize,
+    /// Grid level within the stage (0-based).
+    pub level: usize,
+    /// Cycle within the level (0-based).
+    pub cycle: usize,
+    /// Overall fraction done, 0..1.
+    pub fraction: f64,
+}
+
+/// What one cycle did (recorded in `registration.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CycleReport {
+    /// Non-rigid stage index.
+    pub ffd_stage: usize,
+    /// Level within the stage.
+    pub level: usize,
+    /// Cycle within the level.
+    pub cycle: usize,
+    /// Control spacing δ (mm).
+    pub spacing_mm: f64,
+    /// Maximum label displacement (mm).
+    pub max_displacement_mm: f64,
+    /// Control points labelled.
+    pub control_points: usize,
+    /// Working grid shape.
+    pub working_shape: [usize; 3],
+    /// MRF energy of the all-zero labelling.
+    pub energy_zero: f64,
+    /// MRF energy of the labelling found.
+    pub energy: f64,
+    /// Lower bound on the MRF energy, where the solver gives one.
+    pub lower_bound: Option<f64>,
+    /// Solver used.
+    pub solver: String,
+    /// Seconds spent on the unary potentials.
+    pub unary_seconds: f64,
+    /// Seconds spent labelling.
+    pub solver_seconds: f64,
+    /// Seconds for the whole cycle.
+    pub seconds: f64,
+    /// Mean similarity cost of the zero label over the working grid after the cycle.
+    pub similarity_after: f64,
+}
+
+/// The result of a run.
+#[derive(Debug, Clone)]
+pub struct Registration {
+    /// Subject → atlas transform (LPS mm).
+    pub transform: Transform,
+    /// Per-cycle reports.
+    pub cycles: Vec<CycleReport>,
+    /// Seconds per stage (`normalize`, `affine`, `ffd`).
+    pub timings: Vec<(String, f64)>,
+}
+
+/// Labelling of one cycle's MRF: the labels and the solver's figures.
+pub struct Labelling {
+    /// One label index per control point.
+    pub labels: Vec<u16>,
+    /// Energy of all-zero labels.
+    pub energy_zero: f64,
+    /// Energy found.
+    pub energy: f64,
+    /// Lower bound, if known.
+    pub lower_bound: Option<f64>,
+    /// Solver name.
+    pub solver: String,
+}
+
+/// Run the whole registration of `atlas` (moving, J) onto `subject` (fixed, I).
+pub fn register(
+    subject: &Volume,
+    atlas: &Volume,
+    params: &RegistrationParams,
+    progress: &(dyn Fn(&ProgressStep) + Sync),
+    cancel: &AtomicBool,
+) -> Result<Registration, RegistrationError> {
+    params.validate().map_err(RegistrationError::Params)?;
+    if !subject.geometry.is_orthonormal() {
+        return Err(RegistrationError::Image(
+            "the subject grid is sheared (non-orthogonal axes); resample it onto an orthogonal grid first"
+                .into(),
+        ));
+    }
+    let mut timings = Vec::new();
+    let t0 = Instant::now();
+    progress(&ProgressStep { stage: "normalize", ffd_stage: 0, level: 0, cycle: 0, fraction: 0.0 });
+    let fixed = normalized(subject, &params.normalization)?;
+    let moving = normalized(atlas, &params.normalization)?;
+    timings.push(("normalize".to_string(), t0.elapsed().as_secs_f64()));
+
+    let t1 = Instant::now();
+    progress(&ProgressStep { stage: "affine", ffd_stage: 0, level: 0, cycle: 0, fraction: 0.02 });
+    let mut transform = Transform::identity();
+    if params.affine {
+        transform = Transform::from_affine(centre_of_mass_translation(&fixed, &moving));
+    }
+    timings.push(("affine".to_string(), t1.elapsed().as_secs_f64()));
+
+    let t2 = Instant::now();
+    let total_cycles: usize = params.stages.iter().map(|s| s.levels * s.cycles).sum();
+    let mut done = 0usize;
+    let mut cycles = Vec::new();
+    for (si, stage) in params.stages.iter().enumerate() {
+        for level in 0..stage.levels {
+            let delta = stage.spacing_at(level);
+            let work = working_grid(&fixed.geometry, delta * stage.image_spacing_fraction);
+            let fixed_l = resample(&fixed, &work, Interpolation::Linear, 0.0, |p| p);
+            let grid = ControlGrid::covering(&fixed.geometry, delta);
+            let tents = Tents::new(&work, &grid);
+            let weight_sums = tents.weight_sums();
+            let edges = grid.edges();
+            let mut disp = exact_displacement(&transform, &work);
+            for cycle in 0..stage.cycles {
+                if cancel.load(Ordering::Relaxed) {
+                    return Err(RegistrationError::Cancelled);
+                }
+                progress(&ProgressStep {
+                    stage: "ffd",
+                    ffd_stage: si,
+                    level,
+                    cycle,
+                    fraction: 0.05 + 0.95 * done as f64 / total_cycles.max(1) as f64,
+                });
+                let tc = Instant::now();
+                let max_d = stage.max_displacement(delta, cycle);
+                let labels = axis_labels(&work, stage.steps, max_d);
+                let warped = warp(&moving, &transform, &work, &disp);
+                let tu = Instant::now();
+                let unary = unary_costs(&UnaryInput {
+                    geometry: &work,
+                    fixed: fixed_l.as_slice(),
+                    warped: &warped,
+                    grid: &grid,
+                    tents: &tents,
+                    weight_sums: &weight_sums,
+                    labels: &labels,
+                    similarity: stage.similarity,
+                });
+                let unary_seconds = tu.elapsed().as_secs_f64();
+                let r = tents.project_displacement(&disp, &weight_sums);
+                let edge_offsets: Vec<[f64; 3]> = edges
+                    .iter()
+                    .map(|e| {
+                        let (a, b) = (r[e[0] as usize], r[e[1] as usize]);
+                        [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+                    })
+                    .collect();
+                let ts = Instant::now();
+                let lab = super::solve::label(
+                    &unary,
+                    labels.len(),
+                    &edges,
+                    &edge_offsets,
+                    &labels,
+                    stage,
+                    params.solver,
+                );
+                let solver_seconds = ts.elapsed().as_secs_f64();
+                let ffd = BSplineFfd {
+                    grid: grid.clone(),
+                    coefficients: lab.labels.iter().map(|&l| labels[l as usize]).collect(),
+                };
+                disp = compose_cache(&ffd, &work, &disp);
+                transform.elementary.push(ffd);
+                let similarity_after = mean_cost(&fixed_l, &warp(&moving, &transform, &work, &disp), stage);
+                cycles.push(CycleReport {
+                    ffd_stage: si,
+                    level,
+                    cycle,
+                    spacing_mm: delta,
+                    max_displacement_mm: max_d,
+                    control_points: grid.len(),
+                    working_shape: work.shape,
+                    energy_zero: lab.energy_zero,
+                    energy: lab.energy,
+                    lower_bound: lab.lower_bound,
+                    solver: lab.solver,
+                    unary_seconds,
+                    solver_seconds,
+                    seconds: tc.elapsed().as_secs_f64(),
+                    similarity_after,
+                });
+                done += 1;
+            }
+        }
+    }
+    timings.push(("ffd".to_string(), t2.elapsed().as_secs_f64()));
+    progress(&ProgressStep {
+        stage: "ffd",
+        ffd_stage: params.stages.len(),
+        level: 0,
+        cycle: 0,
+        fraction: 1.0,
+    });
+    Ok(Registration { transform, cycles, timings })
+}
+
+/// Map intensities so the given percentiles become 0 and 1 (not clamped).
+fn normalized(v: &Volume, p: &super::params::NormalizationParams) -> Result<Volume, RegistrationError> {
+    let s = v.as_slice();
+    let step = (s.len() / 200_000).max(1);
+    let mut sample: Vec<f32> = s.iter().step_by(step).copied().filter(|x| x.is_finite()).collect();
+    if sample.is_empty() {
+        return Err(RegistrationError::Image("the image has no finite voxel values".into()));
+    }
+    sample.sort_by(f32::total_cmp);
+    let at = |q: f64| sample[((q / 100.0) * (sample.len() - 1) as f64).round() as usize];
+    let (lo, hi) = (at(p.lower_percentile), at(p.upper_percentile));
+    if !(hi > lo) {
+        return Err(RegistrationError::Image("the image is constant between its robust percentiles".into()));
+    }
+    let scale = 1.0 / (hi - lo);
+    let mut out = v.clone();
+    out.as_mut_slice().par_iter_mut().for_each(|x| *x = if x.is_finite() { (*x - lo) * scale } else { 0.0 });
+    Ok(out)
+}
+
+/// A grid over the same physical extent as `g` with spacing `max(g.spacing, target)` per axis.
+pub fn working_grid(g: &Geometry, target_mm: f64) -> Geometry {
+    let mut shape = [0usize; 3];
+    let mut spacing = [0f64; 3];
+    for a in 0..3 {
+        let extent = (g.shape[a] as f64 - 1.0) * g.spacing[a];
+        if target_mm <= g.spacing[a] || g.shape[a] == 1 {
+            shape[a] = g.shape[a];
+            spacing[a] = g.spacing[a];
+        } else {
+            shape[a] = ((extent / target_mm).round() as usize).max(1) + 1;
+            spacing[a] = extent / (shape[a] - 1) as f64;
+        }
+    }
+    Geometry { shape, spacing, origin: g.origin, direction: g.direction }
+}
+
+/// The 6n + 1 labels: zero, then n steps along ± each working-grid axis (LPS mm), up to `max_mm`.
+fn axis_labels(g: &Geometry, n: usize, max_mm: f64) -> Vec<[f64; 3]> {
+    let mut out = vec![[0.0; 3]];
+    for a in 0..3 {
+        for sign in [1.0, -1.0] {
+            for k in 1..=n {
+                let m = sign * max_mm * k as f64 / n as f64;
+                out.push([g.direction[0][a] * m, g.direction[1][a] * m, g.direction[2][a] * m]);
+            }
+        }
+    }
+    out
+}
+
+/// `N(x) − x` of the non-rigid part at every working voxel, exactly from the parts.
+fn exact_displacement(t: &Transform, g: &Geometry) -> Vec<[f32; 3]> {
+    let [nx, ny, nz] = g.shape;
+    let mut out = vec![[0f32; 3]; nx * ny * nz];
+    if t.elementary.is_empty() {
+        return out;
+    }
+    out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, s)| {
+        for j in 0..ny {
+            for i in 0..nx {
+                let x = g.index_to_world([i as f64, j as f64, k as f64]);
+                let y = t.apply_nonrigid(x);
+                s[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
+            }
+        }
+    });
+    out
+}
+
+/// New cache after appending `E`: `disp'(x) = D_E(x) + disp(x + D_E(x))` (trilinear in `disp`).
+fn compose_cache(e: &BSplineFfd, g: &Geometry, disp: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    let de = e.dense(g);
+    let to_idx = g.world_to_index_map();
+    let [nx, ny, nz] = g.shape;
+    let mut out = vec![[0f32; 3]; nx * ny * nz];
+    out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, s)| {
+        for j in 0..ny {
+            for i in 0..nx {
+                let o = i + nx * j + nx * ny * k;
+                let d = de[o];
+                let x = g.index_to_world([i as f64, j as f64, k as f64]);
+                let q = to_idx.apply([x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64]);
+                let old = trilinear3(disp, g.shape, q);
+                s[i + nx * j] = [d[0] + old[0], d[1] + old[1], d[2] + old[2]];
+            }
+        }
+    });
+    out
+}
+
+/// Trilinear interpolation of a vector field at a continuous index (clamped to the grid).
+fn trilinear3(f: &[[f32; 3]], shape: [usize; 3], q: [f64; 3]) -> [f32; 3] {
+    let mut lo = [0usize; 3];
+    let mut hi = [0usize; 3];
+    let mut t = [0f32; 3];
+    for a in 0..3 {
+        let n = shape[a];
+        let b = if q[a].is_finite() { q[a].clamp(0.0, (n - 1) as f64) } else { 0.0 };
+        lo[a] = b.floor() as usize;
+        hi[a] = (lo[a] + 1).min(n - 1);
+        t[a] = (b - lo[a] as f64) as f32;
+    }
+    let at = |i: usize, j: usize, k: usize| f[i + shape[0] * (j + shape[1] * k)];
+    let mut out = [0f32; 3];
+    for (c, o) in out.iter_mut().enumerate() {
+        let l = |a: f32, b: f32, s: f32| a + s * (b - a);
+        let c00 = l(at(lo[0], lo[1], lo[2])[c], at(hi[0], lo[1], lo[2])[c], t[0]);
+        let c10 = l(at(lo[0], hi[1], lo[2])[c], at(hi[0], hi[1], lo[2])[c], t[0]);
+        let c01 = l(at(lo[0], lo[1], hi[2])[c], at(hi[0], lo[1], hi[2])[c], t[0]);
+        let c11 = l(at(lo[0], hi[1], hi[2])[c], at(hi[0], hi[1], hi[2])[c], t[0]);
+        *o = l(l(c00, c10, t[1]), l(c01, c11, t[1]), t[2]);
+    }
+    out
+}
+
+/// The atlas sampled at `A(x + disp(x))` on the working grid (0 outside the atlas).
+fn warp(moving: &Volume, t: &Transform, g: &Geometry, disp: &[[f32; 3]]) -> Vec<f32> {
+    let to_m = moving.geometry.world_to_index_map();
+    let [nx, ny, nz] = g.shape;
+    let mut out = vec![0f32; nx * ny * nz];
+    out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, s)| {
+        for j in 0..ny {
+            for i in 0..nx {
+                let o = i + nx * j + nx * ny * k;
+                let x = g.index_to_world([i as f64, j as f64, k as f64]);
+                let d = disp[o];
+                let y = t.apply_affine([x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64]);
+                s[i + nx * j] = moving.sample_linear(to_m.apply(y)).unwrap_or(0.0);
+            }
+        }
+    });
+    out
+}
+
+/// Mean per-voxel cost (SAD/SSD; NCC and MI report SAD) between the fixed and warped images.
+fn mean_cost(fixed: &Volume, warped: &[f32], stage: &FfdStageParams) -> f64 {
+    use super::unary::Similarity;
+    let f = fixed.as_slice();
+    let sum: f64 = f
+        .par_iter()
+        .zip(warped.par_iter())
+        .map(|(a, b)| match stage.similarity {
+            Similarity::Ssd => ((a - b) * (a - b)) as f64,
+            _ => (a - b).abs() as f64,
+        })
+        .sum();
+    sum / f.len().max(1) as f64
+}
+
+/// Translation taking the subject's intensity centre of mass onto the atlas' (a starting point; the
+/// affine stage refines it).
+fn centre_of_mass_translation(fixed: &Volume, moving: &Volume) -> nalgebra::Matrix4<f64> {
+    let com = |v: &Volume| {
+        let [nx, ny, _] = v.geometry.shape;
+        let (mut w, mut c) = (0.0f64, [0.0f64; 3]);
+        for (o, &x) in v.as_slice().iter().enumerate() {
+            let x = x.max(0.0) as f64;
+            if x > 0.0 {
+                let (i, j, k) = (o % nx, (o / nx) % ny, o / (nx * ny));
+                let p = v.geometry.index_to_world([i as f64, j as f64, k as f64]);
+                w += x;
+                for a in 0..3 {
+                    c[a] += x * p[a];
+                }
+            }
+        }
+        if w > 0.0 {
+            c.map(|v| v / w)
+        } else {
+            v.geometry.center()
+        }
+    };
+    let (a, b) = (com(fixed), com(moving));
+    let mut m = nalgebra::Matrix4::identity();
+    for r in 0..3 {
+        m[(r, 3)] = b[r] - a[r];
+    }
+    m
+}
