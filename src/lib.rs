@@ -13,5 +13,6 @@
 pub mod cli;
 pub mod io;
 pub mod mesh;
+pub mod phantom;
 pub mod registration;
 pub mod volume;

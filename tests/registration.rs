@@ -67,7 +67,7 @@ fn recovers_a_known_smooth_deformation() {
             c.cycle,
             c.energy_zero,
             c.energy,
-            c.similarity_after,
+            c.similarity_before,
             c.seconds,
             c.unary_seconds,
             c.solver_seconds

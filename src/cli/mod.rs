@@ -1,5 +1,6 @@
 //! The `atlasmorph` command line: one file per subcommand.
 
+mod bench;
 mod convert;
 mod inspect;
 mod overlap;
@@ -28,6 +29,8 @@ pub enum Command {
     Overlap(overlap::OverlapArgs),
     /// Convert a mesh between formats (chosen by file extension).
     Convert(convert::ConvertArgs),
+    /// Print speed figures of the registration on the synthetic tongue-sized case and the lung pair.
+    Bench(bench::BenchArgs),
     /// Register an atlas onto a subject and morph the atlas mesh into the subject's space.
     Register(register::RegisterArgs),
 }
@@ -61,7 +64,19 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Overlap(a) => overlap::run(a),
         Command::Convert(a) => convert::run(a),
         Command::Register(a) => register::run(a),
+        Command::Bench(a) => bench::run(a),
     }
+}
+
+/// Size the rayon pool (once per process).
+pub(crate) fn init_threads(threads: Option<usize>) -> Result<(), CliError> {
+    if let Some(n) = threads {
+        if n == 0 {
+            return Err(CliError::input("--threads must be at least 1"));
+        }
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().map_err(CliError::internal)?;
+    }
+    Ok(())
 }
 
 /// Write a JSON value to stdout, one line.

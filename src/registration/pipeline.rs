@@ -77,8 +77,9 @@ pub struct CycleReport {
     pub solver_seconds: f64,
     /// Seconds for the whole cycle.
     pub seconds: f64,
-    /// Mean similarity cost of the zero label over the working grid after the cycle.
-    pub similarity_after: f64,
+    /// Mean per-voxel cost (SSD for SSD, else SAD, on normalised intensities) over the working grid
+    /// before the cycle.
+    pub similarity_before: f64,
 }
 
 /// The result of a run.
@@ -165,6 +166,7 @@ pub fn register(
                 let max_d = stage.max_displacement(delta, cycle);
                 let labels = axis_labels(&work, stage.steps, max_d);
                 let warped = warp(&moving, &transform, &work, &disp);
+                let similarity_before = mean_cost(&fixed_l, &warped, stage);
                 let tu = Instant::now();
                 let unary = unary_costs(&UnaryInput {
                     geometry: &work,
@@ -202,7 +204,6 @@ pub fn register(
                 };
                 disp = compose_cache(&ffd, &work, &disp);
                 transform.elementary.push(ffd);
-                let similarity_after = mean_cost(&fixed_l, &warp(&moving, &transform, &work, &disp), stage);
                 cycles.push(CycleReport {
                     ffd_stage: si,
                     level,
@@ -218,7 +219,7 @@ pub fn register(
                     unary_seconds,
                     solver_seconds,
                     seconds: tc.elapsed().as_secs_f64(),
-                    similarity_after,
+                    similarity_before,
                 });
                 done += 1;
             }

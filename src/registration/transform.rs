@@ -267,9 +267,143 @@ mod tests {
     }
 
     #[test]
+    fn dense_field_and_finite_difference_jacobian_agree_with_analytic() {
+        let (g, t) = transform();
+        let dense = DenseTransform::new(&t, &g);
+        let p = g.index_to_world([10.0, 9.0, 4.0]);
+        let d = dense.displacement[g.offset(10, 9, 4)];
+        let y = t.apply(p);
+        for r in 0..3 {
+            assert!(((y[r] - p[r]) as f32 - d[r]).abs() < 1e-4);
+        }
+        let fd = dense.jacobian_stats();
+        let exact = t.jacobian_stats(&g);
+        assert_eq!(fd.non_positive, 0);
+        // Central differences over 1 and 5 mm steps of a smooth field: within a few percent.
+        assert!((fd.min - exact.min).abs() < 0.05 * exact.min, "{fd:?} vs {exact:?}");
+        assert!((fd.max - exact.max).abs() < 0.05 * exact.max, "{fd:?} vs {exact:?}");
+        let grad = t.gradient(p);
+        assert!((grad.determinant() - t.jacobian_determinant(p)).abs() < 1e-10);
+        let inv = InverseMap { transform: &t };
+        let jinv = inv.jacobian(y);
+        let prod = Matrix3::from_fn(|r, c| jinv[r][c]) * grad;
+        assert!((prod - Matrix3::identity()).abs().max() < 1e-6);
+    }
+
+    #[test]
     fn identity_is_identity() {
         let t = Transform::identity();
         assert_eq!(t.apply([1.0, 2.0, 3.0]), [1.0, 2.0, 3.0]);
         assert_eq!(t.jacobian_determinant([1.0, 2.0, 3.0]), 1.0);
+    }
+}
+
+/// `T` evaluated on every voxel of a grid: the displacement `T(x) − x` (LPS mm, i-fastest) and
+/// `det ∇T` from central differences of the exact field (one-sided at the borders).
+#[derive(Debug, Clone)]
+pub struct DenseTransform {
+    /// The grid.
+    pub geometry: Geometry,
+    /// `T(x) − x` per voxel (mm).
+    pub displacement: Vec<[f32; 3]>,
+}
+
+impl DenseTransform {
+    /// Evaluate `t` exactly at every voxel centre of `g` (parallel over slices).
+    pub fn new(t: &Transform, g: &Geometry) -> Self {
+        let pts = t.dense_atlas_points(g);
+        let [nx, ny, _] = g.shape;
+        let displacement = pts
+            .par_iter()
+            .enumerate()
+            .map(|(o, y)| {
+                let (i, j, k) = (o % nx, (o / nx) % ny, o / (nx * ny));
+                let x = g.index_to_world([i as f64, j as f64, k as f64]);
+                [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32]
+            })
+            .collect();
+        Self { geometry: g.clone(), displacement }
+    }
+
+    /// Min / max of `det ∇T` over the voxels and the count ≤ 0, by central differences (mm⁻¹·mm).
+    pub fn jacobian_stats(&self) -> JacobianStats {
+        let g = &self.geometry;
+        let [nx, ny, nz] = g.shape;
+        let lin = g.linear();
+        let inv = lin.try_inverse().unwrap_or_else(Matrix3::identity);
+        let d = &self.displacement;
+        (0..nz)
+            .into_par_iter()
+            .map(|k| {
+                let mut s = JacobianStats::empty();
+                for j in 0..ny {
+                    for i in 0..nx {
+                        // ∂u/∂(index) along each axis.
+                        let mut du = Matrix3::zeros();
+                        for (a, (idx, n)) in [(i, nx), (j, ny), (k, nz)].into_iter().enumerate() {
+                            if n < 2 {
+                                continue;
+                            }
+                            let (lo, hi) = (idx.saturating_sub(1), (idx + 1).min(n - 1));
+                            let at = |t: usize| {
+                                let mut c = [i, j, k];
+                                c[a] = t;
+                                d[c[0] + nx * (c[1] + ny * c[2])]
+                            };
+                            let (p, m) = (at(hi), at(lo));
+                            let h = (hi - lo) as f64;
+                            for r in 0..3 {
+                                du[(r, a)] = (p[r] - m[r]) as f64 / h;
+                            }
+                        }
+                        // ∇T = I + ∂u/∂x = I + ∂u/∂idx · ∂idx/∂x.
+                        let jac = Matrix3::identity() + du * inv;
+                        s.add(jac.determinant());
+                    }
+                }
+                s
+            })
+            .reduce(JacobianStats::empty, JacobianStats::merge)
+    }
+}
+
+/// `T⁻¹` as a point map for morphing atlas nodes into the subject (its Jacobian is `(∇T(x))⁻¹`).
+pub struct InverseMap<'a> {
+    /// The registration transform.
+    pub transform: &'a Transform,
+}
+
+impl InverseMap<'_> {
+    /// `T⁻¹(y)` (falls back to `y` if the affine is singular, which validation excludes).
+    pub fn point(&self, y: [f64; 3]) -> InverseResult {
+        self.transform.inverse(y).unwrap_or(InverseResult { point: y, residual_mm: f64::INFINITY })
+    }
+
+    /// `∇(T⁻¹)(y) = (∇T(x))⁻¹` at `x = T⁻¹(y)`, row-major.
+    pub fn jacobian(&self, y: [f64; 3]) -> [[f64; 3]; 3] {
+        let x = self.point(y).point;
+        let g = self.transform.gradient(x).try_inverse().unwrap_or_else(Matrix3::identity);
+        let mut out = [[0.0; 3]; 3];
+        for (r, row) in out.iter_mut().enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = g[(r, c)];
+            }
+        }
+        out
+    }
+}
+
+impl Transform {
+    /// `∇T(p)` (3×3, LPS) by the chain rule over the exact parts.
+    pub fn gradient(&self, p: [f64; 3]) -> Matrix3<f64> {
+        let mut x = p;
+        let mut m = Matrix3::identity();
+        for e in self.elementary.iter().rev() {
+            let (d, g) = e.displacement_and_gradient(x);
+            let j = Matrix3::from_fn(|r, c| g[r][c] + if r == c { 1.0 } else { 0.0 });
+            m = j * m;
+            x = [x[0] + d[0], x[1] + d[1], x[2] + d[2]];
+        }
+        self.affine_matrix().fixed_view::<3, 3>(0, 0) * m
     }
 }

@@ -66,30 +66,40 @@ impl Tents {
     }
 
     /// Project `m` voxel fields at once: `out[p·m + c] = Σ_x η(x,p) · field_c(x)` (not normalised).
-    /// `row(j, k, acc)` must add, for every i of row (j, k), `w·value_c` into `acc[cx·m + c]` using
-    /// [`Tents::scatter_row`]; it is called once per row.
-    fn project<F>(&self, m: usize, row: F) -> Vec<f64>
+    /// `fill(j, k, row)` writes the `m` fields of row (j, k) component-major (`row[c·nx + i]`).
+    fn project<F>(&self, m: usize, fill: F) -> Vec<f64>
     where
-        F: Fn(usize, usize, &mut [f64]) + Sync,
+        F: Fn(usize, usize, &mut [f32]) + Sync,
     {
-        let [_, ny, nz] = self.shape;
+        let [nx, ny, nz] = self.shape;
         let [dx, dy, dz] = self.dims;
+        let (lo_x, f_x) = (&self.axes[0].lo, &self.axes[0].f);
         // Pass 1 (per slice k, parallel): rows → control columns, then along j → (cx, cy) plane.
         let planes: Vec<Vec<f64>> = (0..nz)
             .into_par_iter()
             .map(|k| {
                 let mut plane = vec![0.0f64; dx * dy * m];
-                let mut acc = vec![0.0f64; dx * m];
+                let mut row = vec![0f32; nx * m];
+                let mut acc = vec![0f32; dx * m];
                 for j in 0..ny {
+                    fill(j, k, &mut row);
                     acc.iter_mut().for_each(|v| *v = 0.0);
-                    row(j, k, &mut acc);
+                    for c in 0..m {
+                        let r = &row[c * nx..(c + 1) * nx];
+                        let a = &mut acc[c * dx..(c + 1) * dx];
+                        for i in 0..nx {
+                            let (cx, f, v) = (lo_x[i] as usize, f_x[i], r[i]);
+                            a[cx] += v - f * v;
+                            a[cx + 1] += f * v;
+                        }
+                    }
                     let (cy, fy) = (self.axes[1].lo[j] as usize, self.axes[1].f[j] as f64);
-                    let (a, b) = plane.split_at_mut((cy + 1) * dx * m);
-                    let lo = &mut a[cy * dx * m..];
-                    let hi = &mut b[..dx * m];
-                    for (t, v) in acc.iter().enumerate() {
-                        lo[t] += (1.0 - fy) * v;
-                        hi[t] += fy * v;
+                    for c in 0..m {
+                        for cx in 0..dx {
+                            let v = acc[c * dx + cx] as f64;
+                            plane[(cy * dx + cx) * m + c] += (1.0 - fy) * v;
+                            plane[((cy + 1) * dx + cx) * m + c] += fy * v;
+                        }
                     }
                 }
                 plane
@@ -108,34 +118,21 @@ impl Tents {
         out
     }
 
-    /// Add `values[i]` (m per voxel, interleaved) of one row into the control columns `acc`.
-    #[inline]
-    fn scatter_row(&self, acc: &mut [f64], m: usize, i: usize, values: &[f64]) {
-        let (cx, fx) = (self.axes[0].lo[i] as usize, self.axes[0].f[i] as f64);
-        for c in 0..m {
-            acc[cx * m + c] += (1.0 - fx) * values[c];
-            acc[(cx + 1) * m + c] += fx * values[c];
-        }
-    }
-
     /// Normalisation `Σ_x η(x, p)` of every control point.
     pub fn weight_sums(&self) -> Vec<f64> {
-        let nx = self.shape[0];
-        self.project(1, |_, _, acc| {
-            for i in 0..nx {
-                self.scatter_row(acc, 1, i, &[1.0]);
-            }
-        })
+        self.project(1, |_, _, row| row.iter_mut().for_each(|v| *v = 1.0))
     }
 
     /// `R(p) = Σ_x η̂(x,p) · D(x)` (Eq. 11) for a displacement field on the working grid (mm, i-fastest).
     pub fn project_displacement(&self, field: &[[f32; 3]], weight_sums: &[f64]) -> Vec<[f64; 3]> {
         let [nx, ny, _] = self.shape;
-        let raw = self.project(3, |j, k, acc| {
+        let raw = self.project(3, |j, k, row| {
             let base = nx * (j + ny * k);
             for i in 0..nx {
                 let d = field[base + i];
-                self.scatter_row(acc, 3, i, &[d[0] as f64, d[1] as f64, d[2] as f64]);
+                row[i] = d[0];
+                row[nx + i] = d[1];
+                row[2 * nx + i] = d[2];
             }
         });
         weight_sums
@@ -231,54 +228,59 @@ pub fn unary_costs(input: &UnaryInput) -> Vec<f32> {
 /// Σ η·I and Σ η·I² per control point (NCC).
 fn project_fixed_moments(input: &UnaryInput) -> Vec<f64> {
     let [nx, ny, _] = input.geometry.shape;
-    input.tents.project(2, |j, k, acc| {
+    input.tents.project(2, |j, k, row| {
         let base = nx * (j + ny * k);
+        let (a, b) = row.split_at_mut(nx);
         for i in 0..nx {
-            let v = input.fixed[base + i] as f64;
-            input.tents.scatter_row(acc, 2, i, &[v, v * v]);
+            let v = input.fixed[base + i];
+            a[i] = v;
+            b[i] = v * v;
         }
     })
 }
 
-/// Sample the warped image at voxel (i, j, k) + offset, clamping to the grid.
-#[inline]
-fn shifted(w: &[f32], shape: [usize; 3], i: usize, j: usize, k: usize, off: Offset) -> f32 {
+/// Row (j, k) of the warped image moved by a label offset, clamped to the grid, into `out[..nx]`.
+fn shifted_row(w: &[f32], shape: [usize; 3], j: usize, k: usize, off: Offset, out: &mut [f32]) {
     let [nx, ny, nz] = shape;
-    let at = |i: usize, j: usize, k: usize| w[i + nx * (j + ny * k)];
+    let row = |j: usize, k: usize| &w[nx * (j + ny * k)..nx * (j + ny * k) + nx];
+    let split = |x: f64, n: usize| {
+        let b = x.clamp(0.0, (n - 1) as f64);
+        let lo = b.floor() as usize;
+        (lo, (lo + 1).min(n - 1), (b - lo as f64) as f32)
+    };
     match off {
-        Offset::Zero => at(i, j, k),
+        Offset::Zero => out[..nx].copy_from_slice(row(j, k)),
+        Offset::Axis { axis: 0, steps } => {
+            let r = row(j, k);
+            for (i, o) in out[..nx].iter_mut().enumerate() {
+                let (lo, hi, f) = split(i as f64 + steps, nx);
+                *o = r[lo] + f * (r[hi] - r[lo]);
+            }
+        }
         Offset::Axis { axis, steps } => {
-            let n = shape[axis];
-            let base = [i, j, k][axis] as f64 + steps;
-            let b = base.clamp(0.0, (n - 1) as f64);
-            let lo = b.floor() as usize;
-            let hi = (lo + 1).min(n - 1);
-            let f = (b - lo as f64) as f32;
-            let (a, c) = match axis {
-                0 => (at(lo, j, k), at(hi, j, k)),
-                1 => (at(i, lo, k), at(i, hi, k)),
-                _ => (at(i, j, lo), at(i, j, hi)),
+            let (a, b, f) = if axis == 1 {
+                let (lo, hi, f) = split(j as f64 + steps, ny);
+                (row(lo, k), row(hi, k), f)
+            } else {
+                let (lo, hi, f) = split(k as f64 + steps, nz);
+                (row(j, lo), row(j, hi), f)
             };
-            a + f * (c - a)
+            for ((o, x), y) in out[..nx].iter_mut().zip(a).zip(b) {
+                *o = x + f * (y - x);
+            }
         }
         Offset::General(o) => {
-            let p = [i as f64 + o[0], j as f64 + o[1], k as f64 + o[2]];
-            let mut lo = [0usize; 3];
-            let mut hi = [0usize; 3];
-            let mut f = [0f32; 3];
-            for a in 0..3 {
-                let n = [nx, ny, nz][a];
-                let b = p[a].clamp(0.0, (n - 1) as f64);
-                lo[a] = b.floor() as usize;
-                hi[a] = (lo[a] + 1).min(n - 1);
-                f[a] = (b - lo[a] as f64) as f32;
+            let (j0, j1, fj) = split(j as f64 + o[1], ny);
+            let (k0, k1, fk) = split(k as f64 + o[2], nz);
+            let rows = [row(j0, k0), row(j1, k0), row(j0, k1), row(j1, k1)];
+            for (i, out) in out[..nx].iter_mut().enumerate() {
+                let (lo, hi, fi) = split(i as f64 + o[0], nx);
+                let l = |r: &[f32]| r[lo] + fi * (r[hi] - r[lo]);
+                let (c00, c10, c01, c11) = (l(rows[0]), l(rows[1]), l(rows[2]), l(rows[3]));
+                let c0 = c00 + fj * (c10 - c00);
+                let c1 = c01 + fj * (c11 - c01);
+                *out = c0 + fk * (c1 - c0);
             }
-            let l = |a: f32, b: f32, t: f32| a + t * (b - a);
-            let c00 = l(at(lo[0], lo[1], lo[2]), at(hi[0], lo[1], lo[2]), f[0]);
-            let c10 = l(at(lo[0], hi[1], lo[2]), at(hi[0], hi[1], lo[2]), f[0]);
-            let c01 = l(at(lo[0], lo[1], hi[2]), at(hi[0], lo[1], hi[2]), f[0]);
-            let c11 = l(at(lo[0], hi[1], hi[2]), at(hi[0], hi[1], hi[2]), f[0]);
-            l(l(c00, c10, f[1]), l(c01, c11, f[1]), f[2])
         }
     }
 }
@@ -296,28 +298,30 @@ fn label_costs(
     match input.similarity {
         Similarity::Sad | Similarity::Ssd | Similarity::Mi => {
             let sim = input.similarity;
-            let raw = tents.project(1, |j, k, acc| {
+            let raw = tents.project(1, |j, k, row| {
                 let base = nx * (j + ny * k);
-                for i in 0..nx {
-                    let a = fixed[base + i];
-                    let b = shifted(warped, shape, i, j, k, off);
-                    let c = match sim {
-                        Similarity::Sad => (a - b).abs() as f64,
-                        Similarity::Ssd => ((a - b) * (a - b)) as f64,
-                        _ => mi.map_or(0.0, |m| m.cost(a, b)),
-                    };
-                    tents.scatter_row(acc, 1, i, &[c]);
+                shifted_row(warped, shape, j, k, off, row);
+                let f = &fixed[base..base + nx];
+                match sim {
+                    Similarity::Sad => row.iter_mut().zip(f).for_each(|(b, a)| *b = (a - *b).abs()),
+                    Similarity::Ssd => row.iter_mut().zip(f).for_each(|(b, a)| *b = (a - *b) * (a - *b)),
+                    _ => row
+                        .iter_mut()
+                        .zip(f)
+                        .for_each(|(b, a)| *b = mi.map_or(0.0, |m| m.cost(*a, *b) as f32)),
                 }
             });
             raw.iter().zip(input.weight_sums).map(|(v, w)| if *w > 0.0 { v / w } else { 0.0 }).collect()
         }
         Similarity::Ncc => {
-            let raw = tents.project(3, |j, k, acc| {
+            let raw = tents.project(3, |j, k, row| {
                 let base = nx * (j + ny * k);
+                let (b, rest) = row.split_at_mut(nx);
+                shifted_row(warped, shape, j, k, off, b);
+                let (bb, ab) = rest.split_at_mut(nx);
                 for i in 0..nx {
-                    let a = fixed[base + i] as f64;
-                    let b = shifted(warped, shape, i, j, k, off) as f64;
-                    tents.scatter_row(acc, 3, i, &[b, b * b, a * b]);
+                    bb[i] = b[i] * b[i];
+                    ab[i] = fixed[base + i] * b[i];
                 }
             });
             let fm = fixed_moments.unwrap_or(&[]);
