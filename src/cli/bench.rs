@@ -66,9 +66,11 @@ pub fn run(args: BenchArgs) -> Result<(), CliError> {
         err / n.max(1) as f64
     );
     let t = Instant::now();
-    let j = reg.transform.jacobian_stats(&pair.subject.geometry);
+    let (dense, cache_err) = reg.dense_on(&pair.subject.geometry, 2000);
+    let dense_s = t.elapsed().as_secs_f64();
+    let j = dense.jacobian_stats();
     println!(
-        "  det ∇T on the subject grid: min {:.3}, max {:.3}, ≤0: {} of {} ({:.2} s)",
+        "  dense T on the subject grid {dense_s:.2} s (cache vs exact ≤ {cache_err:.2e} mm); det ∇T min {:.3}, max {:.3}, ≤0: {} of {} ({:.2} s)",
         j.min,
         j.max,
         j.non_positive,

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ffd::{BSplineFfd, ControlGrid};
 use super::params::{FfdStageParams, RegistrationParams};
-use super::transform::Transform;
+use super::transform::{DenseTransform, Transform};
 use super::unary::{unary_costs, Tents, UnaryInput};
 use crate::volume::{resample, Geometry, Interpolation, Volume};
 
@@ -91,6 +91,59 @@ pub struct Registration {
     pub cycles: Vec<CycleReport>,
     /// Seconds per stage (`normalize`, `affine`, `ffd`).
     pub timings: Vec<(String, f64)>,
+    /// The non-rigid displacement cache of the last level (a cache: the truth is `transform`).
+    pub cache: Option<DisplacementCache>,
+}
+
+/// A dense non-rigid displacement `N(x) − x` on a working grid (LPS mm), kept for fast dense outputs.
+#[derive(Debug, Clone)]
+pub struct DisplacementCache {
+    /// The working grid.
+    pub geometry: Geometry,
+    /// Displacement per voxel, i-fastest (mm).
+    pub displacement: Vec<[f32; 3]>,
+}
+
+impl Registration {
+    /// `T` on every voxel of `g`: from the cache (trilinear, then the exact affine) when there is one,
+    /// else exactly. Also returns the largest difference (mm) between this field and the exact `T`
+    /// at up to `checks` voxels spread over the grid.
+    pub fn dense_on(&self, g: &Geometry, checks: usize) -> (DenseTransform, f64) {
+        let Some(cache) = &self.cache else {
+            return (DenseTransform::new(&self.transform, g), 0.0);
+        };
+        let to_c = cache.geometry.world_to_index_map();
+        let [nx, ny, nz] = g.shape;
+        let mut displacement = vec![[0f32; 3]; nx * ny * nz];
+        displacement.par_chunks_mut(nx * ny).enumerate().for_each(|(k, s)| {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let x = g.index_to_world([i as f64, j as f64, k as f64]);
+                    let d = trilinear3(&cache.displacement, cache.geometry.shape, to_c.apply(x));
+                    let y = self.transform.apply_affine([
+                        x[0] + d[0] as f64,
+                        x[1] + d[1] as f64,
+                        x[2] + d[2] as f64,
+                    ]);
+                    s[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
+                }
+            }
+        });
+        let n = g.len();
+        let stride = (n / checks.max(1)).max(1);
+        let worst = (0..n)
+            .into_par_iter()
+            .step_by(stride)
+            .map(|o| {
+                let (i, j, k) = (o % nx, (o / nx) % ny, o / (nx * ny));
+                let x = g.index_to_world([i as f64, j as f64, k as f64]);
+                let y = self.transform.apply(x);
+                let d = displacement[o];
+                (0..3).map(|r| ((y[r] - x[r]) - d[r] as f64).abs()).fold(0.0, f64::max)
+            })
+            .reduce(|| 0.0, f64::max);
+        (DenseTransform { geometry: g.clone(), displacement }, worst)
+    }
 }
 
 /// Labelling of one cycle's MRF: the labels and the solver's figures.
@@ -141,6 +194,7 @@ pub fn register(
     let total_cycles: usize = params.stages.iter().map(|s| s.levels * s.cycles).sum();
     let mut done = 0usize;
     let mut cycles = Vec::new();
+    let mut cache = None;
     for (si, stage) in params.stages.iter().enumerate() {
         for level in 0..stage.levels {
             let delta = stage.spacing_at(level);
@@ -223,6 +277,7 @@ pub fn register(
                 });
                 done += 1;
             }
+            cache = Some(DisplacementCache { geometry: work.clone(), displacement: disp });
         }
     }
     timings.push(("ffd".to_string(), t2.elapsed().as_secs_f64()));
@@ -233,7 +288,7 @@ pub fn register(
         cycle: 0,
         fraction: 1.0,
     });
-    Ok(Registration { transform, cycles, timings })
+    Ok(Registration { transform, cycles, timings, cache })
 }
 
 /// Map intensities so the given percentiles become 0 and 1 (not clamped).
