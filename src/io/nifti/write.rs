@@ -1,0 +1,257 @@
+//! Writing NIfTI-1 single files (`.nii`, or `.nii.gz` when the name ends in `.gz`).
+//!
+//! Every file gets both transforms, code 1 (scanner anatomical) as ITK writes them: the sform is
+//! the grid's full voxel → RAS affine (shear kept), the qform its closest rotation (polar
+//! decomposition) as a quaternion with `qfac` = -1 for a left-handed grid. `pixdim[1..=3]` = voxel
+//! size (mm), `xyzt_units` = mm, `scl_slope` = 1, `scl_inter` = 0, little-endian, `vox_offset`
+//! 352 (no extensions). NIfTI-1 stores the affine as `f32`: a position survives to ~1e-7 relative
+//! (≈1e-5 mm at 100 mm from the origin).
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use flate2::write::GzEncoder;
+use flate2::Compression;
+use nalgebra::{Matrix3, Matrix4};
+
+use super::header::{NiftiDtype, NIFTI1_HEADER_SIZE};
+use super::NiftiError;
+use crate::volume::{Geometry, Volume};
+
+/// `vox_offset` of the files written: header (348) + 4 extension bytes.
+const VOX_OFFSET: usize = 352;
+/// `NIFTI_XFORM_SCANNER_ANAT`.
+const XFORM_SCANNER: i16 = 1;
+/// `NIFTI_UNITS_MM`.
+const UNITS_MM: u8 = 2;
+/// gzip level: level 6 costs ~2× the time of 3 for a few % on noisy float data.
+const GZIP_LEVEL: u32 = 3;
+
+/// What goes into a header besides the geometry.
+pub(crate) struct HeaderSpec {
+    /// `dim[0..8]`.
+    pub dim: [i64; 8],
+    /// Voxel type.
+    pub dtype: NiftiDtype,
+    /// `intent_code`.
+    pub intent_code: i16,
+}
+
+/// Write one volume as a NIfTI-1 file, values converted to `dtype`.
+///
+/// Integer types round to nearest and clamp to the type's range (NaN → 0), so an `f32` mask of
+/// 0/1 written as [`NiftiDtype::UInt8`] stays exact; `Float32` is exact, `Float64` widens.
+/// The file is gzip-compressed when `path` ends in `.gz` (e.g. `out.nii.gz`), plain otherwise;
+/// it is written to a temporary name next to `path` and renamed, so a reader never sees half a file.
+pub fn write_volume(path: &Path, volume: &Volume, dtype: NiftiDtype) -> Result<(), NiftiError> {
+    let bytes = volume_to_nii_bytes(volume, dtype)?;
+    write_file(path, &bytes)
+}
+
+/// The bytes of an uncompressed `.nii` holding one volume (see [`write_volume`]).
+pub fn volume_to_nii_bytes(volume: &Volume, dtype: NiftiDtype) -> Result<Vec<u8>, NiftiError> {
+    let g = &volume.geometry;
+    let [nx, ny, nz] = g.shape;
+    let spec = HeaderSpec { dim: [3, nx as i64, ny as i64, nz as i64, 1, 1, 1, 1], dtype, intent_code: 0 };
+    let mut out = header_bytes(g, &spec)?;
+    out.reserve(g.len() * dtype.size());
+    encode_values(volume.as_slice(), dtype, &mut out);
+    Ok(out)
+}
+
+/// Write `bytes` to `path` (gzip when the name ends in `.gz`) via a temporary file and a rename.
+pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), NiftiError> {
+    let io = |e| NiftiError::File { path: path.to_path_buf(), error: Box::new(NiftiError::Io(e)) };
+    let tmp = temp_name(path);
+    let result = (|| {
+        let file = BufWriter::new(File::create(&tmp)?);
+        if path.to_string_lossy().to_ascii_lowercase().ends_with(".gz") {
+            let mut enc = GzEncoder::new(file, Compression::new(GZIP_LEVEL));
+            enc.write_all(bytes)?;
+            enc.finish()?.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+        } else {
+            let mut file = file;
+            file.write_all(bytes)?;
+            file.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+        }
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.map_err(io)
+}
+
+fn temp_name(path: &Path) -> PathBuf {
+    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(format!(".partial-{}", std::process::id()));
+    path.with_file_name(name)
+}
+
+/// Append `values` converted to `dtype` (little-endian).
+pub(crate) fn encode_values(values: &[f32], dtype: NiftiDtype, out: &mut Vec<u8>) {
+    // Rounded, clamped integer (NaN → 0; `as` saturates at the type's bounds).
+    macro_rules! int {
+        ($t:ty) => {
+            for &v in values {
+                let r = if v.is_nan() { 0 as $t } else { (v as f64).round() as $t };
+                out.extend_from_slice(&r.to_le_bytes());
+            }
+        };
+    }
+    match dtype {
+        NiftiDtype::UInt8 => int!(u8),
+        NiftiDtype::Int8 => int!(i8),
+        NiftiDtype::Int16 => int!(i16),
+        NiftiDtype::UInt16 => int!(u16),
+        NiftiDtype::Int32 => int!(i32),
+        NiftiDtype::UInt32 => int!(u32),
+        NiftiDtype::Int64 => int!(i64),
+        NiftiDtype::UInt64 => int!(u64),
+        NiftiDtype::Float32 => values.iter().for_each(|v| out.extend_from_slice(&v.to_le_bytes())),
+        NiftiDtype::Float64 => values.iter().for_each(|&v| out.extend_from_slice(&(v as f64).to_le_bytes())),
+    }
+}
+
+/// The 352 header + extension bytes for a grid.
+pub(crate) fn header_bytes(g: &Geometry, spec: &HeaderSpec) -> Result<Vec<u8>, NiftiError> {
+    if g.shape.iter().any(|&n| n > i16::MAX as usize) {
+        return Err(NiftiError::TooLargeForNifti1 { shape: g.shape });
+    }
+    let ras = g.affine_ras();
+    let q = Qform::of(&ras);
+    let mut h = vec![0u8; VOX_OFFSET];
+    let mut put = |off: usize, b: &[u8]| h[off..off + b.len()].copy_from_slice(b);
+    put(0, &(NIFTI1_HEADER_SIZE as i32).to_le_bytes());
+    for (i, d) in spec.dim.iter().enumerate() {
+        put(40 + 2 * i, &(*d as i16).to_le_bytes());
+    }
+    put(68, &spec.intent_code.to_le_bytes());
+    put(70, &spec.dtype.code().to_le_bytes());
+    put(72, &((spec.dtype.size() * 8) as i16).to_le_bytes());
+    let pixdim = [q.qfac, g.spacing[0], g.spacing[1], g.spacing[2], 1.0, 1.0, 1.0, 1.0];
+    for (i, p) in pixdim.iter().enumerate() {
+        put(76 + 4 * i, &(*p as f32).to_le_bytes());
+    }
+    put(108, &(VOX_OFFSET as f32).to_le_bytes());
+    put(112, &1f32.to_le_bytes());
+    put(116, &0f32.to_le_bytes());
+    put(123, &[UNITS_MM]);
+    let descrip = b"atlasmorph";
+    put(148, descrip);
+    put(252, &XFORM_SCANNER.to_le_bytes());
+    put(254, &XFORM_SCANNER.to_le_bytes());
+    for (i, v) in q.bcd.iter().chain(&q.offset).enumerate() {
+        put(256 + 4 * i, &(*v as f32).to_le_bytes());
+    }
+    for r in 0..3 {
+        for c in 0..4 {
+            put(280 + 16 * r + 4 * c, &(ras[(r, c)] as f32).to_le_bytes());
+        }
+    }
+    put(344, b"n+1\0");
+    // Bytes 348..352: extension flag 0 (none).
+    Ok(h)
+}
+
+/// qform parameters of an affine: quaternion (b, c, d), offset, qfac.
+pub(crate) struct Qform {
+    /// `quatern_b/c/d`.
+    pub bcd: [f64; 3],
+    /// `qoffset_x/y/z` (RAS mm).
+    pub offset: [f64; 3],
+    /// `pixdim[0]`: 1 for a right-handed grid, -1 for a left-handed one.
+    pub qfac: f64,
+}
+
+impl Qform {
+    /// The qform closest to a voxel → RAS affine: its columns normalised, the third negated when
+    /// the determinant is negative (qfac = -1), shear removed by polar decomposition (as nibabel's
+    /// `set_qform`), then the quaternion of that rotation with a ≥ 0.
+    pub(crate) fn of(ras: &Matrix4<f64>) -> Self {
+        let m: Matrix3<f64> = ras.fixed_view::<3, 3>(0, 0).into_owned();
+        let mut r = m;
+        for c in 0..3 {
+            let n = m.column(c).norm();
+            if n > 0.0 {
+                r.set_column(c, &(m.column(c) / n));
+            }
+        }
+        let qfac = if r.determinant() < 0.0 {
+            let c2 = -r.column(2);
+            r.set_column(2, &c2);
+            -1.0
+        } else {
+            1.0
+        };
+        let svd = r.svd(true, true);
+        if let (Some(u), Some(v_t)) = (svd.u, svd.v_t) {
+            r = u * v_t;
+        }
+        Self { bcd: rotation_to_quaternion(&r), offset: [ras[(0, 3)], ras[(1, 3)], ras[(2, 3)]], qfac }
+    }
+}
+
+/// (b, c, d) of the unit quaternion (a ≥ 0) of a proper rotation matrix.
+pub(crate) fn rotation_to_quaternion(r: &Matrix3<f64>) -> [f64; 3] {
+    let (r11, r12, r13) = (r[(0, 0)], r[(0, 1)], r[(0, 2)]);
+    let (r21, r22, r23) = (r[(1, 0)], r[(1, 1)], r[(1, 2)]);
+    let (r31, r32, r33) = (r[(2, 0)], r[(2, 1)], r[(2, 2)]);
+    let trace = r11 + r22 + r33;
+    // Pick the largest of 4a², 4b², 4c², 4d² as the pivot for numerical stability.
+    let (a, b, c, d) = if trace > r11.max(r22).max(r33) {
+        let a = 0.5 * (1.0 + trace).sqrt();
+        (a, (r32 - r23) / (4.0 * a), (r13 - r31) / (4.0 * a), (r21 - r12) / (4.0 * a))
+    } else if r11 >= r22 && r11 >= r33 {
+        let b = 0.5 * (1.0 + r11 - r22 - r33).sqrt();
+        ((r32 - r23) / (4.0 * b), b, (r12 + r21) / (4.0 * b), (r13 + r31) / (4.0 * b))
+    } else if r22 >= r33 {
+        let c = 0.5 * (1.0 + r22 - r11 - r33).sqrt();
+        ((r13 - r31) / (4.0 * c), (r12 + r21) / (4.0 * c), c, (r23 + r32) / (4.0 * c))
+    } else {
+        let d = 0.5 * (1.0 + r33 - r11 - r22).sqrt();
+        ((r21 - r12) / (4.0 * d), (r13 + r31) / (4.0 * d), (r23 + r32) / (4.0 * d), d)
+    };
+    if a < 0.0 {
+        [-b, -c, -d]
+    } else {
+        [b, c, d]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::header::quaternion_to_rotation;
+    use super::*;
+
+    #[test]
+    fn quaternion_round_trips_through_rotation() {
+        let axes = [
+            (0.3f64, [1.0, 2.0, 3.0]),
+            (3.1, [0.0, 1.0, 0.0]),
+            (2.9, [1.0, -1.0, 0.2]),
+            (0.0, [1.0, 0.0, 0.0]),
+        ];
+        for (angle, axis) in axes {
+            let r = nalgebra::Rotation3::from_axis_angle(
+                &nalgebra::Unit::new_normalize(nalgebra::Vector3::from(axis)),
+                angle,
+            );
+            let [b, c, d] = rotation_to_quaternion(r.matrix());
+            let a = (1.0 - (b * b + c * c + d * d)).max(0.0).sqrt();
+            let back = quaternion_to_rotation(a, b, c, d);
+            assert!((back - r.matrix()).abs().max() < 1e-12, "angle {angle}");
+        }
+    }
+
+    #[test]
+    fn integers_round_and_clamp() {
+        let mut out = Vec::new();
+        encode_values(&[-3.0, 0.4, 0.6, 254.5, 300.0, f32::NAN], NiftiDtype::UInt8, &mut out);
+        assert_eq!(out, [0, 0, 1, 255, 255, 0]);
+        out.clear();
+        encode_values(&[-40000.0, -1.5, 40000.0], NiftiDtype::Int16, &mut out);
+        assert_eq!(out, [(-32768i16).to_le_bytes(), (-2i16).to_le_bytes(), 32767i16.to_le_bytes()].concat());
+    }
+}
