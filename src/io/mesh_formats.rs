@@ -1,1 +1,0 @@
-//! Mesh file formats. TODO: filled by the mesh issue (#3).

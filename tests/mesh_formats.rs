@@ -1,0 +1,199 @@
+//! Mesh formats against the real tongue meshes in `../shared/data/tongue-fe-mesh*`: reference counts
+//! and bounding boxes from `mesh_stats.json`, lossless round trips, and malformed-input errors.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use atlasmorph::io::mesh_formats::vtk::{self, VtkEncoding};
+use atlasmorph::io::mesh_formats::{
+    read_mesh, read_mesh_bytes, write_mesh, Location, MeshFormat, MeshFormatError, ReadOptions,
+};
+use atlasmorph::mesh::{CellKind, Mesh};
+
+fn data(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(rel)
+}
+
+fn hex_path() -> PathBuf {
+    data("tongue-fe-mesh/tongue_hex.vtk")
+}
+
+fn mixed_path() -> PathBuf {
+    data("tongue-fe-mesh-mixed/tongue_mixed.vtk")
+}
+
+/// A unique file name in the temp folder.
+fn temp(ext: &str) -> PathBuf {
+    static N: AtomicUsize = AtomicUsize::new(0);
+    let n = N.fetch_add(1, Ordering::SeqCst);
+    std::env::temp_dir().join(format!("atlasmorph-mesh-formats-{}-{n}.{ext}", std::process::id()))
+}
+
+fn stats(rel: &str) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(data(rel)).unwrap()).unwrap()
+}
+
+fn read(path: &Path) -> Mesh {
+    read_mesh(path, &ReadOptions::default()).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Points equal to 1e-9 mm, identical cells, sets and data (arrays compared by name).
+fn assert_same(a: &Mesh, b: &Mesh, what: &str) {
+    assert_eq!(a.points.len(), b.points.len(), "{what}: point count");
+    for (i, (p, q)) in a.points.iter().zip(&b.points).enumerate() {
+        for k in 0..3 {
+            assert!((p[k] - q[k]).abs() <= 1e-9, "{what}: point {i} {p:?} vs {q:?}");
+        }
+    }
+    assert_eq!(a.cells, b.cells, "{what}: cells");
+    assert_eq!(a.element_sets, b.element_sets, "{what}: element sets");
+    assert_eq!(a.node_sets, b.node_sets, "{what}: node sets");
+    for (x, y, kind) in [(&a.cell_data, &b.cell_data, "cell"), (&a.point_data, &b.point_data, "point")] {
+        let mut xs: Vec<_> = x.iter().collect();
+        let mut ys: Vec<_> = y.iter().collect();
+        xs.sort_by(|p, q| p.name.cmp(&q.name));
+        ys.sort_by(|p, q| p.name.cmp(&q.name));
+        assert_eq!(xs, ys, "{what}: {kind} data");
+    }
+    assert_eq!(a.polylines, b.polylines, "{what}: polylines");
+}
+
+fn check_stats(m: &Mesh, s: &serde_json::Value) {
+    assert_eq!(m.points.len() as u64, s["n_points"].as_u64().unwrap());
+    assert_eq!(m.cells.len() as u64, s["n_cells"].as_u64().unwrap());
+}
+
+#[test]
+fn vtk_hex_matches_mesh_stats() {
+    let m = read(&hex_path());
+    let s = stats("tongue-fe-mesh/mesh_stats.json");
+    check_stats(&m, &s);
+    assert_eq!(m.count_by_kind().get(&CellKind::Hexahedron), Some(&740));
+    assert_eq!(m.count_by_kind().len(), 1);
+    let (lo, hi) = m.bounds().unwrap();
+    for k in 0..3 {
+        // mesh_stats.json rounds to 3 decimals.
+        assert!((lo[k] - s["bbox_mm_min"][k].as_f64().unwrap()).abs() <= 5e-4, "bbox min {lo:?}");
+        assert!((hi[k] - s["bbox_mm_max"][k].as_f64().unwrap()).abs() <= 5e-4, "bbox max {hi:?}");
+    }
+    let names: Vec<&str> = m.cell_data.iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(names, ["ansys_elem_id", "muscle_bitmask", "muscle_primary", "muscle_count"]);
+    let ids = &m.cell_data[0];
+    assert_eq!(ids.stored, atlasmorph::mesh::ScalarType::Int32);
+    assert_eq!(ids.values.first(), Some(&1.0));
+    assert_eq!(ids.values.last(), Some(&740.0));
+    assert_eq!(m.point_data.len(), 2);
+    assert_eq!(m.points[0], [113.6, -23.972, 87.835]);
+    assert_eq!(m.cells[0].nodes(), [10, 8, 7, 9, 169, 170, 167, 168]);
+}
+
+#[test]
+fn vtk_mixed_matches_mesh_stats() {
+    let m = read(&mixed_path());
+    let s = stats("tongue-fe-mesh-mixed/mesh_stats.json");
+    check_stats(&m, &s);
+    let by = m.count_by_kind();
+    for (kind, key) in [
+        (CellKind::Tetra, "tetra"),
+        (CellKind::Pyramid, "pyramid"),
+        (CellKind::Wedge, "wedge"),
+        (CellKind::Hexahedron, "hexahedron"),
+    ] {
+        assert_eq!(by[&kind] as u64, s["per_type"][key]["count"].as_u64().unwrap(), "{key}");
+    }
+    // Nodes 0..945 are the hex mesh's nodes; the new nodes lie inside, so the boxes agree.
+    let hex = read(&hex_path());
+    assert_eq!(m.points[..946], hex.points[..]);
+    assert_eq!(m.bounds(), hex.bounds());
+    assert_eq!(m.cell_data.len(), 5);
+    assert_eq!(m.point_data.len(), 2);
+}
+
+#[test]
+fn fibres_read_308_lines() {
+    let f = vtk::read_polylines(&data("tongue-fe-mesh/tongue_fibres.vtk")).unwrap();
+    assert_eq!(f.points.len(), 948);
+    assert_eq!(f.lines.len(), 308);
+    assert_eq!(f.line_data.len(), 1);
+    assert_eq!(f.line_data[0].name, "muscle_index");
+    let idx = &f.line_data[0].values;
+    assert_eq!(idx.len(), 308);
+    assert_eq!(idx.iter().cloned().fold(f64::MAX, f64::min), 1.0);
+    assert_eq!(idx.iter().cloned().fold(0.0, f64::max), 21.0);
+    // First GGP_L fibre of tongue_muscles.json.
+    assert_eq!(f.lines[0], [397, 396, 133, 270, 123, 115, 110, 109, 203, 204, 205, 120]);
+    let tmp = temp("vtk");
+    for enc in [VtkEncoding::Ascii, VtkEncoding::Binary] {
+        vtk::write_polylines(&tmp, &f, enc).unwrap();
+        assert_eq!(vtk::read_polylines(&tmp).unwrap(), f, "{enc:?}");
+    }
+    let _ = std::fs::remove_file(tmp);
+}
+
+#[test]
+fn vtk_round_trips_ascii_and_binary() {
+    for path in [hex_path(), mixed_path()] {
+        let m = read(&path);
+        for enc in [VtkEncoding::Ascii, VtkEncoding::Binary] {
+            let tmp = temp("vtk");
+            vtk::write_vtk_with(&tmp, &m, enc).unwrap();
+            let back = read(&tmp);
+            assert_same(&m, &back, &format!("{} {enc:?}", path.display()));
+            let bytes = std::fs::read(&tmp).unwrap();
+            let mem = read_mesh_bytes(&bytes, MeshFormat::Vtk, &ReadOptions::default()).unwrap();
+            assert_same(&m, &mem, "from bytes");
+            let _ = std::fs::remove_file(tmp);
+        }
+        let tmp = temp("vtk");
+        write_mesh(&tmp, &m).unwrap();
+        assert_same(&m, &read(&tmp), "write_mesh");
+        let _ = std::fs::remove_file(tmp);
+    }
+}
+
+/// The error of reading `text` as a legacy VTK file.
+fn vtk_err(text: &str) -> MeshFormatError {
+    read_mesh_bytes(text.as_bytes(), MeshFormat::Vtk, &ReadOptions::default()).unwrap_err()
+}
+
+fn line_of(e: &MeshFormatError) -> usize {
+    match e {
+        MeshFormatError::Malformed { at: Location::Line(l), .. } => *l,
+        other => panic!("expected a malformed-input error with a line, got {other:?}"),
+    }
+}
+
+const HEAD: &str = "# vtk DataFile Version 3.0\nt\nASCII\nDATASET UNSTRUCTURED_GRID\n";
+
+#[test]
+fn vtk_malformed_files_name_the_line() {
+    let tet = "POINTS 4 double\n0 0 0\n1 0 0\n0 1 0\n0 0 1\nCELLS 1 5\n4 0 1 2 3\nCELL_TYPES 1\n10\n";
+    let ok = format!("{HEAD}{tet}");
+    assert!(read_mesh_bytes(ok.as_bytes(), MeshFormat::Vtk, &ReadOptions::default()).is_ok());
+    // Truncated inside the points.
+    let e = vtk_err(&ok[..ok.find("0 1 0").unwrap()]);
+    assert_eq!(line_of(&e), 8, "{e}");
+    // Garbage number on line 8.
+    let e = vtk_err(&ok.replace("0 1 0", "0 x1 0"));
+    assert_eq!(line_of(&e), 8, "{e}");
+    assert!(e.to_string().contains("<memory>") && e.to_string().contains("x1"), "{e}");
+    // Node index out of range on line 11.
+    let e = vtk_err(&ok.replace("4 0 1 2 3", "4 0 1 2 9"));
+    assert_eq!(line_of(&e), 11, "{e}");
+    // Bad counts: more cells announced than present.
+    let e = vtk_err(&ok.replace("CELLS 1 5", "CELLS 2 5"));
+    assert_eq!(line_of(&e), 10, "{e}");
+    // A huge count is refused before allocating.
+    let e = vtk_err(&ok.replace("POINTS 4", "POINTS 4000000000000"));
+    assert_eq!(line_of(&e), 5, "{e}");
+    // Cell data length disagrees with the cells.
+    let e = vtk_err(&format!("{ok}CELL_DATA 2\nSCALARS a int 1\nLOOKUP_TABLE default\n1 2\n"));
+    assert_eq!(line_of(&e), 14, "{e}");
+    // Not a VTK file at all.
+    assert_eq!(line_of(&vtk_err("hello\n")), 1);
+    // Binary file cut short: the error gives a byte offset.
+    let m = read(&hex_path());
+    let b = vtk::vtk_bytes(&m, VtkEncoding::Binary, "b").unwrap();
+    let e = read_mesh_bytes(&b[..b.len() / 2], MeshFormat::Vtk, &ReadOptions::default()).unwrap_err();
+    assert!(matches!(e, MeshFormatError::Malformed { at: Location::Byte(_), .. }), "{e}");
+}
