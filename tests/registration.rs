@@ -35,7 +35,7 @@ fn recovers_a_known_smooth_deformation() {
     // J(y) = I(S(y)) so that J ∘ T = I for T = S⁻¹.
     let atlas = volume(&g, |y| phantom(s_map(y)));
     let mut params = RegistrationParams::tongue();
-    params.affine = false;
+    params.affine = None;
     params.stages[0].lambda = std::env::var("LAMBDA").ok().and_then(|s| s.parse().ok()).unwrap_or(0.001);
     let cancel = AtomicBool::new(false);
     let reg = register(&subject, &atlas, &params, &|_| {}, &cancel).unwrap();

@@ -5,6 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::affine::AffineParams;
 use super::unary::Similarity;
 
 /// One non-rigid stage: a multi-level cubic B-spline FFD, each cycle an MRF labelling.
@@ -92,8 +93,8 @@ pub enum SolverKind {
 pub struct RegistrationParams {
     /// Intensity normalisation.
     pub normalization: NormalizationParams,
-    /// Whether to run the rigid/affine stage first (off: identity affine).
-    pub affine: bool,
+    /// The rigid-then-affine stage; `null` skips it (identity affine).
+    pub affine: Option<AffineParams>,
     /// Non-rigid stages, run in order (the lung protocol has two).
     pub stages: Vec<FfdStageParams>,
     /// MRF solver.
@@ -121,7 +122,7 @@ impl RegistrationParams {
     pub fn tongue() -> Self {
         Self {
             normalization: NormalizationParams::default(),
-            affine: true,
+            affine: Some(AffineParams::default()),
             stages: vec![FfdStageParams::default()],
             solver: SolverKind::Expansion,
         }
@@ -131,7 +132,7 @@ impl RegistrationParams {
     pub fn lung() -> Self {
         Self {
             normalization: NormalizationParams::default(),
-            affine: true,
+            affine: Some(AffineParams::default()),
             stages: vec![
                 FfdStageParams {
                     similarity: Similarity::Sad,
@@ -162,6 +163,9 @@ impl RegistrationParams {
 
     /// Check every field; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
+        if let Some(a) = &self.affine {
+            a.validate().map_err(|e| format!("affine: {e}"))?;
+        }
         let n = &self.normalization;
         if !(0.0..100.0).contains(&n.lower_percentile)
             || !(n.lower_percentile < n.upper_percentile && n.upper_percentile <= 100.0)

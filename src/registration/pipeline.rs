@@ -11,6 +11,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::affine::{register_affine, AffineError, AffineResult};
 use super::ffd::{BSplineFfd, ControlGrid};
 use super::params::{FfdStageParams, RegistrationParams};
 use super::transform::{DenseTransform, Transform};
@@ -91,6 +92,8 @@ pub struct Registration {
     pub cycles: Vec<CycleReport>,
     /// Seconds per stage (`normalize`, `affine`, `ffd`).
     pub timings: Vec<(String, f64)>,
+    /// What the affine stage did, when it ran.
+    pub affine: Option<AffineResult>,
     /// The non-rigid displacement cache of the last level (a cache: the truth is `transform`).
     pub cache: Option<DisplacementCache>,
 }
@@ -185,8 +188,24 @@ pub fn register(
     let t1 = Instant::now();
     progress(&ProgressStep { stage: "affine", ffd_stage: 0, level: 0, cycle: 0, fraction: 0.02 });
     let mut transform = Transform::identity();
-    if params.affine {
-        transform = Transform::from_affine(centre_of_mass_translation(&fixed, &moving));
+    let mut affine = None;
+    if let Some(ap) = &params.affine {
+        let report = |step: &str, f: f64| {
+            let _ = step;
+            progress(&ProgressStep {
+                stage: "affine",
+                ffd_stage: 0,
+                level: 0,
+                cycle: 0,
+                fraction: 0.02 + 0.03 * f,
+            });
+        };
+        let r = register_affine(subject, atlas, ap, &report, cancel).map_err(|e| match e {
+            AffineError::Cancelled => RegistrationError::Cancelled,
+            e => RegistrationError::Image(format!("affine stage: {e}")),
+        })?;
+        transform = Transform::from_affine(r.transform.matrix4());
+        affine = Some(r);
     }
     timings.push(("affine".to_string(), t1.elapsed().as_secs_f64()));
 
@@ -288,7 +307,7 @@ pub fn register(
         cycle: 0,
         fraction: 1.0,
     });
-    Ok(Registration { transform, cycles, timings, cache })
+    Ok(Registration { transform, cycles, timings, cache, affine })
 }
 
 /// Map intensities so the given percentiles become 0 and 1 (not clamped).
@@ -439,35 +458,4 @@ fn mean_cost(fixed: &Volume, warped: &[f32], stage: &FfdStageParams) -> f64 {
         })
         .sum();
     sum / f.len().max(1) as f64
-}
-
-/// Translation taking the subject's intensity centre of mass onto the atlas' (a starting point; the
-/// affine stage refines it).
-fn centre_of_mass_translation(fixed: &Volume, moving: &Volume) -> nalgebra::Matrix4<f64> {
-    let com = |v: &Volume| {
-        let [nx, ny, _] = v.geometry.shape;
-        let (mut w, mut c) = (0.0f64, [0.0f64; 3]);
-        for (o, &x) in v.as_slice().iter().enumerate() {
-            let x = x.max(0.0) as f64;
-            if x > 0.0 {
-                let (i, j, k) = (o % nx, (o / nx) % ny, o / (nx * ny));
-                let p = v.geometry.index_to_world([i as f64, j as f64, k as f64]);
-                w += x;
-                for a in 0..3 {
-                    c[a] += x * p[a];
-                }
-            }
-        }
-        if w > 0.0 {
-            c.map(|v| v / w)
-        } else {
-            v.geometry.center()
-        }
-    };
-    let (a, b) = (com(fixed), com(moving));
-    let mut m = nalgebra::Matrix4::identity();
-    for r in 0..3 {
-        m[(r, 3)] = b[r] - a[r];
-    }
-    m
 }
