@@ -5,10 +5,11 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use atlasmorph::io::mesh_formats::vtk::{self, VtkEncoding};
+use atlasmorph::io::mesh_formats::vtu::{self, VtuEncoding, VtuWriteOptions};
 use atlasmorph::io::mesh_formats::{
     read_mesh, read_mesh_bytes, write_mesh, Location, MeshFormat, MeshFormatError, ReadOptions,
 };
-use atlasmorph::mesh::{CellKind, Mesh};
+use atlasmorph::mesh::{CellKind, DataArray, Mesh, ScalarType};
 
 fn data(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(rel)
@@ -56,6 +57,55 @@ fn assert_same(a: &Mesh, b: &Mesh, what: &str) {
         assert_eq!(xs, ys, "{what}: {kind} data");
     }
     assert_eq!(a.polylines, b.polylines, "{what}: polylines");
+}
+
+/// A tongue mesh with element sets (one per muscle bit of `muscle_bitmask`), node sets (jaw/hyoid from
+/// `attachment`) and a unit direction field, so round trips have sets and directions to keep.
+fn enriched(path: &Path) -> Mesh {
+    let mut m = read(path);
+    let bits = m.cell_data.iter().find(|a| a.name == "muscle_bitmask").unwrap().values.clone();
+    for b in 0..21 {
+        let ids: Vec<u32> =
+            (0..bits.len() as u32).filter(|&i| (bits[i as usize] as u64 >> b) & 1 == 1).collect();
+        m.element_sets.insert(format!("muscle {b}"), ids);
+    }
+    let att = m.point_data.iter().find(|a| a.name == "attachment").unwrap().values.clone();
+    for (b, name) in [(0, "jaw"), (1, "hyoid")] {
+        let ids: Vec<u32> =
+            (0..att.len() as u32).filter(|&i| (att[i as usize] as u64 >> b) & 1 == 1).collect();
+        m.node_sets.insert(name.into(), ids);
+    }
+    let dirs: Vec<f64> = m
+        .points
+        .iter()
+        .flat_map(|p| {
+            let n = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+            [p[0] / n, p[1] / n, p[2] / n]
+        })
+        .collect();
+    m.point_data.push(DataArray {
+        name: "fibre dir".into(),
+        components: 3,
+        values: dirs,
+        stored: ScalarType::Float64,
+        is_direction: true,
+    });
+    m
+}
+
+#[test]
+fn enriched_meshes_have_sets() {
+    let m = enriched(&hex_path());
+    assert_eq!(m.element_sets.len(), 21);
+    // GGP_L (muscle bit 0) has 49 cells in mesh_stats.json.
+    assert_eq!(m.element_sets["muscle 0"].len(), 49);
+    assert_eq!(m.node_sets["jaw"].len(), stats_jaw_count());
+}
+
+fn stats_jaw_count() -> usize {
+    let j: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data("tongue-fe-mesh/tongue_muscles.json")).unwrap()).unwrap();
+    j["jaw_attachment_nodes"].as_array().unwrap().len()
 }
 
 fn check_stats(m: &Mesh, s: &serde_json::Value) {
@@ -196,4 +246,91 @@ fn vtk_malformed_files_name_the_line() {
     let b = vtk::vtk_bytes(&m, VtkEncoding::Binary, "b").unwrap();
     let e = read_mesh_bytes(&b[..b.len() / 2], MeshFormat::Vtk, &ReadOptions::default()).unwrap_err();
     assert!(matches!(e, MeshFormatError::Malformed { at: Location::Byte(_), .. }), "{e}");
+}
+
+#[test]
+fn vtk_round_trips_sets_and_directions() {
+    for path in [hex_path(), mixed_path()] {
+        let m = enriched(&path);
+        for enc in [VtkEncoding::Ascii, VtkEncoding::Binary] {
+            let b = vtk::vtk_bytes(&m, enc, "x").unwrap();
+            let back = read_mesh_bytes(&b, MeshFormat::Vtk, &ReadOptions::default()).unwrap();
+            assert_same(&m, &back, &format!("{} {enc:?}", path.display()));
+        }
+    }
+}
+
+#[test]
+fn vtu_round_trips_every_encoding() {
+    for path in [hex_path(), mixed_path()] {
+        let m = enriched(&path);
+        for encoding in
+            [VtuEncoding::Ascii, VtuEncoding::Binary, VtuEncoding::AppendedBase64, VtuEncoding::AppendedRaw]
+        {
+            for compress in [false, true] {
+                for header64 in [false, true] {
+                    let o = VtuWriteOptions { encoding, compress, header64 };
+                    let b = vtu::vtu_bytes(&m, &o, "x.vtu").unwrap();
+                    let back = read_mesh_bytes(&b, MeshFormat::Vtu, &ReadOptions::default())
+                        .unwrap_or_else(|e| panic!("{o:?}: {e}"));
+                    assert_same(&m, &back, &format!("{} {o:?}", path.display()));
+                }
+            }
+        }
+        let tmp = temp("vtu");
+        write_mesh(&tmp, &m).unwrap();
+        assert_same(&m, &read(&tmp), "vtu via write_mesh");
+        let _ = std::fs::remove_file(tmp);
+    }
+}
+
+/// The byte offset of a malformed-input error.
+fn byte_of(e: &MeshFormatError) -> u64 {
+    match e {
+        MeshFormatError::Malformed { at: Location::Byte(b), .. } => *b,
+        other => panic!("expected a malformed-input error with a byte offset, got {other:?}"),
+    }
+}
+
+#[test]
+fn vtu_malformed_files_name_the_offset() {
+    let m = read(&hex_path());
+    let ascii = VtuWriteOptions { encoding: VtuEncoding::Ascii, compress: false, header64: true };
+    let text = String::from_utf8(vtu::vtu_bytes(&m, &ascii, "x").unwrap()).unwrap();
+    let err = |t: &[u8]| read_mesh_bytes(t, MeshFormat::Vtu, &ReadOptions::default()).unwrap_err();
+    // Truncated.
+    let e = err(&text.as_bytes()[..text.len() / 2]);
+    assert!(byte_of(&e) > 0, "{e}");
+    // Garbage number: the error points at the DataArray holding it.
+    let at = text.find("113.6 ").unwrap();
+    let e = err(text.replacen("113.6 ", "11x3.6 ", 1).as_bytes());
+    let b = byte_of(&e) as usize;
+    assert!(b < at && text[b..].starts_with("<DataArray") && e.to_string().contains("11x3.6"), "{e}");
+    // Bad count.
+    let e = err(text.replace("NumberOfPoints=\"946\"", "NumberOfPoints=\"947\"").as_bytes());
+    assert!(e.to_string().contains("values, expected 2841"), "{e}");
+    // Bad node index.
+    let conn = text.find("Name=\"connectivity\"").unwrap();
+    let mut bad = text.clone();
+    let first = conn + text[conn..].find("10 ").unwrap();
+    bad.replace_range(first..first + 3, "9999 ");
+    let e = err(bad.as_bytes());
+    assert!(e.to_string().contains("9999"), "{e}");
+    // Compressed binary with a corrupt zlib stream.
+    let bin = vtu::vtu_bytes(
+        &m,
+        &VtuWriteOptions { encoding: VtuEncoding::AppendedRaw, compress: true, header64: false },
+        "x",
+    )
+    .unwrap();
+    let mut bad = bin.clone();
+    let n = bad.len();
+    for b in &mut bad[n - 400..n - 40] {
+        *b ^= 0x5a;
+    }
+    let e = err(&bad);
+    assert!(byte_of(&e) > 0, "{e}");
+    // A header claiming 2^40 points is refused without allocating.
+    let e = err(text.replace("NumberOfPoints=\"946\"", "NumberOfPoints=\"1099511627776\"").as_bytes());
+    assert!(e.to_string().contains("NumberOfPoints"), "{e}");
 }

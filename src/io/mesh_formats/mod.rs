@@ -5,6 +5,7 @@
 //! | extension | format | read | write |
 //! |---|---|---|---|
 //! | `.vtk` | VTK legacy `UNSTRUCTURED_GRID` (ASCII/BINARY), [`vtk`] | yes | yes |
+//! | `.vtu` | VTK XML unstructured grid (ascii, base64, appended raw/base64, zlib), [`vtu`] | yes | yes |
 //!
 //! Element and node sets have no native place in VTK files; the VTK writers store each set as a
 //! `UInt8` 0/1 array named `elset:NAME` (cell data) or `nset:NAME` (point data), and the readers turn
@@ -16,6 +17,7 @@
 
 pub(crate) mod text;
 pub mod vtk;
+pub mod vtu;
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -136,6 +138,8 @@ impl Default for ReadOptions {
 pub enum MeshFormat {
     /// VTK legacy `.vtk`.
     Vtk,
+    /// VTK XML `.vtu`.
+    Vtu,
 }
 
 impl MeshFormat {
@@ -144,9 +148,10 @@ impl MeshFormat {
         let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         match ext.as_str() {
             "vtk" => Ok(MeshFormat::Vtk),
+            "vtu" => Ok(MeshFormat::Vtu),
             _ => Err(MeshFormatError::Format {
                 file: path.display().to_string(),
-                msg: format!("unknown mesh file extension '{ext}' (known: .vtk)"),
+                msg: format!("unknown mesh file extension '{ext}' (known: .vtk, .vtu)"),
             }),
         }
     }
@@ -156,6 +161,7 @@ impl MeshFormat {
 pub fn read_mesh(path: &Path, opts: &ReadOptions) -> Result<Mesh, MeshFormatError> {
     match MeshFormat::from_path(path)? {
         MeshFormat::Vtk => vtk::read_vtk(path, opts),
+        MeshFormat::Vtu => vtu::read_vtu(path, opts),
     }
 }
 
@@ -168,6 +174,7 @@ pub fn read_mesh_bytes(
     let name = "<memory>";
     match format {
         MeshFormat::Vtk => vtk::read_vtk_bytes(bytes, name, opts),
+        MeshFormat::Vtu => vtu::read_vtu_bytes(bytes, name, opts),
     }
 }
 
@@ -175,6 +182,7 @@ pub fn read_mesh_bytes(
 pub fn write_mesh(path: &Path, mesh: &Mesh) -> Result<(), MeshFormatError> {
     match MeshFormat::from_path(path)? {
         MeshFormat::Vtk => vtk::write_vtk(path, mesh),
+        MeshFormat::Vtu => vtu::write_vtu(path, mesh),
     }
 }
 

@@ -8,7 +8,8 @@
 //! skipped. Every array keeps the type it had on disk ([`ScalarType`]: `float` → Float32, `double` →
 //! Float64, `char`/`short`/`unsigned_short`/`int` → Int32, `unsigned_int`/`long`/`vtktypeint64`/
 //! `vtkIdType` → Int64, `unsigned_char`/`bit` → UInt8; binary `long` is read as 8 bytes, as on 64-bit
-//! Linux). `NORMALS` arrays are marked as direction fields ([`DataArray::is_direction`]).
+//! Linux). Text values of `float` arrays are rounded to `f32`, as VTK holds them, so a file reads
+//! the same in ASCII and BINARY. `NORMALS` arrays are marked as direction fields ([`DataArray::is_direction`]).
 //!
 //! Cells: VTK types 10 (tetra), 12 (hexahedron), 13 (wedge), 14 (pyramid) map to [`CellKind`];
 //! type 11 (voxel) becomes a hexahedron (nodes reordered `0 1 3 2 4 5 7 6`). Any other type is an
@@ -115,9 +116,9 @@ pub fn polylines_bytes(lines: &Polylines, enc: VtkEncoding, name: &str) -> Resul
 /// A VTK legacy data type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct VtkType {
-    name: &'static str,
-    size: usize,
-    kind: NumKind,
+    pub(crate) name: &'static str,
+    pub(crate) size: usize,
+    pub(crate) kind: NumKind,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -370,5 +371,23 @@ mod tests {
         assert_eq!(m.cells.len(), 1);
         assert_eq!(m.cell_data[0].values, vec![4.0]);
         assert_eq!(m.cell_data[0].stored, ScalarType::Int32);
+    }
+
+    #[test]
+    fn reads_vtk_5_1_offsets_layout_with_field_and_metadata() {
+        let src = "# vtk DataFile Version 5.1\nt\nASCII\nDATASET UNSTRUCTURED_GRID\nFIELD FieldData 1\n\
+                   TIME 1 1 double\n0.5\nPOINTS 5 float\n0 0 0 1 0 0 1 1 0 0 1 0 0.5 0.5 1\n\
+                   METADATA\nINFORMATION 0\n\n\
+                   CELLS 3 9\nOFFSETS vtktypeint64\n0 5 9\nCONNECTIVITY vtktypeint64\n0 1 2 3 4 0 1 2 4\n\
+                   CELL_TYPES 2\n14\n10\nPOINT_DATA 5\nNORMALS n%20x float\n\
+                   0 0 1 0 0 1 0 0 1 0 0 1 0 0 1\nFIELD FieldData 1\nw 2 5 short\n1 2 3 4 5 6 7 8 9 10\n";
+        let m = read_vtk_bytes(src.as_bytes(), "t", &ReadOptions::default()).unwrap();
+        assert_eq!(m.cells[0].kind, CellKind::Pyramid);
+        assert_eq!(m.cells[1].nodes(), [0, 1, 2, 4]);
+        assert_eq!(m.point_data[0].name, "n x");
+        assert!(m.point_data[0].is_direction);
+        assert_eq!(m.point_data[1].components, 2);
+        assert_eq!(m.point_data[1].stored, ScalarType::Int32);
+        assert_eq!(m.points[4], [0.5, 0.5, 1.0]);
     }
 }

@@ -246,7 +246,7 @@ fn read_values(
             None => return Err(cur.err(format!("file ends after {i} of {n} {what} values"))),
         };
         let v = if ty.kind == NumKind::Float {
-            parse_real(t)
+            parse_real(t).map(|v| if ty.size == 4 { f64::from(v as f32) } else { v })
         } else {
             t.parse::<i64>().ok().map(|v| v as f64).filter(|v| (lo..=hi).contains(v))
         };
