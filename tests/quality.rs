@@ -90,3 +90,273 @@ fn elements_match_vtk_mesh_quality() {
     }
     assert!(seen.iter().all(|&n| n >= 25), "elements per kind: {seen:?}");
 }
+
+// ---------------------------------------------------------------------------------------------
+// Whole tongue meshes against quality_reference.json.
+
+use atlasmorph::io::mesh_formats::{read_mesh, ReadOptions};
+use atlasmorph::mesh::repair::{repair, RepairParams};
+use atlasmorph::mesh::Mesh;
+
+fn data(rel: &str) -> PathBuf {
+    manifest().join("../shared/data").join(rel)
+}
+
+fn load(rel: &str) -> Mesh {
+    read_mesh(&data(rel), &ReadOptions::default()).unwrap_or_else(|e| panic!("{rel}: {e}"))
+}
+
+/// min / mean / max / n of a list of values.
+fn stats(v: &[f64]) -> (f64, f64, f64, usize) {
+    let min = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (min, v.iter().sum::<f64>() / v.len() as f64, max, v.len())
+}
+
+const RT: f64 = 1e-9;
+
+#[track_caller]
+fn check_stats(got: &[f64], want: &Value, what: &str) {
+    let (min, mean, max, n) = stats(got);
+    assert_eq!(n as u64, want["n"].as_u64().unwrap(), "{what}: n");
+    close(min, want["min"].as_f64().unwrap(), RT, 1e-12, &format!("{what}: min"));
+    close(mean, want["mean"].as_f64().unwrap(), RT, 1e-12, &format!("{what}: mean"));
+    close(max, want["max"].as_f64().unwrap(), RT, 1e-12, &format!("{what}: max"));
+}
+
+fn kind_key(k: CellKind) -> &'static str {
+    match k {
+        CellKind::Tetra => "tetra",
+        CellKind::Pyramid => "pyramid",
+        CellKind::Wedge => "wedge",
+        CellKind::Hexahedron => "hexahedron",
+    }
+}
+
+/// Verdict's `tet_minimum_angle` as the reference describes it, from the true dihedral angles:
+/// `min(d01, d12, d03, d23, 180 − d02, 180 − d13)` for a positive tetrahedron.
+fn verdict_style_tet_min_angle(d: [f64; 6]) -> f64 {
+    // TETRA_EDGES order: 01, 12, 20, 03, 13, 23
+    [d[0], d[1], d[3], d[5], 180.0 - d[2], 180.0 - d[4]].into_iter().fold(f64::INFINITY, f64::min)
+}
+
+/// Every figure of one quality_reference.json that atlasmorph computes.
+fn compare_with_reference(mesh_rel: &str, reference_rel: &str) {
+    let mesh = load(mesh_rel);
+    let r = read_json(&data(reference_rel));
+    assert_eq!(mesh.points.len() as u64, r["n_points"].as_u64().unwrap());
+    assert_eq!(mesh.cells.len() as u64, r["n_cells"].as_u64().unwrap());
+    let recs = element_qualities(&mesh).unwrap();
+    let summary = summarize(&mesh).unwrap();
+    assert_eq!(summary_of(&recs, &QualityTolerances::default()), summary, "summary from records");
+
+    // Element counts.
+    let counts = r["cell_type_counts"].as_object().unwrap();
+    let by_kind = |k: CellKind| recs.iter().filter(|e| e.kind == k).collect::<Vec<_>>();
+    let n_of = |k: &str| counts.get(k).and_then(|v| v.as_u64()).unwrap_or(0) as usize;
+    let e = summary.elements;
+    assert_eq!(
+        (e.total, e.tetra, e.pyramid, e.wedge, e.hexahedron),
+        (mesh.cells.len(), n_of("tetra"), n_of("pyramid"), n_of("wedge"), n_of("hexahedron"))
+    );
+
+    // Table 1: irregular count and histogram (counts and percent).
+    let jr = &r["jr"];
+    assert_eq!(summary.irregular as u64, jr["irregular_count"].as_u64().unwrap());
+    let labels: Vec<&str> = jr["histogram_bins"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    assert_eq!(labels.len(), 6);
+    for (i, label) in labels.iter().enumerate() {
+        let lo = if i == 0 { f64::NEG_INFINITY } else { HISTOGRAM_EDGES[i] };
+        let hi = if i == 5 { f64::INFINITY } else { HISTOGRAM_EDGES[i + 1] };
+        let count = recs.iter().filter(|e| e.table1_value() >= lo && e.table1_value() < hi).count();
+        assert_eq!(count as u64, jr["histogram_counts"][label].as_u64().unwrap(), "bin {label}");
+        let pct = jr["histogram_percent"][label].as_f64().unwrap();
+        close(summary.histogram.percent[i], pct, 1e-12, 1e-12, &format!("bin {label} %"));
+    }
+    let t1: Vec<f64> = recs.iter().map(|e| e.table1_value()).collect();
+    check_stats(&t1, &jr["summary"], "JR/Q pooled");
+
+    // Per kind: JR (or Q), irregular, edge ratio, corner angles.
+    for (kind_name, want) in r["by_type"].as_object().unwrap() {
+        let kind = CellKind::ALL.into_iter().find(|&k| kind_key(k) == kind_name).unwrap();
+        let es = by_kind(kind);
+        assert_eq!(es.len() as u64, want["count"].as_u64().unwrap());
+        let what = |m: &str| format!("{kind_name} {m}");
+        check_stats(&es.iter().map(|e| e.table1_value()).collect::<Vec<_>>(), &want["jr"], &what("JR/Q"));
+        assert_eq!(es.iter().filter(|e| e.irregular).count() as u64, want["irregular"].as_u64().unwrap());
+        check_stats(&es.iter().map(|e| e.aspect_ratio).collect::<Vec<_>>(), &want["edge_ratio_np"], &what("edge ratio"));
+        check_stats(&es.iter().map(|e| e.max_corner_angle_deg).collect::<Vec<_>>(), &want["max_corner_angle"], &what("max angle"));
+        check_stats(&es.iter().map(|e| e.min_corner_angle_deg).collect::<Vec<_>>(), &want["min_corner_angle"], &what("min angle"));
+    }
+
+    // Table 2: aspect ratio and corner angle, pooled.
+    let ar = &r["aspect_ratio"];
+    let s_ar = summary.aspect_ratio.unwrap();
+    assert_eq!(s_ar.warnings as u64, ar["warnings"].as_u64().unwrap(), "aspect ratio warnings");
+    assert_eq!(s_ar.errors, 0);
+    close(s_ar.max, ar["summary"]["max"].as_f64().unwrap(), RT, 0.0, "aspect ratio max");
+    check_stats(&recs.iter().map(|e| e.aspect_ratio).collect::<Vec<_>>(), &ar["summary"], "aspect ratio");
+    let ca = &r["corner_angle"];
+    let s_ca = summary.max_corner_angle_deg.unwrap();
+    assert_eq!(s_ca.warnings as u64, ca["warnings"].as_u64().unwrap(), "corner angle warnings");
+    assert_eq!(s_ca.errors as u64, ca["errors"].as_u64().unwrap(), "corner angle errors");
+    close(s_ca.max, ca["max_summary"]["max"].as_f64().unwrap(), RT, 0.0, "corner angle max");
+    check_stats(&recs.iter().map(|e| e.min_corner_angle_deg).collect::<Vec<_>>(), &ca["min_summary"], "min angle");
+
+    // Verdict's figures, per kind, from the element functions.
+    let mut sj_all = Vec::new();
+    for (kind_name, v) in r["verdict"].as_object().unwrap() {
+        let kind = CellKind::ALL.into_iter().find(|&k| kind_key(k) == kind_name).unwrap();
+        let cells: Vec<[[f64; 3]; 8]> =
+            mesh.cells.iter().filter(|c| c.kind == kind).map(|c| mesh.cell_points(c)).collect();
+        let what = |m: &str| format!("verdict {kind_name} {m}");
+        let sj: Vec<f64> = by_kind(kind).iter().map(|e| e.scaled_jacobian).collect();
+        check_stats(&sj, &v["scaled_jacobian"], &what("scaled Jacobian"));
+        assert_eq!(
+            sj.iter().filter(|&&x| x <= 0.0).count() as u64,
+            v["scaled_jacobian"]["n_nonpositive"].as_u64().unwrap()
+        );
+        sj_all.extend(sj);
+        let t4 = |p: &[[f64; 3]; 8]| [p[0], p[1], p[2], p[3]];
+        let t6 = |p: &[[f64; 3]; 8]| [p[0], p[1], p[2], p[3], p[4], p[5]];
+        let jac: Vec<f64> = cells
+            .iter()
+            .map(|p| match kind {
+                CellKind::Tetra => tetra_jacobian(&t4(p)),
+                CellKind::Pyramid => pyramid_jacobian(&[p[0], p[1], p[2], p[3], p[4]]),
+                CellKind::Wedge => wedge_jacobian(&t6(p)),
+                CellKind::Hexahedron => hexahedron_jacobian(p),
+            })
+            .collect();
+        check_stats(&jac, &v["jacobian"], &what("jacobian"));
+        match kind {
+            CellKind::Tetra => {
+                let ar: Vec<f64> = cells.iter().map(|p| tetra_aspect_ratio(&t4(p))).collect();
+                check_stats(&ar, &v["aspect_ratio"], &what("aspect ratio"));
+                let inv_q: Vec<f64> = by_kind(kind).iter().map(|e| 1.0 / e.tetra_q.unwrap()).collect();
+                check_stats(&inv_q, &v["aspect_ratio"], &what("1/Q"));
+                check_stats(&cells.iter().map(|p| tetra_edge_ratio(&t4(p))).collect::<Vec<_>>(), &v["edge_ratio"], &what("edge ratio"));
+                let dih: Vec<[f64; 6]> = cells.iter().map(|p| tetra_dihedral_angles(&t4(p))).collect();
+                let dmin: Vec<f64> = dih.iter().map(|d| d.iter().copied().fold(f64::INFINITY, f64::min)).collect();
+                let dmax: Vec<f64> = dih.iter().map(|d| d.iter().copied().fold(0.0, f64::max)).collect();
+                check_stats(&dmin, &r["by_type"]["tetra"]["dihedral_min"], "tet dihedral min");
+                check_stats(&dmax, &r["by_type"]["tetra"]["dihedral_max"], "tet dihedral max");
+                let vmin: Vec<f64> = dih.iter().map(|d| verdict_style_tet_min_angle(*d)).collect();
+                check_stats(&vmin, &v["min_angle"], &what("min angle (Verdict's definition)"));
+            }
+            CellKind::Wedge => {
+                let er: Vec<f64> = cells.iter().map(|p| wedge_edge_ratio(&t6(p))).collect();
+                check_stats(&er, &v["edge_ratio"], &what("edge ratio"));
+            }
+            CellKind::Hexahedron => {
+                let jr: Vec<f64> = cells.iter().map(hexahedron_jacobian_ratio).collect();
+                check_stats(&jr, &v["nodal_jacobian_ratio"], &what("nodal Jacobian ratio"));
+            }
+            CellKind::Pyramid => {}
+        }
+    }
+    // The summary's pooled figures.
+    let sj = summary.scaled_jacobian.unwrap();
+    let (min, mean, _, _) = stats(&sj_all);
+    close(sj.min, min, RT, 0.0, "summary SJ min");
+    close(sj.mean, mean, RT, 0.0, "summary SJ mean");
+    let jr_non_tet: Vec<f64> =
+        recs.iter().filter(|e| e.kind != CellKind::Tetra).map(|e| e.jacobian_ratio).collect();
+    let s_jr = summary.jacobian_ratio.unwrap();
+    let (min, mean, _, _) = stats(&jr_non_tet);
+    close(s_jr.min, min, RT, 0.0, "summary JR min");
+    close(s_jr.mean, mean, RT, 0.0, "summary JR mean");
+    match r["by_type"].get("tetra") {
+        Some(t) => {
+            let q = summary.tetra_q.unwrap();
+            close(q.min, t["jr"]["min"].as_f64().unwrap(), RT, 0.0, "summary Q min");
+            close(q.mean, t["jr"]["mean"].as_f64().unwrap(), RT, 0.0, "summary Q mean");
+        }
+        None => assert!(summary.tetra_q.is_none()),
+    }
+}
+
+#[test]
+fn tongue_hex_matches_quality_reference() {
+    compare_with_reference("tongue-fe-mesh/tongue_hex.vtk", "tongue-fe-mesh/quality_reference.json");
+}
+
+#[test]
+fn tongue_mixed_matches_quality_reference() {
+    compare_with_reference("tongue-fe-mesh-mixed/tongue_mixed.vtk", "tongue-fe-mesh-mixed/quality_reference.json");
+}
+
+#[test]
+fn cell_data_round_trips_through_vtk() {
+    let mut mesh = load("tongue-fe-mesh-mixed/tongue_mixed.vtk");
+    let recs = attach_cell_data(&mut mesh).unwrap();
+    assert_eq!(mesh.validate(), Ok(()));
+    let path = std::env::temp_dir().join(format!("atlasmorph-quality-{}.vtk", std::process::id()));
+    atlasmorph::io::mesh_formats::write_mesh(&path, &mesh).unwrap();
+    let back = read_mesh(&path, &ReadOptions::default()).unwrap();
+    let _ = std::fs::remove_file(&path);
+    for name in CELL_DATA_NAMES {
+        let a = back.cell_data.iter().find(|a| a.name == name).unwrap_or_else(|| panic!("{name} lost"));
+        assert_eq!(a.values.len(), recs.len(), "{name}");
+    }
+    let col = |n: &str| back.cell_data.iter().find(|a| a.name == n).unwrap().values.clone();
+    for (i, e) in recs.iter().enumerate() {
+        close(col("scaled_jacobian")[i], e.scaled_jacobian, 1e-12, 1e-15, "scaled_jacobian");
+        close(col("jacobian_ratio")[i], e.jacobian_ratio, 1e-12, 1e-15, "jacobian_ratio");
+        assert_eq!(col("irregular")[i], 0.0);
+        match e.tetra_q {
+            Some(q) => close(col("tetra_q")[i], q, 1e-12, 1e-15, "tetra_q"),
+            None => assert!(col("tetra_q")[i].is_nan(), "tetra_q of a non-tet is NaN"),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Repair after a smooth deformation of the real tongue mesh.
+
+/// The shear `x ← x + 0.2 mm · cos(2π y / 15 mm)` (det ∇φ = 1 everywhere, |∇u| ≤ 0.084): smooth,
+/// volume-preserving and one-to-one, yet it inverts 4 nearly flat hexahedra of tongue_hex.vtk —
+/// cells 32, 34, 402 and 404 (two mirror pairs, original JR 0.016, 0.0075, 0.016, 0.0075) —
+/// because their trilinear corner Jacobians are close to zero.
+fn sheared_tongue() -> Mesh {
+    let mut m = load("tongue-fe-mesh/tongue_hex.vtk");
+    for p in &mut m.points {
+        p[0] += 0.2 * (2.0 * std::f64::consts::PI * p[1] / 15.0).cos();
+    }
+    m
+}
+
+#[test]
+fn repair_fixes_the_inverted_tongue_elements_with_small_moves() {
+    let mut m = sheared_tongue();
+    let before = element_qualities(&m).unwrap();
+    let inverted: Vec<usize> = before.iter().enumerate().filter(|(_, e)| e.irregular).map(|(i, _)| i).collect();
+    assert_eq!(inverted, vec![32, 34, 402, 404]);
+    let points_before = m.points.clone();
+    let r = repair(&mut m, &RepairParams::default()).unwrap();
+    assert_eq!(r.irregular_before, 4);
+    assert!(r.repaired && r.irregular_after == 0, "{r:?}");
+    assert_eq!(summarize(&m).unwrap().irregular, 0);
+    // Few nodes, little distance: one node per inverted element (4 nodes, 0.22 mm mean, 0.24 mm
+    // max when this was written), against edges of several mm.
+    assert!(r.nodes_moved >= 1 && r.nodes_moved <= 4, "{r:?}");
+    assert!(r.max_move_mm < 0.3 && r.mean_move_mm <= r.max_move_mm, "{r:?}");
+    // Only nodes of the inverted elements moved.
+    let allowed: std::collections::BTreeSet<u32> =
+        inverted.iter().flat_map(|&c| m.cells[c].nodes().to_vec()).collect();
+    for (i, (a, b)) in points_before.iter().zip(&m.points).enumerate() {
+        if a != b {
+            assert!(allowed.contains(&(i as u32)), "node {i} moved but is not in an inverted element");
+        }
+    }
+}
+
+#[test]
+fn repair_of_a_regular_tongue_mesh_moves_nothing() {
+    let mut m = load("tongue-fe-mesh/tongue_hex.vtk");
+    let before = m.clone();
+    let r = repair(&mut m, &RepairParams::default()).unwrap();
+    assert_eq!((r.irregular_before, r.irregular_after, r.nodes_moved), (0, 0, 0));
+    assert!(r.repaired && r.max_move_mm == 0.0);
+    assert_eq!(m, before);
+}
