@@ -6,6 +6,7 @@
 //! (nodes 0,1,2[,3]) points into the cell — towards node 3 (tetra), face 4-5-6-7 (hexahedron),
 //! face 3-4-5 (wedge), the apex 4 (pyramid).
 
+pub mod edt;
 pub mod morph;
 pub mod overlap;
 pub mod quality;
