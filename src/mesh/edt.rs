@@ -54,9 +54,8 @@ pub fn squared_edt(shape: [usize; 3], spacing: [f64; 3], features: &[bool]) -> R
         &partial,
         shape,
         spacing[2],
-        |_, _| true,
         || vec![f64::INFINITY; nx * nz],
-        |plane, i, _, col| {
+        |plane, i, col| {
             for (k, &d) in col.iter().enumerate() {
                 plane[i + nx * k] = d;
             }
@@ -128,22 +127,14 @@ pub(crate) fn partial_ij(shape: [usize; 3], spacing: [f64; 3], features: &[bool]
     out
 }
 
-/// The k pass over the output of [`partial_ij`]: for every column (i, j) with `want(i, j)`, the exact
-/// squared distances (mm²) along k are handed to `visit(acc, i, j, column)`, where `acc` is the
-/// accumulator of plane j (made by `init`). Returns the accumulators, one per j, in order.
-pub(crate) fn k_pass<T, W, I, V>(
-    partial: &[f64],
-    shape: [usize; 3],
-    sk: f64,
-    want: W,
-    init: I,
-    visit: V,
-) -> Vec<T>
+/// The k pass over the output of [`partial_ij`]: the exact squared distances (mm²) of column (i, j)
+/// along k are handed to `visit(acc, i, column)`, where `acc` is the accumulator of plane j (made by
+/// `init`). Returns the accumulators, one per j, in order.
+fn k_pass<T, I, V>(partial: &[f64], shape: [usize; 3], sk: f64, init: I, visit: V) -> Vec<T>
 where
     T: Send,
-    W: Fn(usize, usize) -> bool + Sync,
     I: Fn() -> T + Sync,
-    V: Fn(&mut T, usize, usize, &[f64]) + Sync,
+    V: Fn(&mut T, usize, &[f64]) + Sync,
 {
     let [nx, ny, nz] = shape;
     let stride = nx * ny;
@@ -154,20 +145,54 @@ where
             let mut env = Envelope::new(nz);
             let mut col = vec![0.0; nz];
             for i in 0..nx {
-                if !want(i, j) {
-                    continue;
-                }
-                let mut finite = false;
                 for (k, c) in col.iter_mut().enumerate() {
                     *c = partial[i + nx * j + stride * k];
-                    finite |= c.is_finite();
                 }
-                if finite {
-                    env.transform(&col, sk);
-                    visit(&mut acc, i, j, &env.out);
-                } else {
-                    visit(&mut acc, i, j, &col);
+                env.transform(&col, sk);
+                visit(&mut acc, i, &env.out);
+            }
+            acc
+        })
+        .collect()
+}
+
+/// The k pass over the output of [`partial_ij`], evaluated only at the voxels where `query` is true:
+/// `visit(acc, d²)` gets the exact squared distance (mm², infinite without features) of each, with
+/// `acc` the accumulator of plane j. Returns the accumulators, one per j, in order.
+pub(crate) fn k_pass_at<T, I, V>(
+    partial: &[f64],
+    shape: [usize; 3],
+    sk: f64,
+    query: &[bool],
+    init: I,
+    visit: V,
+) -> Vec<T>
+where
+    T: Send,
+    I: Fn() -> T + Sync,
+    V: Fn(&mut T, f64) + Sync,
+{
+    let [nx, ny, nz] = shape;
+    let stride = nx * ny;
+    (0..ny)
+        .into_par_iter()
+        .map(|j| {
+            let mut acc = init();
+            let mut env = Envelope::new(nz);
+            let mut col = vec![0.0; nz];
+            let mut ks = Vec::with_capacity(nz);
+            for i in 0..nx {
+                let base = i + nx * j;
+                ks.clear();
+                ks.extend((0..nz).filter(|&k| query[base + stride * k]));
+                if ks.is_empty() {
+                    continue;
                 }
+                for (k, c) in col.iter_mut().enumerate() {
+                    *c = partial[base + stride * k];
+                }
+                env.build(&col, sk);
+                env.eval_sorted(sk, ks.iter().copied(), |d2| visit(&mut acc, d2));
             }
             acc
         })
@@ -212,57 +237,74 @@ fn sq(x: f64) -> f64 {
 
 /// Scratch space for the 1-D lower envelope of parabolas (Felzenszwalb–Huttenlocher).
 struct Envelope {
-    /// Indices of the parabolas in the envelope.
-    v: Vec<usize>,
-    /// Left boundary (mm) of each envelope parabola's interval.
-    z: Vec<f64>,
+    /// The envelope's parabolas: apex position (mm), apex height (mm²), left end of its interval (mm).
+    par: Vec<Parabola>,
     /// The transformed line.
     out: Vec<f64>,
 }
 
+#[derive(Clone, Copy)]
+struct Parabola {
+    x: f64,
+    f: f64,
+    z: f64,
+}
+
 impl Envelope {
     fn new(n: usize) -> Self {
-        Self { v: Vec::with_capacity(n), z: Vec::with_capacity(n), out: vec![0.0; n] }
+        Self { par: Vec::with_capacity(n), out: vec![0.0; n] }
     }
 
-    /// `out[x] = min_q ((x − q)·s)² + f[q]` over the finite `f[q]` (at least one must be finite).
-    fn transform(&mut self, f: &[f64], s: f64) {
-        self.v.clear();
-        self.z.clear();
+    /// Build the lower envelope of `((x − q·s)² + f[q])` over the finite `f[q]`.
+    fn build(&mut self, f: &[f64], s: f64) {
+        self.par.clear();
         for (q, &fq) in f.iter().enumerate() {
             if !fq.is_finite() {
                 continue;
             }
             let xq = q as f64 * s;
-            // Pop parabolas that the new one hides; the first one's boundary is −∞, so it stays.
-            while let (Some(&p), Some(&zl)) = (self.v.last(), self.z.last()) {
-                let xp = p as f64 * s;
-                let cross = ((fq - f[p]) / (xq - xp) + xq + xp) * 0.5;
-                if cross <= zl {
-                    self.v.pop();
-                    self.z.pop();
+            // Pop parabolas that the new one hides; the first one's interval starts at −∞, so it stays.
+            let mut z = f64::NEG_INFINITY;
+            while let Some(top) = self.par.last() {
+                z = ((fq - top.f) / (xq - top.x) + xq + top.x) * 0.5;
+                if z <= top.z {
+                    self.par.pop();
+                    z = f64::NEG_INFINITY;
                 } else {
-                    self.v.push(q);
-                    self.z.push(cross);
                     break;
                 }
             }
-            if self.v.is_empty() {
-                self.v.push(q);
-                self.z.push(f64::NEG_INFINITY);
-            }
+            self.par.push(Parabola { x: xq, f: fq, z });
         }
+    }
+
+    /// `out[x] = min_q ((x − q)·s)² + f[q]` over the finite `f[q]` (infinite if there is none).
+    fn transform(&mut self, f: &[f64], s: f64) {
+        self.build(f, s);
+        let par = &self.par;
         let mut k = 0;
-        let last = self.v.len().saturating_sub(1);
         for (x, o) in self.out.iter_mut().enumerate() {
             let xx = x as f64 * s;
-            while k < last && self.z[k + 1] < xx {
+            while k + 1 < par.len() && par[k + 1].z < xx {
                 k += 1;
             }
-            match self.v.get(k) {
-                Some(&p) => *o = sq(xx - p as f64 * s) + f[p],
-                None => *o = f64::INFINITY,
+            *o = match par.get(k) {
+                Some(p) => sq(xx - p.x) + p.f,
+                None => f64::INFINITY,
+            };
+        }
+    }
+
+    /// The envelope built by [`Envelope::build`] at grid positions `x` given in increasing order.
+    fn eval_sorted(&self, s: f64, xs: impl Iterator<Item = usize>, mut emit: impl FnMut(f64)) {
+        let par = &self.par;
+        let mut k = 0;
+        for x in xs {
+            let xx = x as f64 * s;
+            while k + 1 < par.len() && par[k + 1].z < xx {
+                k += 1;
             }
+            emit(par.get(k).map_or(f64::INFINITY, |p| sq(xx - p.x) + p.f));
         }
     }
 }

@@ -177,21 +177,28 @@ pub fn surface(shape: [usize; 3], mask: &[bool]) -> Vec<bool> {
     if nx * ny == 0 || mask.len() != nx * ny * nz {
         return out;
     }
-    let inside = |i: usize, j: usize, k: usize| mask[i + nx * (j + ny * k)];
-    out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, slab)| {
+    let stride = nx * ny;
+    out.par_chunks_mut(stride).enumerate().for_each(|(k, slab)| {
         for j in 0..ny {
+            let row = stride * k + nx * j;
+            if !mask[row..row + nx].contains(&true) {
+                continue;
+            }
+            let edge = j == 0 || k == 0 || j + 1 == ny || k + 1 == nz;
             for i in 0..nx {
-                if !inside(i, j, k) {
-                    continue;
+                let o = row + i;
+                if mask[o] {
+                    // Short-circuit order keeps every neighbour index inside the grid.
+                    slab[nx * j + i] = edge
+                        || i == 0
+                        || i + 1 == nx
+                        || !mask[o - 1]
+                        || !mask[o + 1]
+                        || !mask[o - nx]
+                        || !mask[o + nx]
+                        || !mask[o - stride]
+                        || !mask[o + stride];
                 }
-                let border = i == 0 || j == 0 || k == 0 || i + 1 == nx || j + 1 == ny || k + 1 == nz;
-                slab[i + nx * j] = border
-                    || !inside(i - 1, j, k)
-                    || !inside(i + 1, j, k)
-                    || !inside(i, j - 1, k)
-                    || !inside(i, j + 1, k)
-                    || !inside(i, j, k - 1)
-                    || !inside(i, j, k + 1);
             }
         }
     });
@@ -275,19 +282,12 @@ fn surface_distances(shape: [usize; 3], spacing: [f64; 3], a: &[bool], b: &[bool
 
 /// Distances (mm) from every `query` voxel to the nearest `feature` voxel, accumulated.
 fn directed(shape: [usize; 3], spacing: [f64; 3], feature: &[bool], query: &[bool]) -> DistAcc {
-    let [nx, ny, nz] = shape;
-    let stride = nx * ny;
     let partial = edt::partial_ij(shape, spacing, feature);
-    let has_query = |i: usize, j: usize| (0..nz).any(|k| query[i + nx * j + stride * k]);
-    let planes = edt::k_pass(&partial, shape, spacing[2], has_query, DistAcc::default, |acc, i, j, col| {
-        for (k, &d2) in col.iter().enumerate() {
-            if query[i + nx * j + stride * k] {
-                let d = d2.sqrt();
-                acc.max = acc.max.max(d);
-                acc.sum += d;
-                acc.count += 1;
-            }
-        }
+    let planes = edt::k_pass_at(&partial, shape, spacing[2], query, DistAcc::default, |acc, d2| {
+        let d = d2.sqrt();
+        acc.max = acc.max.max(d);
+        acc.sum += d;
+        acc.count += 1;
     });
     planes.into_iter().fold(DistAcc::default(), DistAcc::merge)
 }
