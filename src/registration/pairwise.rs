@@ -1,1 +1,322 @@
-//! TODO: filled by the registration issue (#4).
+//! The pairwise (regularisation) potential of the registration MRF, paper Eq. 10:
+//!
+//! ```text
+//! V_pq(l_p, l_q) = λ · |(R(p) + d_lp) − (R(q) + d_lq)| = λ · |r_pq + d_lp − d_lq|
+//! ```
+//!
+//! where `d_l` are the label displacements (mm, LPS), `R(p)` the current displacement projected on
+//! control point `p` (Eq. 11) and `r_pq = R(p) − R(q)` is given per edge. The Euclidean norm makes
+//! this a metric-like term, but not a metric over labels when `r ≠ 0` (`V(a, a) = λ|r| ≠ 0`), so
+//! expansion moves on it can be non-submodular.
+//!
+//! The min-sum messages `min_b h[b] + λ|c + d_a − d_b|` are computed by a SIMD-friendly `O(L²)`
+//! kernel (structure-of-arrays label coordinates, 8 lanes; AVX2 when the CPU has it).
+
+use super::labels::LabelSet;
+use super::mrf::Pairwise;
+
+/// Errors building the pairwise term.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PairwiseError {
+    /// λ is negative, NaN or infinite.
+    #[error("pairwise term: λ = {0}; it must be finite and ≥ 0")]
+    Lambda(f64),
+    /// A label vector or edge offset is NaN or infinite.
+    #[error("pairwise term: {what} {index} = {value:?} mm is not finite")]
+    NotFinite {
+        /// `"label"` or `"edge offset"`.
+        what: &'static str,
+        /// Its index.
+        index: usize,
+        /// The vector (mm).
+        value: [f64; 3],
+    },
+    /// No labels, or more than `u16` labels.
+    #[error("pairwise term: {0} labels; need 1 ..= 65536")]
+    LabelCount(usize),
+}
+
+/// The paper's pairwise term `λ |r_pq + d_lp − d_lq|` (Eq. 10), per edge `[p, q]` of the problem.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DisplacementPairwise {
+    /// Weight λ (energy per mm).
+    lambda: f32,
+    /// Label displacements (mm, LPS).
+    labels: Vec<[f32; 3]>,
+    /// `r_pq = R(p) − R(q)` per edge (mm, LPS).
+    edge_offsets: Vec<[f32; 3]>,
+    /// Label coordinates, structure of arrays, padded to a multiple of [`LANES`] with zeros.
+    lx: Vec<f32>,
+    ly: Vec<f32>,
+    lz: Vec<f32>,
+}
+
+/// SIMD width of the message kernel (f32 lanes).
+const LANES: usize = 8;
+
+impl DisplacementPairwise {
+    /// The term for weight `lambda` (≥ 0, energy per mm), label vectors `labels` (mm) and per-edge
+    /// offsets `edge_offsets[e] = R(p) − R(q)` (mm) for edge `e = [p, q]`.
+    pub fn new(lambda: f64, labels: &[[f64; 3]], edge_offsets: &[[f64; 3]]) -> Result<Self, PairwiseError> {
+        if !(lambda.is_finite() && lambda >= 0.0) {
+            return Err(PairwiseError::Lambda(lambda));
+        }
+        if labels.is_empty() || labels.len() > u16::MAX as usize + 1 {
+            return Err(PairwiseError::LabelCount(labels.len()));
+        }
+        let check = |what, v: &[[f64; 3]]| {
+            v.iter().position(|d| !d.iter().all(|c| c.is_finite())).map_or(Ok(()), |index| {
+                Err(PairwiseError::NotFinite { what, index, value: v[index] })
+            })
+        };
+        check("label", labels)?;
+        check("edge offset", edge_offsets)?;
+        let to32 = |d: &[f64; 3]| [d[0] as f32, d[1] as f32, d[2] as f32];
+        let labels: Vec<[f32; 3]> = labels.iter().map(to32).collect();
+        let padded = labels.len().div_ceil(LANES) * LANES;
+        let soa = |c: usize| {
+            let mut v: Vec<f32> = labels.iter().map(|d| d[c]).collect();
+            v.resize(padded, 0.0);
+            v
+        };
+        Ok(Self {
+            lambda: lambda as f32,
+            lx: soa(0),
+            ly: soa(1),
+            lz: soa(2),
+            labels,
+            edge_offsets: edge_offsets.iter().map(to32).collect(),
+        })
+    }
+
+    /// The term on a [`LabelSet`].
+    pub fn from_label_set(
+        lambda: f64,
+        labels: &LabelSet,
+        edge_offsets: &[[f64; 3]],
+    ) -> Result<Self, PairwiseError> {
+        Self::new(lambda, labels.vectors(), edge_offsets)
+    }
+
+    /// λ (energy per mm).
+    pub fn lambda(&self) -> f32 {
+        self.lambda
+    }
+
+    /// Label displacements (mm).
+    pub fn labels(&self) -> &[[f32; 3]] {
+        &self.labels
+    }
+
+    /// Per-edge offsets `R(p) − R(q)` (mm).
+    pub fn edge_offsets(&self) -> &[[f32; 3]] {
+        &self.edge_offsets
+    }
+
+    /// The message kernel on one edge: `c = r` for messages to the first node, `−r` to the second.
+    fn kernel(&self, edge: usize, h: &[f32], out: &mut [f32], arg: Option<&mut [u16]>, from_first: bool) {
+        let r = self.edge_offsets[edge];
+        let c = if from_first { [-r[0], -r[1], -r[2]] } else { r };
+        let n = self.labels.len();
+        let padded = self.lx.len();
+        let mut stack = [f32::INFINITY; 64];
+        let mut heap = Vec::new();
+        let hp: &mut [f32] = if padded <= stack.len() {
+            &mut stack[..padded]
+        } else {
+            heap.resize(padded, f32::INFINITY);
+            &mut heap
+        };
+        hp[..n].copy_from_slice(&h[..n]);
+        let k = Kernel { lambda: self.lambda, c, lx: &self.lx, ly: &self.ly, lz: &self.lz, h: hp, n };
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                unsafe { k.run_avx2(out, arg) };
+                return;
+            }
+        }
+        k.run(out, arg);
+    }
+}
+
+/// Inputs of the message kernel `out[a] = min_b h[b] + λ |c + d_a − d_b|`.
+struct Kernel<'a> {
+    lambda: f32,
+    c: [f32; 3],
+    lx: &'a [f32],
+    ly: &'a [f32],
+    lz: &'a [f32],
+    /// `h` padded with +∞ to the length of `lx`.
+    h: &'a [f32],
+    n: usize,
+}
+
+impl Kernel<'_> {
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn run_avx2(&self, out: &mut [f32], arg: Option<&mut [u16]>) {
+        self.run(out, arg)
+    }
+
+    #[inline(always)]
+    fn run(&self, out: &mut [f32], arg: Option<&mut [u16]>) {
+        match arg {
+            Some(arg) => {
+                for a in 0..self.n {
+                    let (v, b) = self.row::<true>(a);
+                    out[a] = v;
+                    arg[a] = b;
+                }
+            }
+            None => {
+                for (a, o) in out.iter_mut().enumerate().take(self.n) {
+                    *o = self.row::<false>(a).0;
+                }
+            }
+        }
+    }
+
+    /// `min_b h[b] + λ |c + d_a − d_b|` and (with `ARG`) the smallest minimising `b`.
+    #[inline(always)]
+    fn row<const ARG: bool>(&self, a: usize) -> (f32, u16) {
+        let vx = self.c[0] + self.lx[a];
+        let vy = self.c[1] + self.ly[a];
+        let vz = self.c[2] + self.lz[a];
+        let lam = self.lambda;
+        let mut best = [f32::INFINITY; LANES];
+        let mut best_b = [0u32; LANES];
+        let chunks = self.lx.len() / LANES;
+        for ch in 0..chunks {
+            let o = ch * LANES;
+            let (x, y, z, h) =
+                (&self.lx[o..o + LANES], &self.ly[o..o + LANES], &self.lz[o..o + LANES], &self.h[o..o + LANES]);
+            for l in 0..LANES {
+                let ex = vx - x[l];
+                let ey = vy - y[l];
+                let ez = vz - z[l];
+                let v = h[l] + lam * (ex * ex + ey * ey + ez * ez).sqrt();
+                if ARG {
+                    let better = v < best[l];
+                    best[l] = if better { v } else { best[l] };
+                    best_b[l] = if better { (o + l) as u32 } else { best_b[l] };
+                } else {
+                    best[l] = if v < best[l] { v } else { best[l] };
+                }
+            }
+        }
+        let mut m = best[0];
+        let mut mb = best_b[0];
+        for l in 1..LANES {
+            if best[l] < m || (ARG && best[l] == m && best_b[l] < mb) {
+                m = best[l];
+                mb = best_b[l];
+            }
+        }
+        (m, mb as u16)
+    }
+}
+
+impl Pairwise for DisplacementPairwise {
+    #[inline]
+    fn cost(&self, edge: usize, lp: usize, lq: usize) -> f32 {
+        let r = self.edge_offsets[edge];
+        let (a, b) = (self.labels[lp], self.labels[lq]);
+        let ex = r[0] + a[0] - b[0];
+        let ey = r[1] + a[1] - b[1];
+        let ez = r[2] + a[2] - b[2];
+        self.lambda * (ex * ex + ey * ey + ez * ez).sqrt()
+    }
+
+    fn n_edges(&self) -> Option<usize> {
+        Some(self.edge_offsets.len())
+    }
+
+    fn n_labels(&self) -> Option<usize> {
+        Some(self.labels.len())
+    }
+
+    fn min_sum(&self, edge: usize, h: &[f32], out: &mut [f32], from_first: bool) {
+        self.kernel(edge, h, out, None, from_first);
+    }
+
+    fn min_sum_argmin(&self, edge: usize, h: &[f32], out: &mut [f32], arg: &mut [u16], from_first: bool) {
+        self.kernel(edge, h, out, Some(arg), from_first);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::registration::mrf::TablePairwise;
+
+    fn lcg(s: &mut u64) -> f64 {
+        *s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((*s >> 11) as f64) / ((1u64 << 53) as f64)
+    }
+
+    #[test]
+    fn cost_is_lambda_times_norm_of_offset_plus_label_difference() {
+        let labels = LabelSet::axis_aligned(2, 4.0).unwrap(); // ±2, ±4 mm
+        let pw = DisplacementPairwise::from_label_set(0.5, &labels, &[[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]]).unwrap();
+        let px2 = labels.label_of(0, true, 1).unwrap() as usize; // +2 mm x
+        let nx2 = labels.label_of(0, false, 1).unwrap() as usize; // −2 mm x
+        let py4 = labels.label_of(1, true, 2).unwrap() as usize; // +4 mm y
+        // edge 0: r = (1,0,0); labels (+2x, −2x): |(1+2+2, 0, 0)| = 5
+        assert_eq!(pw.cost(0, px2, nx2), 2.5);
+        // V(a, a) = λ|r|
+        assert_eq!(pw.cost(0, py4, py4), 0.5);
+        // edge 1: r = (0,3,0); labels (0, +4y): |(0, −1, 0)| = 1; (+4y, 0): 7
+        assert_eq!(pw.cost(1, 0, py4), 0.5);
+        assert_eq!(pw.cost(1, py4, 0), 3.5);
+        // 3-4-5: r = (0,3,0), lp = +4... use labels (−2x... ) |(−2−... )|
+        assert!((pw.cost(1, nx2, 0) - 0.5 * (4.0f32 + 9.0).sqrt()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn fast_messages_match_the_generic_definition() {
+        let mut s = 3u64;
+        for n_steps in [1usize, 2, 5, 12] {
+            let labels = LabelSet::axis_aligned(n_steps, [6.0, 4.0, 2.5]).unwrap();
+            let n = labels.len();
+            let offsets: Vec<[f64; 3]> =
+                (0..4).map(|_| [lcg(&mut s) * 8.0 - 4.0, lcg(&mut s) * 8.0 - 4.0, lcg(&mut s) * 2.0 - 1.0]).collect();
+            let pw = DisplacementPairwise::from_label_set(0.7, &labels, &offsets).unwrap();
+            // The same costs as a table, per edge, through the generic default methods.
+            for (e, _) in offsets.iter().enumerate() {
+                let table: Vec<f32> = (0..n * n).map(|i| pw.cost(e, i / n, i % n)).collect();
+                let generic = TablePairwise::new(n, table).unwrap();
+                let h: Vec<f32> = (0..n).map(|_| (lcg(&mut s) * 10.0) as f32).collect();
+                for from_first in [true, false] {
+                    let (mut o1, mut o2) = (vec![0.0; n], vec![0.0; n]);
+                    let (mut a1, mut a2) = (vec![0u16; n], vec![0u16; n]);
+                    pw.min_sum_argmin(e, &h, &mut o1, &mut a1, from_first);
+                    generic.min_sum_argmin(0, &h, &mut o2, &mut a2, from_first);
+                    for i in 0..n {
+                        assert!((o1[i] - o2[i]).abs() <= 1e-5 * (1.0 + o2[i].abs()), "{} vs {}", o1[i], o2[i]);
+                        // The fast argmin attains the minimum (ties may pick another label).
+                        let b = a1[i] as usize;
+                        let attained = if from_first { h[b] + pw.cost(e, b, i) } else { pw.cost(e, i, b) + h[b] };
+                        assert!((attained - o2[i]).abs() <= 1e-5 * (1.0 + o2[i].abs()));
+                    }
+                    pw.min_sum(e, &h, &mut o1, from_first);
+                    for i in 0..n {
+                        assert!((o1[i] - o2[i]).abs() <= 1e-5 * (1.0 + o2[i].abs()));
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bad_parameters_are_errors() {
+        let l = [[0.0; 3]];
+        assert_eq!(DisplacementPairwise::new(-1.0, &l, &[]), Err(PairwiseError::Lambda(-1.0)));
+        assert_eq!(DisplacementPairwise::new(1.0, &[], &[]), Err(PairwiseError::LabelCount(0)));
+        assert!(matches!(
+            DisplacementPairwise::new(1.0, &l, &[[0.0, f64::NAN, 0.0]]),
+            Err(PairwiseError::NotFinite { what: "edge offset", index: 0, .. })
+        ));
+    }
+}
