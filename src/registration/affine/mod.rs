@@ -10,7 +10,7 @@
 //! 3. build both pyramids at the level spacings in mm ([`crate::volume::pyramid`]);
 //! 4. rigid stage (6 parameters) over its levels, then affine stage (12 parameters) over its own,
 //!    each level maximising the metric on a fixed, seeded random subset of subject voxels with
-//!    regular-step gradient ascent (analytic metric gradient, rayon over samples).
+//!    quasi-Newton gradient ascent (analytic metric gradient, rayon over samples).
 //!
 //! ```no_run
 //! use std::sync::atomic::AtomicBool;
@@ -122,6 +122,8 @@ pub struct LevelReport {
     pub valid_samples: usize,
     /// Optimiser steps taken.
     pub iterations: usize,
+    /// Metric evaluations (steps plus shortened trial steps).
+    pub evaluations: usize,
     /// Why the level ended.
     pub stop: StopReason,
     /// Metric at the start of the level.
@@ -236,7 +238,7 @@ pub fn register_affine(
                 kind,
                 seed: params.seed ^ (counter as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
                 samples: params.samples,
-                relaxation: params.relaxation,
+                backtrack: params.backtrack,
                 gradient_tolerance: params.gradient_tolerance,
                 min_overlap_fraction: params.min_overlap_fraction,
             };
@@ -308,7 +310,7 @@ struct LevelContext<'a> {
     kind: MetricKind,
     seed: u64,
     samples: usize,
-    relaxation: f64,
+    backtrack: f64,
     gradient_tolerance: f64,
     min_overlap_fraction: f64,
 }
@@ -376,7 +378,7 @@ fn run_level(
     let settings = optimizer::Settings {
         initial_step: ctx.level.initial_step_mm,
         min_step: ctx.level.min_step_mm,
-        relaxation: ctx.relaxation,
+        backtrack: ctx.backtrack,
         max_iterations: ctx.level.max_iterations,
         gradient_tolerance: ctx.gradient_tolerance,
     };
@@ -397,6 +399,7 @@ fn run_level(
         samples: n,
         valid_samples: valid_at_best,
         iterations: outcome.iterations,
+        evaluations: outcome.evaluations,
         stop: outcome.stop,
         initial_metric: outcome.initial_value,
         final_metric: outcome.value,

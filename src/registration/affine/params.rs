@@ -48,15 +48,16 @@ pub struct LevelParams {
     pub spacing_mm: f64,
     /// Maximum number of optimiser steps at this level.
     pub max_iterations: usize,
-    /// First step length (mm of RMS point motion over the samples; see [`AffineParams`]).
+    /// First step length, and the longest step allowed (mm of RMS point motion over the samples;
+    /// see [`AffineParams`]).
     pub initial_step_mm: f64,
-    /// The level ends when the step length has been relaxed below this (mm).
+    /// The level ends when a step shorter than this is taken or would be needed (mm).
     pub min_step_mm: f64,
 }
 
 impl LevelParams {
-    /// A level at `spacing_mm` with steps proportional to it: first step half a voxel of the level,
-    /// minimum step 1/200 of it, 200 iterations.
+    /// A level at `spacing_mm` with steps proportional to it: first (and longest) step half a voxel
+    /// of the level, minimum step 1/200 of a voxel, at most 200 steps.
     pub fn at(spacing_mm: f64) -> Self {
         Self {
             spacing_mm,
@@ -69,7 +70,8 @@ impl LevelParams {
 
 /// Parameters of [`super::register_affine`].
 ///
-/// The optimiser is regular-step gradient ascent on scaled parameters. The 12 parameters are those
+/// The optimiser is quasi-Newton (BFGS) gradient ascent with a step-length cap and backtracking on
+/// scaled parameters (see `optimizer.rs` for why not regular-step descent). The 12 parameters are those
 /// of [`super::AffineTransform::from_parameters`]: translation (mm), rotation angles (rad), scales
 /// and shears (unitless). Each is divided by its *scale*, the RMS displacement (mm) of the sample
 /// points per unit of the parameter (1 for a translation, the RMS distance from the rotation axis for
@@ -99,14 +101,14 @@ pub struct AffineParams {
     /// Seed of the sample selection. The same seed gives bit-identical results on any number of
     /// threads.
     pub seed: u64,
-    /// Factor applied to the step length when the gradient direction reverses (0 < r < 1; default
-    /// 0.5).
-    pub relaxation: f64,
+    /// Factor by which a trial step that does not raise the metric enough is shortened before it is
+    /// tried again (0 < b < 1; default 0.5).
+    pub backtrack: f64,
     /// A level ends when the scaled gradient norm (metric units per mm) falls below this. Default
     /// 1e-10.
     pub gradient_tolerance: f64,
-    /// Smallest share of the samples that must map inside the atlas image (default 0.1); a step that
-    /// goes below is undone, a level that starts below is an error.
+    /// Smallest share of the samples that must map inside the atlas image (default 0.1); a trial
+    /// step that goes below is shortened, a level that starts below is an error.
     pub min_overlap_fraction: f64,
 }
 
@@ -121,7 +123,7 @@ impl Default for AffineParams {
             affine_levels: levels,
             samples: 30_000,
             seed: 0x5eed_a771_a5,
-            relaxation: 0.5,
+            backtrack: 0.5,
             gradient_tolerance: 1e-10,
             min_overlap_fraction: 0.1,
         }
@@ -161,8 +163,8 @@ impl AffineParams {
         if !(16..=10_000_000).contains(&self.samples) {
             return Err(bad("samples", format!("must be in 16..=10000000, got {}", self.samples)));
         }
-        if !(self.relaxation > 0.0 && self.relaxation < 1.0) {
-            return Err(bad("relaxation", format!("must be in (0, 1), got {}", self.relaxation)));
+        if !(self.backtrack > 0.0 && self.backtrack < 1.0) {
+            return Err(bad("backtrack", format!("must be in (0, 1), got {}", self.backtrack)));
         }
         if !(self.gradient_tolerance >= 0.0 && self.gradient_tolerance.is_finite()) {
             return Err(bad(
