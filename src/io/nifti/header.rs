@@ -475,19 +475,21 @@ impl NiftiHeader {
     /// The qform affine (voxel → RAS mm) from the quaternion, `qoffset`, `pixdim` and `qfac`,
     /// whatever `qform_code` says (nibabel's `get_qform()`, with its load-time `pixdim` fixes).
     ///
-    /// Fails when b² + c² + d² exceeds 1 by more than 3 float32 epsilons (nibabel's threshold) or
-    /// a field is not finite.
+    /// As nibabel 5's `fillpositive`: a = √(1 − b² − c² − d²), except that a is 0 when
+    /// |1 − b² − c² − d²| is below 3 epsilons of the stored float type (f32 for NIfTI-1, f64 for
+    /// NIfTI-2: the same b, c, d give a = 0 in one and a tiny rotation in the other), and the
+    /// quaternion is invalid when b² + c² + d² exceeds 1 by more, or a field is not finite.
     pub fn qform_affine(&self) -> Result<Matrix4<f64>, NiftiError> {
         let [b, c, d] = self.quatern;
-        if !(b.is_finite() && c.is_finite() && d.is_finite()) || !self.qoffset.iter().all(|v| v.is_finite()) {
+        if !self.quatern.iter().chain(&self.qoffset).all(|v| v.is_finite()) {
             return Err(NiftiError::BadQuaternion(self.quatern));
         }
         let w2 = 1.0 - (b * b + c * c + d * d);
-        let a = if w2 < 0.0 {
-            if w2 < -3.0 * f32::EPSILON as f64 {
-                return Err(NiftiError::BadQuaternion(self.quatern));
-            }
+        let threshold = 3.0 * if self.version == 1 { f32::EPSILON as f64 } else { f64::EPSILON };
+        let a = if w2.abs() < threshold {
             0.0
+        } else if w2 < 0.0 {
+            return Err(NiftiError::BadQuaternion(self.quatern));
         } else {
             w2.sqrt()
         };
