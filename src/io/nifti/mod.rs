@@ -6,7 +6,8 @@
 //! `qform_code` ≠ 0, else a pixdim-only fallback) and values nibabel's scaling (`scl_slope` 0 or
 //! non-finite = none). NIfTI transforms are RAS; they come out as [`Geometry`] in the **LPS** frame
 //! (x and y negated), millimetres. A 4-D or higher image keeps its full `shape` and yields one
-//! [`Volume`] per 3-D frame.
+//! [`Volume`] per 3-D frame. Voxels become `f32` (scaling computed in `f64`), so 32- and 64-bit
+//! integers and `float64` data keep 24 significant bits.
 //!
 //! ```no_run
 //! use atlasmorph::io::nifti::{read_nifti, write_volume, NiftiDtype};

@@ -121,7 +121,7 @@ impl<'a> Input<'a> {
         let n = read_up_to(&mut f, &mut magic).map_err(NiftiError::Io)?;
         f.seek(SeekFrom::Start(0)).map_err(NiftiError::Io)?;
         if is_gzip(&magic[..n]) {
-            Ok(Input { reader: Box::new(MultiGzDecoder::new(BufReader::new(f))), known_len: None, pos: 0 })
+            Ok(Input { reader: Box::new(MultiGzDecoder::new(f)), known_len: None, pos: 0 })
         } else {
             Ok(Input { reader: Box::new(BufReader::new(f)), known_len: Some(len), pos: 0 })
         }
@@ -179,7 +179,7 @@ impl<'a> Input<'a> {
             let end = have.min(start.saturating_add(need));
             out.extend_from_slice(already.get(start as usize..end as usize).unwrap_or(&[]));
         } else {
-            let skip = start - self.pos;
+            let skip = start.saturating_sub(self.pos);
             let skipped = io::copy(&mut (&mut self.reader).take(skip), &mut io::sink())
                 .map_err(|e| self.stream_error(e))?;
             self.pos += skipped;
