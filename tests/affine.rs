@@ -251,3 +251,139 @@ fn no_overlap_and_bad_parameters_are_errors() {
     let json = serde_json::to_string(&AffineParams::default()).unwrap();
     assert_eq!(serde_json::from_str::<AffineParams>(&json).unwrap(), AffineParams::default());
 }
+
+// ---------------------------------------------------------------------------------------------
+// Real data: the elastix lung CT pair (../shared/data/lung-ct-pair, see its PROVENANCE.md).
+// Fixed = subject = baseline, moving = atlas = follow-up (the pair's own fixed/moving roles).
+
+mod lung {
+    use super::*;
+    use atlasmorph::io::nifti::read_nifti;
+    use atlasmorph::volume::{resample, Interpolation};
+    use std::path::{Path, PathBuf};
+
+    fn data(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/lung-ct-pair").join(name)
+    }
+
+    fn read(name: &str) -> Volume {
+        let mut img = read_nifti(&data(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(img.frames.len(), 1, "{name}");
+        img.frames.remove(0)
+    }
+
+    /// Landmarks in LPS mm: (baseline point, follow-up point) pairs. The JSON gives, per scan, the
+    /// 0-based voxel index (i fastest) and the LPS and RAS world positions of the voxel centre; the
+    /// LPS positions are checked against the index mapped through the image geometry we read.
+    fn landmarks(fixed: &Geometry, moving: &Geometry) -> Vec<([f64; 3], [f64; 3])> {
+        let text = std::fs::read_to_string(data("lung_landmarks_10pairs.json")).unwrap();
+        let j: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let points = |scan: &str, key: &str| -> Vec<[f64; 3]> {
+            j[scan][key]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| {
+                    let v: Vec<f64> = p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+                    [v[0], v[1], v[2]]
+                })
+                .collect()
+        };
+        let check = |scan: &str, g: &Geometry| -> Vec<[f64; 3]> {
+            let lps = points(scan, "world_lps_mm");
+            for (ijk, w) in points(scan, "voxel_index_ijk").iter().zip(&lps) {
+                let p = g.index_to_world(*ijk);
+                assert!(
+                    (0..3).all(|a| (p[a] - w[a]).abs() < 2e-3),
+                    "{scan}: index {ijk:?} is {p:?}, JSON says {w:?}"
+                );
+            }
+            lps
+        };
+        let b = check("baseline", fixed);
+        let f = check("followup", moving);
+        assert_eq!(b.len(), 10);
+        b.into_iter().zip(f).collect()
+    }
+
+    fn dice(a: &Volume, b: &Volume) -> f64 {
+        let (mut both, mut na, mut nb) = (0usize, 0usize, 0usize);
+        for (x, y) in a.as_slice().iter().zip(b.as_slice()) {
+            let (x, y) = (*x > 0.5, *y > 0.5);
+            both += (x && y) as usize;
+            na += x as usize;
+            nb += y as usize;
+        }
+        2.0 * both as f64 / (na + nb) as f64
+    }
+
+    fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    }
+
+    fn evaluate(name: &str, params: &AffineParams) {
+        let fixed = read("lung_baseline_ct.nii.gz");
+        let moving = read("lung_followup_ct.nii.gz");
+        let fixed_mask = read("lung_baseline_lungmask.nii.gz");
+        let moving_mask = read("lung_followup_lungmask.nii.gz");
+        assert_eq!(fixed.geometry.shape, [115, 157, 129]);
+        assert_eq!(moving.geometry.shape, [115, 166, 131]);
+        let pairs = landmarks(&fixed.geometry, &moving.geometry);
+
+        let warp = |t: &AffineTransform| {
+            resample(&moving_mask, &fixed.geometry, Interpolation::Nearest, 0.0, |p| t.apply(p))
+        };
+        let tre = |t: &AffineTransform| pairs.iter().map(|(b, f)| dist(t.apply(*b), *f)).collect::<Vec<_>>();
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+
+        let id = AffineTransform::identity();
+        let (dice0, tre0) = (dice(&warp(&id), &fixed_mask), tre(&id));
+        let cancel = AtomicBool::new(false);
+        let start = std::time::Instant::now();
+        let r = register_affine(&fixed, &moving, params, &|_, _| {}, &cancel).unwrap();
+        let seconds = start.elapsed().as_secs_f64();
+        let (dice1, tre1) = (dice(&warp(&r.transform), &fixed_mask), tre(&r.transform));
+        let (dice_init, tre_init) =
+            (dice(&warp(&r.initial_transform), &fixed_mask), tre(&r.initial_transform));
+        eprintln!(
+            "lung {name}: Dice {dice0:.4} (identity) → {dice_init:.4} (initialisation) → {dice1:.4}; \
+             landmark error mean {:.2} → {:.2} → {:.2} mm (max {:.2} → {:.2}); {seconds:.2} s; timings {:?}",
+            mean(&tre0),
+            mean(&tre_init),
+            mean(&tre1),
+            tre0.iter().cloned().fold(0.0, f64::max),
+            tre1.iter().cloned().fold(0.0, f64::max),
+            r.timings
+        );
+        eprintln!(
+            "  per-landmark after (mm): {:?}",
+            tre1.iter().map(|e| (e * 100.0).round() / 100.0).collect::<Vec<_>>()
+        );
+        eprintln!("  parameters {:?}", r.parameters);
+        for l in &r.levels {
+            eprintln!(
+                "  {:?} {} mm {:?}: {} steps ({} evals), metric {:.4} → {:.4}, {:.2} s",
+                l.stage,
+                l.spacing_mm,
+                l.fixed_shape,
+                l.iterations,
+                l.evaluations,
+                l.initial_metric,
+                l.final_metric,
+                l.seconds
+            );
+        }
+        assert!(dice1 >= 0.93, "{name}: Dice after affine registration {dice1}");
+        assert!(mean(&tre1) < mean(&tre0), "{name}: landmark error {} → {}", mean(&tre0), mean(&tre1));
+    }
+
+    #[test]
+    fn lung_pair_default_parameters_mi() {
+        evaluate("MI (defaults)", &AffineParams::default());
+    }
+
+    #[test]
+    fn lung_pair_ncc() {
+        evaluate("NCC", &AffineParams { metric: AffineMetric::Ncc, ..AffineParams::default() });
+    }
+}

@@ -103,20 +103,7 @@ impl Default for HistogramMatchParams {
 
 /// Finite voxel values of `v` inside `mask` (all finite values without a mask), sorted ascending.
 pub fn sorted_foreground(v: &Volume, mask: Option<&Volume>) -> Result<Vec<f32>, NormalizeError> {
-    let data = v.as_slice();
-    let mut vals: Vec<f32> = match mask {
-        Some(m) => {
-            if m.geometry.shape != v.geometry.shape {
-                return Err(NormalizeError::MaskShape { mask: m.geometry.shape, image: v.geometry.shape });
-            }
-            data.iter()
-                .zip(m.as_slice())
-                .filter(|(x, &w)| w > 0.5 && x.is_finite())
-                .map(|(x, _)| *x)
-                .collect()
-        }
-        None => data.iter().copied().filter(|x| x.is_finite()).collect(),
-    };
+    let mut vals = foreground(v, mask)?;
     vals.par_sort_unstable_by(f32::total_cmp);
     Ok(vals)
 }
@@ -145,6 +132,47 @@ fn check_percentiles(low: f64, high: f64) -> Result<(), NormalizeError> {
     Ok(())
 }
 
+/// Percentiles `ps` (0–100, any order) of unsorted `values`, numpy "linear" definition, by
+/// selection (O(n) per percentile instead of a full sort); `values` is reordered. `None` if empty.
+pub fn percentiles_unsorted(values: &mut [f32], ps: &[f64]) -> Option<Vec<f64>> {
+    let n = values.len();
+    if n == 0 {
+        return None;
+    }
+    let out = ps
+        .iter()
+        .map(|&p| {
+            let rank = (p.clamp(0.0, 100.0) / 100.0) * (n - 1) as f64;
+            let lo = rank.floor() as usize;
+            let f = rank - lo as f64;
+            let (_, &mut a, right) = values.select_nth_unstable_by(lo, f32::total_cmp);
+            // The next order statistic is the smallest value to the right of the selected one.
+            let b = right.iter().copied().min_by(f32::total_cmp).unwrap_or(a);
+            a as f64 * (1.0 - f) + b as f64 * f
+        })
+        .collect();
+    Some(out)
+}
+
+/// Finite voxel values of `v` inside `mask` (all finite values without a mask), in memory order.
+fn foreground(v: &Volume, mask: Option<&Volume>) -> Result<Vec<f32>, NormalizeError> {
+    let data = v.as_slice();
+    match mask {
+        Some(m) => {
+            if m.geometry.shape != v.geometry.shape {
+                return Err(NormalizeError::MaskShape { mask: m.geometry.shape, image: v.geometry.shape });
+            }
+            Ok(data
+                .iter()
+                .zip(m.as_slice())
+                .filter(|(x, &w)| w > 0.5 && x.is_finite())
+                .map(|(x, _)| *x)
+                .collect())
+        }
+        None => Ok(data.iter().copied().filter(|x| x.is_finite()).collect()),
+    }
+}
+
 /// The intensity pair (low, high) that [`normalize_percentiles`] maps to (0, 1), without applying it.
 pub fn percentile_range(
     v: &Volume,
@@ -152,22 +180,37 @@ pub fn percentile_range(
     params: &NormalizeParams,
 ) -> Result<NormalizeInfo, NormalizeError> {
     check_percentiles(params.low_percentile, params.high_percentile)?;
-    let sorted = sorted_foreground(v, mask)?;
-    let (Some(lo), Some(hi)) = (
-        percentile_of_sorted(&sorted, params.low_percentile),
-        percentile_of_sorted(&sorted, params.high_percentile),
-    ) else {
+    let mut vals = foreground(v, mask)?;
+    let Some(q) = percentiles_unsorted(&mut vals, &[params.low_percentile, params.high_percentile]) else {
         return Err(NormalizeError::Empty { which: "image" });
     };
+    let (lo, hi) = (q[0], q[1]);
     if hi > lo {
         return Ok(NormalizeInfo { low_value: lo, high_value: hi, used_full_range: false });
     }
-    let (min, max) = (sorted[0] as f64, sorted[sorted.len() - 1] as f64);
+    let min = vals.iter().copied().fold(f32::INFINITY, f32::min) as f64;
+    let max = vals.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
     if max > min {
         Ok(NormalizeInfo { low_value: min, high_value: max, used_full_range: true })
     } else {
         Err(NormalizeError::Flat { which: "image", value: min })
     }
+}
+
+/// A mask (1 / 0) of the voxels where both `a` and `b` — two volumes on the same grid — are finite:
+/// the overlap of a subject and an atlas resampled onto it with a NaN background. Use it as both
+/// masks of [`match_histogram`] to match intensities only where the two images see the same region.
+pub fn finite_overlap_mask(a: &Volume, b: &Volume) -> Result<Volume, NormalizeError> {
+    if a.geometry.shape != b.geometry.shape {
+        return Err(NormalizeError::MaskShape { mask: b.geometry.shape, image: a.geometry.shape });
+    }
+    let mut out = Volume::zeros(a.geometry.clone());
+    out.as_mut_slice().par_iter_mut().zip(a.as_slice().par_iter().zip(b.as_slice())).for_each(
+        |(m, (x, y))| {
+            *m = if x.is_finite() && y.is_finite() { 1.0 } else { 0.0 };
+        },
+    );
+    Ok(out)
 }
 
 /// Map the `low` percentile to 0 and the `high` percentile to 1 (statistics inside `mask`, applied to
@@ -312,6 +355,28 @@ mod tests {
         let s = sorted_foreground(&v, None).unwrap();
         assert!((percentile_of_sorted(&s, 40.0).unwrap() - 12.0).abs() < 1e-12);
         assert_eq!(percentile_of_sorted(&[], 40.0), None);
+    }
+
+    #[test]
+    fn selection_percentiles_equal_sorted_percentiles() {
+        let g = Geometry::new([37, 11, 3], [1.0; 3], [0.0; 3]).unwrap();
+        let v = Volume::from_fn(g, |i, j, k| (((i * 7919 + j * 104_729 + k * 13) % 1009) as f32).sqrt());
+        let sorted = sorted_foreground(&v, None).unwrap();
+        let mut vals = v.as_slice().to_vec();
+        let ps = [0.0, 1.0, 12.34, 50.0, 99.0, 100.0];
+        let got = percentiles_unsorted(&mut vals, &ps).unwrap();
+        for (p, g) in ps.iter().zip(&got) {
+            assert_eq!(*g, percentile_of_sorted(&sorted, *p).unwrap(), "p{p}");
+        }
+        assert_eq!(percentiles_unsorted(&mut [], &[50.0]), None);
+    }
+
+    #[test]
+    fn overlap_mask_is_where_both_are_finite() {
+        let g = Geometry::new([4, 1, 1], [1.0; 3], [0.0; 3]).unwrap();
+        let a = Volume::from_vec(g.clone(), vec![1.0, f32::NAN, 3.0, 4.0]).unwrap();
+        let b = Volume::from_vec(g, vec![1.0, 2.0, f32::NAN, 0.0]).unwrap();
+        assert_eq!(finite_overlap_mask(&a, &b).unwrap().as_slice(), &[1.0, 0.0, 0.0, 1.0]);
     }
 
     #[test]

@@ -17,6 +17,9 @@ use crate::volume::{Volume, WorldToIndex};
 
 /// Samples per chunk of the parallel passes (fixed, so sums are reproducible).
 const CHUNK: usize = 1024;
+/// At most this many partial joint histograms are kept per MI evaluation (memory bound: 64 × bins²
+/// f64). The chunk length derives from the sample count only, so sums stay reproducible.
+const MI_MAX_PARTIALS: usize = 64;
 /// Padding bins at each end of the moving-image histogram axis (cubic B-spline support, as ITK).
 const MI_PAD: usize = 2;
 
@@ -214,7 +217,7 @@ impl<'a> Evaluator<'a> {
         let smm = (t[4] - n * mm * mm).max(0.0);
         let sfm = t[5] - n * fm * mm;
         let denom = (sff * smm).sqrt();
-        if !(denom > 1e-300) {
+        if denom.is_nan() || denom <= 1e-300 {
             return zero;
         }
         let value = sfm / denom;
@@ -230,10 +233,11 @@ impl<'a> Evaluator<'a> {
         let moving_pos =
             |m: f64| ((m - mmin) / width + MI_PAD as f64).clamp(MI_PAD as f64, (bins - MI_PAD) as f64);
         // Joint histogram, box kernel on the fixed axis, cubic B-spline on the moving axis.
+        let chunk = self.buffer.len().div_ceil(MI_MAX_PARTIALS).max(CHUNK);
         let partial: Vec<(Vec<f64>, f64)> = self
             .buffer
-            .par_chunks(CHUNK)
-            .zip(fixed_bin.par_chunks(CHUNK))
+            .par_chunks(chunk)
+            .zip(fixed_bin.par_chunks(chunk))
             .map(|(buf, fb)| {
                 let mut h = vec![0.0; bins * bins];
                 let mut n = 0.0;
@@ -245,8 +249,8 @@ impl<'a> Evaluator<'a> {
                     let u = moving_pos(s.m);
                     let k0 = u.floor() as usize - 1;
                     let row = &mut h[fbin as usize * bins..(fbin as usize + 1) * bins];
-                    for k in k0..(k0 + 4).min(bins) {
-                        row[k] += bspline3(k as f64 - u);
+                    for (k, cell) in row.iter_mut().enumerate().take((k0 + 4).min(bins)).skip(k0) {
+                        *cell += bspline3(k as f64 - u);
                     }
                 }
                 (h, n)
@@ -413,8 +417,8 @@ mod tests {
 
     #[test]
     fn bspline_is_a_partition_of_unity_and_derivative_is_consistent() {
-        for u in [2.0, 2.3, 3.75, 5.5] {
-            let k0 = (u as f64).floor() as usize - 1;
+        for u in [2.0f64, 2.3, 3.75, 5.5] {
+            let k0 = u.floor() as usize - 1;
             let s: f64 = (k0..k0 + 4).map(|k| bspline3(k as f64 - u)).sum();
             assert!((s - 1.0).abs() < 1e-12);
             let d: f64 = (k0..k0 + 4).map(|k| bspline3_derivative(k as f64 - u)).sum();

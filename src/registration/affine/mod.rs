@@ -188,7 +188,13 @@ pub fn register_affine(
     check_cancel(cancel)?;
     progress("affine: normalise", 0.0);
     let (fixed_n, moving_n) = match &params.normalize {
-        Some(np) => (normalize_percentiles(fixed, None, np)?.0, normalize_percentiles(moving, None, np)?.0),
+        Some(np) => {
+            let (f, m) = rayon::join(
+                || normalize_percentiles(fixed, None, np),
+                || normalize_percentiles(moving, None, np),
+            );
+            (f?.0, m?.0)
+        }
         None => (fixed.clone(), moving.clone()),
     };
     let (center, t0) = initialise(params.initialization, &fixed_n, &moving_n);

@@ -93,14 +93,15 @@ pub(crate) fn maximize(
             break StopReason::MaxIterations;
         }
         let gnorm = g.norm();
-        if !(gnorm > settings.gradient_tolerance) {
+        if gnorm.is_nan() || gnorm <= settings.gradient_tolerance {
             break StopReason::GradientTooSmall;
         }
         let mut d = match &h {
             Some(h) => h * &g,
             None => &g * (settings.initial_step / gnorm),
         };
-        if !(d.dot(&g) > 0.0) {
+        let ascent = d.dot(&g);
+        if ascent.is_nan() || ascent <= 0.0 {
             // Not an ascent direction (a poor curvature estimate): restart from the gradient.
             h = None;
             d = &g * (settings.initial_step / gnorm);

@@ -18,7 +18,7 @@ pub enum AffineMetric {
     /// differentiable. For any intensity relation, e.g. MR ↔ CT or MR from different scanners.
     /// Value in nats (≥ 0).
     MutualInformation {
-        /// Histogram bins per image (≥ 8; default 32). The atlas axis keeps 2 padding bins at each
+        /// Histogram bins per image (8–256; default 32). The atlas axis keeps 2 padding bins at each
         /// end for the B-spline support, as ITK does.
         bins: usize,
     },
@@ -122,7 +122,7 @@ impl Default for AffineParams {
             rigid_levels: levels.clone(),
             affine_levels: levels,
             samples: 30_000,
-            seed: 0x5eed_a771_a5,
+            seed: 0x005e_eda7_71a5,
             backtrack: 0.5,
             gradient_tolerance: 1e-10,
             min_overlap_fraction: 0.1,
@@ -138,8 +138,8 @@ impl AffineParams {
     /// Check every field; the error names the field and what is wrong.
     pub fn validate(&self) -> Result<(), AffineError> {
         if let AffineMetric::MutualInformation { bins } = self.metric {
-            if !(8..=1024).contains(&bins) {
-                return Err(bad("metric.bins", format!("must be in 8..=1024, got {bins}")));
+            if !(8..=256).contains(&bins) {
+                return Err(bad("metric.bins", format!("must be in 8..=256, got {bins}")));
             }
         }
         if self.rigid_levels.is_empty() && self.affine_levels.is_empty() {

@@ -116,7 +116,7 @@ impl AffineTransform {
     pub fn inverse(&self) -> Result<AffineTransform, AffineError> {
         let det = self.a.determinant();
         let scale = self.a.norm().powi(3).max(f64::MIN_POSITIVE);
-        if !(det.abs() > 1e-12 * scale) {
+        if det.is_nan() || det.abs() <= 1e-12 * scale {
             return Err(AffineError::NotInvertible { determinant: det });
         }
         let inv = self.a.try_inverse().ok_or(AffineError::NotInvertible { determinant: det })?;
@@ -148,7 +148,7 @@ impl AffineTransform {
     /// the linear part is singular or a reflection (`det A ≤ 0`), which this form cannot express.
     pub fn to_parameters(&self, center: [f64; 3]) -> Result<[f64; N_PARAMS], AffineError> {
         let det = self.a.determinant();
-        if !(det > 0.0) {
+        if det.is_nan() || det <= 0.0 {
             return Err(AffineError::NotRepresentable { determinant: det });
         }
         let qr = self.a.qr();
