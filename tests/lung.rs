@@ -63,7 +63,12 @@ fn lung_preset_reaches_dice_098_and_improves_landmarks() {
     let moving = load("lung_followup_ct.nii.gz");
     let fixed_mask = load("lung_baseline_lungmask.nii.gz");
     let moving_mask = load("lung_followup_lungmask.nii.gz");
-    let params = RegistrationParams::lung();
+    let mut params = RegistrationParams::lung();
+    for (i, key) in ["LAMBDA1", "LAMBDA2"].iter().enumerate() {
+        if let Some(v) = std::env::var(key).ok().and_then(|s| s.parse().ok()) {
+            params.stages[i].lambda = v;
+        }
+    }
     let cancel = AtomicBool::new(false);
     let reg = register(&fixed, &moving, &params, &|_| {}, &cancel).unwrap();
     let (lf, lm) = landmarks();

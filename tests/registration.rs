@@ -36,7 +36,6 @@ fn recovers_a_known_smooth_deformation() {
     let atlas = volume(&g, |y| phantom(s_map(y)));
     let mut params = RegistrationParams::tongue();
     params.affine = None;
-    params.stages[0].lambda = std::env::var("LAMBDA").ok().and_then(|s| s.parse().ok()).unwrap_or(0.001);
     let cancel = AtomicBool::new(false);
     let reg = register(&subject, &atlas, &params, &|_| {}, &cancel).unwrap();
     let t = &reg.transform;

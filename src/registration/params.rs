@@ -6,6 +6,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::affine::AffineParams;
+use super::mrf::SolverKind;
 use super::unary::Similarity;
 
 /// One non-rigid stage: a multi-level cubic B-spline FFD, each cycle an MRF labelling.
@@ -14,7 +15,9 @@ use super::unary::Similarity;
 pub struct FfdStageParams {
     /// Matching criterion S of the unary potentials (Eq. 9).
     pub similarity: Similarity,
-    /// λ, the weight of the pairwise regulariser (Eq. 7), per mm of displacement difference.
+    /// λ, the weight of the pairwise regulariser (Eq. 7): energy per mm of displacement difference,
+    /// where the unary energy is the similarity of intensities normalised to [0, 1] (p1 → 0, p99 → 1)
+    /// averaged over each control point's support. Typical values are 1e-4 … 1e-2.
     pub lambda: f64,
     /// δ0, the control point spacing of the first level (mm). Halved at every further level.
     pub initial_spacing_mm: f64,
@@ -31,13 +34,15 @@ pub struct FfdStageParams {
     pub max_displacement_fraction: f64,
     /// Working-grid spacing of a level as a fraction of δ (mm); never finer than the subject's voxels.
     pub image_spacing_fraction: f64,
+    /// Upper bound of a level's working-grid spacing (mm), whatever δ.
+    pub max_image_spacing_mm: f64,
 }
 
 impl Default for FfdStageParams {
     fn default() -> Self {
         Self {
             similarity: Similarity::Ssd,
-            lambda: 0.02,
+            lambda: 1e-3,
             initial_spacing_mm: 20.0,
             levels: 3,
             cycles: 5,
@@ -45,6 +50,7 @@ impl Default for FfdStageParams {
             steps: 5,
             max_displacement_fraction: 0.4,
             image_spacing_fraction: 0.25,
+            max_image_spacing_mm: 4.0,
         }
     }
 }
@@ -77,16 +83,6 @@ impl Default for NormalizationParams {
     }
 }
 
-/// Which MRF solver labels each cycle.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum SolverKind {
-    /// α-expansion over our own Boykov–Kolmogorov max-flow.
-    Expansion,
-    /// Sequential tree-reweighted message passing (gives a lower bound).
-    Trws,
-}
-
 /// Everything a registration runs with.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -97,7 +93,7 @@ pub struct RegistrationParams {
     pub affine: Option<AffineParams>,
     /// Non-rigid stages, run in order (the lung protocol has two).
     pub stages: Vec<FfdStageParams>,
-    /// MRF solver.
+    /// MRF solver (and its settings).
     pub solver: SolverKind,
 }
 
@@ -124,7 +120,7 @@ impl RegistrationParams {
             normalization: NormalizationParams::default(),
             affine: Some(AffineParams::default()),
             stages: vec![FfdStageParams::default()],
-            solver: SolverKind::Expansion,
+            solver: SolverKind::default(),
         }
     }
 
@@ -136,20 +132,20 @@ impl RegistrationParams {
             stages: vec![
                 FfdStageParams {
                     similarity: Similarity::Sad,
-                    lambda: 0.05,
+                    lambda: 5e-4,
                     initial_spacing_mm: 60.0,
                     levels: 2,
                     ..FfdStageParams::default()
                 },
                 FfdStageParams {
                     similarity: Similarity::Ssd,
-                    lambda: 0.01,
+                    lambda: 2e-4,
                     initial_spacing_mm: 25.0,
                     levels: 2,
                     ..FfdStageParams::default()
                 },
             ],
-            solver: SolverKind::Expansion,
+            solver: SolverKind::default(),
         }
     }
 
@@ -200,6 +196,9 @@ impl RegistrationParams {
                     "max_displacement_fraction",
                     "must be within (0, 0.4] (0.4 keeps each cycle diffeomorphic)",
                 );
+            }
+            if !(s.max_image_spacing_mm.is_finite() && s.max_image_spacing_mm > 0.0) {
+                return bad("max_image_spacing_mm", "must be > 0");
             }
             if !(s.image_spacing_fraction > 0.0 && s.image_spacing_fraction <= 1.0) {
                 return bad("image_spacing_fraction", "must be within (0, 1]");

@@ -16,7 +16,8 @@ use super::ffd::{BSplineFfd, ControlGrid};
 use super::params::{FfdStageParams, RegistrationParams};
 use super::transform::{DenseTransform, Transform};
 use super::unary::{unary_costs, Tents, UnaryInput};
-use crate::volume::{resample, Geometry, Interpolation, Volume};
+use crate::volume::pyramid::downsample;
+use crate::volume::{Geometry, Volume};
 
 /// Errors of a registration run.
 #[derive(Debug, thiserror::Error)]
@@ -217,8 +218,13 @@ pub fn register(
     for (si, stage) in params.stages.iter().enumerate() {
         for level in 0..stage.levels {
             let delta = stage.spacing_at(level);
-            let work = working_grid(&fixed.geometry, delta * stage.image_spacing_fraction);
-            let fixed_l = resample(&fixed, &work, Interpolation::Linear, 0.0, |p| p);
+            // Both images smoothed and resampled to the level's working spacing (mm, per axis; axes
+            // already coarser are kept), so every sample is anti-aliased at the level's scale.
+            let target = (delta * stage.image_spacing_fraction).min(stage.max_image_spacing_mm);
+            let level_images =
+                |v: &Volume| downsample(v, [target; 3]).map_err(|e| RegistrationError::Image(e.to_string()));
+            let (fixed_l, moving_l) = (level_images(&fixed)?, level_images(&moving)?);
+            let work = fixed_l.geometry.clone();
             let grid = ControlGrid::covering(&fixed.geometry, delta);
             let tents = Tents::new(&work, &grid);
             let weight_sums = tents.weight_sums();
@@ -238,7 +244,7 @@ pub fn register(
                 let tc = Instant::now();
                 let max_d = stage.max_displacement(delta, cycle);
                 let labels = axis_labels(&work, stage.steps, max_d);
-                let warped = warp(&moving, &transform, &work, &disp);
+                let warped = warp(&moving_l, &transform, &work, &disp);
                 let similarity_before = mean_cost(&fixed_l, &warped, stage);
                 let tu = Instant::now();
                 let unary = unary_costs(&UnaryInput {
@@ -263,13 +269,12 @@ pub fn register(
                 let ts = Instant::now();
                 let lab = super::solve::label(
                     &unary,
-                    labels.len(),
                     &edges,
                     &edge_offsets,
                     &labels,
-                    stage,
-                    params.solver,
-                );
+                    stage.lambda,
+                    &params.solver,
+                )?;
                 let solver_seconds = ts.elapsed().as_secs_f64();
                 let ffd = BSplineFfd {
                     grid: grid.clone(),
@@ -328,23 +333,6 @@ fn normalized(v: &Volume, p: &super::params::NormalizationParams) -> Result<Volu
     let mut out = v.clone();
     out.as_mut_slice().par_iter_mut().for_each(|x| *x = if x.is_finite() { (*x - lo) * scale } else { 0.0 });
     Ok(out)
-}
-
-/// A grid over the same physical extent as `g` with spacing `max(g.spacing, target)` per axis.
-pub fn working_grid(g: &Geometry, target_mm: f64) -> Geometry {
-    let mut shape = [0usize; 3];
-    let mut spacing = [0f64; 3];
-    for a in 0..3 {
-        let extent = (g.shape[a] as f64 - 1.0) * g.spacing[a];
-        if target_mm <= g.spacing[a] || g.shape[a] == 1 {
-            shape[a] = g.shape[a];
-            spacing[a] = g.spacing[a];
-        } else {
-            shape[a] = ((extent / target_mm).round() as usize).max(1) + 1;
-            spacing[a] = extent / (shape[a] - 1) as f64;
-        }
-    }
-    Geometry { shape, spacing, origin: g.origin, direction: g.direction }
 }
 
 /// The 6n + 1 labels: zero, then n steps along ± each working-grid axis (LPS mm), up to `max_mm`.

@@ -2,8 +2,8 @@
 //! points towards node 3 (positive volume). Coordinates LPS mm.
 
 use super::geom::{
-    cross, det3, edge_ratio, fix_range, jacobian_ratio, norm, norm2, sub, CornerAngles, V3,
-    VERDICT_DBL_MAX, VERDICT_DBL_MIN,
+    cross, det3, edge_ratio, fix_range, jacobian_ratio, norm, norm2, sub, CornerAngles, V3, VERDICT_DBL_MAX,
+    VERDICT_DBL_MIN,
 };
 use super::ElementQuality;
 use crate::mesh::CellKind;
@@ -186,7 +186,15 @@ mod tests {
             // name, points, jacobian, Q, scaled Jacobian, edge ratio, max corner angle
             ("regular", r, two_v_reg, 1.0, 1.0, 1.0, 60.0),
             // right-corner tet: R_in = 1/(3+√3), L_max = √2
-            ("corner", c, 1.0, 2.0 * 6f64.sqrt() / (3.0 + 3f64.sqrt()) / 2f64.sqrt(), 2f64.sqrt() / 2.0, 2f64.sqrt(), 90.0),
+            (
+                "corner",
+                c,
+                1.0,
+                2.0 * 6f64.sqrt() / (3.0 + 3f64.sqrt()) / 2f64.sqrt(),
+                2f64.sqrt() / 2.0,
+                2f64.sqrt(),
+                90.0,
+            ),
             ("inverted", inv, -two_v_reg, -1.0, -1.0, 1.0, 60.0),
             ("flat", flat, 0.0, 0.0, 0.0, 3f64.sqrt(), 120.0),
         ];
@@ -218,9 +226,16 @@ mod tests {
             let q = tetra_q(&p);
             assert_close(q * tetra_aspect_ratio(&p), 1.0, 1e-13, 0.0, "Q·AR");
             let (c, s) = (0.3f64.cos(), 0.3f64.sin());
-            let moved = p.map(|v| [2.0 * (c * v[0] - s * v[1]) + 7.0, 2.0 * (s * v[0] + c * v[1]) - 1.0, 2.0 * v[2]]);
+            let moved =
+                p.map(|v| [2.0 * (c * v[0] - s * v[1]) + 7.0, 2.0 * (s * v[0] + c * v[1]) - 1.0, 2.0 * v[2]]);
             assert_close(tetra_q(&moved), q, 1e-12, 0.0, "Q invariance");
-            assert_close(tetra_scaled_jacobian(&moved), tetra_scaled_jacobian(&p), 1e-12, 0.0, "SJ invariance");
+            assert_close(
+                tetra_scaled_jacobian(&moved),
+                tetra_scaled_jacobian(&p),
+                1e-12,
+                0.0,
+                "SJ invariance",
+            );
         }
     }
 

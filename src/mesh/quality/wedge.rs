@@ -133,7 +133,14 @@ mod tests {
             ("right unit", unit, 1.0, (2.0f64 / 3.0).sqrt(), 2f64.sqrt(), 90.0),
             ("equilateral", prism(equi, [0.0, 0.0, 1.0]), 1.0, 1.0, 1.0, 90.0),
             // top shifted by (0.5, 0, 1): constant detJ; every corner's vertical edge has length √1.25
-            ("sheared", prism(equi, [0.5, 0.0, 1.0]), 1.0, 2.0 / 5f64.sqrt(), 1.25f64.sqrt(), 180.0 - 2f64.atan().to_degrees()),
+            (
+                "sheared",
+                prism(equi, [0.5, 0.0, 1.0]),
+                1.0,
+                2.0 / 5f64.sqrt(),
+                1.25f64.sqrt(),
+                180.0 - 2f64.atan().to_degrees(),
+            ),
             ("inverted", prism(right, [0.0, 0.0, -1.0]), -1.0, -2.0 / s3, 2f64.sqrt(), 90.0),
             ("flat", prism(right, [0.0, 0.0, 0.0]), -1.0, 0.0, VERDICT_DBL_MAX, 180.0),
         ];

@@ -27,7 +27,8 @@ pub(crate) fn best_local_label<P: Pairwise + ?Sized>(
         let mut e = u[k] as f64;
         for inc in adj.of(p) {
             let lo = labels[inc.other as usize] as usize;
-            let c = if inc.first { pw.cost(inc.edge as usize, k, lo) } else { pw.cost(inc.edge as usize, lo, k) };
+            let c =
+                if inc.first { pw.cost(inc.edge as usize, k, lo) } else { pw.cost(inc.edge as usize, lo, k) };
             e += c as f64;
         }
         e
