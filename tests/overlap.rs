@@ -336,34 +336,37 @@ fn tongue_mesh_rasterised_at_1mm_has_the_mesh_volume() {
         serde_json::from_str(&std::fs::read_to_string(root.join("mesh_stats.json")).unwrap()).unwrap();
     let want = stats["volume_mm3_total"].as_f64().unwrap();
     let mesh = read_tongue(&root.join("tongue_hex.vtk"));
-    let (lo, hi) = mesh.bounds().unwrap();
-    let origin = [lo[0].floor() - 2.0, lo[1].floor() - 2.0, lo[2].floor() - 2.0];
-    let shape = std::array::from_fn(|a| (hi[a] - origin[a]).ceil() as usize + 3);
-    let g = Geometry::new(shape, [1.0; 3], origin).unwrap();
+    let g = grid_around(&mesh, 1.0);
     let got = count(&rasterize_mesh(&mesh, &g)) as f64;
     eprintln!("tongue: rasterised {got} mm³ at 1 mm, mesh {want} mm³");
     assert!((got - want).abs() / want < 0.03, "rasterised {got} mm³ vs mesh {want} mm³");
 }
 
 fn read_tongue(path: &Path) -> Mesh {
-    // TEMPORARY scratch parser until mesh-formats lands.
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut tok = text.split_whitespace();
-    while tok.next() != Some("POINTS") {}
-    let n: usize = tok.next().unwrap().parse().unwrap();
-    tok.next();
-    let points = (0..n).map(|_| std::array::from_fn(|_| tok.next().unwrap().parse().unwrap())).collect();
-    while tok.next() != Some("CELLS") {}
-    let nc: usize = tok.next().unwrap().parse().unwrap();
-    tok.next();
-    let cells = (0..nc)
-        .map(|_| {
-            let k: usize = tok.next().unwrap().parse().unwrap();
-            let nodes: Vec<u32> = (0..k).map(|_| tok.next().unwrap().parse().unwrap()).collect();
-            Cell::new(CellKind::Hexahedron, &nodes).unwrap()
-        })
-        .collect();
-    Mesh { points, cells, ..Default::default() }
+    atlasmorph::io::mesh_formats::read_mesh(path, &Default::default()).unwrap()
+}
+
+fn grid_around(mesh: &Mesh, h: f64) -> Geometry {
+    let (lo, hi) = mesh.bounds().unwrap();
+    let origin = [lo[0].floor() - 2.0, lo[1].floor() - 2.0, lo[2].floor() - 2.0];
+    let shape = std::array::from_fn(|a| ((hi[a] - origin[a]) / h).ceil() as usize + 3);
+    Geometry::new(shape, [h; 3], origin).unwrap()
+}
+
+#[test]
+fn affinely_morphed_tongue_rasterises_to_det_a_times_its_volume() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/tongue-fe-mesh");
+    let mesh = read_tongue(&root.join("tongue_hex.vtk"));
+    let a = [[1.1, 0.05, 0.0], [0.0, 0.95, 0.1], [-0.05, 0.0, 1.05]];
+    let det = a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+        - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+        + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]);
+    let moved = morph(&mesh, &affine(a, [-20.0, 5.0, 3.0]));
+    assert_eq!(moved.cells, mesh.cells);
+    assert_eq!(moved.cell_data, mesh.cell_data); // scalars only in this file
+    let before = count(&rasterize_mesh(&mesh, &grid_around(&mesh, 1.0))) as f64;
+    let after = count(&rasterize_mesh(&moved, &grid_around(&moved, 1.0))) as f64;
+    assert!((after / before - det).abs() < 0.01 * det, "volume ratio {} vs det {det}", after / before);
 }
 
 // ---------- morphing ----------
