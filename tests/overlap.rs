@@ -502,12 +502,85 @@ fn nonlinear_map_uses_the_local_deformation_gradient() {
     assert_close(&out.points[2], &[1.0 + 2.0 * 0.25f64.sin(), 1.0, 0.0], 1e-15);
 }
 
-#[test]
-fn cli_overlap_reports_unreadable_input_as_a_usage_error() {
+// ---------- command line ----------
+
+fn run_cli(args: &[&std::ffi::OsStr]) -> (Option<i32>, String, String) {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
-        .args(["overlap", "/nonexistent/a.nii", "/nonexistent/b.nii", "--json"])
+        .arg("overlap")
+        .args(args)
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/a.nii"));
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn os<S: AsRef<std::ffi::OsStr> + ?Sized>(s: &S) -> &std::ffi::OsStr {
+    s.as_ref()
+}
+
+#[test]
+fn cli_overlap_reports_unreadable_input_as_a_usage_error() {
+    let (code, _, err) = run_cli(&[os("/nonexistent/a.nii"), os("/nonexistent/b.nii"), os("--json")]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("/nonexistent/a.nii"), "{err}");
+}
+
+#[test]
+fn cli_overlap_json_of_slice_shifted_cubes_written_as_nifti() {
+    use atlasmorph::io::nifti::{write_volume, NiftiDtype};
+    let dir = std::env::temp_dir().join(format!("atlasmorph-overlap-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let shape = [14, 14, 10];
+    let g = Geometry::new(shape, [1.0, 1.0, 5.0], [-7.0, 3.0, 20.0]).unwrap();
+    let vol =
+        |m: Vec<bool>| Volume::from_vec(g.clone(), m.into_iter().map(|v| v as u8 as f32).collect()).unwrap();
+    let (pa, pb) = (dir.join("a.nii.gz"), dir.join("b.nii"));
+    write_volume(&pa, &vol(block(shape, [2, 2, 2], [10, 10, 4])), NiftiDtype::UInt8).unwrap();
+    write_volume(&pb, &vol(block(shape, [2, 2, 4], [10, 10, 4])), NiftiDtype::UInt8).unwrap();
+    let (code, out, err) = run_cli(&[os(&pa), os(&pb), os("--json")]);
+    std::fs::remove_dir_all(&dir).ok();
+    assert_eq!(code, Some(0), "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+    assert_eq!(keys, ["dice", "hausdorff_mm", "mean_surface_mm", "overlap", "volume_a_mm3", "volume_b_mm3"]);
+    assert_eq!(v["dice"], 0.5);
+    assert!((v["overlap"].as_f64().unwrap() - 1.0 / 3.0).abs() < 1e-15);
+    assert!((v["hausdorff_mm"].as_f64().unwrap() - 10.0).abs() < 1e-9);
+    assert!((v["mean_surface_mm"].as_f64().unwrap() - 1300.0 / 272.0).abs() < 1e-9);
+    assert!((v["volume_a_mm3"].as_f64().unwrap() - 2000.0).abs() < 1e-6);
+}
+
+#[test]
+fn cli_overlap_on_real_masks() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    // Lung mask against itself: a perfect match; 721 043 lung voxels of 1.366 × 1.366 × 2.5 mm
+    // (PROVENANCE.md).
+    let lung = data.join("lung-ct-pair/lung_baseline_lungmask.nii.gz");
+    let (code, out, err) = run_cli(&[os(&lung), os(&lung), os("--json")]);
+    assert_eq!(code, Some(0), "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!((v["dice"].as_f64(), v["overlap"].as_f64()), (Some(1.0), Some(1.0)));
+    assert_eq!((v["hausdorff_mm"].as_f64(), v["mean_surface_mm"].as_f64()), (Some(0.0), Some(0.0)));
+    let want = 721_043.0 * 1.366 * 1.366 * 2.5;
+    assert!((v["volume_a_mm3"].as_f64().unwrap() - want).abs() / want < 1e-4, "{v}");
+    // Label 17 (left hippocampus) of the aseg: 6 115 voxels of 1 mm³ (labels.json).
+    let aseg = data.join("brain-mri-pair/vxm_subject_aseg.nii.gz");
+    let (code, out, err) = run_cli(&[os(&aseg), os(&aseg), os("--label"), os("17"), os("--json")]);
+    assert_eq!(code, Some(0), "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert!((v["volume_b_mm3"].as_f64().unwrap() - 6115.0).abs() < 1e-6, "{v}");
+    // Baseline and follow-up masks are on different grids: a usage error naming the problem.
+    let follow = data.join("lung-ct-pair/lung_followup_lungmask.nii.gz");
+    let (code, _, err) = run_cli(&[os(&lung), os(&follow)]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("different grids") && err.contains("shape"), "{err}");
+    // Text output names every figure.
+    let (code, out, _) = run_cli(&[os(&lung), os(&lung)]);
+    assert_eq!(code, Some(0));
+    for word in ["dice", "overlap", "hausdorff", "mean surface"] {
+        assert!(out.contains(word), "{out}");
+    }
 }
