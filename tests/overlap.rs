@@ -336,34 +336,37 @@ fn tongue_mesh_rasterised_at_1mm_has_the_mesh_volume() {
         serde_json::from_str(&std::fs::read_to_string(root.join("mesh_stats.json")).unwrap()).unwrap();
     let want = stats["volume_mm3_total"].as_f64().unwrap();
     let mesh = read_tongue(&root.join("tongue_hex.vtk"));
-    let (lo, hi) = mesh.bounds().unwrap();
-    let origin = [lo[0].floor() - 2.0, lo[1].floor() - 2.0, lo[2].floor() - 2.0];
-    let shape = std::array::from_fn(|a| (hi[a] - origin[a]).ceil() as usize + 3);
-    let g = Geometry::new(shape, [1.0; 3], origin).unwrap();
+    let g = grid_around(&mesh, 1.0);
     let got = count(&rasterize_mesh(&mesh, &g)) as f64;
     eprintln!("tongue: rasterised {got} mm³ at 1 mm, mesh {want} mm³");
     assert!((got - want).abs() / want < 0.03, "rasterised {got} mm³ vs mesh {want} mm³");
 }
 
 fn read_tongue(path: &Path) -> Mesh {
-    // TEMPORARY scratch parser until mesh-formats lands.
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut tok = text.split_whitespace();
-    while tok.next() != Some("POINTS") {}
-    let n: usize = tok.next().unwrap().parse().unwrap();
-    tok.next();
-    let points = (0..n).map(|_| std::array::from_fn(|_| tok.next().unwrap().parse().unwrap())).collect();
-    while tok.next() != Some("CELLS") {}
-    let nc: usize = tok.next().unwrap().parse().unwrap();
-    tok.next();
-    let cells = (0..nc)
-        .map(|_| {
-            let k: usize = tok.next().unwrap().parse().unwrap();
-            let nodes: Vec<u32> = (0..k).map(|_| tok.next().unwrap().parse().unwrap()).collect();
-            Cell::new(CellKind::Hexahedron, &nodes).unwrap()
-        })
-        .collect();
-    Mesh { points, cells, ..Default::default() }
+    atlasmorph::io::mesh_formats::read_mesh(path, &Default::default()).unwrap()
+}
+
+fn grid_around(mesh: &Mesh, h: f64) -> Geometry {
+    let (lo, hi) = mesh.bounds().unwrap();
+    let origin = [lo[0].floor() - 2.0, lo[1].floor() - 2.0, lo[2].floor() - 2.0];
+    let shape = std::array::from_fn(|a| ((hi[a] - origin[a]) / h).ceil() as usize + 3);
+    Geometry::new(shape, [h; 3], origin).unwrap()
+}
+
+#[test]
+fn affinely_morphed_tongue_rasterises_to_det_a_times_its_volume() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/tongue-fe-mesh");
+    let mesh = read_tongue(&root.join("tongue_hex.vtk"));
+    let a = [[1.1, 0.05, 0.0], [0.0, 0.95, 0.1], [-0.05, 0.0, 1.05]];
+    let det = a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+        - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+        + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0]);
+    let moved = morph(&mesh, &affine(a, [-20.0, 5.0, 3.0]));
+    assert_eq!(moved.cells, mesh.cells);
+    assert_eq!(moved.cell_data, mesh.cell_data); // scalars only in this file
+    let before = count(&rasterize_mesh(&mesh, &grid_around(&mesh, 1.0))) as f64;
+    let after = count(&rasterize_mesh(&moved, &grid_around(&moved, 1.0))) as f64;
+    assert!((after / before - det).abs() < 0.01 * det, "volume ratio {} vs det {det}", after / before);
 }
 
 // ---------- morphing ----------
@@ -499,12 +502,85 @@ fn nonlinear_map_uses_the_local_deformation_gradient() {
     assert_close(&out.points[2], &[1.0 + 2.0 * 0.25f64.sin(), 1.0, 0.0], 1e-15);
 }
 
-#[test]
-fn cli_overlap_reports_unreadable_input_as_a_usage_error() {
+// ---------- command line ----------
+
+fn run_cli(args: &[&std::ffi::OsStr]) -> (Option<i32>, String, String) {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
-        .args(["overlap", "/nonexistent/a.nii", "/nonexistent/b.nii", "--json"])
+        .arg("overlap")
+        .args(args)
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/a.nii"));
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn os<S: AsRef<std::ffi::OsStr> + ?Sized>(s: &S) -> &std::ffi::OsStr {
+    s.as_ref()
+}
+
+#[test]
+fn cli_overlap_reports_unreadable_input_as_a_usage_error() {
+    let (code, _, err) = run_cli(&[os("/nonexistent/a.nii"), os("/nonexistent/b.nii"), os("--json")]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("/nonexistent/a.nii"), "{err}");
+}
+
+#[test]
+fn cli_overlap_json_of_slice_shifted_cubes_written_as_nifti() {
+    use atlasmorph::io::nifti::{write_volume, NiftiDtype};
+    let dir = std::env::temp_dir().join(format!("atlasmorph-overlap-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let shape = [14, 14, 10];
+    let g = Geometry::new(shape, [1.0, 1.0, 5.0], [-7.0, 3.0, 20.0]).unwrap();
+    let vol =
+        |m: Vec<bool>| Volume::from_vec(g.clone(), m.into_iter().map(|v| v as u8 as f32).collect()).unwrap();
+    let (pa, pb) = (dir.join("a.nii.gz"), dir.join("b.nii"));
+    write_volume(&pa, &vol(block(shape, [2, 2, 2], [10, 10, 4])), NiftiDtype::UInt8).unwrap();
+    write_volume(&pb, &vol(block(shape, [2, 2, 4], [10, 10, 4])), NiftiDtype::UInt8).unwrap();
+    let (code, out, err) = run_cli(&[os(&pa), os(&pb), os("--json")]);
+    std::fs::remove_dir_all(&dir).ok();
+    assert_eq!(code, Some(0), "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+    assert_eq!(keys, ["dice", "hausdorff_mm", "mean_surface_mm", "overlap", "volume_a_mm3", "volume_b_mm3"]);
+    assert_eq!(v["dice"], 0.5);
+    assert!((v["overlap"].as_f64().unwrap() - 1.0 / 3.0).abs() < 1e-15);
+    assert!((v["hausdorff_mm"].as_f64().unwrap() - 10.0).abs() < 1e-9);
+    assert!((v["mean_surface_mm"].as_f64().unwrap() - 1300.0 / 272.0).abs() < 1e-9);
+    assert!((v["volume_a_mm3"].as_f64().unwrap() - 2000.0).abs() < 1e-6);
+}
+
+#[test]
+fn cli_overlap_on_real_masks() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    // Lung mask against itself: a perfect match; 721 043 lung voxels of 1.366 × 1.366 × 2.5 mm
+    // (PROVENANCE.md).
+    let lung = data.join("lung-ct-pair/lung_baseline_lungmask.nii.gz");
+    let (code, out, err) = run_cli(&[os(&lung), os(&lung), os("--json")]);
+    assert_eq!(code, Some(0), "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!((v["dice"].as_f64(), v["overlap"].as_f64()), (Some(1.0), Some(1.0)));
+    assert_eq!((v["hausdorff_mm"].as_f64(), v["mean_surface_mm"].as_f64()), (Some(0.0), Some(0.0)));
+    let want = 721_043.0 * 1.366 * 1.366 * 2.5;
+    assert!((v["volume_a_mm3"].as_f64().unwrap() - want).abs() / want < 1e-4, "{v}");
+    // Label 17 (left hippocampus) of the aseg: 6 115 voxels of 1 mm³ (labels.json).
+    let aseg = data.join("brain-mri-pair/vxm_subject_aseg.nii.gz");
+    let (code, out, err) = run_cli(&[os(&aseg), os(&aseg), os("--label"), os("17"), os("--json")]);
+    assert_eq!(code, Some(0), "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert!((v["volume_b_mm3"].as_f64().unwrap() - 6115.0).abs() < 1e-6, "{v}");
+    // Baseline and follow-up masks are on different grids: a usage error naming the problem.
+    let follow = data.join("lung-ct-pair/lung_followup_lungmask.nii.gz");
+    let (code, _, err) = run_cli(&[os(&lung), os(&follow)]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("different grids") && err.contains("shape"), "{err}");
+    // Text output names every figure.
+    let (code, out, _) = run_cli(&[os(&lung), os(&lung)]);
+    assert_eq!(code, Some(0));
+    for word in ["dice", "overlap", "hausdorff", "mean surface"] {
+        assert!(out.contains(word), "{out}");
+    }
 }
