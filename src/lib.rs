@@ -16,3 +16,4 @@ pub mod mesh;
 pub mod phantom;
 pub mod registration;
 pub mod volume;
+pub mod workflow;

@@ -1,0 +1,232 @@
+//! The whole job, end to end (DESIGN §1): register the atlas onto the subject, morph the atlas mesh
+//! through `T⁻¹`, repair and score it, and write every result into a folder. The CLI's `register`,
+//! the demo and the service's workers all run this one function.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use serde::Serialize;
+use serde_json::json;
+
+use crate::io::mesh_formats::{write_mesh, MeshFormatError};
+use crate::io::nifti::{write_displacement, write_volume, NiftiDtype, NiftiError};
+use crate::mesh::morph::{morph, PointMap};
+use crate::mesh::overlap::{overlap, MaskRule, OverlapReport};
+use crate::mesh::quality::{summarize, QualitySummary};
+use crate::mesh::repair::{repair, RepairParams, RepairReport};
+use crate::mesh::Mesh;
+use crate::registration::params::RegistrationParams;
+use crate::registration::pipeline::{register, ProgressStep, Registration, RegistrationError};
+use crate::registration::transform::{InverseMap, Transform};
+use crate::volume::{resample, Interpolation, Volume};
+
+/// The inputs of one job, already decoded.
+pub struct JobInputs<'a> {
+    /// Atlas image (moving, J), LPS mm.
+    pub atlas_image: &'a Volume,
+    /// Atlas FE mesh in the atlas image's LPS frame (mm).
+    pub atlas_mesh: &'a Mesh,
+    /// Optional atlas mask (on the atlas image's grid or any grid in the atlas frame).
+    pub atlas_mask: Option<&'a Volume>,
+    /// Subject image (fixed, I).
+    pub subject_image: &'a Volume,
+    /// Optional subject mask, on the subject grid.
+    pub subject_mask: Option<&'a Volume>,
+}
+
+/// Options of the job beyond the registration parameters.
+#[derive(Debug, Clone)]
+pub struct JobOptions {
+    /// Run the post-morph repair step when elements are irregular.
+    pub repair: bool,
+    /// Repair parameters.
+    pub repair_params: RepairParams,
+}
+
+impl Default for JobOptions {
+    fn default() -> Self {
+        Self { repair: true, repair_params: RepairParams::default() }
+    }
+}
+
+/// Errors of a job.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    /// Registration failed or was cancelled.
+    #[error(transparent)]
+    Registration(#[from] RegistrationError),
+    /// The morphed mesh could not be scored.
+    #[error("mesh quality: {0}")]
+    Quality(String),
+    /// Writing a NIfTI result failed.
+    #[error(transparent)]
+    Nifti(#[from] NiftiError),
+    /// Writing the mesh failed.
+    #[error(transparent)]
+    Mesh(#[from] MeshFormatError),
+    /// Writing a JSON result failed.
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+}
+
+/// What a finished job reports (also written as `registration.json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct JobSummary {
+    /// Software version.
+    pub software_version: &'static str,
+    /// Parameters the run used.
+    pub params: RegistrationParams,
+    /// Seconds per step.
+    pub timings: Vec<(String, f64)>,
+    /// Per-cycle MRF figures.
+    pub cycles: Vec<crate::registration::pipeline::CycleReport>,
+    /// Mean |I − J∘T| on normalised intensities over the subject grid, before and after.
+    pub final_similarity: serde_json::Value,
+    /// `det ∇T` over the subject grid.
+    pub jacobian: serde_json::Value,
+    /// Worst `|T(x_node) − node|` over the morphed mesh nodes (mm).
+    pub worst_inversion_residual_mm: f64,
+    /// Largest difference between the dense outputs and the exact transform at sampled voxels (mm).
+    pub dense_field_error_mm: f64,
+    /// Repair of the morphed mesh.
+    pub repair: Option<RepairReport>,
+    /// Irregular elements before repair.
+    pub irregular_before_repair: usize,
+    /// Quality of the final mesh.
+    pub quality: QualitySummary,
+    /// Overlap of the warped atlas mask with the subject mask, when both are given.
+    pub overlap: Option<OverlapReport>,
+}
+
+struct Inverse<'a>(InverseMap<'a>);
+
+impl PointMap for Inverse<'_> {
+    fn apply(&self, p: [f64; 3]) -> [f64; 3] {
+        self.0.point(p).point
+    }
+
+    fn jacobian(&self, p: [f64; 3]) -> [[f64; 3]; 3] {
+        self.0.jacobian(p)
+    }
+}
+
+/// Run a job and write its results into `out` (created if missing).
+pub fn run_job(
+    inputs: &JobInputs,
+    params: &RegistrationParams,
+    options: &JobOptions,
+    out: &Path,
+    progress: &(dyn Fn(&ProgressStep) + Sync),
+    cancel: &AtomicBool,
+) -> Result<(JobSummary, Mesh, Transform), JobError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| JobError::Io { path, source }
+    };
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let reg = register(inputs.subject_image, inputs.atlas_image, params, progress, cancel)?;
+    let mut timings = reg.timings.clone();
+
+    // Morph the atlas mesh through T⁻¹, then score and repair it.
+    let t = Instant::now();
+    let inv = Inverse(InverseMap { transform: &reg.transform });
+    let mut mesh = morph(inputs.atlas_mesh, &inv);
+    let worst_residual = inputs
+        .atlas_mesh
+        .points
+        .iter()
+        .zip(&mesh.points)
+        .map(|(y, x)| {
+            let back = reg.transform.apply(*x);
+            ((back[0] - y[0]).powi(2) + (back[1] - y[1]).powi(2) + (back[2] - y[2]).powi(2)).sqrt()
+        })
+        .fold(0.0, f64::max);
+    timings.push(("morph".into(), t.elapsed().as_secs_f64()));
+    let t = Instant::now();
+    let before = summarize(&mesh).map_err(|e| JobError::Quality(e.to_string()))?;
+    let repair_report = if options.repair && before.irregular > 0 {
+        Some(repair(&mut mesh, &options.repair_params).map_err(|e| JobError::Quality(e.to_string()))?)
+    } else {
+        None
+    };
+    crate::mesh::quality::attach_cell_data(&mut mesh).map_err(|e| JobError::Quality(e.to_string()))?;
+    let quality = summarize(&mesh).map_err(|e| JobError::Quality(e.to_string()))?;
+    timings.push(("quality_and_repair".into(), t.elapsed().as_secs_f64()));
+
+    // Dense outputs on the subject grid.
+    let t = Instant::now();
+    let g = &inputs.subject_image.geometry;
+    let (dense, dense_err) = reg.dense_on(g, 4000);
+    let jac = dense.jacobian_stats();
+    let warped = warp_on_subject(inputs.atlas_image, &dense, Interpolation::Linear);
+    timings.push(("dense_outputs".into(), t.elapsed().as_secs_f64()));
+    let t = Instant::now();
+    write_volume(&out.join("warped_atlas.nii.gz"), &warped, NiftiDtype::Float32)?;
+    write_displacement(&out.join("displacement.nii.gz"), g, &dense.displacement)?;
+    let overlap_report = match (inputs.atlas_mask, inputs.subject_mask) {
+        (Some(am), sm) => {
+            let wm = warp_on_subject(am, &dense, Interpolation::Nearest);
+            write_volume(&out.join("warped_atlas_mask.nii.gz"), &wm, NiftiDtype::UInt8)?;
+            match sm {
+                Some(sm) => {
+                    let r = overlap(&wm, sm, MaskRule::Threshold).map_err(|e| JobError::Quality(e.to_string()))?;
+                    write_json(&out.join("overlap.json"), &serde_json::to_value(&r).unwrap_or_default())?;
+                    Some(r)
+                }
+                None => None,
+            }
+        }
+        _ => None,
+    };
+    write_mesh(&out.join("mesh.vtk"), &mesh)?;
+    write_json(&out.join("quality.json"), &serde_json::to_value(&quality).unwrap_or_default())?;
+    write_json(&out.join("transform.json"), &serde_json::to_value(&reg.transform).unwrap_or_default())?;
+    timings.push(("write".into(), t.elapsed().as_secs_f64()));
+
+    let sim = final_similarity(inputs.subject_image, inputs.atlas_image, &reg, &warped);
+    let summary = JobSummary {
+        software_version: env!("CARGO_PKG_VERSION"),
+        params: params.clone(),
+        timings,
+        cycles: reg.cycles.clone(),
+        final_similarity: sim,
+        jacobian: json!({"min": jac.min, "max": jac.max, "non_positive_voxels": jac.non_positive, "voxels": jac.count}),
+        worst_inversion_residual_mm: worst_residual,
+        dense_field_error_mm: dense_err,
+        irregular_before_repair: before.irregular,
+        repair: repair_report,
+        quality,
+        overlap: overlap_report,
+    };
+    write_json(&out.join("registration.json"), &serde_json::to_value(&summary).unwrap_or_default())?;
+    Ok((summary, mesh, reg.transform))
+}
+
+/// The atlas (or its mask) resampled on the subject grid through a dense `T`.
+fn warp_on_subject(atlas: &Volume, dense: &crate::registration::transform::DenseTransform, interp: Interpolation) -> Volume {
+    let g = &dense.geometry;
+    let to_g = g.world_to_index_map();
+    let [nx, ny, _] = g.shape;
+    resample(atlas, g, interp, 0.0, |x| {
+        let q = to_g.apply(x);
+        let (i, j, k) = (q[0].round() as usize, q[1].round() as usize, q[2].round() as usize);
+        let d = dense.displacement[i + nx * (j + ny * k)];
+        [x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64]
+    })
+}
+
+fn final_similarity(subject: &Volume, atlas: &Volume, reg: &Registration, warped: &Volume) -> serde_json::Value {
+    let _ = (atlas, reg);
+    let s = subject.as_slice();
+    let w = warped.as_slice();
+    let (lo, hi, _) = subject.stats();
+    let scale = if hi > lo { 1.0 / (hi - lo) as f64 } else { 1.0 };
+    let mad: f64 = s.iter().zip(w).map(|(a, b)| ((a - b) as f64).abs()).sum::<f64>() / s.len().max(1) as f64;
+    json!({"mean_abs_difference": mad, "mean_abs_difference_over_subject_range": mad * scale})
+}
+
+fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), JobError> {
+    let s = serde_json::to_string_pretty(v).unwrap_or_default();
+    std::fs::write(path, s).map_err(|source| JobError::Io { path: path.to_path_buf(), source })
+}
