@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use atlasmorph::io::mesh_formats::ansys;
 use atlasmorph::io::mesh_formats::vtk::{self, VtkEncoding};
 use atlasmorph::io::mesh_formats::vtu::{self, VtuEncoding, VtuWriteOptions};
 use atlasmorph::io::mesh_formats::{
@@ -333,4 +334,86 @@ fn vtu_malformed_files_name_the_offset() {
     // A header claiming 2^40 points is refused without allocating.
     let e = err(text.replace("NumberOfPoints=\"946\"", "NumberOfPoints=\"1099511627776\"").as_bytes());
     assert!(e.to_string().contains("NumberOfPoints"), "{e}");
+}
+
+fn array<'a>(arrays: &'a [DataArray], name: &str) -> &'a DataArray {
+    arrays.iter().find(|a| a.name == name).unwrap_or_else(|| panic!("no array {name}"))
+}
+
+#[test]
+fn ansys_original_is_tongue_hex_after_scale() {
+    let opts = ReadOptions { ansys_scale: 1000.0, ..Default::default() };
+    let a = read_mesh(&data("tongue-fe-mesh/original/tongue.node"), &opts).unwrap();
+    let b = read_mesh(&data("tongue-fe-mesh/original/tongue.elem"), &opts).unwrap();
+    assert_eq!(a, b, "either file of the pair names the mesh");
+    let v = read(&hex_path());
+    assert_eq!(a.points.len(), 946);
+    for (p, q) in a.points.iter().zip(&v.points) {
+        for k in 0..3 {
+            assert!((p[k] - q[k]).abs() <= 1e-9, "{p:?} vs {q:?}");
+        }
+    }
+    assert_eq!(a.cells, v.cells);
+    assert_eq!(array(&a.cell_data, "ansys_elem_id"), array(&v.cell_data, "ansys_elem_id"));
+    assert_eq!(array(&a.point_data, "ansys_node_id"), array(&v.point_data, "ansys_node_id"));
+    for name in ["ansys_mat", "ansys_type", "ansys_real", "ansys_secnum"] {
+        assert!(array(&a.cell_data, name).values.iter().all(|&x| x == 1.0), "{name}");
+    }
+    assert!(array(&a.cell_data, "ansys_esys").values.iter().all(|&x| x == 0.0));
+    // Without the scale the same numbers come out in metres: no guessing.
+    let m = read_mesh(&data("tongue-fe-mesh/original/tongue.node"), &ReadOptions::default()).unwrap();
+    assert!((m.points[0][0] - 0.1136).abs() < 1e-15);
+}
+
+#[test]
+fn ansys_round_trips_both_meshes() {
+    for path in [hex_path(), mixed_path()] {
+        let m = read(&path);
+        for scale in [1.0, 1000.0] {
+            let tmp = temp("node");
+            ansys::write_ansys_scaled(&tmp, &m, scale).unwrap();
+            let back = read_mesh(
+                &tmp.with_extension("elem"),
+                &ReadOptions { ansys_scale: scale, ..Default::default() },
+            )
+            .unwrap();
+            for (p, q) in m.points.iter().zip(&back.points) {
+                for k in 0..3 {
+                    assert!((p[k] - q[k]).abs() <= 1e-9, "{p:?} vs {q:?}");
+                }
+            }
+            assert_eq!(back.points.len(), m.points.len());
+            assert_eq!(back.cells, m.cells, "{} scale {scale}", path.display());
+            // ANSYS ids present in the source come back unchanged.
+            for a in m.cell_data.iter().chain(&m.point_data).filter(|a| a.name.starts_with("ansys_")) {
+                let all = back.cell_data.iter().chain(&back.point_data);
+                assert_eq!(all.clone().find(|b| b.name == a.name), Some(a));
+            }
+            let _ = std::fs::remove_file(&tmp);
+            let _ = std::fs::remove_file(tmp.with_extension("elem"));
+        }
+    }
+}
+
+#[test]
+fn ansys_malformed_files_name_the_line() {
+    let node = "1 0 0 0\n2 1 0 0\n3 0 1 0\n4 0 0 1\n5 1 1 1\n";
+    let elem = "1 2 3 3 4 4 4 4 1 1 1 1 0 1\n";
+    let o = ReadOptions::default();
+    let m = ansys::read_ansys_bytes(node.as_bytes(), elem.as_bytes(), "n", "e", &o).unwrap();
+    assert_eq!(m.cells[0].kind, CellKind::Tetra);
+    let err =
+        |n: &str, e: &str| ansys::read_ansys_bytes(n.as_bytes(), e.as_bytes(), "n", "e", &o).unwrap_err();
+    let check = |e: MeshFormatError, file: &str, line: usize| match &e {
+        MeshFormatError::Malformed { file: f, at: Location::Line(l), .. } if f == file && *l == line => {}
+        _ => panic!("expected {file} line {line}: {e}"),
+    };
+    check(err(&node.replace("3 0 1 0", "3 0 1x 0"), elem), "n", 3);
+    check(err(&node.replace("3 0 1 0", "3 0 1"), elem), "n", 3);
+    check(err(&node.replace("5 1 1 1", "2 1 1 1"), elem), "n", 5);
+    check(err(node, &format!("{elem}1 2 3 3 4 4 4 9 1 1 1 1 0 2\n")), "e", 2);
+    check(err(node, &format!("{elem}1 2 3 3 4 4 4 9 1 1 1 1 0 2\n")), "e", 2);
+    check(err(node, &format!("{elem}1 2 3 4\n")), "e", 2);
+    check(err(node, &format!("{elem}1 2 3 4 5 5 5 5 1 1 1 1 0 1\n")), "e", 2);
+    check(err(node, &format!("{elem}\n\n1 1 3 4 5 5 5 5 1 1 1 1 0 3\n")), "e", 4);
 }

@@ -5,6 +5,7 @@
 //! | extension | format | read | write |
 //! |---|---|---|---|
 //! | `.vtk` | VTK legacy `UNSTRUCTURED_GRID` (ASCII/BINARY), [`vtk`] | yes | yes |
+//! | `.node` + `.elem` | ANSYS node/element lists (coordinates × [`ReadOptions::ansys_scale`]), [`ansys`] | yes | yes |
 //! | `.vtu` | VTK XML unstructured grid (ascii, base64, appended raw/base64, zlib), [`vtu`] | yes | yes |
 //!
 //! Element and node sets have no native place in VTK files; the VTK writers store each set as a
@@ -15,6 +16,7 @@
 //! file and the line (text formats) or byte offset (binary and XML) and the problem, never a panic,
 //! and counts are checked against the input size before anything is allocated.
 
+pub mod ansys;
 pub(crate) mod text;
 pub mod vtk;
 pub mod vtu;
@@ -140,6 +142,8 @@ pub enum MeshFormat {
     Vtk,
     /// VTK XML `.vtu`.
     Vtu,
+    /// ANSYS `.node` + `.elem` (either path names the pair).
+    Ansys,
 }
 
 impl MeshFormat {
@@ -149,9 +153,10 @@ impl MeshFormat {
         match ext.as_str() {
             "vtk" => Ok(MeshFormat::Vtk),
             "vtu" => Ok(MeshFormat::Vtu),
+            "node" | "elem" => Ok(MeshFormat::Ansys),
             _ => Err(MeshFormatError::Format {
                 file: path.display().to_string(),
-                msg: format!("unknown mesh file extension '{ext}' (known: .vtk, .vtu)"),
+                msg: format!("unknown mesh file extension '{ext}' (known: .vtk, .vtu, .node/.elem)"),
             }),
         }
     }
@@ -162,6 +167,7 @@ pub fn read_mesh(path: &Path, opts: &ReadOptions) -> Result<Mesh, MeshFormatErro
     match MeshFormat::from_path(path)? {
         MeshFormat::Vtk => vtk::read_vtk(path, opts),
         MeshFormat::Vtu => vtu::read_vtu(path, opts),
+        MeshFormat::Ansys => ansys::read_ansys(path, opts),
     }
 }
 
@@ -175,6 +181,10 @@ pub fn read_mesh_bytes(
     match format {
         MeshFormat::Vtk => vtk::read_vtk_bytes(bytes, name, opts),
         MeshFormat::Vtu => vtu::read_vtu_bytes(bytes, name, opts),
+        MeshFormat::Ansys => Err(MeshFormatError::Format {
+            file: name.to_string(),
+            msg: "an ANSYS mesh is two files; use ansys::read_ansys_bytes(node, elem, ..)".into(),
+        }),
     }
 }
 
@@ -183,6 +193,7 @@ pub fn write_mesh(path: &Path, mesh: &Mesh) -> Result<(), MeshFormatError> {
     match MeshFormat::from_path(path)? {
         MeshFormat::Vtk => vtk::write_vtk(path, mesh),
         MeshFormat::Vtu => vtu::write_vtu(path, mesh),
+        MeshFormat::Ansys => ansys::write_ansys(path, mesh),
     }
 }
 
