@@ -4,9 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use atlasmorph::io::mesh_formats::ansys;
 use atlasmorph::io::mesh_formats::vtk::{self, VtkEncoding};
 use atlasmorph::io::mesh_formats::vtu::{self, VtuEncoding, VtuWriteOptions};
+use atlasmorph::io::mesh_formats::{ansys, gmsh, json};
 use atlasmorph::io::mesh_formats::{
     read_mesh, read_mesh_bytes, write_mesh, Location, MeshFormat, MeshFormatError, ReadOptions,
 };
@@ -416,4 +416,104 @@ fn ansys_malformed_files_name_the_line() {
     check(err(node, &format!("{elem}1 2 3 4\n")), "e", 2);
     check(err(node, &format!("{elem}1 2 3 4 5 5 5 5 1 1 1 1 0 1\n")), "e", 2);
     check(err(node, &format!("{elem}\n\n1 1 3 4 5 5 5 5 1 1 1 1 0 3\n")), "e", 4);
+}
+
+/// Like [`assert_same`] for formats that keep values but not the stored type or direction flag.
+fn assert_same_values(a: &Mesh, b: &Mesh, what: &str) {
+    let strip = |m: &Mesh| {
+        let mut m = m.clone();
+        for d in m.cell_data.iter_mut().chain(m.point_data.iter_mut()) {
+            d.stored = ScalarType::Float64;
+            d.is_direction = false;
+        }
+        m
+    };
+    assert_same(&strip(a), &strip(b), what);
+}
+
+/// `b` with every float data value replaced by `a`'s when the two differ by at most 2 ulp: serde_json's
+/// default float parser (no `float_roundtrip` feature) may be 1 ulp off on long mantissas.
+fn json_float_rounded(a: &Mesh, b: &Mesh) -> Mesh {
+    let mut b = b.clone();
+    let fix = |xs: &[DataArray], ys: &mut [DataArray]| {
+        for (x, y) in xs.iter().zip(ys.iter_mut()) {
+            for (u, v) in x.values.iter().zip(y.values.iter_mut()) {
+                if (u - *v).abs() <= 2.0 * f64::EPSILON * u.abs() {
+                    *v = *u;
+                }
+            }
+        }
+    };
+    fix(&a.cell_data, &mut b.cell_data);
+    fix(&a.point_data, &mut b.point_data);
+    b
+}
+
+#[test]
+fn json_round_trips_everything() {
+    for path in [hex_path(), mixed_path()] {
+        let mut m = enriched(&path);
+        vtk::read_fibres(&data("tongue-fe-mesh/tongue_fibres.vtk"), &mut m).unwrap();
+        let tmp = temp("json");
+        write_mesh(&tmp, &m).unwrap();
+        let back = read(&tmp);
+        assert_same(&m, &json_float_rounded(&m, &back), "json");
+        let _ = std::fs::remove_file(tmp);
+    }
+}
+
+#[test]
+fn json_malformed_names_the_line() {
+    let m = read(&hex_path());
+    let text = String::from_utf8(json::json_bytes(&m, "x").unwrap()).unwrap();
+    let err = |t: &str| read_mesh_bytes(t.as_bytes(), MeshFormat::Json, &ReadOptions::default()).unwrap_err();
+    let e = err(&text[..text.len() / 2]);
+    assert_eq!(line_of(&e), 1, "{e}");
+    let pretty =
+        serde_json::to_string_pretty(&serde_json::from_str::<serde_json::Value>(&text).unwrap()).unwrap();
+    let line = pretty[..pretty.find("113.6").unwrap()].matches('\n').count() + 1;
+    let e = err(&pretty.replacen("113.6", "11x3.6", 1));
+    assert_eq!(line_of(&e), line, "{e}");
+    // A cell pointing at a missing node is caught by validation.
+    let bad = text.replacen("\"nodes_buf\":[10,", "\"nodes_buf\":[99999,", 1);
+    let e = err(&bad);
+    assert!(e.to_string().contains("99999"), "{e}");
+}
+
+#[test]
+fn gmsh_round_trips_sets_and_data() {
+    for path in [hex_path(), mixed_path()] {
+        let m = enriched(&path);
+        let tmp = temp("msh");
+        write_mesh(&tmp, &m).unwrap();
+        let back = read(&tmp);
+        assert_same_values(&m, &back, "gmsh");
+        let _ = std::fs::remove_file(tmp);
+    }
+}
+
+#[test]
+fn gmsh_malformed_names_the_line() {
+    let m = read(&hex_path());
+    let text = String::from_utf8(gmsh::gmsh_bytes(&m, "x").unwrap()).unwrap();
+    let err = |t: &str| read_mesh_bytes(t.as_bytes(), MeshFormat::Gmsh, &ReadOptions::default()).unwrap_err();
+    let line_with = |needle: &str| text[..text.find(needle).unwrap()].matches('\n').count() + 1;
+    // Truncated inside $Nodes.
+    let cut = text.find("$EndNodes").unwrap() / 2;
+    let e = err(&text[..cut]);
+    assert!(line_of(&e) > 1, "{e}");
+    // Garbage coordinate.
+    let e = err(&text.replacen("113.6 ", "11x3.6 ", 1));
+    assert_eq!(line_of(&e), line_with("113.6 "), "{e}");
+    // Bad count: a block announcing more elements than present runs into the next block.
+    let e = err(&text.replacen("$Elements\n1 740 1 740\n3 1 5 740", "$Elements\n1 740 1 740\n3 1 5 741", 1));
+    assert!(matches!(e, MeshFormatError::Malformed { at: Location::Line(_), .. }), "{e}");
+    // Bad node index.
+    let el = text.find("$Elements").unwrap();
+    let first = el + text[el..].find("\n1 11 ").unwrap();
+    let mut bad = text.clone();
+    bad.replace_range(first..first + 6, "\n1 9999 ");
+    let e = err(&bad);
+    assert_eq!(line_of(&e), line_with("\n1 11 ") + 1, "{e}");
+    assert!(e.to_string().contains("9999"), "{e}");
 }

@@ -6,6 +6,8 @@
 //! |---|---|---|---|
 //! | `.vtk` | VTK legacy `UNSTRUCTURED_GRID` (ASCII/BINARY), [`vtk`] | yes | yes |
 //! | `.node` + `.elem` | ANSYS node/element lists (coordinates × [`ReadOptions::ansys_scale`]), [`ansys`] | yes | yes |
+//! | `.msh` | Gmsh ASCII 4.1 (read/write), 2.2 (read); sets as physical groups, [`gmsh`] | yes | yes |
+//! | `.json` | the [`Mesh`] model as JSON (lossless), [`json`] | yes | yes |
 //! | `.vtu` | VTK XML unstructured grid (ascii, base64, appended raw/base64, zlib), [`vtu`] | yes | yes |
 //!
 //! Element and node sets have no native place in VTK files; the VTK writers store each set as a
@@ -17,6 +19,8 @@
 //! and counts are checked against the input size before anything is allocated.
 
 pub mod ansys;
+pub mod gmsh;
+pub mod json;
 pub(crate) mod text;
 pub mod vtk;
 pub mod vtu;
@@ -144,6 +148,10 @@ pub enum MeshFormat {
     Vtu,
     /// ANSYS `.node` + `.elem` (either path names the pair).
     Ansys,
+    /// The model as JSON `.json`.
+    Json,
+    /// Gmsh `.msh`.
+    Gmsh,
 }
 
 impl MeshFormat {
@@ -154,9 +162,13 @@ impl MeshFormat {
             "vtk" => Ok(MeshFormat::Vtk),
             "vtu" => Ok(MeshFormat::Vtu),
             "node" | "elem" => Ok(MeshFormat::Ansys),
+            "json" => Ok(MeshFormat::Json),
+            "msh" => Ok(MeshFormat::Gmsh),
             _ => Err(MeshFormatError::Format {
                 file: path.display().to_string(),
-                msg: format!("unknown mesh file extension '{ext}' (known: .vtk, .vtu, .node/.elem)"),
+                msg: format!(
+                    "unknown mesh file extension '{ext}' (known: .vtk, .vtu, .node/.elem, .json, .msh)"
+                ),
             }),
         }
     }
@@ -168,6 +180,8 @@ pub fn read_mesh(path: &Path, opts: &ReadOptions) -> Result<Mesh, MeshFormatErro
         MeshFormat::Vtk => vtk::read_vtk(path, opts),
         MeshFormat::Vtu => vtu::read_vtu(path, opts),
         MeshFormat::Ansys => ansys::read_ansys(path, opts),
+        MeshFormat::Json => json::read_json(path),
+        MeshFormat::Gmsh => gmsh::read_gmsh(path, opts),
     }
 }
 
@@ -181,6 +195,8 @@ pub fn read_mesh_bytes(
     match format {
         MeshFormat::Vtk => vtk::read_vtk_bytes(bytes, name, opts),
         MeshFormat::Vtu => vtu::read_vtu_bytes(bytes, name, opts),
+        MeshFormat::Json => json::read_json_bytes(bytes, name),
+        MeshFormat::Gmsh => gmsh::read_gmsh_bytes(bytes, name, opts),
         MeshFormat::Ansys => Err(MeshFormatError::Format {
             file: name.to_string(),
             msg: "an ANSYS mesh is two files; use ansys::read_ansys_bytes(node, elem, ..)".into(),
@@ -194,6 +210,8 @@ pub fn write_mesh(path: &Path, mesh: &Mesh) -> Result<(), MeshFormatError> {
         MeshFormat::Vtk => vtk::write_vtk(path, mesh),
         MeshFormat::Vtu => vtu::write_vtu(path, mesh),
         MeshFormat::Ansys => ansys::write_ansys(path, mesh),
+        MeshFormat::Json => json::write_json(path, mesh),
+        MeshFormat::Gmsh => gmsh::write_gmsh(path, mesh),
     }
 }
 

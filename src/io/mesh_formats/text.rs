@@ -36,12 +36,6 @@ impl<'a> Cursor<'a> {
         self.buf.len() - self.pos
     }
 
-    /// Whether only whitespace is left.
-    pub fn at_end(&mut self) -> bool {
-        self.skip_ws();
-        self.pos >= self.buf.len()
-    }
-
     /// The location of `p` as errors report it.
     pub fn loc(&self, p: Pos) -> Location {
         if self.report_bytes {
@@ -71,16 +65,6 @@ impl<'a> Cursor<'a> {
             if b == b'\n' {
                 self.line += 1;
             } else if !b.is_ascii_whitespace() {
-                break;
-            }
-            self.pos += 1;
-        }
-    }
-
-    /// Skip spaces and tabs but not newlines.
-    pub fn skip_blanks(&mut self) {
-        while let Some(&b) = self.buf.get(self.pos) {
-            if b == b'\n' || !b.is_ascii_whitespace() {
                 break;
             }
             self.pos += 1;
@@ -146,6 +130,25 @@ impl<'a> Cursor<'a> {
             Some(v) => Ok((v, p)),
             None => Err(self.err_at(p, format!("{what}: '{}' is not a number", clip(t)))),
         }
+    }
+
+    /// A double-quoted string (Gmsh names, which may hold blanks); the quotes are not included.
+    pub fn quoted(&mut self, what: &str) -> Result<(String, Pos), MeshFormatError> {
+        self.skip_ws();
+        let start = self.pos();
+        if self.buf.get(self.pos) != Some(&b'"') {
+            return Err(self.err(format!("{what}: expected a quoted string")));
+        }
+        let rest = &self.buf[self.pos + 1..];
+        let Some(end) = rest.iter().position(|&b| b == b'"' || b == b'\n') else {
+            return Err(self.err_at(start, format!("{what}: unterminated string")));
+        };
+        if rest[end] != b'"' {
+            return Err(self.err_at(start, format!("{what}: string runs past the end of the line")));
+        }
+        let s = String::from_utf8_lossy(&rest[..end]).into_owned();
+        self.pos += end + 2;
+        Ok((s, start))
     }
 
     /// The rest of the current line (without its newline), consuming the newline.
