@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use atlasmorph::io::mesh_formats::vtk::{self, VtkEncoding};
 use atlasmorph::io::mesh_formats::vtu::{self, VtuEncoding, VtuWriteOptions};
-use atlasmorph::io::mesh_formats::{ansys, gmsh, json};
+use atlasmorph::io::mesh_formats::{abaqus, ansys, febio, gmsh, json, muscles};
 use atlasmorph::io::mesh_formats::{
     read_mesh, read_mesh_bytes, write_mesh, Location, MeshFormat, MeshFormatError, ReadOptions,
 };
@@ -516,4 +516,191 @@ fn gmsh_malformed_names_the_line() {
     let e = err(&bad);
     assert_eq!(line_of(&e), line_with("\n1 11 ") + 1, "{e}");
     assert!(e.to_string().contains("9999"), "{e}");
+}
+
+fn muscles_path() -> PathBuf {
+    data("tongue-fe-mesh/tongue_muscles.json")
+}
+
+#[test]
+fn abaqus_round_trips_cells_and_sets() {
+    for path in [hex_path(), mixed_path()] {
+        let mut m = enriched(&path);
+        if path == hex_path() {
+            muscles::attach_muscles(&mut m, &muscles_path()).unwrap();
+        } else {
+            muscles::attach_muscles_via(&mut m, &muscles_path(), "parent_hex").unwrap();
+        }
+        let tmp = temp("inp");
+        write_mesh(&tmp, &m).unwrap();
+        let back = read(&tmp);
+        let mut want = m.clone();
+        want.cell_data.clear();
+        want.point_data.clear();
+        want.polylines = None;
+        assert_same(&want, &back, "abaqus");
+        let _ = std::fs::remove_file(tmp);
+    }
+}
+
+#[test]
+fn abaqus_malformed_names_the_line() {
+    let m = read(&hex_path());
+    let text = String::from_utf8(abaqus::abaqus_bytes(&m, "x").unwrap()).unwrap();
+    let err =
+        |t: &str| read_mesh_bytes(t.as_bytes(), MeshFormat::Abaqus, &ReadOptions::default()).unwrap_err();
+    let line_with = |t: &str, needle: &str| t[..t.find(needle).unwrap()].matches('\n').count() + 1;
+    let e = err(&text.replacen("113.6,", "11x3.6,", 1));
+    assert_eq!(line_of(&e), line_with(&text, "113.6,"), "{e}");
+    let e = err(&text.replacen("\n1, 11, 9,", "\n1, 99999, 9,", 1));
+    assert_eq!(line_of(&e), line_with(&text, "\n1, 11, 9,") + 1, "{e}");
+    // Truncated in the middle of an element line: too few nodes.
+    let at = text.find("\n2, ").unwrap() + 8;
+    let e = err(&text[..at]);
+    assert!(matches!(e, MeshFormatError::Malformed { at: Location::Line(_), .. }), "{e}");
+    let e = err(&format!("{text}*NSET, NSET=x, GENERATE\n1, 5000000000\n"));
+    assert!(e.to_string().contains("GENERATE"), "{e}");
+}
+
+#[test]
+fn febio_writes_nodes_parts_and_sets() {
+    use quick_xml::events::Event;
+    for (path, with_sets) in [(hex_path(), true), (mixed_path(), false)] {
+        let mut m = read(&path);
+        if with_sets {
+            muscles::attach_muscles(&mut m, &muscles_path()).unwrap();
+        }
+        let tmp = temp("feb");
+        write_mesh(&tmp, &m).unwrap();
+        let text = std::fs::read_to_string(&tmp).unwrap();
+        let _ = std::fs::remove_file(&tmp);
+        assert!(text.contains("<febio_spec version=\"4.0\">"));
+        // Parse it back: nodes, elements (id -> type, nodes), sets.
+        let mut r = quick_xml::Reader::from_str(&text);
+        let (mut nodes, mut elems, mut sets, mut nsets) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut tag, mut etype, mut name) = (String::new(), String::new(), String::new());
+        loop {
+            match r.read_event().unwrap() {
+                Event::Start(e) => {
+                    tag = String::from_utf8(e.name().as_ref().to_vec()).unwrap();
+                    for a in e.attributes() {
+                        let a = a.unwrap();
+                        let v = a.unescape_value().unwrap().into_owned();
+                        match a.key.as_ref() {
+                            b"type" if tag == "Elements" => etype = v,
+                            b"name" => name = v,
+                            _ => {}
+                        }
+                    }
+                }
+                Event::Text(t) => {
+                    let v: Vec<f64> =
+                        t.decode().unwrap().split(',').filter_map(|x| x.trim().parse().ok()).collect();
+                    match tag.as_str() {
+                        "node" => nodes.push([v[0], v[1], v[2]]),
+                        "elem" => {
+                            elems.push((etype.clone(), v.iter().map(|&x| x as u32 - 1).collect::<Vec<_>>()))
+                        }
+                        "ElementSet" => sets.push((name.clone(), v)),
+                        "NodeSet" => nsets.push((name.clone(), v)),
+                        _ => {}
+                    }
+                }
+                Event::End(_) => tag.clear(),
+                Event::Eof => break,
+                _ => {}
+            }
+        }
+        assert_eq!(nodes.len(), m.points.len());
+        for (p, q) in nodes.iter().zip(&m.points) {
+            for k in 0..3 {
+                assert!((p[k] - q[k]).abs() <= 1e-9);
+            }
+        }
+        // Same cells (as sorted lists, since FEBio ids follow the written part order).
+        let mut got: Vec<(String, Vec<u32>)> = elems.clone();
+        let mut want: Vec<(String, Vec<u32>)> =
+            m.cells.iter().map(|c| (febio::febio_type(c.kind).to_string(), c.nodes().to_vec())).collect();
+        got.sort();
+        want.sort();
+        assert_eq!(got, want);
+        // Each element set's elements are that set's cells.
+        assert_eq!(sets.len(), m.element_sets.len());
+        for (n, ids) in &sets {
+            let mut a: Vec<Vec<u32>> = ids.iter().map(|&i| elems[i as usize - 1].1.clone()).collect();
+            let mut b: Vec<Vec<u32>> =
+                m.element_sets[n].iter().map(|&c| m.cells[c as usize].nodes().to_vec()).collect();
+            a.sort();
+            b.sort();
+            assert_eq!(a, b, "set {n}");
+        }
+        assert_eq!(nsets.len(), m.node_sets.len());
+        if with_sets {
+            assert_eq!(nsets.iter().find(|(n, _)| n == "jaw").unwrap().1.len(), 59);
+        }
+    }
+}
+
+#[test]
+fn muscles_attach_21_sets_and_the_fibres() {
+    let mut m = read(&hex_path());
+    muscles::attach_muscles(&mut m, &muscles_path()).unwrap();
+    assert_eq!(m.element_sets.len(), 21);
+    let s = stats("tongue-fe-mesh/mesh_stats.json");
+    for mu in s["muscles"].as_array().unwrap() {
+        let name = mu["name"].as_str().unwrap();
+        assert_eq!(m.element_sets[name].len() as u64, mu["n_cells"].as_u64().unwrap(), "{name}");
+    }
+    // The sets agree with the muscle_bitmask cell data of tongue_hex.vtk.
+    let bits = &array(&m.cell_data, "muscle_bitmask").values;
+    for (b, mu) in s["muscles"].as_array().unwrap().iter().enumerate() {
+        let from_bits: Vec<u32> = (0..740).filter(|&c| (bits[c as usize] as u64 >> b) & 1 == 1).collect();
+        assert_eq!(m.element_sets[mu["name"].as_str().unwrap()], from_bits);
+    }
+    assert_eq!(m.node_sets["jaw"].len(), 59);
+    assert_eq!(m.node_sets["hyoid"].len(), 56);
+    // The fibres equal tongue_fibres.vtk.
+    let f = vtk::read_polylines(&data("tongue-fe-mesh/tongue_fibres.vtk")).unwrap();
+    let p = m.polylines.as_ref().unwrap();
+    assert_eq!(p.lines.len(), 308);
+    assert_eq!(p.lines, f.lines);
+    assert_eq!(p.line_data[0].values, f.line_data[0].values);
+    for (a, b) in p.points.iter().zip(&f.points) {
+        for k in 0..3 {
+            assert!((a[k] - b[k]).abs() <= 1e-9, "{a:?} {b:?}");
+        }
+    }
+    // Validation: a mesh with fewer cells than the file names is refused.
+    let mut small = m.clone();
+    small.cells.truncate(100);
+    small.cell_data.clear();
+    small.element_sets.clear();
+    let e = muscles::attach_muscles(&mut small, &muscles_path()).unwrap_err();
+    assert!(e.to_string().contains("does not exist"), "{e}");
+}
+
+#[test]
+fn muscles_map_onto_the_mixed_mesh_through_parent_hex() {
+    let mut m = read(&mixed_path());
+    muscles::attach_muscles_via(&mut m, &muscles_path(), "parent_hex").unwrap();
+    assert_eq!(m.element_sets.len(), 21);
+    // Cells per muscle from tongue-fe-mesh-mixed/PROVENANCE.md (each side).
+    for (prefix, n) in [
+        ("GGP", 117),
+        ("GGM", 31),
+        ("GGA", 77),
+        ("STY", 83),
+        ("GH", 67),
+        ("MH", 48),
+        ("HG", 72),
+        ("VERT", 514),
+        ("TRANS", 683),
+        ("IL", 49),
+    ] {
+        for side in ["_L", "_R"] {
+            assert_eq!(m.element_sets[&format!("{prefix}{side}")].len(), n, "{prefix}{side}");
+        }
+    }
+    assert_eq!(m.element_sets["SL"].len(), 650);
+    assert_eq!(m.polylines.as_ref().unwrap().points.len(), 948);
 }

@@ -7,6 +7,8 @@
 //! | `.vtk` | VTK legacy `UNSTRUCTURED_GRID` (ASCII/BINARY), [`vtk`] | yes | yes |
 //! | `.node` + `.elem` | ANSYS node/element lists (coordinates × [`ReadOptions::ansys_scale`]), [`ansys`] | yes | yes |
 //! | `.msh` | Gmsh ASCII 4.1 (read/write), 2.2 (read); sets as physical groups, [`gmsh`] | yes | yes |
+//! | `.inp` | Abaqus `*NODE`, `*ELEMENT` (C3D4/5/6/8), `*NSET`, `*ELSET`, [`abaqus`] | yes | yes |
+//! | `.feb` | FEBio 4.0 (nodes, parts, node/element sets), [`febio`] | no | yes |
 //! | `.json` | the [`Mesh`] model as JSON (lossless), [`json`] | yes | yes |
 //! | `.vtu` | VTK XML unstructured grid (ascii, base64, appended raw/base64, zlib), [`vtu`] | yes | yes |
 //!
@@ -18,9 +20,12 @@
 //! file and the line (text formats) or byte offset (binary and XML) and the problem, never a panic,
 //! and counts are checked against the input size before anything is allocated.
 
+pub mod abaqus;
 pub mod ansys;
+pub mod febio;
 pub mod gmsh;
 pub mod json;
+pub mod muscles;
 pub(crate) mod text;
 pub mod vtk;
 pub mod vtu;
@@ -152,6 +157,10 @@ pub enum MeshFormat {
     Json,
     /// Gmsh `.msh`.
     Gmsh,
+    /// Abaqus `.inp`.
+    Abaqus,
+    /// FEBio `.feb` (write only).
+    Febio,
 }
 
 impl MeshFormat {
@@ -164,10 +173,12 @@ impl MeshFormat {
             "node" | "elem" => Ok(MeshFormat::Ansys),
             "json" => Ok(MeshFormat::Json),
             "msh" => Ok(MeshFormat::Gmsh),
+            "inp" => Ok(MeshFormat::Abaqus),
+            "feb" => Ok(MeshFormat::Febio),
             _ => Err(MeshFormatError::Format {
                 file: path.display().to_string(),
                 msg: format!(
-                    "unknown mesh file extension '{ext}' (known: .vtk, .vtu, .node/.elem, .json, .msh)"
+                    "unknown mesh file extension '{ext}' (known: .vtk, .vtu, .node/.elem, .json, .msh, .inp, .feb)"
                 ),
             }),
         }
@@ -182,6 +193,8 @@ pub fn read_mesh(path: &Path, opts: &ReadOptions) -> Result<Mesh, MeshFormatErro
         MeshFormat::Ansys => ansys::read_ansys(path, opts),
         MeshFormat::Json => json::read_json(path),
         MeshFormat::Gmsh => gmsh::read_gmsh(path, opts),
+        MeshFormat::Abaqus => abaqus::read_abaqus(path, opts),
+        MeshFormat::Febio => Err(febio_unreadable(&path.display().to_string())),
     }
 }
 
@@ -197,6 +210,8 @@ pub fn read_mesh_bytes(
         MeshFormat::Vtu => vtu::read_vtu_bytes(bytes, name, opts),
         MeshFormat::Json => json::read_json_bytes(bytes, name),
         MeshFormat::Gmsh => gmsh::read_gmsh_bytes(bytes, name, opts),
+        MeshFormat::Abaqus => abaqus::read_abaqus_bytes(bytes, name, opts),
+        MeshFormat::Febio => Err(febio_unreadable(name)),
         MeshFormat::Ansys => Err(MeshFormatError::Format {
             file: name.to_string(),
             msg: "an ANSYS mesh is two files; use ansys::read_ansys_bytes(node, elem, ..)".into(),
@@ -212,7 +227,13 @@ pub fn write_mesh(path: &Path, mesh: &Mesh) -> Result<(), MeshFormatError> {
         MeshFormat::Ansys => ansys::write_ansys(path, mesh),
         MeshFormat::Json => json::write_json(path, mesh),
         MeshFormat::Gmsh => gmsh::write_gmsh(path, mesh),
+        MeshFormat::Abaqus => abaqus::write_abaqus(path, mesh),
+        MeshFormat::Febio => febio::write_febio(path, mesh),
     }
+}
+
+fn febio_unreadable(file: &str) -> MeshFormatError {
+    MeshFormatError::Format { file: file.to_string(), msg: "FEBio .feb files are written, not read".into() }
 }
 
 /// Read a whole file.
