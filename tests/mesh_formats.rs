@@ -704,3 +704,60 @@ fn muscles_map_onto_the_mixed_mesh_through_parent_hex() {
     assert_eq!(m.element_sets["SL"].len(), 650);
     assert_eq!(m.polylines.as_ref().unwrap().points.len(), 948);
 }
+
+#[test]
+fn cli_convert_ansys_to_vtu_with_muscles() {
+    let out = temp("vtu");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+        .arg("convert")
+        .arg(data("tongue-fe-mesh/original/tongue.node"))
+        .arg(&out)
+        .args(["--ansys-scale", "1000", "--muscles"])
+        .arg(muscles_path())
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(stdout.contains("946 nodes, 740 cells (740 Hexahedron), 21 element sets"), "{stdout}");
+    let m = read(&out);
+    let _ = std::fs::remove_file(&out);
+    let mut want = read(&hex_path());
+    muscles::attach_muscles(&mut want, &muscles_path()).unwrap();
+    assert_eq!(m.cells, want.cells);
+    assert_eq!(m.element_sets, want.element_sets);
+    assert_eq!(m.node_sets, want.node_sets);
+    for (p, q) in m.points.iter().zip(&want.points) {
+        for k in 0..3 {
+            assert!((p[k] - q[k]).abs() <= 1e-9);
+        }
+    }
+}
+
+#[test]
+fn cli_convert_errors_are_one_line() {
+    let bad = temp("vtk");
+    std::fs::write(&bad, format!("{HEAD}POINTS 2 double\n0 0 0\n1 x 0\n")).unwrap();
+    for args in [
+        vec![bad.clone(), temp("vtu")],
+        vec![hex_path(), temp("xyz")],
+        vec![data("tongue-fe-mesh/missing.vtk"), temp("vtu")],
+    ] {
+        let run = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+            .arg("convert")
+            .args(&args)
+            .output()
+            .unwrap();
+        assert_eq!(run.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(err.starts_with("atlasmorph: "), "{err}");
+    }
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+        .arg("convert")
+        .args([&bad, &temp("vtu")])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("line 7") && err.contains("'x'"), "{err}");
+    let _ = std::fs::remove_file(bad);
+}

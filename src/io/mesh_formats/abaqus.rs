@@ -110,6 +110,9 @@ enum Entry {
     Set(String),
 }
 
+/// A set definition in file order: (is a node set, name, entries with their lines).
+type SetDef = (bool, String, Vec<(Entry, usize)>);
+
 /// Read an Abaqus `.inp` from memory; `name` labels errors.
 pub fn read_abaqus_bytes(bytes: &[u8], name: &str, opts: &ReadOptions) -> Result<Mesh, MeshFormatError> {
     let err = |ln: usize, m: String| MeshFormatError::malformed(name, Location::Line(ln), m);
@@ -118,7 +121,7 @@ pub fn read_abaqus_bytes(bytes: &[u8], name: &str, opts: &ReadOptions) -> Result
     let mut elem_ix: HashMap<i64, u32> = HashMap::new();
     let mut skipped_elems: HashSet<i64> = HashSet::new();
     // Set definitions in file order: (is node set, name, entries with lines).
-    let mut sets: Vec<(bool, String, Vec<(Entry, usize)>)> = Vec::new();
+    let mut sets: Vec<SetDef> = Vec::new();
     let mut block = Block::Skip;
     let mut last_line = 0;
     let text = String::from_utf8_lossy(bytes);
@@ -293,21 +296,21 @@ pub fn read_abaqus_bytes(bytes: &[u8], name: &str, opts: &ReadOptions) -> Result
                     None => return Err(err(ln, format!("set {set}: {what} {l} is not defined"))),
                 },
                 Entry::Range(a, b, s) => {
-                    let count = (b - a) / s + 1;
-                    if count as u64 > index.len() as u64 + skipped_elems.len() as u64 {
+                    let count = b.checked_sub(a).and_then(|d| (d / s).checked_add(1));
+                    if count.is_none_or(|c| c as u64 > index.len() as u64 + skipped_elems.len() as u64) {
                         return Err(err(
                             ln,
                             format!("set {set}: GENERATE {a}..{b} names more {what}s than exist"),
                         ));
                     }
-                    let mut l = a;
-                    while l <= b {
+                    let mut next = Some(a);
+                    while let Some(l) = next.filter(|&l| l <= b) {
+                        next = l.checked_add(s);
                         match index.get(&l) {
                             Some(&i) => ids.push(i),
                             None if !is_node && skipped_elems.contains(&l) => {}
                             None => return Err(err(ln, format!("set {set}: {what} {l} is not defined"))),
                         }
-                        l += s;
                     }
                 }
                 Entry::Set(other) => {

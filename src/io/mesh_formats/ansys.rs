@@ -319,7 +319,7 @@ mod tests {
 
     #[test]
     fn degenerate_bricks_map_to_kinds() {
-        let k = |n: [i64; 8]| brick_kind(&n).map(|(k, p)| (k, p));
+        let k = |n: [i64; 8]| brick_kind(&n);
         assert_eq!(k([1, 2, 3, 4, 5, 6, 7, 8]).unwrap().0, CellKind::Hexahedron);
         assert_eq!(k([1, 2, 3, 3, 5, 6, 7, 7]).unwrap(), (CellKind::Wedge, vec![0, 1, 2, 4, 5, 6]));
         assert_eq!(k([1, 2, 3, 4, 5, 5, 5, 5]).unwrap(), (CellKind::Pyramid, vec![0, 1, 2, 3, 4]));

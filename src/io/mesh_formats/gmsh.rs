@@ -417,6 +417,13 @@ fn assemble(cur: &Cursor, raw: Raw, opts: &ReadOptions) -> Result<Mesh, MeshForm
                 );
                 continue;
             }
+            // A view with fewer entries than entities cannot cover them all (and must not make us
+            // allocate n × components for nothing).
+            if v.values.len() < n {
+                let at = cur.loc(v.pos);
+                tracing::warn!(file = cur.file, view = v.name, %at, "dropping a {what} view that does not cover every entity");
+                continue;
+            }
             let mut values = vec![f64::NAN; n * v.comps];
             let mut seen = vec![false; n];
             for (tag, vals) in &v.values {

@@ -12,6 +12,7 @@
 //! tet/pyramid/wedge/hex mesh, whose cells carry `parent_hex`), [`attach_muscles_via`] maps them
 //! through such a per-cell parent array: a cell belongs to a muscle when its parent does.
 
+use std::collections::HashMap;
 use std::path::Path;
 
 use serde::Deserialize;
@@ -65,24 +66,20 @@ fn attach(mesh: &mut Mesh, path: &Path, parent: Option<&str>) -> Result<(), Mesh
     let n_cells = mesh.cells.len();
     let n_points = mesh.points.len();
     // Cell index in the muscle file -> cells of this mesh.
-    let members: Vec<Vec<u32>> = match parent {
-        None => Vec::new(),
+    let members: HashMap<u32, Vec<u32>> = match parent {
+        None => HashMap::new(),
         Some(p) => {
             let a = mesh
                 .cell_data
                 .iter()
                 .find(|a| a.name == p && a.components == 1)
                 .ok_or_else(|| bad(format!("the mesh has no 1-component cell array '{p}'")))?;
-            let mut m: Vec<Vec<u32>> = Vec::new();
+            let mut m: HashMap<u32, Vec<u32>> = HashMap::new();
             for (c, &v) in a.values.iter().enumerate() {
-                if v < 0.0 || v.fract() != 0.0 || v > 1e9 {
+                if v < 0.0 || v.fract() != 0.0 || v > f64::from(u32::MAX) {
                     return Err(bad(format!("'{p}' of cell {c} is {v}, not a cell index")));
                 }
-                let v = v as usize;
-                if m.len() <= v {
-                    m.resize(v + 1, Vec::new());
-                }
-                m[v].push(c as u32);
+                m.entry(v as u32).or_default().push(c as u32);
             }
             m
         }
@@ -99,7 +96,7 @@ fn attach(mesh: &mut Mesh, path: &Path, parent: Option<&str>) -> Result<(), Mesh
                         mu.name
                     )))
                 }
-                Some(p) => match members.get(c as usize) {
+                Some(p) => match members.get(&c) {
                     Some(m) if !m.is_empty() => ids.extend_from_slice(m),
                     _ => return Err(bad(format!("muscle {}: no cell has {p} = {c}", mu.name))),
                 },

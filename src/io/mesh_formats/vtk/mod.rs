@@ -184,8 +184,8 @@ impl VtkType {
             (NumKind::Signed, 2) => (-32768.0, 32767.0),
             (NumKind::Unsigned, 4) => (0.0, 4294967295.0),
             (NumKind::Signed, 4) => (-2147483648.0, 2147483647.0),
-            (NumKind::Unsigned, _) => (0.0, 1.8446744073709550e19),
-            _ => (-9.223372036854775e18, 9.223372036854775e18),
+            (NumKind::Unsigned, _) => (0.0, u64::MAX as f64),
+            _ => (i64::MIN as f64, i64::MAX as f64),
         }
     }
 }

@@ -214,7 +214,7 @@ fn read_values(
         let nbytes = if ty.kind == NumKind::Bit {
             n.div_ceil(8)
         } else {
-            n.checked_mul(ty.size).unwrap_or(usize::MAX)
+            n.saturating_mul(ty.size)
         };
         let start = cur.pos();
         let raw = cur.bytes(nbytes, what)?;

@@ -374,7 +374,7 @@ fn read_array(
         "ascii" => ascii_values(ctx, a, total, ty, name)?,
         "binary" => {
             let text: Vec<u8> = a.text.bytes().filter(|b| !b.is_ascii_whitespace()).collect();
-            let raw = decode_b64_array(ctx, &text, total * ty.size)
+            let raw = decode_b64_array(ctx, &text, total.saturating_mul(ty.size))
                 .map_err(|m| ctx.err(a.pos, format!("'{name}': {m}")))?;
             binary_values(ctx, &raw, total, ty)
         }
@@ -392,13 +392,13 @@ fn read_array(
             }
             let at = app.start + off as u64;
             let raw = if app.raw {
-                decode_raw_array(ctx, &app.data[off..], total * ty.size)
+                decode_raw_array(ctx, &app.data[off..], total.saturating_mul(ty.size))
             } else {
                 let end =
                     ctx.offsets.iter().find(|&&o| o > off).map_or(app.data.len(), |&o| o.min(app.data.len()));
                 let text: Vec<u8> =
                     app.data[off..end].iter().copied().filter(|b| !b.is_ascii_whitespace()).collect();
-                decode_b64_array(ctx, &text, total * ty.size)
+                decode_b64_array(ctx, &text, total.saturating_mul(ty.size))
             }
             .map_err(|m| ctx.err(at, format!("'{name}': {m}")))?;
             binary_values(ctx, &raw, total, ty)
