@@ -211,11 +211,7 @@ fn read_values(
     mut check: impl FnMut(usize, f64) -> Result<(), String>,
 ) -> Result<Vec<f64>, MeshFormatError> {
     if binary {
-        let nbytes = if ty.kind == NumKind::Bit {
-            n.div_ceil(8)
-        } else {
-            n.saturating_mul(ty.size)
-        };
+        let nbytes = if ty.kind == NumKind::Bit { n.div_ceil(8) } else { n.saturating_mul(ty.size) };
         let start = cur.pos();
         let raw = cur.bytes(nbytes, what)?;
         let mut out = Vec::with_capacity(n);
