@@ -316,7 +316,12 @@ fn vtu_malformed_files_name_the_offset() {
     let first = conn + text[conn..].find("10 ").unwrap();
     bad.replace_range(first..first + 3, "9999 ");
     let e = err(bad.as_bytes());
-    assert!(e.to_string().contains("9999"), "{e}");
+    let b = byte_of(&e) as usize;
+    assert!(
+        e.to_string().contains("9999")
+            && bad[b..].starts_with("<DataArray type=\"Int64\" Name=\"connectivity\""),
+        "{e}"
+    );
     // Compressed binary with a corrupt zlib stream.
     let bin = vtu::vtu_bytes(
         &m,

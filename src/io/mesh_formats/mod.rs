@@ -2,15 +2,17 @@
 //!
 //! One file per format; [`read_mesh`] / [`write_mesh`] choose the format by the file extension:
 //!
-//! | extension | format | read | write |
-//! |---|---|---|---|
-//! | `.vtk` | VTK legacy `UNSTRUCTURED_GRID` (ASCII/BINARY), [`vtk`] | yes | yes |
-//! | `.node` + `.elem` | ANSYS node/element lists (coordinates × [`ReadOptions::ansys_scale`]), [`ansys`] | yes | yes |
-//! | `.msh` | Gmsh ASCII 4.1 (read/write), 2.2 (read); sets as physical groups, [`gmsh`] | yes | yes |
-//! | `.inp` | Abaqus `*NODE`, `*ELEMENT` (C3D4/5/6/8), `*NSET`, `*ELSET`, [`abaqus`] | yes | yes |
-//! | `.feb` | FEBio 4.0 (nodes, parts, node/element sets), [`febio`] | no | yes |
-//! | `.json` | the [`Mesh`] model as JSON (lossless), [`json`] | yes | yes |
-//! | `.vtu` | VTK XML unstructured grid (ascii, base64, appended raw/base64, zlib), [`vtu`] | yes | yes |
+//! | extension | format | read | write | keeps | cannot carry |
+//! |---|---|---|---|---|---|
+//! | `.vtk` | VTK legacy `UNSTRUCTURED_GRID` ASCII/BINARY, `POLYDATA` lines; [`vtk`] | yes | yes | points, cells, all data with type, sets (as arrays), directions (`NORMALS`) | polylines (separate POLYDATA file: [`vtk::write_polylines`]) |
+//! | `.vtu` | VTK XML, ascii / base64 / appended raw or base64, zlib; [`vtu`] | yes | yes | as `.vtk` | polylines |
+//! | `.node` + `.elem` | ANSYS lists, coordinates × [`ReadOptions::ansys_scale`]; [`ansys`] | yes | yes | points, cells, ANSYS ids and attributes | sets, other data, polylines |
+//! | `.json` | the [`Mesh`] model; [`json`] | yes | yes | everything | — |
+//! | `.msh` | Gmsh ASCII 4.1 (read/write), 2.2 (read); [`gmsh`] | yes | yes | points, cells, sets (physical groups), data values | data types (Float64), directions, polylines |
+//! | `.inp` | Abaqus `*NODE`/`*ELEMENT`/`*NSET`/`*ELSET`; [`abaqus`] | yes | yes | points, cells, sets | data, polylines |
+//! | `.feb` | FEBio 4.0; [`febio`] | no | yes | points, cells (ids in written order), sets | data, polylines |
+//!
+//! Muscle element sets and fibres come from a separate file: [`muscles::attach_muscles`].
 //!
 //! Element and node sets have no native place in VTK files; the VTK writers store each set as a
 //! `UInt8` 0/1 array named `elset:NAME` (cell data) or `nset:NAME` (point data), and the readers turn

@@ -390,4 +390,40 @@ mod tests {
         assert_eq!(m.point_data[1].stored, ScalarType::Int32);
         assert_eq!(m.points[4], [0.5, 0.5, 1.0]);
     }
+
+    #[test]
+    fn reads_binary_vtk_5_1_as_vtk_9_writes_it() {
+        let mut b: Vec<u8> = b"# vtk DataFile Version 5.1\nvtk output\nBINARY\nDATASET UNSTRUCTURED_GRID\n\
+                               POINTS 4 float\n"
+            .to_vec();
+        for v in [0.0f32, 0., 0., 1., 0., 0., 0., 1., 0., 0., 0., 1.] {
+            b.extend_from_slice(&v.to_be_bytes());
+        }
+        b.extend_from_slice(b"\nCELLS 2 4\nOFFSETS vtktypeint64\n");
+        for v in [0i64, 4] {
+            b.extend_from_slice(&v.to_be_bytes());
+        }
+        b.extend_from_slice(b"\nCONNECTIVITY vtktypeint64\n");
+        for v in [0i64, 1, 2, 3] {
+            b.extend_from_slice(&v.to_be_bytes());
+        }
+        b.extend_from_slice(b"\nCELL_TYPES 1\n");
+        b.extend_from_slice(&10i32.to_be_bytes());
+        b.extend_from_slice(b"\nCELL_DATA 1\nFIELD FieldData 1\nid 1 1 vtktypeint64\n");
+        b.extend_from_slice(&42i64.to_be_bytes());
+        b.extend_from_slice(b"\nMETADATA\nINFORMATION 0\n\n");
+        let m = read_vtk_bytes(&b, "t", &ReadOptions::default()).unwrap();
+        assert_eq!(m.cells[0].nodes(), [0, 1, 2, 3]);
+        assert_eq!(m.points[2], [0.0, 1.0, 0.0]);
+        assert_eq!(m.cell_data[0].values, vec![42.0]);
+        assert_eq!(m.cell_data[0].stored, ScalarType::Int64);
+        // A connectivity entry past the points: error at the byte of that entry.
+        let at = b.windows(12).position(|w| w == b"CONNECTIVITY").unwrap() + 26 + 3 * 8;
+        b[at + 7] = 9;
+        let e = read_vtk_bytes(&b, "t", &ReadOptions::default()).unwrap_err();
+        assert!(
+            matches!(e, MeshFormatError::Malformed { at: Location::Byte(x), .. } if x == at as u64),
+            "{e}"
+        );
+    }
 }
