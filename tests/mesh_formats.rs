@@ -6,6 +6,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use atlasmorph::io::mesh_formats::vtk::{self, VtkEncoding};
 use atlasmorph::io::mesh_formats::vtu::{self, VtuEncoding, VtuWriteOptions};
+use atlasmorph::io::mesh_formats::{abaqus, ansys, febio, gmsh, json, muscles};
 use atlasmorph::io::mesh_formats::{
     read_mesh, read_mesh_bytes, write_mesh, Location, MeshFormat, MeshFormatError, ReadOptions,
 };
@@ -315,7 +316,12 @@ fn vtu_malformed_files_name_the_offset() {
     let first = conn + text[conn..].find("10 ").unwrap();
     bad.replace_range(first..first + 3, "9999 ");
     let e = err(bad.as_bytes());
-    assert!(e.to_string().contains("9999"), "{e}");
+    let b = byte_of(&e) as usize;
+    assert!(
+        e.to_string().contains("9999")
+            && bad[b..].starts_with("<DataArray type=\"Int64\" Name=\"connectivity\""),
+        "{e}"
+    );
     // Compressed binary with a corrupt zlib stream.
     let bin = vtu::vtu_bytes(
         &m,
@@ -333,4 +339,430 @@ fn vtu_malformed_files_name_the_offset() {
     // A header claiming 2^40 points is refused without allocating.
     let e = err(text.replace("NumberOfPoints=\"946\"", "NumberOfPoints=\"1099511627776\"").as_bytes());
     assert!(e.to_string().contains("NumberOfPoints"), "{e}");
+}
+
+fn array<'a>(arrays: &'a [DataArray], name: &str) -> &'a DataArray {
+    arrays.iter().find(|a| a.name == name).unwrap_or_else(|| panic!("no array {name}"))
+}
+
+#[test]
+fn ansys_original_is_tongue_hex_after_scale() {
+    let opts = ReadOptions { ansys_scale: 1000.0, ..Default::default() };
+    let a = read_mesh(&data("tongue-fe-mesh/original/tongue.node"), &opts).unwrap();
+    let b = read_mesh(&data("tongue-fe-mesh/original/tongue.elem"), &opts).unwrap();
+    assert_eq!(a, b, "either file of the pair names the mesh");
+    let v = read(&hex_path());
+    assert_eq!(a.points.len(), 946);
+    for (p, q) in a.points.iter().zip(&v.points) {
+        for k in 0..3 {
+            assert!((p[k] - q[k]).abs() <= 1e-9, "{p:?} vs {q:?}");
+        }
+    }
+    assert_eq!(a.cells, v.cells);
+    assert_eq!(array(&a.cell_data, "ansys_elem_id"), array(&v.cell_data, "ansys_elem_id"));
+    assert_eq!(array(&a.point_data, "ansys_node_id"), array(&v.point_data, "ansys_node_id"));
+    for name in ["ansys_mat", "ansys_type", "ansys_real", "ansys_secnum"] {
+        assert!(array(&a.cell_data, name).values.iter().all(|&x| x == 1.0), "{name}");
+    }
+    assert!(array(&a.cell_data, "ansys_esys").values.iter().all(|&x| x == 0.0));
+    // Without the scale the same numbers come out in metres: no guessing.
+    let m = read_mesh(&data("tongue-fe-mesh/original/tongue.node"), &ReadOptions::default()).unwrap();
+    assert!((m.points[0][0] - 0.1136).abs() < 1e-15);
+}
+
+#[test]
+fn ansys_round_trips_both_meshes() {
+    for path in [hex_path(), mixed_path()] {
+        let m = read(&path);
+        for scale in [1.0, 1000.0] {
+            let tmp = temp("node");
+            ansys::write_ansys_scaled(&tmp, &m, scale).unwrap();
+            let back = read_mesh(
+                &tmp.with_extension("elem"),
+                &ReadOptions { ansys_scale: scale, ..Default::default() },
+            )
+            .unwrap();
+            for (p, q) in m.points.iter().zip(&back.points) {
+                for k in 0..3 {
+                    assert!((p[k] - q[k]).abs() <= 1e-9, "{p:?} vs {q:?}");
+                }
+            }
+            assert_eq!(back.points.len(), m.points.len());
+            assert_eq!(back.cells, m.cells, "{} scale {scale}", path.display());
+            // ANSYS ids present in the source come back unchanged.
+            for a in m.cell_data.iter().chain(&m.point_data).filter(|a| a.name.starts_with("ansys_")) {
+                let all = back.cell_data.iter().chain(&back.point_data);
+                assert_eq!(all.clone().find(|b| b.name == a.name), Some(a));
+            }
+            let _ = std::fs::remove_file(&tmp);
+            let _ = std::fs::remove_file(tmp.with_extension("elem"));
+        }
+    }
+}
+
+#[test]
+fn ansys_malformed_files_name_the_line() {
+    let node = "1 0 0 0\n2 1 0 0\n3 0 1 0\n4 0 0 1\n5 1 1 1\n";
+    let elem = "1 2 3 3 4 4 4 4 1 1 1 1 0 1\n";
+    let o = ReadOptions::default();
+    let m = ansys::read_ansys_bytes(node.as_bytes(), elem.as_bytes(), "n", "e", &o).unwrap();
+    assert_eq!(m.cells[0].kind, CellKind::Tetra);
+    let err =
+        |n: &str, e: &str| ansys::read_ansys_bytes(n.as_bytes(), e.as_bytes(), "n", "e", &o).unwrap_err();
+    let check = |e: MeshFormatError, file: &str, line: usize| match &e {
+        MeshFormatError::Malformed { file: f, at: Location::Line(l), .. } if f == file && *l == line => {}
+        _ => panic!("expected {file} line {line}: {e}"),
+    };
+    check(err(&node.replace("3 0 1 0", "3 0 1x 0"), elem), "n", 3);
+    check(err(&node.replace("3 0 1 0", "3 0 1"), elem), "n", 3);
+    check(err(&node.replace("5 1 1 1", "2 1 1 1"), elem), "n", 5);
+    check(err(node, &format!("{elem}1 2 3 3 4 4 4 9 1 1 1 1 0 2\n")), "e", 2);
+    check(err(node, &format!("{elem}1 2 3 3 4 4 4 9 1 1 1 1 0 2\n")), "e", 2);
+    check(err(node, &format!("{elem}1 2 3 4\n")), "e", 2);
+    check(err(node, &format!("{elem}1 2 3 4 5 5 5 5 1 1 1 1 0 1\n")), "e", 2);
+    check(err(node, &format!("{elem}\n\n1 1 3 4 5 5 5 5 1 1 1 1 0 3\n")), "e", 4);
+}
+
+/// Like [`assert_same`] for formats that keep values but not the stored type or direction flag.
+fn assert_same_values(a: &Mesh, b: &Mesh, what: &str) {
+    let strip = |m: &Mesh| {
+        let mut m = m.clone();
+        for d in m.cell_data.iter_mut().chain(m.point_data.iter_mut()) {
+            d.stored = ScalarType::Float64;
+            d.is_direction = false;
+        }
+        m
+    };
+    assert_same(&strip(a), &strip(b), what);
+}
+
+/// `b` with every float data value replaced by `a`'s when the two differ by at most 2 ulp: serde_json's
+/// default float parser (no `float_roundtrip` feature) may be 1 ulp off on long mantissas.
+fn json_float_rounded(a: &Mesh, b: &Mesh) -> Mesh {
+    let mut b = b.clone();
+    let fix = |xs: &[DataArray], ys: &mut [DataArray]| {
+        for (x, y) in xs.iter().zip(ys.iter_mut()) {
+            for (u, v) in x.values.iter().zip(y.values.iter_mut()) {
+                if (u - *v).abs() <= 2.0 * f64::EPSILON * u.abs() {
+                    *v = *u;
+                }
+            }
+        }
+    };
+    fix(&a.cell_data, &mut b.cell_data);
+    fix(&a.point_data, &mut b.point_data);
+    b
+}
+
+#[test]
+fn json_round_trips_everything() {
+    for path in [hex_path(), mixed_path()] {
+        let mut m = enriched(&path);
+        vtk::read_fibres(&data("tongue-fe-mesh/tongue_fibres.vtk"), &mut m).unwrap();
+        let tmp = temp("json");
+        write_mesh(&tmp, &m).unwrap();
+        let back = read(&tmp);
+        assert_same(&m, &json_float_rounded(&m, &back), "json");
+        let _ = std::fs::remove_file(tmp);
+    }
+}
+
+#[test]
+fn json_malformed_names_the_line() {
+    let m = read(&hex_path());
+    let text = String::from_utf8(json::json_bytes(&m, "x").unwrap()).unwrap();
+    let err = |t: &str| read_mesh_bytes(t.as_bytes(), MeshFormat::Json, &ReadOptions::default()).unwrap_err();
+    let e = err(&text[..text.len() / 2]);
+    assert_eq!(line_of(&e), 1, "{e}");
+    let pretty =
+        serde_json::to_string_pretty(&serde_json::from_str::<serde_json::Value>(&text).unwrap()).unwrap();
+    let line = pretty[..pretty.find("113.6").unwrap()].matches('\n').count() + 1;
+    let e = err(&pretty.replacen("113.6", "11x3.6", 1));
+    assert_eq!(line_of(&e), line, "{e}");
+    // A cell pointing at a missing node is caught by validation.
+    let bad = text.replacen("\"nodes_buf\":[10,", "\"nodes_buf\":[99999,", 1);
+    let e = err(&bad);
+    assert!(e.to_string().contains("99999"), "{e}");
+}
+
+#[test]
+fn gmsh_round_trips_sets_and_data() {
+    for path in [hex_path(), mixed_path()] {
+        let m = enriched(&path);
+        let tmp = temp("msh");
+        write_mesh(&tmp, &m).unwrap();
+        let back = read(&tmp);
+        assert_same_values(&m, &back, "gmsh");
+        let _ = std::fs::remove_file(tmp);
+    }
+}
+
+#[test]
+fn gmsh_malformed_names_the_line() {
+    let m = read(&hex_path());
+    let text = String::from_utf8(gmsh::gmsh_bytes(&m, "x").unwrap()).unwrap();
+    let err = |t: &str| read_mesh_bytes(t.as_bytes(), MeshFormat::Gmsh, &ReadOptions::default()).unwrap_err();
+    let line_with = |needle: &str| text[..text.find(needle).unwrap()].matches('\n').count() + 1;
+    // Truncated inside $Nodes.
+    let cut = text.find("$EndNodes").unwrap() / 2;
+    let e = err(&text[..cut]);
+    assert!(line_of(&e) > 1, "{e}");
+    // Garbage coordinate.
+    let e = err(&text.replacen("113.6 ", "11x3.6 ", 1));
+    assert_eq!(line_of(&e), line_with("113.6 "), "{e}");
+    // Bad count: a block announcing more elements than present runs into the next block.
+    let e = err(&text.replacen("$Elements\n1 740 1 740\n3 1 5 740", "$Elements\n1 740 1 740\n3 1 5 741", 1));
+    assert!(matches!(e, MeshFormatError::Malformed { at: Location::Line(_), .. }), "{e}");
+    // Bad node index.
+    let el = text.find("$Elements").unwrap();
+    let first = el + text[el..].find("\n1 11 ").unwrap();
+    let mut bad = text.clone();
+    bad.replace_range(first..first + 6, "\n1 9999 ");
+    let e = err(&bad);
+    assert_eq!(line_of(&e), line_with("\n1 11 ") + 1, "{e}");
+    assert!(e.to_string().contains("9999"), "{e}");
+}
+
+fn muscles_path() -> PathBuf {
+    data("tongue-fe-mesh/tongue_muscles.json")
+}
+
+#[test]
+fn abaqus_round_trips_cells_and_sets() {
+    for path in [hex_path(), mixed_path()] {
+        let mut m = enriched(&path);
+        if path == hex_path() {
+            muscles::attach_muscles(&mut m, &muscles_path()).unwrap();
+        } else {
+            muscles::attach_muscles_via(&mut m, &muscles_path(), "parent_hex").unwrap();
+        }
+        let tmp = temp("inp");
+        write_mesh(&tmp, &m).unwrap();
+        let back = read(&tmp);
+        let mut want = m.clone();
+        want.cell_data.clear();
+        want.point_data.clear();
+        want.polylines = None;
+        assert_same(&want, &back, "abaqus");
+        let _ = std::fs::remove_file(tmp);
+    }
+}
+
+#[test]
+fn abaqus_malformed_names_the_line() {
+    let m = read(&hex_path());
+    let text = String::from_utf8(abaqus::abaqus_bytes(&m, "x").unwrap()).unwrap();
+    let err =
+        |t: &str| read_mesh_bytes(t.as_bytes(), MeshFormat::Abaqus, &ReadOptions::default()).unwrap_err();
+    let line_with = |t: &str, needle: &str| t[..t.find(needle).unwrap()].matches('\n').count() + 1;
+    let e = err(&text.replacen("113.6,", "11x3.6,", 1));
+    assert_eq!(line_of(&e), line_with(&text, "113.6,"), "{e}");
+    let e = err(&text.replacen("\n1, 11, 9,", "\n1, 99999, 9,", 1));
+    assert_eq!(line_of(&e), line_with(&text, "\n1, 11, 9,") + 1, "{e}");
+    // Truncated in the middle of an element line: too few nodes.
+    let at = text.find("\n2, ").unwrap() + 8;
+    let e = err(&text[..at]);
+    assert!(matches!(e, MeshFormatError::Malformed { at: Location::Line(_), .. }), "{e}");
+    let e = err(&format!("{text}*NSET, NSET=x, GENERATE\n1, 5000000000\n"));
+    assert!(e.to_string().contains("GENERATE"), "{e}");
+}
+
+#[test]
+fn febio_writes_nodes_parts_and_sets() {
+    use quick_xml::events::Event;
+    for (path, with_sets) in [(hex_path(), true), (mixed_path(), false)] {
+        let mut m = read(&path);
+        if with_sets {
+            muscles::attach_muscles(&mut m, &muscles_path()).unwrap();
+        }
+        let tmp = temp("feb");
+        write_mesh(&tmp, &m).unwrap();
+        let text = std::fs::read_to_string(&tmp).unwrap();
+        let _ = std::fs::remove_file(&tmp);
+        assert!(text.contains("<febio_spec version=\"4.0\">"));
+        // Parse it back: nodes, elements (id -> type, nodes), sets.
+        let mut r = quick_xml::Reader::from_str(&text);
+        let (mut nodes, mut elems, mut sets, mut nsets) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut tag, mut etype, mut name) = (String::new(), String::new(), String::new());
+        loop {
+            match r.read_event().unwrap() {
+                Event::Start(e) => {
+                    tag = String::from_utf8(e.name().as_ref().to_vec()).unwrap();
+                    for a in e.attributes() {
+                        let a = a.unwrap();
+                        let v = a.unescape_value().unwrap().into_owned();
+                        match a.key.as_ref() {
+                            b"type" if tag == "Elements" => etype = v,
+                            b"name" => name = v,
+                            _ => {}
+                        }
+                    }
+                }
+                Event::Text(t) => {
+                    let v: Vec<f64> =
+                        t.decode().unwrap().split(',').filter_map(|x| x.trim().parse().ok()).collect();
+                    match tag.as_str() {
+                        "node" => nodes.push([v[0], v[1], v[2]]),
+                        "elem" => {
+                            elems.push((etype.clone(), v.iter().map(|&x| x as u32 - 1).collect::<Vec<_>>()))
+                        }
+                        "ElementSet" => sets.push((name.clone(), v)),
+                        "NodeSet" => nsets.push((name.clone(), v)),
+                        _ => {}
+                    }
+                }
+                Event::End(_) => tag.clear(),
+                Event::Eof => break,
+                _ => {}
+            }
+        }
+        assert_eq!(nodes.len(), m.points.len());
+        for (p, q) in nodes.iter().zip(&m.points) {
+            for k in 0..3 {
+                assert!((p[k] - q[k]).abs() <= 1e-9);
+            }
+        }
+        // Same cells (as sorted lists, since FEBio ids follow the written part order).
+        let mut got: Vec<(String, Vec<u32>)> = elems.clone();
+        let mut want: Vec<(String, Vec<u32>)> =
+            m.cells.iter().map(|c| (febio::febio_type(c.kind).to_string(), c.nodes().to_vec())).collect();
+        got.sort();
+        want.sort();
+        assert_eq!(got, want);
+        // Each element set's elements are that set's cells.
+        assert_eq!(sets.len(), m.element_sets.len());
+        for (n, ids) in &sets {
+            let mut a: Vec<Vec<u32>> = ids.iter().map(|&i| elems[i as usize - 1].1.clone()).collect();
+            let mut b: Vec<Vec<u32>> =
+                m.element_sets[n].iter().map(|&c| m.cells[c as usize].nodes().to_vec()).collect();
+            a.sort();
+            b.sort();
+            assert_eq!(a, b, "set {n}");
+        }
+        assert_eq!(nsets.len(), m.node_sets.len());
+        if with_sets {
+            assert_eq!(nsets.iter().find(|(n, _)| n == "jaw").unwrap().1.len(), 59);
+        }
+    }
+}
+
+#[test]
+fn muscles_attach_21_sets_and_the_fibres() {
+    let mut m = read(&hex_path());
+    muscles::attach_muscles(&mut m, &muscles_path()).unwrap();
+    assert_eq!(m.element_sets.len(), 21);
+    let s = stats("tongue-fe-mesh/mesh_stats.json");
+    for mu in s["muscles"].as_array().unwrap() {
+        let name = mu["name"].as_str().unwrap();
+        assert_eq!(m.element_sets[name].len() as u64, mu["n_cells"].as_u64().unwrap(), "{name}");
+    }
+    // The sets agree with the muscle_bitmask cell data of tongue_hex.vtk.
+    let bits = &array(&m.cell_data, "muscle_bitmask").values;
+    for (b, mu) in s["muscles"].as_array().unwrap().iter().enumerate() {
+        let from_bits: Vec<u32> = (0..740).filter(|&c| (bits[c as usize] as u64 >> b) & 1 == 1).collect();
+        assert_eq!(m.element_sets[mu["name"].as_str().unwrap()], from_bits);
+    }
+    assert_eq!(m.node_sets["jaw"].len(), 59);
+    assert_eq!(m.node_sets["hyoid"].len(), 56);
+    // The fibres equal tongue_fibres.vtk.
+    let f = vtk::read_polylines(&data("tongue-fe-mesh/tongue_fibres.vtk")).unwrap();
+    let p = m.polylines.as_ref().unwrap();
+    assert_eq!(p.lines.len(), 308);
+    assert_eq!(p.lines, f.lines);
+    assert_eq!(p.line_data[0].values, f.line_data[0].values);
+    for (a, b) in p.points.iter().zip(&f.points) {
+        for k in 0..3 {
+            assert!((a[k] - b[k]).abs() <= 1e-9, "{a:?} {b:?}");
+        }
+    }
+    // Validation: a mesh with fewer cells than the file names is refused.
+    let mut small = m.clone();
+    small.cells.truncate(100);
+    small.cell_data.clear();
+    small.element_sets.clear();
+    let e = muscles::attach_muscles(&mut small, &muscles_path()).unwrap_err();
+    assert!(e.to_string().contains("does not exist"), "{e}");
+}
+
+#[test]
+fn muscles_map_onto_the_mixed_mesh_through_parent_hex() {
+    let mut m = read(&mixed_path());
+    muscles::attach_muscles_via(&mut m, &muscles_path(), "parent_hex").unwrap();
+    assert_eq!(m.element_sets.len(), 21);
+    // Cells per muscle from tongue-fe-mesh-mixed/PROVENANCE.md (each side).
+    for (prefix, n) in [
+        ("GGP", 117),
+        ("GGM", 31),
+        ("GGA", 77),
+        ("STY", 83),
+        ("GH", 67),
+        ("MH", 48),
+        ("HG", 72),
+        ("VERT", 514),
+        ("TRANS", 683),
+        ("IL", 49),
+    ] {
+        for side in ["_L", "_R"] {
+            assert_eq!(m.element_sets[&format!("{prefix}{side}")].len(), n, "{prefix}{side}");
+        }
+    }
+    assert_eq!(m.element_sets["SL"].len(), 650);
+    assert_eq!(m.polylines.as_ref().unwrap().points.len(), 948);
+}
+
+#[test]
+fn cli_convert_ansys_to_vtu_with_muscles() {
+    let out = temp("vtu");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+        .arg("convert")
+        .arg(data("tongue-fe-mesh/original/tongue.node"))
+        .arg(&out)
+        .args(["--ansys-scale", "1000", "--muscles"])
+        .arg(muscles_path())
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(stdout.contains("946 nodes, 740 cells (740 Hexahedron), 21 element sets"), "{stdout}");
+    let m = read(&out);
+    let _ = std::fs::remove_file(&out);
+    let mut want = read(&hex_path());
+    muscles::attach_muscles(&mut want, &muscles_path()).unwrap();
+    assert_eq!(m.cells, want.cells);
+    assert_eq!(m.element_sets, want.element_sets);
+    assert_eq!(m.node_sets, want.node_sets);
+    for (p, q) in m.points.iter().zip(&want.points) {
+        for k in 0..3 {
+            assert!((p[k] - q[k]).abs() <= 1e-9);
+        }
+    }
+}
+
+#[test]
+fn cli_convert_errors_are_one_line() {
+    let bad = temp("vtk");
+    std::fs::write(&bad, format!("{HEAD}POINTS 2 double\n0 0 0\n1 x 0\n")).unwrap();
+    for args in [
+        vec![bad.clone(), temp("vtu")],
+        vec![hex_path(), temp("xyz")],
+        vec![data("tongue-fe-mesh/missing.vtk"), temp("vtu")],
+    ] {
+        let run = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+            .arg("convert")
+            .args(&args)
+            .output()
+            .unwrap();
+        assert_eq!(run.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&run.stderr);
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(err.starts_with("atlasmorph: "), "{err}");
+    }
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+        .arg("convert")
+        .args([&bad, &temp("vtu")])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("line 7") && err.contains("'x'"), "{err}");
+    let _ = std::fs::remove_file(bad);
 }

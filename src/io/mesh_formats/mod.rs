@@ -2,10 +2,17 @@
 //!
 //! One file per format; [`read_mesh`] / [`write_mesh`] choose the format by the file extension:
 //!
-//! | extension | format | read | write |
-//! |---|---|---|---|
-//! | `.vtk` | VTK legacy `UNSTRUCTURED_GRID` (ASCII/BINARY), [`vtk`] | yes | yes |
-//! | `.vtu` | VTK XML unstructured grid (ascii, base64, appended raw/base64, zlib), [`vtu`] | yes | yes |
+//! | extension | format | read | write | keeps | cannot carry |
+//! |---|---|---|---|---|---|
+//! | `.vtk` | VTK legacy `UNSTRUCTURED_GRID` ASCII/BINARY, `POLYDATA` lines; [`vtk`] | yes | yes | points, cells, all data with type, sets (as arrays), directions (`NORMALS`) | polylines (separate POLYDATA file: [`vtk::write_polylines`]) |
+//! | `.vtu` | VTK XML, ascii / base64 / appended raw or base64, zlib; [`vtu`] | yes | yes | as `.vtk` | polylines |
+//! | `.node` + `.elem` | ANSYS lists, coordinates × [`ReadOptions::ansys_scale`]; [`ansys`] | yes | yes | points, cells, ANSYS ids and attributes | sets, other data, polylines |
+//! | `.json` | the [`Mesh`] model; [`json`] | yes | yes | everything | — |
+//! | `.msh` | Gmsh ASCII 4.1 (read/write), 2.2 (read); [`gmsh`] | yes | yes | points, cells, sets (physical groups), data values | data types (Float64), directions, polylines |
+//! | `.inp` | Abaqus `*NODE`/`*ELEMENT`/`*NSET`/`*ELSET`; [`abaqus`] | yes | yes | points, cells, sets | data, polylines |
+//! | `.feb` | FEBio 4.0; [`febio`] | no | yes | points, cells (ids in written order), sets | data, polylines |
+//!
+//! Muscle element sets and fibres come from a separate file: [`muscles::attach_muscles`].
 //!
 //! Element and node sets have no native place in VTK files; the VTK writers store each set as a
 //! `UInt8` 0/1 array named `elset:NAME` (cell data) or `nset:NAME` (point data), and the readers turn
@@ -15,6 +22,12 @@
 //! file and the line (text formats) or byte offset (binary and XML) and the problem, never a panic,
 //! and counts are checked against the input size before anything is allocated.
 
+pub mod abaqus;
+pub mod ansys;
+pub mod febio;
+pub mod gmsh;
+pub mod json;
+pub mod muscles;
 pub(crate) mod text;
 pub mod vtk;
 pub mod vtu;
@@ -140,6 +153,16 @@ pub enum MeshFormat {
     Vtk,
     /// VTK XML `.vtu`.
     Vtu,
+    /// ANSYS `.node` + `.elem` (either path names the pair).
+    Ansys,
+    /// The model as JSON `.json`.
+    Json,
+    /// Gmsh `.msh`.
+    Gmsh,
+    /// Abaqus `.inp`.
+    Abaqus,
+    /// FEBio `.feb` (write only).
+    Febio,
 }
 
 impl MeshFormat {
@@ -149,9 +172,16 @@ impl MeshFormat {
         match ext.as_str() {
             "vtk" => Ok(MeshFormat::Vtk),
             "vtu" => Ok(MeshFormat::Vtu),
+            "node" | "elem" => Ok(MeshFormat::Ansys),
+            "json" => Ok(MeshFormat::Json),
+            "msh" => Ok(MeshFormat::Gmsh),
+            "inp" => Ok(MeshFormat::Abaqus),
+            "feb" => Ok(MeshFormat::Febio),
             _ => Err(MeshFormatError::Format {
                 file: path.display().to_string(),
-                msg: format!("unknown mesh file extension '{ext}' (known: .vtk, .vtu)"),
+                msg: format!(
+                    "unknown mesh file extension '{ext}' (known: .vtk, .vtu, .node/.elem, .json, .msh, .inp, .feb)"
+                ),
             }),
         }
     }
@@ -162,6 +192,11 @@ pub fn read_mesh(path: &Path, opts: &ReadOptions) -> Result<Mesh, MeshFormatErro
     match MeshFormat::from_path(path)? {
         MeshFormat::Vtk => vtk::read_vtk(path, opts),
         MeshFormat::Vtu => vtu::read_vtu(path, opts),
+        MeshFormat::Ansys => ansys::read_ansys(path, opts),
+        MeshFormat::Json => json::read_json(path),
+        MeshFormat::Gmsh => gmsh::read_gmsh(path, opts),
+        MeshFormat::Abaqus => abaqus::read_abaqus(path, opts),
+        MeshFormat::Febio => Err(febio_unreadable(&path.display().to_string())),
     }
 }
 
@@ -175,6 +210,14 @@ pub fn read_mesh_bytes(
     match format {
         MeshFormat::Vtk => vtk::read_vtk_bytes(bytes, name, opts),
         MeshFormat::Vtu => vtu::read_vtu_bytes(bytes, name, opts),
+        MeshFormat::Json => json::read_json_bytes(bytes, name),
+        MeshFormat::Gmsh => gmsh::read_gmsh_bytes(bytes, name, opts),
+        MeshFormat::Abaqus => abaqus::read_abaqus_bytes(bytes, name, opts),
+        MeshFormat::Febio => Err(febio_unreadable(name)),
+        MeshFormat::Ansys => Err(MeshFormatError::Format {
+            file: name.to_string(),
+            msg: "an ANSYS mesh is two files; use ansys::read_ansys_bytes(node, elem, ..)".into(),
+        }),
     }
 }
 
@@ -183,7 +226,16 @@ pub fn write_mesh(path: &Path, mesh: &Mesh) -> Result<(), MeshFormatError> {
     match MeshFormat::from_path(path)? {
         MeshFormat::Vtk => vtk::write_vtk(path, mesh),
         MeshFormat::Vtu => vtu::write_vtu(path, mesh),
+        MeshFormat::Ansys => ansys::write_ansys(path, mesh),
+        MeshFormat::Json => json::write_json(path, mesh),
+        MeshFormat::Gmsh => gmsh::write_gmsh(path, mesh),
+        MeshFormat::Abaqus => abaqus::write_abaqus(path, mesh),
+        MeshFormat::Febio => febio::write_febio(path, mesh),
     }
+}
+
+fn febio_unreadable(file: &str) -> MeshFormatError {
+    MeshFormatError::Format { file: file.to_string(), msg: "FEBio .feb files are written, not read".into() }
 }
 
 /// Read a whole file.
