@@ -64,7 +64,13 @@ fn elements_match_vtk_mesh_quality() {
             "pyramid" => {
                 seen[1] += 1;
                 let p = points::<5>(&e["points"]);
-                close(pyramid_scaled_jacobian(&p), want("scaled_jacobian"), rtol, atol, &format!("{name} SJ"));
+                close(
+                    pyramid_scaled_jacobian(&p),
+                    want("scaled_jacobian"),
+                    rtol,
+                    atol,
+                    &format!("{name} SJ"),
+                );
                 close(pyramid_jacobian(&p), want("jacobian"), rtol, atol, &format!("{name} jacobian"));
             }
             "wedge" => {
@@ -77,7 +83,13 @@ fn elements_match_vtk_mesh_quality() {
             "hexahedron" => {
                 seen[3] += 1;
                 let p = points::<8>(&e["points"]);
-                close(hexahedron_scaled_jacobian(&p), want("scaled_jacobian"), rtol, atol, &format!("{name} SJ"));
+                close(
+                    hexahedron_scaled_jacobian(&p),
+                    want("scaled_jacobian"),
+                    rtol,
+                    atol,
+                    &format!("{name} SJ"),
+                );
                 close(hexahedron_jacobian(&p), want("jacobian"), rtol, atol, &format!("{name} jacobian"));
                 // Verdict returns -1e30 when the largest corner detJ is <= 0; we return -1 (the
                 // reference rule) and clip to [-1, 1].
@@ -163,7 +175,8 @@ fn compare_with_reference(mesh_rel: &str, reference_rel: &str) {
     // Table 1: irregular count and histogram (counts and percent).
     let jr = &r["jr"];
     assert_eq!(summary.irregular as u64, jr["irregular_count"].as_u64().unwrap());
-    let labels: Vec<&str> = jr["histogram_bins"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    let labels: Vec<&str> =
+        jr["histogram_bins"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
     assert_eq!(labels.len(), 6);
     for (i, label) in labels.iter().enumerate() {
         let lo = if i == 0 { f64::NEG_INFINITY } else { HISTOGRAM_EDGES[i] };
@@ -184,9 +197,21 @@ fn compare_with_reference(mesh_rel: &str, reference_rel: &str) {
         let what = |m: &str| format!("{kind_name} {m}");
         check_stats(&es.iter().map(|e| e.table1_value()).collect::<Vec<_>>(), &want["jr"], &what("JR/Q"));
         assert_eq!(es.iter().filter(|e| e.irregular).count() as u64, want["irregular"].as_u64().unwrap());
-        check_stats(&es.iter().map(|e| e.aspect_ratio).collect::<Vec<_>>(), &want["edge_ratio_np"], &what("edge ratio"));
-        check_stats(&es.iter().map(|e| e.max_corner_angle_deg).collect::<Vec<_>>(), &want["max_corner_angle"], &what("max angle"));
-        check_stats(&es.iter().map(|e| e.min_corner_angle_deg).collect::<Vec<_>>(), &want["min_corner_angle"], &what("min angle"));
+        check_stats(
+            &es.iter().map(|e| e.aspect_ratio).collect::<Vec<_>>(),
+            &want["edge_ratio_np"],
+            &what("edge ratio"),
+        );
+        check_stats(
+            &es.iter().map(|e| e.max_corner_angle_deg).collect::<Vec<_>>(),
+            &want["max_corner_angle"],
+            &what("max angle"),
+        );
+        check_stats(
+            &es.iter().map(|e| e.min_corner_angle_deg).collect::<Vec<_>>(),
+            &want["min_corner_angle"],
+            &what("min angle"),
+        );
     }
 
     // Table 2: aspect ratio and corner angle, pooled.
@@ -201,7 +226,11 @@ fn compare_with_reference(mesh_rel: &str, reference_rel: &str) {
     assert_eq!(s_ca.warnings as u64, ca["warnings"].as_u64().unwrap(), "corner angle warnings");
     assert_eq!(s_ca.errors as u64, ca["errors"].as_u64().unwrap(), "corner angle errors");
     close(s_ca.max, ca["max_summary"]["max"].as_f64().unwrap(), RT, 0.0, "corner angle max");
-    check_stats(&recs.iter().map(|e| e.min_corner_angle_deg).collect::<Vec<_>>(), &ca["min_summary"], "min angle");
+    check_stats(
+        &recs.iter().map(|e| e.min_corner_angle_deg).collect::<Vec<_>>(),
+        &ca["min_summary"],
+        "min angle",
+    );
 
     // Verdict's figures, per kind, from the element functions.
     let mut sj_all = Vec::new();
@@ -235,9 +264,14 @@ fn compare_with_reference(mesh_rel: &str, reference_rel: &str) {
                 check_stats(&ar, &v["aspect_ratio"], &what("aspect ratio"));
                 let inv_q: Vec<f64> = by_kind(kind).iter().map(|e| 1.0 / e.tetra_q.unwrap()).collect();
                 check_stats(&inv_q, &v["aspect_ratio"], &what("1/Q"));
-                check_stats(&cells.iter().map(|p| tetra_edge_ratio(&t4(p))).collect::<Vec<_>>(), &v["edge_ratio"], &what("edge ratio"));
+                check_stats(
+                    &cells.iter().map(|p| tetra_edge_ratio(&t4(p))).collect::<Vec<_>>(),
+                    &v["edge_ratio"],
+                    &what("edge ratio"),
+                );
                 let dih: Vec<[f64; 6]> = cells.iter().map(|p| tetra_dihedral_angles(&t4(p))).collect();
-                let dmin: Vec<f64> = dih.iter().map(|d| d.iter().copied().fold(f64::INFINITY, f64::min)).collect();
+                let dmin: Vec<f64> =
+                    dih.iter().map(|d| d.iter().copied().fold(f64::INFINITY, f64::min)).collect();
                 let dmax: Vec<f64> = dih.iter().map(|d| d.iter().copied().fold(0.0, f64::max)).collect();
                 check_stats(&dmin, &r["by_type"]["tetra"]["dihedral_min"], "tet dihedral min");
                 check_stats(&dmax, &r["by_type"]["tetra"]["dihedral_max"], "tet dihedral max");
@@ -283,7 +317,10 @@ fn tongue_hex_matches_quality_reference() {
 
 #[test]
 fn tongue_mixed_matches_quality_reference() {
-    compare_with_reference("tongue-fe-mesh-mixed/tongue_mixed.vtk", "tongue-fe-mesh-mixed/quality_reference.json");
+    compare_with_reference(
+        "tongue-fe-mesh-mixed/tongue_mixed.vtk",
+        "tongue-fe-mesh-mixed/quality_reference.json",
+    );
 }
 
 #[test]
@@ -330,7 +367,8 @@ fn sheared_tongue() -> Mesh {
 fn repair_fixes_the_inverted_tongue_elements_with_small_moves() {
     let mut m = sheared_tongue();
     let before = element_qualities(&m).unwrap();
-    let inverted: Vec<usize> = before.iter().enumerate().filter(|(_, e)| e.irregular).map(|(i, _)| i).collect();
+    let inverted: Vec<usize> =
+        before.iter().enumerate().filter(|(_, e)| e.irregular).map(|(i, _)| i).collect();
     assert_eq!(inverted, vec![32, 34, 402, 404]);
     let points_before = m.points.clone();
     let r = repair(&mut m, &RepairParams::default()).unwrap();

@@ -61,7 +61,10 @@ pub fn tables(name: &str, s: &QualitySummary, tol: &QualityTolerances) -> String
         "elements: {} (tetra {}, pyramid {}, wedge {}, hexahedron {})\n",
         e.total, e.tetra, e.pyramid, e.wedge, e.hexahedron
     );
-    let _ = writeln!(out, "Table 1. Mesh quality distribution: JR (pyramids, wedges, hexahedra) and Q (tetrahedra)");
+    let _ = writeln!(
+        out,
+        "Table 1. Mesh quality distribution: JR (pyramids, wedges, hexahedra) and Q (tetrahedra)"
+    );
     let _ = writeln!(
         out,
         "  {:>13}  {:>8} {:>9} {:>8} {:>8} {:>8} {:>8}   (% of elements)",
@@ -78,7 +81,8 @@ pub fn tables(name: &str, s: &QualitySummary, tol: &QualityTolerances) -> String
         "Table 2. Aspect ratio (warning > {}, error > {:e}) and maximum corner angle (warning > {}°, error > {}°)",
         tol.aspect_ratio_warning, tol.aspect_ratio_error, tol.corner_angle_warning_deg, tol.corner_angle_error_deg
     );
-    let _ = writeln!(out, "  {:<22} {:>9} {:>9} {:>14} {:>12}", "", "warnings", "errors", "warn+err (%)", "max");
+    let _ =
+        writeln!(out, "  {:<22} {:>9} {:>9} {:>14} {:>12}", "", "warnings", "errors", "warn+err (%)", "max");
     tolerance_row(&mut out, "aspect ratio", &s.aspect_ratio, e.total);
     tolerance_row(&mut out, "max corner angle (deg)", &s.max_corner_angle_deg, e.total);
     let _ = writeln!(out, "  (warnings count every element above the warning tolerance, errors included)\n");

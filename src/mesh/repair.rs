@@ -178,7 +178,7 @@ impl NodeProblem<'_> {
         let mut s = Score { irregular: 0, min_reg: f64::INFINITY };
         for &c in self.incident {
             let r = cell_regularity(points, &self.mesh.cells[c as usize]);
-            s.irregular += usize::from(!(r > 0.0));
+            s.irregular += usize::from(r <= 0.0 || r.is_nan());
             s.min_reg = s.min_reg.min(r);
         }
         points[self.node] = keep;
@@ -240,7 +240,13 @@ impl NodeProblem<'_> {
 
     /// Shortest move along `start → x` that still meets the goal (bisection on the fraction).
     fn shrink(&self, points: &mut [V3], start: V3, x: V3, goal: &dyn Fn(&Score) -> bool) -> (V3, Score) {
-        let at = |t: f64| [start[0] + t * (x[0] - start[0]), start[1] + t * (x[1] - start[1]), start[2] + t * (x[2] - start[2])];
+        let at = |t: f64| {
+            [
+                start[0] + t * (x[0] - start[0]),
+                start[1] + t * (x[1] - start[1]),
+                start[2] + t * (x[2] - start[2]),
+            ]
+        };
         let (mut lo, mut hi) = (0.0, 1.0);
         for _ in 0..40 {
             let mid = 0.5 * (lo + hi);
@@ -266,7 +272,10 @@ fn count_irregular(mesh: &Mesh, points: &[V3]) -> Vec<u32> {
         .par_iter()
         .enumerate()
         .with_min_len(1024)
-        .filter(|(_, c)| !(cell_regularity(points, c) > 0.0))
+        .filter(|(_, c)| {
+            let r = cell_regularity(points, c);
+            r <= 0.0 || r.is_nan()
+        })
         .map(|(i, _)| i as u32)
         .collect()
 }
@@ -315,7 +324,9 @@ pub fn repair(mesh: &mut Mesh, params: &RepairParams) -> Result<RepairReport, Re
                 if cell_regularity(&points, &c) > 0.0 {
                     continue; // fixed by an earlier move
                 }
-                if let Some((node, x)) = best_node_move(mesh, &inc, &mut points, &original, &shortest, &c, params) {
+                if let Some((node, x)) =
+                    best_node_move(mesh, &inc, &mut points, &original, &shortest, &c, params)
+                {
                     points[node] = x;
                     progress = true;
                 }
@@ -348,7 +359,13 @@ pub fn repair(mesh: &mut Mesh, params: &RepairParams) -> Result<RepairReport, Re
 /// original position if that does not raise the number of irregular cells around it, else is
 /// pulled back towards it as far as its cells stay as regular as they are (bisection). So a failed
 /// attempt leaves no stray moves, and a two-node fix keeps only what it needs.
-fn undo_useless_moves(mesh: &Mesh, inc: &Incidence, points: &mut [V3], original: &[V3], params: &RepairParams) {
+fn undo_useless_moves(
+    mesh: &Mesh,
+    inc: &Incidence,
+    points: &mut [V3],
+    original: &[V3],
+    params: &RepairParams,
+) {
     let mut moved: Vec<(f64, usize)> = (0..points.len())
         .filter_map(|i| {
             let d = dist(points[i], original[i]);
@@ -357,7 +374,8 @@ fn undo_useless_moves(mesh: &Mesh, inc: &Incidence, points: &mut [V3], original:
         .collect();
     moved.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
     for (_, node) in moved {
-        let problem = NodeProblem { mesh, incident: inc.of(node), node, origin: original[node], radius: f64::INFINITY };
+        let problem =
+            NodeProblem { mesh, incident: inc.of(node), node, origin: original[node], radius: f64::INFINITY };
         let now = problem.score(points, points[node]);
         let back = problem.score(points, original[node]);
         if back.irregular <= now.irregular {
@@ -394,7 +412,7 @@ fn best_node_move(
             origin: original[node],
             radius: params.max_move_fraction * shortest[node],
         };
-        if !(problem.radius > 0.0) {
+        if problem.radius <= 0.0 || problem.radius.is_nan() {
             continue;
         }
         let start = points[node];
@@ -468,14 +486,17 @@ mod tests {
         let mut m = two_cubes();
         let before = m.clone();
         let r = repair(&mut m, &RepairParams::default()).unwrap();
-        assert_eq!(r, RepairReport {
-            irregular_before: 0,
-            irregular_after: 0,
-            nodes_moved: 0,
-            max_move_mm: 0.0,
-            mean_move_mm: 0.0,
-            repaired: true
-        });
+        assert_eq!(
+            r,
+            RepairReport {
+                irregular_before: 0,
+                irregular_after: 0,
+                nodes_moved: 0,
+                max_move_mm: 0.0,
+                mean_move_mm: 0.0,
+                repaired: true
+            }
+        );
         assert_eq!(m, before);
     }
 
@@ -490,7 +511,11 @@ mod tests {
             [1.0, 1.0, 1.0],
             [0.0, 1.0, 1.0],
         ];
-        Mesh { points, cells: vec![Cell::new(CellKind::Hexahedron, &[0, 1, 2, 3, 4, 5, 6, 7]).unwrap()], ..Default::default() }
+        Mesh {
+            points,
+            cells: vec![Cell::new(CellKind::Hexahedron, &[0, 1, 2, 3, 4, 5, 6, 7]).unwrap()],
+            ..Default::default()
+        }
     }
 
     #[test]

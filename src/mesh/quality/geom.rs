@@ -110,7 +110,7 @@ pub(crate) fn edge_ratio(p: &[V3], edges: &[[usize; 2]]) -> f64 {
         lo = lo.min(l2);
         hi = hi.max(l2);
     }
-    if !(lo >= VERDICT_DBL_MIN) {
+    if lo < VERDICT_DBL_MIN || lo.is_nan() {
         return VERDICT_DBL_MAX;
     }
     fix_range((hi / lo).sqrt())
@@ -119,7 +119,7 @@ pub(crate) fn edge_ratio(p: &[V3], edges: &[[usize; 2]]) -> f64 {
 /// Running extremes of face-corner angles without a trigonometric call per corner.
 ///
 /// A corner angle is `atan2(y, x)` mapped to `[0°, 360°)`; it is tracked by a key that is monotone
-/// in the angle (`1 − cos` for `y ≥ 0`, `3 + cos` for `y < 0`, with `cos = x / hypot(x, y)`), and
+/// in the angle (`1 − cos` for `y ≥ 0`, `3 + cos` for `y < 0`, with `cos = x / √(x² + y²)`), and
 /// only the extreme corners are converted to degrees at the end.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct CornerAngles {
@@ -137,22 +137,29 @@ impl CornerAngles {
         Self { max_key: -1.0, max_xy: (1.0, 0.0), min_key: 5.0, min_xy: (1.0, 0.0) }
     }
 
+    /// Record a corner with `x = r cos θ`, `r > 0` known; `y(·)` gives `r sin θ` and is only
+    /// evaluated when the corner is a new extreme (a cross product saved on most triangle corners).
     #[inline(always)]
-    fn push(&mut self, x: f64, y: f64) {
-        let r = x.hypot(y);
-        let (key, xy) = if r > 0.0 {
-            let c = x / r;
-            (if y >= 0.0 { 1.0 - c } else { 3.0 + c }, (x, y))
-        } else {
-            (0.0, (1.0, 0.0))
-        };
+    fn push_with(&mut self, x: f64, r: f64, positive: bool, y: impl Fn() -> f64) {
+        let c = x / r;
+        let key = if positive { 1.0 - c } else { 3.0 + c };
         if key > self.max_key {
             self.max_key = key;
-            self.max_xy = xy;
+            self.max_xy = (x, y());
         }
         if key < self.min_key {
             self.min_key = key;
-            self.min_xy = xy;
+            self.min_xy = (x, y());
+        }
+    }
+
+    #[inline(always)]
+    fn push(&mut self, x: f64, y: f64) {
+        let r = (x * x + y * y).sqrt();
+        if r > 0.0 {
+            self.push_with(x, r, y >= 0.0, || y);
+        } else {
+            self.push_with(1.0, 1.0, true, || 0.0);
         }
     }
 
@@ -164,11 +171,19 @@ impl CornerAngles {
         for i in 0..3 {
             let u = sub(pts[(i + 1) % 3], pts[i]);
             let v = sub(pts[(i + 2) % 3], pts[i]);
-            if norm2(u) == 0.0 || norm2(v) == 0.0 {
-                self.push(STRAIGHT.0, STRAIGHT.1);
-            } else {
-                self.push(dot(u, v), norm(cross(u, v)));
-            }
+            self.triangle_corner(u, v, norm2(u), norm2(v));
+        }
+    }
+
+    /// One triangle corner between edge vectors `u` and `v` with squared lengths `lu2`, `lv2`.
+    #[inline(always)]
+    pub(crate) fn triangle_corner(&mut self, u: V3, v: V3, lu2: f64, lv2: f64) {
+        let l2 = lu2 * lv2;
+        if l2 == 0.0 {
+            self.push(STRAIGHT.0, STRAIGHT.1);
+        } else {
+            // |u·v|² + |u×v|² = |u|²|v|²: the key needs no cross product.
+            self.push_with(dot(u, v), l2.sqrt(), true, || norm(cross(u, v)));
         }
     }
 

@@ -9,20 +9,8 @@ use super::ElementQuality;
 use crate::mesh::CellKind;
 
 /// The 12 edges (bottom, top, vertical), Verdict's order.
-pub const HEXAHEDRON_EDGES: [[usize; 2]; 12] = [
-    [0, 1],
-    [1, 2],
-    [2, 3],
-    [3, 0],
-    [4, 5],
-    [5, 6],
-    [6, 7],
-    [7, 4],
-    [0, 4],
-    [1, 5],
-    [2, 6],
-    [3, 7],
-];
+pub const HEXAHEDRON_EDGES: [[usize; 2]; 12] =
+    [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]];
 
 /// The 6 quad faces, VTK order.
 pub const HEXAHEDRON_FACES: [[usize; 4]; 6] =
@@ -142,7 +130,7 @@ pub fn hexahedron_quality(p: &[V3; 8]) -> ElementQuality {
         aspect_ratio: hexahedron_edge_ratio(p),
         max_corner_angle_deg: angles.max_deg(),
         min_corner_angle_deg: angles.min_deg(),
-        irregular: !(jr > 0.0),
+        irregular: jr <= 0.0 || jr.is_nan(),
     }
 }
 

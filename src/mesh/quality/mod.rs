@@ -104,11 +104,8 @@ pub(crate) fn check_mesh(mesh: &Mesh) -> Result<(), QualityError> {
     if let Some(i) = mesh.points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
         return Err(MeshError::NotFinite(i).into());
     }
-    let bad = mesh
-        .cells
-        .par_iter()
-        .enumerate()
-        .find_first(|(_, c)| c.nodes().iter().any(|&v| v as usize >= n));
+    let bad =
+        mesh.cells.par_iter().enumerate().find_first(|(_, c)| c.nodes().iter().any(|&v| v as usize >= n));
     if let Some((cell, c)) = bad {
         let node = c.nodes().iter().copied().find(|&v| v as usize >= n).unwrap_or(0);
         return Err(MeshError::NodeOutOfRange { cell, node, n_points: n }.into());

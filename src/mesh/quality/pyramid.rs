@@ -10,16 +10,13 @@
 //! sampling points are `f` at the four base corners (= detJ there) and `f` at `(ξ, η) = (0, 0)` — the
 //! apex value with the vanishing factor divided out.
 
-use super::geom::{
-    add, det3, edge_ratio, jacobian_ratio, scale, sub, CornerAngles, V3,
-};
+use super::geom::{add, det3, edge_ratio, jacobian_ratio, scale, sub, CornerAngles, V3};
 use super::tetra::{tetra_jacobian, tetra_scaled_jacobian};
 use super::ElementQuality;
 use crate::mesh::CellKind;
 
 /// The 8 edges (4 base, then the 4 to the apex), Verdict's order.
-pub const PYRAMID_EDGES: [[usize; 2]; 8] =
-    [[0, 1], [1, 2], [2, 3], [3, 0], [0, 4], [1, 4], [2, 4], [3, 4]];
+pub const PYRAMID_EDGES: [[usize; 2]; 8] = [[0, 1], [1, 2], [2, 3], [3, 0], [0, 4], [1, 4], [2, 4], [3, 4]];
 
 /// The 4 tetrahedra Verdict splits a pyramid into (`make_pyramid_tets`).
 const VERDICT_TETS: [[usize; 4]; 4] = [[0, 1, 2, 4], [0, 2, 3, 4], [0, 1, 3, 4], [1, 2, 3, 4]];
@@ -51,10 +48,7 @@ pub fn pyramid_jacobian_ratio(p: &[V3; 5]) -> f64 {
 /// Verdict's pyramid Jacobian: the minimum [`tetra_jacobian`] of the four tetrahedra
 /// (0,1,2,4), (0,2,3,4), (0,1,3,4), (1,2,3,4) (mm³). Source: Verdict `pyramid_jacobian`.
 pub fn pyramid_jacobian(p: &[V3; 5]) -> f64 {
-    VERDICT_TETS
-        .iter()
-        .map(|t| tetra_jacobian(&t.map(|i| p[i])))
-        .fold(f64::INFINITY, f64::min)
+    VERDICT_TETS.iter().map(|t| tetra_jacobian(&t.map(|i| p[i]))).fold(f64::INFINITY, f64::min)
 }
 
 /// Verdict's pyramid scaled Jacobian: `m = √2 · min_k SJ(tet_k)` over the four tetrahedra of
@@ -63,11 +57,9 @@ pub fn pyramid_jacobian(p: &[V3; 5]) -> f64 {
 ///
 /// Source: Verdict `pyramid_scaled_jacobian` (VTK 9.7's Verdict).
 pub fn pyramid_scaled_jacobian(p: &[V3; 5]) -> f64 {
-    let m = VERDICT_TETS
-        .iter()
-        .map(|t| tetra_scaled_jacobian(&t.map(|i| p[i])))
-        .fold(f64::INFINITY, f64::min);
-    if !(m > 0.0) {
+    let m =
+        VERDICT_TETS.iter().map(|t| tetra_scaled_jacobian(&t.map(|i| p[i]))).fold(f64::INFINITY, f64::min);
+    if m <= 0.0 || m.is_nan() {
         return 0.0;
     }
     let m = m * 2.0f64.sqrt();
@@ -118,7 +110,7 @@ pub fn pyramid_quality(p: &[V3; 5]) -> ElementQuality {
         aspect_ratio: pyramid_edge_ratio(p),
         max_corner_angle_deg: angles.max_deg(),
         min_corner_angle_deg: angles.min_deg(),
-        irregular: !(jr > 0.0),
+        irregular: jr <= 0.0 || jr.is_nan(),
     }
 }
 

@@ -161,7 +161,11 @@ impl TolAcc {
         }
     }
     fn finish(self) -> Option<ToleranceCounts> {
-        (self.n > 0).then_some(ToleranceCounts { max: self.max, warnings: self.warnings, errors: self.errors })
+        (self.n > 0).then_some(ToleranceCounts {
+            max: self.max,
+            warnings: self.warnings,
+            errors: self.errors,
+        })
     }
 }
 

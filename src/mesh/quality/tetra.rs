@@ -2,8 +2,8 @@
 //! points towards node 3 (positive volume). Coordinates LPS mm.
 
 use super::geom::{
-    cross, det3, edge_ratio, fix_range, jacobian_ratio, norm, norm2, sub, CornerAngles, V3,
-    VERDICT_DBL_MAX, VERDICT_DBL_MIN,
+    cross, det3, edge_ratio, fix_range, jacobian_ratio, norm, norm2, sub, CornerAngles, V3, VERDICT_DBL_MAX,
+    VERDICT_DBL_MIN,
 };
 use super::ElementQuality;
 use crate::mesh::CellKind;
@@ -141,19 +141,53 @@ pub fn tetra_dihedral_angles(p: &[V3; 4]) -> [f64; 6] {
 /// Every metric of one tetrahedron (see [`ElementQuality`]). The Table 1 value is [`tetra_q`];
 /// the Jacobian ratio of a linear tetrahedron is 1 (or −1 when inverted or flat), as the paper notes.
 pub fn tetra_quality(p: &[V3; 4]) -> ElementQuality {
-    let jac = tetra_jacobian(p);
-    let q = tetra_q(p);
-    let angles = corner_angles(p);
+    // One set of edge vectors for every metric (the same floating-point operations, hence the same
+    // values, as the separate functions above).
+    let e = TETRA_EDGES.map(|[a, b]| sub(p[b], p[a]));
+    let l = e.map(norm2);
+    let neg = |v: V3| [-v[0], -v[1], -v[2]];
+    let jac = det3(e[0], neg(e[2]), e[3]);
+    let s = [cross(e[0], e[3]), cross(e[1], e[4]), cross(e[2], e[5]), cross(neg(e[2]), e[0])]
+        .iter()
+        .map(|c| 0.5 * norm(*c))
+        .sum::<f64>();
+    let (lo, hi) = l.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+    let lmax = hi.sqrt();
+    let q = if s > 0.0 && lmax > 0.0 { 6f64.sqrt() * jac / (s * lmax) } else { 0.0 };
+    let prods = [l[0] * l[2] * l[3], l[0] * l[1] * l[4], l[1] * l[2] * l[5], l[3] * l[4] * l[5]];
+    let lp = prods.iter().copied().fold(0.0, f64::max).sqrt().max(jac.abs());
+    let sj = if lp < VERDICT_DBL_MIN { 0.0 } else { 2f64.sqrt() * jac / lp };
+    let er = if lo >= VERDICT_DBL_MIN { fix_range((hi / lo).sqrt()) } else { VERDICT_DBL_MAX };
+    // Face corners as (edge, negated) pairs, faces in TETRA_FACES order.
+    const CORNERS: [[(usize, bool); 2]; 12] = [
+        [(0, false), (3, false)],
+        [(4, false), (0, true)],
+        [(3, true), (4, true)],
+        [(1, false), (4, false)],
+        [(5, false), (1, true)],
+        [(4, true), (5, true)],
+        [(2, false), (5, false)],
+        [(3, false), (2, true)],
+        [(5, true), (3, true)],
+        [(2, true), (0, false)],
+        [(1, true), (2, false)],
+        [(0, true), (1, false)],
+    ];
+    let mut angles = CornerAngles::new();
+    let pick = |(i, n): (usize, bool)| if n { neg(e[i]) } else { e[i] };
+    for [a, b] in CORNERS {
+        angles.triangle_corner(pick(a), pick(b), l[a.0], l[b.0]);
+    }
     ElementQuality {
         kind: CellKind::Tetra,
         min_corner_jacobian: jac,
         jacobian_ratio: jacobian_ratio(&[jac]),
         tetra_q: Some(q),
-        scaled_jacobian: tetra_scaled_jacobian(p),
-        aspect_ratio: tetra_edge_ratio(p),
+        scaled_jacobian: sj,
+        aspect_ratio: er,
         max_corner_angle_deg: angles.max_deg(),
         min_corner_angle_deg: angles.min_deg(),
-        irregular: !(q > 0.0),
+        irregular: q <= 0.0 || q.is_nan(),
     }
 }
 
@@ -186,7 +220,15 @@ mod tests {
             // name, points, jacobian, Q, scaled Jacobian, edge ratio, max corner angle
             ("regular", r, two_v_reg, 1.0, 1.0, 1.0, 60.0),
             // right-corner tet: R_in = 1/(3+√3), L_max = √2
-            ("corner", c, 1.0, 2.0 * 6f64.sqrt() / (3.0 + 3f64.sqrt()) / 2f64.sqrt(), 2f64.sqrt() / 2.0, 2f64.sqrt(), 90.0),
+            (
+                "corner",
+                c,
+                1.0,
+                2.0 * 6f64.sqrt() / (3.0 + 3f64.sqrt()) / 2f64.sqrt(),
+                2f64.sqrt() / 2.0,
+                2f64.sqrt(),
+                90.0,
+            ),
             ("inverted", inv, -two_v_reg, -1.0, -1.0, 1.0, 60.0),
             ("flat", flat, 0.0, 0.0, 0.0, 3f64.sqrt(), 120.0),
         ];
@@ -218,9 +260,42 @@ mod tests {
             let q = tetra_q(&p);
             assert_close(q * tetra_aspect_ratio(&p), 1.0, 1e-13, 0.0, "Q·AR");
             let (c, s) = (0.3f64.cos(), 0.3f64.sin());
-            let moved = p.map(|v| [2.0 * (c * v[0] - s * v[1]) + 7.0, 2.0 * (s * v[0] + c * v[1]) - 1.0, 2.0 * v[2]]);
+            let moved =
+                p.map(|v| [2.0 * (c * v[0] - s * v[1]) + 7.0, 2.0 * (s * v[0] + c * v[1]) - 1.0, 2.0 * v[2]]);
             assert_close(tetra_q(&moved), q, 1e-12, 0.0, "Q invariance");
-            assert_close(tetra_scaled_jacobian(&moved), tetra_scaled_jacobian(&p), 1e-12, 0.0, "SJ invariance");
+            assert_close(
+                tetra_scaled_jacobian(&moved),
+                tetra_scaled_jacobian(&p),
+                1e-12,
+                0.0,
+                "SJ invariance",
+            );
+        }
+    }
+
+    #[test]
+    fn fused_record_equals_the_separate_functions() {
+        let mut seed = 7u64;
+        let mut rnd = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 4.0 - 2.0
+        };
+        let mut shapes: Vec<[V3; 4]> = vec![regular(), corner()];
+        for _ in 0..200 {
+            shapes.push(std::array::from_fn(|_| [rnd(), rnd(), rnd()]));
+        }
+        let mut flat = regular();
+        flat[3][2] = 0.0;
+        shapes.push(flat);
+        shapes.push([[0.0; 3]; 4]);
+        for p in shapes {
+            let e = tetra_quality(&p);
+            assert_eq!(e.min_corner_jacobian, tetra_jacobian(&p));
+            assert_eq!(e.tetra_q, Some(tetra_q(&p)));
+            assert_eq!(e.scaled_jacobian, tetra_scaled_jacobian(&p));
+            assert_eq!(e.aspect_ratio, tetra_edge_ratio(&p));
+            assert_eq!(e.max_corner_angle_deg, tetra_max_corner_angle(&p));
+            assert_eq!(e.min_corner_angle_deg, tetra_min_corner_angle(&p));
         }
     }
 

@@ -104,7 +104,7 @@ pub fn wedge_quality(p: &[V3; 6]) -> ElementQuality {
         aspect_ratio: wedge_edge_ratio(p),
         max_corner_angle_deg: angles.max_deg(),
         min_corner_angle_deg: angles.min_deg(),
-        irregular: !(jr > 0.0),
+        irregular: jr <= 0.0 || jr.is_nan(),
     }
 }
 
@@ -133,7 +133,14 @@ mod tests {
             ("right unit", unit, 1.0, (2.0f64 / 3.0).sqrt(), 2f64.sqrt(), 90.0),
             ("equilateral", prism(equi, [0.0, 0.0, 1.0]), 1.0, 1.0, 1.0, 90.0),
             // top shifted by (0.5, 0, 1): constant detJ; every corner's vertical edge has length √1.25
-            ("sheared", prism(equi, [0.5, 0.0, 1.0]), 1.0, 2.0 / 5f64.sqrt(), 1.25f64.sqrt(), 180.0 - 2f64.atan().to_degrees()),
+            (
+                "sheared",
+                prism(equi, [0.5, 0.0, 1.0]),
+                1.0,
+                2.0 / 5f64.sqrt(),
+                1.25f64.sqrt(),
+                180.0 - 2f64.atan().to_degrees(),
+            ),
             ("inverted", prism(right, [0.0, 0.0, -1.0]), -1.0, -2.0 / s3, 2f64.sqrt(), 90.0),
             ("flat", prism(right, [0.0, 0.0, 0.0]), -1.0, 0.0, VERDICT_DBL_MAX, 180.0),
         ];
