@@ -66,7 +66,14 @@ pub enum RepairError {
     Mesh(#[from] MeshError),
     /// A parameter is out of range.
     #[error("invalid repair parameter {name} = {value}: {why}")]
-    Param { name: &'static str, value: f64, why: &'static str },
+    Param {
+        /// Field of [`RepairParams`].
+        name: &'static str,
+        /// The value given.
+        value: f64,
+        /// The allowed range.
+        why: &'static str,
+    },
 }
 
 type V3 = [f64; 3];
