@@ -11,9 +11,11 @@
 //! storage; it takes plain data, a progress sink and a cancel flag.
 
 pub mod cli;
+pub mod demo;
 pub mod io;
 pub mod mesh;
 pub mod phantom;
+pub mod preview;
 pub mod registration;
 pub mod volume;
 pub mod workflow;

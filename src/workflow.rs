@@ -170,7 +170,8 @@ pub fn run_job(
             write_volume(&out.join("warped_atlas_mask.nii.gz"), &wm, NiftiDtype::UInt8)?;
             match sm {
                 Some(sm) => {
-                    let r = overlap(&wm, sm, MaskRule::Threshold).map_err(|e| JobError::Quality(e.to_string()))?;
+                    let r = overlap(&wm, sm, MaskRule::Threshold)
+                        .map_err(|e| JobError::Quality(e.to_string()))?;
                     write_json(&out.join("overlap.json"), &serde_json::to_value(&r).unwrap_or_default())?;
                     Some(r)
                 }
@@ -204,7 +205,11 @@ pub fn run_job(
 }
 
 /// The atlas (or its mask) resampled on the subject grid through a dense `T`.
-fn warp_on_subject(atlas: &Volume, dense: &crate::registration::transform::DenseTransform, interp: Interpolation) -> Volume {
+fn warp_on_subject(
+    atlas: &Volume,
+    dense: &crate::registration::transform::DenseTransform,
+    interp: Interpolation,
+) -> Volume {
     let g = &dense.geometry;
     let to_g = g.world_to_index_map();
     let [nx, ny, _] = g.shape;
@@ -216,7 +221,12 @@ fn warp_on_subject(atlas: &Volume, dense: &crate::registration::transform::Dense
     })
 }
 
-fn final_similarity(subject: &Volume, atlas: &Volume, reg: &Registration, warped: &Volume) -> serde_json::Value {
+fn final_similarity(
+    subject: &Volume,
+    atlas: &Volume,
+    reg: &Registration,
+    warped: &Volume,
+) -> serde_json::Value {
     let _ = (atlas, reg);
     let s = subject.as_slice();
     let w = warped.as_slice();

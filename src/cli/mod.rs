@@ -2,6 +2,7 @@
 
 mod bench;
 mod convert;
+mod demo;
 mod inspect;
 mod overlap;
 mod quality;
@@ -29,6 +30,8 @@ pub enum Command {
     Overlap(overlap::OverlapArgs),
     /// Convert a mesh between formats (chosen by file extension).
     Convert(convert::ConvertArgs),
+    /// Run the whole job on the embedded demo-tongue atlas and a synthetic subject with a known answer.
+    Demo(demo::DemoArgs),
     /// Print speed figures of the registration on the synthetic tongue-sized case and the lung pair.
     Bench(bench::BenchArgs),
     /// Register an atlas onto a subject and morph the atlas mesh into the subject's space.
@@ -65,6 +68,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Convert(a) => convert::run(a),
         Command::Register(a) => register::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Demo(a) => demo::run(a),
     }
 }
 

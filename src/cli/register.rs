@@ -95,7 +95,8 @@ pub fn run(args: RegisterArgs) -> Result<(), CliError> {
             s.cycle
         );
     };
-    let (summary, _, _) = run_job(&inputs, &params, &options, &args.out, &progress, &cancel).map_err(CliError::input)?;
+    let (summary, _, _) =
+        run_job(&inputs, &params, &options, &args.out, &progress, &cancel).map_err(CliError::input)?;
     let total: f64 = summary.timings.iter().map(|(_, s)| s).sum();
     eprintln!(
         "done in {total:.2} s: det ∇T min {}, irregular before repair {}, after {}; results in {}",
@@ -112,17 +113,22 @@ pub fn run(args: RegisterArgs) -> Result<(), CliError> {
 pub fn load_params(preset: Preset, file: Option<&Path>) -> Result<RegistrationParams, CliError> {
     let mut params = RegistrationParams::preset(preset);
     if let Some(path) = file {
-        let text = std::fs::read_to_string(path).map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
+        let text =
+            std::fs::read_to_string(path).map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
         let patch: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
-        params = apply_override(&params, &patch).map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
+        params = apply_override(&params, &patch)
+            .map_err(|e| CliError::input(format!("{}: {e}", path.display())))?;
     }
     params.validate().map_err(CliError::input)?;
     Ok(params)
 }
 
 /// Merge a partial JSON object into parameters; unknown fields are errors.
-pub fn apply_override(base: &RegistrationParams, patch: &serde_json::Value) -> Result<RegistrationParams, String> {
+pub fn apply_override(
+    base: &RegistrationParams,
+    patch: &serde_json::Value,
+) -> Result<RegistrationParams, String> {
     if !patch.is_object() {
         return Err("parameters must be a JSON object".into());
     }

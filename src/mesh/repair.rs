@@ -66,7 +66,14 @@ pub enum RepairError {
     Mesh(#[from] MeshError),
     /// A parameter is out of range.
     #[error("invalid repair parameter {name} = {value}: {why}")]
-    Param { name: &'static str, value: f64, why: &'static str },
+    Param {
+        /// Field of [`RepairParams`].
+        name: &'static str,
+        /// The value given.
+        value: f64,
+        /// The allowed range.
+        why: &'static str,
+    },
 }
 
 type V3 = [f64; 3];
@@ -178,7 +185,7 @@ impl NodeProblem<'_> {
         let mut s = Score { irregular: 0, min_reg: f64::INFINITY };
         for &c in self.incident {
             let r = cell_regularity(points, &self.mesh.cells[c as usize]);
-            s.irregular += usize::from(!(r > 0.0));
+            s.irregular += usize::from(r <= 0.0 || r.is_nan());
             s.min_reg = s.min_reg.min(r);
         }
         points[self.node] = keep;
@@ -272,7 +279,10 @@ fn count_irregular(mesh: &Mesh, points: &[V3]) -> Vec<u32> {
         .par_iter()
         .enumerate()
         .with_min_len(1024)
-        .filter(|(_, c)| !(cell_regularity(points, c) > 0.0))
+        .filter(|(_, c)| {
+            let r = cell_regularity(points, c);
+            r <= 0.0 || r.is_nan()
+        })
         .map(|(i, _)| i as u32)
         .collect()
 }
@@ -409,7 +419,7 @@ fn best_node_move(
             origin: original[node],
             radius: params.max_move_fraction * shortest[node],
         };
-        if !(problem.radius > 0.0) {
+        if problem.radius <= 0.0 || problem.radius.is_nan() {
             continue;
         }
         let start = points[node];

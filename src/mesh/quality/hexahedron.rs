@@ -130,7 +130,7 @@ pub fn hexahedron_quality(p: &[V3; 8]) -> ElementQuality {
         aspect_ratio: hexahedron_edge_ratio(p),
         max_corner_angle_deg: angles.max_deg(),
         min_corner_angle_deg: angles.min_deg(),
-        irregular: !(jr > 0.0),
+        irregular: jr <= 0.0 || jr.is_nan(),
     }
 }
 

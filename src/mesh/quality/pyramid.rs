@@ -59,7 +59,7 @@ pub fn pyramid_jacobian(p: &[V3; 5]) -> f64 {
 pub fn pyramid_scaled_jacobian(p: &[V3; 5]) -> f64 {
     let m =
         VERDICT_TETS.iter().map(|t| tetra_scaled_jacobian(&t.map(|i| p[i]))).fold(f64::INFINITY, f64::min);
-    if !(m > 0.0) {
+    if m <= 0.0 || m.is_nan() {
         return 0.0;
     }
     let m = m * 2.0f64.sqrt();
@@ -110,7 +110,7 @@ pub fn pyramid_quality(p: &[V3; 5]) -> ElementQuality {
         aspect_ratio: pyramid_edge_ratio(p),
         max_corner_angle_deg: angles.max_deg(),
         min_corner_angle_deg: angles.min_deg(),
-        irregular: !(jr > 0.0),
+        irregular: jr <= 0.0 || jr.is_nan(),
     }
 }
 

@@ -104,7 +104,7 @@ pub fn wedge_quality(p: &[V3; 6]) -> ElementQuality {
         aspect_ratio: wedge_edge_ratio(p),
         max_corner_angle_deg: angles.max_deg(),
         min_corner_angle_deg: angles.min_deg(),
-        irregular: !(jr > 0.0),
+        irregular: jr <= 0.0 || jr.is_nan(),
     }
 }
 
