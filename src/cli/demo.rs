@@ -11,7 +11,7 @@ use crate::demo::{demo_atlas, demo_subject, demo_truth, TONGUE_MUSCLES_JSON};
 use crate::io::nifti::{write_volume, NiftiDtype};
 use crate::mesh::quality::QualitySummary;
 use crate::preview::{preview_png, Plane};
-use crate::registration::params::RegistrationParams;
+use crate::registration::params::Preset;
 use crate::workflow::{run_job, JobInputs, JobOptions};
 
 /// Arguments of `atlasmorph demo`.
@@ -23,6 +23,9 @@ pub struct DemoArgs {
     /// Rayon threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// JSON file overriding parameters of the tongue preset (partial).
+    #[arg(long)]
+    pub params: Option<PathBuf>,
 }
 
 /// Run the command.
@@ -66,7 +69,7 @@ pub fn run(args: DemoArgs) -> Result<(), CliError> {
         subject_image: &subject,
         subject_mask: Some(&subject_mask),
     };
-    let params = RegistrationParams::tongue();
+    let params = super::register::load_params(Preset::Tongue, args.params.as_deref())?;
     let cancel = AtomicBool::new(false);
     let t = Instant::now();
     let (summary, morphed, transform) =

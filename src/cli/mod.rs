@@ -6,7 +6,7 @@ mod demo;
 mod inspect;
 mod overlap;
 mod quality;
-mod register;
+pub(crate) mod register;
 
 use clap::{Parser, Subcommand};
 

@@ -41,8 +41,8 @@ pub struct FfdStageParams {
 impl Default for FfdStageParams {
     fn default() -> Self {
         Self {
-            similarity: Similarity::Ssd,
-            lambda: 1e-3,
+            similarity: Similarity::Ncc,
+            lambda: 3e-3,
             initial_spacing_mm: 20.0,
             levels: 3,
             cycles: 5,
@@ -107,7 +107,8 @@ impl Default for RegistrationParams {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Preset {
-    /// Tongue MR (paper): δ0 = 20 mm, 3 levels, O = 5, α = 0.67, n = 5.
+    /// Tongue MR (paper): δ0 = 20 mm, 3 levels, O = 5, α = 0.67, n = 5; NCC (robust to another
+    /// scanner's scale and bias), λ = 3e-3.
     Tongue,
     /// Thoracic CT (paper's lung protocol): SAD + high λ from 60 mm, then SSD + lower λ from 25 mm.
     Lung,
