@@ -164,9 +164,10 @@ impl RegistrationParams {
             a.validate().map_err(|e| format!("affine: {e}"))?;
         }
         let n = &self.normalization;
-        if !(0.0..100.0).contains(&n.lower_percentile)
-            || !(n.lower_percentile < n.upper_percentile && n.upper_percentile <= 100.0)
-        {
+        let ordered = (0.0..100.0).contains(&n.lower_percentile)
+            && n.lower_percentile < n.upper_percentile
+            && n.upper_percentile <= 100.0;
+        if !ordered {
             return Err("normalization percentiles must satisfy 0 <= lower < upper <= 100".into());
         }
         for (i, s) in self.stages.iter().enumerate() {

@@ -326,7 +326,7 @@ fn normalized(v: &Volume, p: &super::params::NormalizationParams) -> Result<Volu
     sample.sort_by(f32::total_cmp);
     let at = |q: f64| sample[((q / 100.0) * (sample.len() - 1) as f64).round() as usize];
     let (lo, hi) = (at(p.lower_percentile), at(p.upper_percentile));
-    if !(hi > lo) {
+    if hi.partial_cmp(&lo) != Some(std::cmp::Ordering::Greater) {
         return Err(RegistrationError::Image("the image is constant between its robust percentiles".into()));
     }
     let scale = 1.0 / (hi - lo);

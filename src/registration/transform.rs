@@ -238,9 +238,7 @@ mod tests {
             let y = t.apply(x);
             let inv = t.inverse(y).unwrap();
             assert!(inv.residual_mm < 1e-6, "{}", inv.residual_mm);
-            for a in 0..3 {
-                assert!((inv.point[a] - x[a]).abs() < 1e-5);
-            }
+            assert!(inv.point.iter().zip(&x).all(|(p, q)| (p - q).abs() < 1e-5));
         }
     }
 
