@@ -766,3 +766,99 @@ fn cli_convert_errors_are_one_line() {
     assert!(err.contains("line 7") && err.contains("'x'"), "{err}");
     let _ = std::fs::remove_file(bad);
 }
+
+/// The first `n` cells of the hex mesh with only their nodes, plus sets and data, as a small fixture.
+fn small_mesh(n: usize) -> Mesh {
+    let m = enriched(&mixed_path());
+    let keep: Vec<usize> = (0..m.cells.len()).step_by(m.cells.len() / n).collect();
+    let mut map = vec![u32::MAX; m.points.len()];
+    let mut points = Vec::new();
+    let mut cells = Vec::new();
+    for &c in &keep {
+        let cell = m.cells[c];
+        let nodes: Vec<u32> = cell
+            .nodes()
+            .iter()
+            .map(|&v| {
+                if map[v as usize] == u32::MAX {
+                    map[v as usize] = points.len() as u32;
+                    points.push(m.points[v as usize]);
+                }
+                map[v as usize]
+            })
+            .collect();
+        cells.push(atlasmorph::mesh::Cell::new(cell.kind, &nodes).unwrap());
+    }
+    let mut s = Mesh { points, cells, ..Default::default() };
+    s.cell_data.push(DataArray::scalars(
+        "id",
+        (0..keep.len()).map(|i| i as f64 * 3.0).collect(),
+        ScalarType::Int32,
+    ));
+    s.point_data.push(DataArray::scalars(
+        "w",
+        (0..s.points.len()).map(|i| i as f64 / 7.0).collect(),
+        ScalarType::Float64,
+    ));
+    s.element_sets.insert("odd".into(), (1..keep.len() as u32).step_by(2).collect());
+    s.node_sets.insert("first".into(), vec![0, 1, 2]);
+    s
+}
+
+/// Truncated and corrupted files of every format are errors, never panics (and never hang).
+#[test]
+fn corrupted_files_never_panic() {
+    let m = small_mesh(24);
+    assert!(m.count_by_kind().len() >= 3, "the fixture should mix kinds: {:?}", m.count_by_kind());
+    let mut files: Vec<(MeshFormat, Vec<u8>)> = vec![
+        (MeshFormat::Vtk, vtk::vtk_bytes(&m, VtkEncoding::Ascii, "x").unwrap()),
+        (MeshFormat::Vtk, vtk::vtk_bytes(&m, VtkEncoding::Binary, "x").unwrap()),
+        (MeshFormat::Json, json::json_bytes(&m, "x").unwrap()),
+        (MeshFormat::Gmsh, gmsh::gmsh_bytes(&m, "x").unwrap()),
+        (MeshFormat::Abaqus, abaqus::abaqus_bytes(&m, "x").unwrap()),
+    ];
+    for encoding in
+        [VtuEncoding::Ascii, VtuEncoding::Binary, VtuEncoding::AppendedBase64, VtuEncoding::AppendedRaw]
+    {
+        for compress in [false, true] {
+            let o = VtuWriteOptions { encoding, compress, header64: compress };
+            files.push((MeshFormat::Vtu, vtu::vtu_bytes(&m, &o, "x").unwrap()));
+        }
+    }
+    let (node, elem) = ansys::ansys_bytes(&m, 1.0, "x").unwrap();
+    let opts = ReadOptions::default();
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut rand = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let junk = b"0123456789-+.eE \n\t,x\"<>=_$*\xff\x00";
+    let mut errors = 0;
+    for (format, bytes) in &files {
+        assert_eq!(&read_mesh_bytes(bytes, *format, &opts).unwrap().cells, &m.cells, "{format:?} intact");
+        for k in 0..150 {
+            let mut b = bytes.clone();
+            let at = (rand() as usize) % b.len();
+            if k % 3 == 0 {
+                b.truncate(at);
+            } else {
+                for _ in 0..1 + k % 4 {
+                    let at = (rand() as usize) % b.len();
+                    b[at] = junk[(rand() as usize) % junk.len()];
+                }
+            }
+            errors += usize::from(read_mesh_bytes(&b, *format, &opts).is_err());
+        }
+        for k in 0..60 {
+            let (mut n, mut e) = (node.clone(), elem.clone());
+            let t = if k % 2 == 0 { &mut n } else { &mut e };
+            let at = (rand() as usize) % t.len();
+            t[at] = junk[(rand() as usize) % junk.len()];
+            let _ = ansys::read_ansys_bytes(&n, &e, "n", "e", &opts);
+        }
+    }
+    // Most corruptions must be detected (a flipped digit inside a coordinate is still a valid file).
+    assert!(errors > files.len() * 50, "only {errors} corruptions detected");
+}
