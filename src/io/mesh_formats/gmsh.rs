@@ -14,7 +14,14 @@
 //! per node that is in a node set. Point and cell data are written as `$NodeData` / `$ElementData`
 //! views (step 0, time 0) and read back from them (first view of each name; a view not covering every
 //! node or cell is dropped with a warning). Not kept by Gmsh: the stored type of data (read back as
-//! Float64), the direction flag, polylines. Binary `.msh` files are unsupported.
+//! Float64), the direction flag, polylines. Binary `.msh` files are unsupported. In format 2 files an
+//! element in several physical groups appears once per group; such copies (same type and nodes) are
+//! merged into one cell.
+//!
+//! Checked with Gmsh 4.15.2 (Python API): it reads the written files with the same nodes, elements,
+//! physical groups (element and node counts) and views, and finds every tetra, pyramid, wedge and
+//! hexahedron of the mixed tongue mesh with positive volume. meshio 5.3.5 refuses files that have both
+//! node sets (point elements) and element data, as it wants element data on every element.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write as _;
@@ -348,6 +355,21 @@ fn assemble(cur: &Cursor, raw: Raw, opts: &ReadOptions) -> Result<Mesh, MeshForm
     let points: Vec<[f64; 3]> = nodes.iter().map(|n| n.1).collect();
     let mut elems = raw.elems;
     elems.sort_by_key(|e| e.tag);
+    if raw.v2 {
+        // Format 2 repeats an element once per physical group (with a new tag): merge the copies.
+        let mut first: HashMap<(i64, Vec<i64>), usize> = HashMap::new();
+        let mut merged: Vec<Elem> = Vec::with_capacity(elems.len());
+        for e in elems {
+            match first.get(&(e.gtype, e.nodes.clone())) {
+                Some(&i) => merged[i].phys.extend(e.phys),
+                None => {
+                    first.insert((e.gtype, e.nodes.clone()), merged.len());
+                    merged.push(e);
+                }
+            }
+        }
+        elems = merged;
+    }
     let mut mesh = Mesh { points, ..Default::default() };
     let set_name =
         |dim: i64, tag: i64| raw.names.get(&(dim, tag)).cloned().unwrap_or(format!("physical_{dim}_{tag}"));
@@ -620,5 +642,14 @@ mod tests {
         assert!(matches!(e, MeshFormatError::Unsupported { .. }), "{e}");
         let opts = ReadOptions { skip_unsupported_cells: true, ..Default::default() };
         assert_eq!(read_gmsh_bytes(hi.as_bytes(), "t.msh", &opts).unwrap().cells.len(), 1);
+        // Gmsh 2 writes an element once per physical group: the copies become one cell in both sets.
+        let dup = src
+            .replace("$Elements\n3\n", "$Elements\n4\n")
+            .replace("$EndElements", "4 4 2 7 1 1 2 3 4\n$EndElements");
+        let m = read_gmsh_bytes(dup.as_bytes(), "t.msh", &ReadOptions::default()).unwrap();
+        assert_eq!(m.cells.len(), 2);
+        assert_eq!(m.element_sets["body"], vec![0]);
+        assert_eq!(m.node_sets["base face"], vec![0, 1, 2]);
+        assert_eq!(m.element_sets["physical_3_7"], vec![0]);
     }
 }
