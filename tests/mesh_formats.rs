@@ -1069,3 +1069,211 @@ fn gmsh_files_written_by_gmsh_read_the_same_in_both_versions() {
     assert!(vol.iter().all(|&v| v > 0.0), "{vol:?}");
     assert!((vol.iter().sum::<f64>() - 1000.0).abs() < 1e-9);
 }
+
+// The Gmsh box above, converted to .vtk by atlasmorph, then read and written by VTK 9.7.2 itself
+// (vtkUnstructuredGridWriter ASCII = legacy 5.1; vtkXMLUnstructuredGridWriter binary + zlib, and appended
+// base64 with UInt32 headers), with a cell array `cell id` (int, 7·i) and a point array `height`
+// (float, z/3) added in VTK.
+const VTK_BOX_51: &str = r#"# vtk DataFile Version 5.1
+vtk output
+ASCII
+DATASET UNSTRUCTURED_GRID
+POINTS 14 double
+0 0 10 0 0 0 0 10 10 
+0 10 0 10 0 10 10 0 0 
+10 10 10 10 10 0 0 5 5 
+10 5 5 5 0 5 5 10 5 
+5 5 0 5 5 10 
+CELLS 25 96
+OFFSETS vtktypeint64
+0 4 8 12 16 20 24 28 32 
+36 40 44 48 52 56 60 64 68 
+72 76 80 84 88 92 96 
+CONNECTIVITY vtktypeint64
+11 8 10 13 8 12 11 10 12 
+11 10 9 13 10 11 9 12 3 
+11 7 12 1 8 3 11 3 8 
+2 0 8 2 13 8 1 10 0 
+1 12 10 5 13 0 10 4 11 
+2 13 6 6 4 13 9 7 6 
+11 9 9 4 10 5 9 12 7 
+5 0 10 8 13 8 11 2 13 
+8 12 3 11 8 1 12 10 10 
+13 4 9 6 13 11 9 11 12 
+7 9 9 10 12 5 
+CELL_TYPES 24
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+
+CELL_DATA 24
+COLOR_SCALARS elset:block 1
+0.00392157 0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 
+FIELD FieldData 1
+cell%20id 1 24 int
+0 7 14 21 28 35 42 49 56 
+63 70 77 84 91 98 105 112 119 
+126 133 140 147 154 161 
+POINT_DATA 14
+COLOR_SCALARS nset:bottom%20face 1
+0 0.00392157 0 
+0.00392157 0 
+0.00392157 0 
+0.00392157 0 
+0 0 
+0 0.00392157 
+0 
+FIELD FieldData 1
+height 1 14 float
+3.33333 0 3.33333 0 3.33333 0 3.33333 0 1.66667 
+1.66667 1.66667 1.66667 0 3.33333 
+"#;
+const VTK_BOX_VTU_ZLIB: &str = r#"<?xml version="1.0"?>
+<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian" header_type="UInt32" compressor="vtkZLibDataCompressor">
+  <UnstructuredGrid>
+    <Piece NumberOfPoints="14" NumberOfCells="24">
+      <PointData Scalars="nset:bottom face">
+        <DataArray type="UInt8" Name="nset:bottom face" format="binary" RangeMin="0" RangeMax="1">
+          AQAAAACAAAAOAAAAEAAAAA==eF5jYGSAQCBgZAAAADgABg==
+        </DataArray>
+        <DataArray type="Float32" Name="height" format="binary" RangeMin="0" RangeMax="3.3333332538604736">
+          AQAAAACAAAA4AAAAFwAAAA==eF4LDQ11YACCUJz0VXtkDJMDAEpYDTQ=
+        </DataArray>
+      </PointData>
+      <CellData Scalars="elset:block">
+        <DataArray type="UInt8" Name="elset:block" format="binary" RangeMin="1" RangeMax="1">
+          AQAAAACAAAAYAAAACwAAAA==eF5jZMQOAAFEABk=
+        </DataArray>
+        <DataArray type="Int32" Name="cell id" format="binary" RangeMin="0" RangeMax="161">
+          AQAAAACAAABgAAAAQAAAAA==eF4Nw5ESgEAUAMBnZ9lZlmXZWZZlWZZlWZadZVnWn7Y7sxERycZsa2fvYHF0cnZxdXP38PSyevv4+vkD+/AHjQ==
+        </DataArray>
+      </CellData>
+      <Points>
+        <DataArray type="Float64" Name="Points" NumberOfComponents="3" format="binary" RangeMin="0" RangeMax="17.320508075688775">
+          AQAAAACAAABQAQAALQAAAA==eF5jYMAGVBywCmMAmDp09cTycdmDLo+LRgciDqg0TB26OIyGAerpAwBQUwnN
+          <InformationKey name="L2_NORM_RANGE" location="vtkDataArray" length="2">
+            <Value index="0">
+              0
+            </Value>
+            <Value index="1">
+              17.320508076
+            </Value>
+          </InformationKey>
+        </DataArray>
+      </Points>
+      <Cells>
+        <DataArray type="Int64" Name="connectivity" format="binary" RangeMin="0" RangeMax="13">
+          AQAAAACAAAAAAwAAhgAAAA==eF510ksSg1AIRFHzNcZk/9vNQM4gt0omXY8GpFv25YjX4Hvwm/xncE/dWX4bNEdeHV7/Lfwa/jJon9Z746/LfzRffebbU8jbA/8YNEfg74P263efQfV4/vBBXf2D+rtffTYPL/Txo/6c6eh99L/U3/rYe6PD3nTjq9+7+upP75X+H6UEAxE=
+        </DataArray>
+        <DataArray type="Int64" Name="offsets" format="binary" RangeMin="4" RangeMax="96">
+          AQAAAACAAADAAAAARAAAAA==eF4txRECgDAAAMBgEAyCIAiCIAiCIBgEQTAYBEHQ/18RdCcXql/t6MatO/cePHry7MWrNyfvPnw6u/jy7cevP0XPBLE=
+        </DataArray>
+        <DataArray type="UInt8" Name="types" format="binary" RangeMin="10" RangeMax="10">
+          AQAAAACAAAAYAAAACwAAAA==eF7j4sIOAAvQAPE=
+        </DataArray>
+      </Cells>
+    </Piece>
+  </UnstructuredGrid>
+</VTKFile>
+"#;
+const VTK_BOX_VTU_APPENDED_B64: &str = r#"<?xml version="1.0"?>
+<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian" header_type="UInt32">
+  <UnstructuredGrid>
+    <Piece NumberOfPoints="14"                   NumberOfCells="24"                  >
+      <PointData Scalars="nset:bottom face">
+        <DataArray type="UInt8" Name="nset:bottom face" format="appended" RangeMin="0"                    RangeMax="1"                    offset="0"                   >
+        </DataArray>
+        <DataArray type="Float32" Name="height" format="appended" RangeMin="0"                    RangeMax="3.3333332539"         offset="24"                  >
+        </DataArray>
+      </PointData>
+      <CellData Scalars="elset:block">
+        <DataArray type="UInt8" Name="elset:block" format="appended" RangeMin="1"                    RangeMax="1"                    offset="104"                 >
+        </DataArray>
+        <DataArray type="Int32" Name="cell id" format="appended" RangeMin="0"                    RangeMax="161"                  offset="144"                 >
+        </DataArray>
+      </CellData>
+      <Points>
+        <DataArray type="Float64" Name="Points" NumberOfComponents="3" format="appended" RangeMin="0"                    RangeMax="17.320508076"         offset="280"                 >
+          <InformationKey name="L2_NORM_RANGE" location="vtkDataArray" length="2">
+            <Value index="0">
+              0
+            </Value>
+            <Value index="1">
+              17.320508076
+            </Value>
+          </InformationKey>
+        </DataArray>
+      </Points>
+      <Cells>
+        <DataArray type="Int64" Name="connectivity" format="appended" RangeMin=""                     RangeMax=""                     offset="736"                 />
+        <DataArray type="Int64" Name="offsets" format="appended" RangeMin=""                     RangeMax=""                     offset="1768"                />
+        <DataArray type="UInt8" Name="types" format="appended" RangeMin=""                     RangeMax=""                     offset="2032"                >
+        </DataArray>
+      </Cells>
+    </Piece>
+  </UnstructuredGrid>
+  <AppendedData encoding="base64">
+   _DgAAAAABAAEAAQABAAAAAAEAOAAAAFVVVUAAAAAAVVVVQAAAAABVVVVAAAAAAFVVVUAAAAAAVVXVP1VV1T9VVdU/VVXVPwAAAABVVVVAGAAAAAEBAQEBAQEBAQEBAQEBAQEBAQEBAQEBAQ==YAAAAAAAAAAHAAAADgAAABUAAAAcAAAAIwAAACoAAAAxAAAAOAAAAD8AAABGAAAATQAAAFQAAABbAAAAYgAAAGkAAABwAAAAdwAAAH4AAACFAAAAjAAAAJMAAACaAAAAoQAAAA==UAEAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAkQAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAJEAAAAAAAAAkQAAAAAAAAAAAAAAAAAAAJEAAAAAAAAAAAAAAAAAAACRAAAAAAAAAAAAAAAAAAAAkQAAAAAAAACRAAAAAAAAAAAAAAAAAAAAAAAAAAAAAACRAAAAAAAAAJEAAAAAAAAAkQAAAAAAAACRAAAAAAAAAJEAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAFEAAAAAAAAAUQAAAAAAAACRAAAAAAAAAFEAAAAAAAAAUQAAAAAAAABRAAAAAAAAAAAAAAAAAAAAUQAAAAAAAABRAAAAAAAAAJEAAAAAAAAAUQAAAAAAAABRAAAAAAAAAFEAAAAAAAAAAAAAAAAAAABRAAAAAAAAAFEAAAAAAAAAkQA==AAMAAAsAAAAAAAAACAAAAAAAAAAKAAAAAAAAAA0AAAAAAAAACAAAAAAAAAAMAAAAAAAAAAsAAAAAAAAACgAAAAAAAAAMAAAAAAAAAAsAAAAAAAAACgAAAAAAAAAJAAAAAAAAAA0AAAAAAAAACgAAAAAAAAALAAAAAAAAAAkAAAAAAAAADAAAAAAAAAADAAAAAAAAAAsAAAAAAAAABwAAAAAAAAAMAAAAAAAAAAEAAAAAAAAACAAAAAAAAAADAAAAAAAAAAsAAAAAAAAAAwAAAAAAAAAIAAAAAAAAAAIAAAAAAAAAAAAAAAAAAAAIAAAAAAAAAAIAAAAAAAAADQAAAAAAAAAIAAAAAAAAAAEAAAAAAAAACgAAAAAAAAAAAAAAAAAAAAEAAAAAAAAADAAAAAAAAAAKAAAAAAAAAAUAAAAAAAAADQAAAAAAAAAAAAAAAAAAAAoAAAAAAAAABAAAAAAAAAALAAAAAAAAAAIAAAAAAAAADQAAAAAAAAAGAAAAAAAAAAYAAAAAAAAABAAAAAAAAAANAAAAAAAAAAkAAAAAAAAABwAAAAAAAAAGAAAAAAAAAAsAAAAAAAAACQAAAAAAAAAJAAAAAAAAAAQAAAAAAAAACgAAAAAAAAAFAAAAAAAAAAkAAAAAAAAADAAAAAAAAAAHAAAAAAAAAAUAAAAAAAAAAAAAAAAAAAAKAAAAAAAAAAgAAAAAAAAADQAAAAAAAAAIAAAAAAAAAAsAAAAAAAAAAgAAAAAAAAANAAAAAAAAAAgAAAAAAAAADAAAAAAAAAADAAAAAAAAAAsAAAAAAAAACAAAAAAAAAABAAAAAAAAAAwAAAAAAAAACgAAAAAAAAAKAAAAAAAAAA0AAAAAAAAABAAAAAAAAAAJAAAAAAAAAAYAAAAAAAAADQAAAAAAAAALAAAAAAAAAAkAAAAAAAAACwAAAAAAAAAMAAAAAAAAAAcAAAAAAAAACQAAAAAAAAAJAAAAAAAAAAoAAAAAAAAADAAAAAAAAAAFAAAAAAAAAA==wAAAAAQAAAAAAAAACAAAAAAAAAAMAAAAAAAAABAAAAAAAAAAFAAAAAAAAAAYAAAAAAAAABwAAAAAAAAAIAAAAAAAAAAkAAAAAAAAACgAAAAAAAAALAAAAAAAAAAwAAAAAAAAADQAAAAAAAAAOAAAAAAAAAA8AAAAAAAAAEAAAAAAAAAARAAAAAAAAABIAAAAAAAAAEwAAAAAAAAAUAAAAAAAAABUAAAAAAAAAFgAAAAAAAAAXAAAAAAAAABgAAAAAAAAAA==GAAAAAoKCgoKCgoKCgoKCgoKCgoKCgoKCgoKCg==
+  </AppendedData>
+</VTKFile>
+"#;
+
+#[test]
+fn files_written_by_vtk_read_like_the_gmsh_box() {
+    let o = ReadOptions::default();
+    let want = read_mesh_bytes(GMSH_BOX_41.as_bytes(), MeshFormat::Gmsh, &o).unwrap();
+    for (text, format) in [
+        (VTK_BOX_51, MeshFormat::Vtk),
+        (VTK_BOX_VTU_ZLIB, MeshFormat::Vtu),
+        (VTK_BOX_VTU_APPENDED_B64, MeshFormat::Vtu),
+    ] {
+        let m = read_mesh_bytes(text.as_bytes(), format, &o).unwrap_or_else(|e| panic!("{format:?}: {e}"));
+        assert_eq!(m.points, want.points, "{format:?}");
+        assert_eq!(m.cells, want.cells, "{format:?}");
+        // The elset:/nset: arrays written by atlasmorph survived VTK and come back as sets.
+        assert_eq!(m.element_sets, want.element_sets, "{format:?}");
+        assert_eq!(m.node_sets, want.node_sets, "{format:?}");
+        let id = array(&m.cell_data, "cell id");
+        assert_eq!(id.stored, ScalarType::Int32);
+        assert_eq!(id.values, (0..24).map(|i| f64::from(i * 7)).collect::<Vec<_>>());
+        let h = array(&m.point_data, "height");
+        assert_eq!(h.stored, ScalarType::Float32);
+        for (v, p) in h.values.iter().zip(&m.points) {
+            // VTK's legacy ASCII writer prints floats with 6 significant digits; binary is exact.
+            let tol = if format == MeshFormat::Vtk { 1e-5 } else { 0.0 };
+            assert!((*v - f64::from((p[2] / 3.0) as f32)).abs() <= tol, "{format:?}: {v}");
+        }
+    }
+}

@@ -8,7 +8,8 @@
 //! skipped. Every array keeps the type it had on disk ([`ScalarType`]: `float` → Float32, `double` →
 //! Float64, `char`/`short`/`unsigned_short`/`int` → Int32, `unsigned_int`/`long`/`vtktypeint64`/
 //! `vtkIdType` → Int64, `unsigned_char`/`bit` → UInt8; binary `long` is read as 8 bytes, as on 64-bit
-//! Linux). Text values of `float` arrays are rounded to `f32`, as VTK holds them, so a file reads
+//! Linux); `COLOR_SCALARS` (how VTK itself writes `unsigned_char` scalars) become UInt8 arrays as
+//! in VTK (ASCII text `v` → `round(255 v)`). Text values of `float` arrays are rounded to `f32`, as VTK holds them, so a file reads
 //! the same in ASCII and BINARY. `NORMALS` arrays are marked as direction fields ([`DataArray::is_direction`]).
 //!
 //! Cells: VTK types 10 (tetra), 12 (hexahedron), 13 (wedge), 14 (pyramid) map to [`CellKind`];

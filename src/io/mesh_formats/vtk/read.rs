@@ -441,9 +441,14 @@ fn read_attribute(
     }
     let total = n.checked_mul(comps).ok_or_else(|| cur.err_at(p, "array size overflows"))?;
     let values = read_values(cur, binary, total, ty, &format!("{kw} '{name}'"), |_, _| Ok(()))?;
-    let stored = if kw == "COLOR_SCALARS" { ScalarType::Float32 } else { ty.stored() };
-    let values =
-        if kw == "COLOR_SCALARS" && binary { values.iter().map(|v| v / 255.0).collect() } else { values };
+    // Colour scalars are unsigned chars, written by VTK as bytes (binary) or as value / 255 (ASCII);
+    // VTK reads the text back as round(255 v).
+    let stored = if kw == "COLOR_SCALARS" { ScalarType::UInt8 } else { ty.stored() };
+    let values = if kw == "COLOR_SCALARS" && !binary {
+        values.iter().map(|v| (v * 255.0).round().clamp(0.0, 255.0)).collect()
+    } else {
+        values
+    };
     Ok(Some(DataArray { name, components: comps, values, stored, is_direction: kw == "NORMALS" }))
 }
 
