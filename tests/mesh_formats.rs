@@ -766,3 +766,514 @@ fn cli_convert_errors_are_one_line() {
     assert!(err.contains("line 7") && err.contains("'x'"), "{err}");
     let _ = std::fs::remove_file(bad);
 }
+
+/// The first `n` cells of the hex mesh with only their nodes, plus sets and data, as a small fixture.
+fn small_mesh(n: usize) -> Mesh {
+    let m = enriched(&mixed_path());
+    let keep: Vec<usize> = (0..m.cells.len()).step_by(m.cells.len() / n).collect();
+    let mut map = vec![u32::MAX; m.points.len()];
+    let mut points = Vec::new();
+    let mut cells = Vec::new();
+    for &c in &keep {
+        let cell = m.cells[c];
+        let nodes: Vec<u32> = cell
+            .nodes()
+            .iter()
+            .map(|&v| {
+                if map[v as usize] == u32::MAX {
+                    map[v as usize] = points.len() as u32;
+                    points.push(m.points[v as usize]);
+                }
+                map[v as usize]
+            })
+            .collect();
+        cells.push(atlasmorph::mesh::Cell::new(cell.kind, &nodes).unwrap());
+    }
+    let mut s = Mesh { points, cells, ..Default::default() };
+    s.cell_data.push(DataArray::scalars(
+        "id",
+        (0..keep.len()).map(|i| i as f64 * 3.0).collect(),
+        ScalarType::Int32,
+    ));
+    s.point_data.push(DataArray::scalars(
+        "w",
+        (0..s.points.len()).map(|i| i as f64 / 7.0).collect(),
+        ScalarType::Float64,
+    ));
+    s.element_sets.insert("odd".into(), (1..keep.len() as u32).step_by(2).collect());
+    s.node_sets.insert("first".into(), vec![0, 1, 2]);
+    s
+}
+
+/// Truncated and corrupted files of every format are errors, never panics (and never hang).
+#[test]
+fn corrupted_files_never_panic() {
+    let m = small_mesh(24);
+    assert!(m.count_by_kind().len() >= 3, "the fixture should mix kinds: {:?}", m.count_by_kind());
+    let mut files: Vec<(MeshFormat, Vec<u8>)> = vec![
+        (MeshFormat::Vtk, vtk::vtk_bytes(&m, VtkEncoding::Ascii, "x").unwrap()),
+        (MeshFormat::Vtk, vtk::vtk_bytes(&m, VtkEncoding::Binary, "x").unwrap()),
+        (MeshFormat::Json, json::json_bytes(&m, "x").unwrap()),
+        (MeshFormat::Gmsh, gmsh::gmsh_bytes(&m, "x").unwrap()),
+        (MeshFormat::Abaqus, abaqus::abaqus_bytes(&m, "x").unwrap()),
+    ];
+    for encoding in
+        [VtuEncoding::Ascii, VtuEncoding::Binary, VtuEncoding::AppendedBase64, VtuEncoding::AppendedRaw]
+    {
+        for compress in [false, true] {
+            let o = VtuWriteOptions { encoding, compress, header64: compress };
+            files.push((MeshFormat::Vtu, vtu::vtu_bytes(&m, &o, "x").unwrap()));
+        }
+    }
+    let (node, elem) = ansys::ansys_bytes(&m, 1.0, "x").unwrap();
+    let opts = ReadOptions::default();
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut rand = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let junk = b"0123456789-+.eE \n\t,x\"<>=_$*\xff\x00";
+    let mut errors = 0;
+    for (format, bytes) in &files {
+        assert_eq!(&read_mesh_bytes(bytes, *format, &opts).unwrap().cells, &m.cells, "{format:?} intact");
+        for k in 0..150 {
+            let mut b = bytes.clone();
+            let at = (rand() as usize) % b.len();
+            if k % 3 == 0 {
+                b.truncate(at);
+            } else {
+                for _ in 0..1 + k % 4 {
+                    let at = (rand() as usize) % b.len();
+                    b[at] = junk[(rand() as usize) % junk.len()];
+                }
+            }
+            errors += usize::from(read_mesh_bytes(&b, *format, &opts).is_err());
+        }
+        for k in 0..60 {
+            let (mut n, mut e) = (node.clone(), elem.clone());
+            let t = if k % 2 == 0 { &mut n } else { &mut e };
+            let at = (rand() as usize) % t.len();
+            t[at] = junk[(rand() as usize) % junk.len()];
+            let _ = ansys::read_ansys_bytes(&n, &e, "n", "e", &opts);
+        }
+    }
+    // Most corruptions must be detected (a flipped digit inside a coordinate is still a valid file).
+    assert!(errors > files.len() * 50, "only {errors} corruptions detected");
+}
+
+/// A 10 mm box meshed by Gmsh 4.15.2 itself (`Mesh.MeshSizeMin/Max = 20`, physical volume "block",
+/// physical surface "bottom face" at z = 0), saved as MSH 2.2 and 4.1.
+const GMSH_BOX_22: &str = r#"$MeshFormat
+2.2 0 8
+$EndMeshFormat
+$PhysicalNames
+2
+2 2 "bottom face"
+3 1 "block"
+$EndPhysicalNames
+$Nodes
+14
+1 0 0 10
+2 0 0 0
+3 0 10 10
+4 0 10 0
+5 10 0 10
+6 10 0 0
+7 10 10 10
+8 10 10 0
+9 0 5 5
+10 10 5 5
+11 5 0 5
+12 5 10 5
+13 5 5 0
+14 5 5 10
+$EndNodes
+$Elements
+28
+1 2 2 2 5 2 4 13
+2 2 2 2 5 6 2 13
+3 2 2 2 5 4 8 13
+4 2 2 2 5 8 6 13
+5 4 2 1 1 12 9 11 14
+6 4 2 1 1 9 13 12 11
+7 4 2 1 1 13 12 11 10
+8 4 2 1 1 14 11 12 10
+9 4 2 1 1 13 4 12 8
+10 4 2 1 1 13 2 9 4
+11 4 2 1 1 12 4 9 3
+12 4 2 1 1 1 9 3 14
+13 4 2 1 1 9 2 11 1
+14 4 2 1 1 2 13 11 6
+15 4 2 1 1 14 1 11 5
+16 4 2 1 1 12 3 14 7
+17 4 2 1 1 7 5 14 10
+18 4 2 1 1 8 7 12 10
+19 4 2 1 1 10 5 11 6
+20 4 2 1 1 10 13 8 6
+21 4 2 1 1 1 11 9 14
+22 4 2 1 1 9 12 3 14
+23 4 2 1 1 9 13 4 12
+24 4 2 1 1 9 2 13 11
+25 4 2 1 1 11 14 5 10
+26 4 2 1 1 7 14 12 10
+27 4 2 1 1 12 13 8 10
+28 4 2 1 1 10 11 13 6
+$EndElements
+"#;
+const GMSH_BOX_41: &str = r#"$MeshFormat
+4.1 0 8
+$EndMeshFormat
+$PhysicalNames
+2
+2 2 "bottom face"
+3 1 "block"
+$EndPhysicalNames
+$Entities
+8 12 6 1
+1 0 0 10 0 
+2 0 0 0 0 
+3 0 10 10 0 
+4 0 10 0 0 
+5 10 0 10 0 
+6 10 0 0 0 
+7 10 10 10 0 
+8 10 10 0 0 
+1 -1e-07 -1e-07 -1.000000002804313e-07 1e-07 1e-07 10.0000001 0 2 2 -1 
+2 -1e-07 -1.000000002804313e-07 9.999999900000001 1e-07 10.0000001 10.0000001 0 2 1 -3 
+3 -1e-07 9.999999900000001 -1.000000002804313e-07 1e-07 10.0000001 10.0000001 0 2 4 -3 
+4 -1e-07 -1.000000002804313e-07 -1e-07 1e-07 10.0000001 1e-07 0 2 2 -4 
+5 9.999999900000001 -1e-07 -1.000000002804313e-07 10.0000001 1e-07 10.0000001 0 2 6 -5 
+6 9.999999900000001 -1.000000002804313e-07 9.999999900000001 10.0000001 10.0000001 10.0000001 0 2 5 -7 
+7 9.999999900000001 9.999999900000001 -1.000000002804313e-07 10.0000001 10.0000001 10.0000001 0 2 8 -7 
+8 9.999999900000001 -1.000000002804313e-07 -1e-07 10.0000001 10.0000001 1e-07 0 2 6 -8 
+9 -1.000000002804313e-07 -1e-07 -1e-07 10.0000001 1e-07 1e-07 0 2 2 -6 
+10 -1.000000002804313e-07 -1e-07 9.999999900000001 10.0000001 1e-07 10.0000001 0 2 1 -5 
+11 -1.000000002804313e-07 9.999999900000001 -1e-07 10.0000001 10.0000001 1e-07 0 2 4 -8 
+12 -1.000000002804313e-07 9.999999900000001 9.999999900000001 10.0000001 10.0000001 10.0000001 0 2 3 -7 
+1 -1e-07 -1.000000002804313e-07 -1.000000002804313e-07 1e-07 10.0000001 10.0000001 0 4 -1 4 3 -2 
+2 9.999999900000001 -1.000000002804313e-07 -1.000000002804313e-07 10.0000001 10.0000001 10.0000001 0 4 -5 8 7 -6 
+3 -1.000000002804313e-07 -1e-07 -1.000000002804313e-07 10.0000001 1e-07 10.0000001 0 4 -9 1 10 -5 
+4 -1.000000002804313e-07 9.999999900000001 -1.000000002804313e-07 10.0000001 10.0000001 10.0000001 0 4 -11 3 12 -7 
+5 -1.000000002804313e-07 -1.000000002804313e-07 -1e-07 10.0000001 10.0000001 1e-07 1 2 4 -4 9 8 -11 
+6 -1.000000002804313e-07 -1.000000002804313e-07 9.999999900000001 10.0000001 10.0000001 10.0000001 0 4 -2 10 6 -12 
+1 -1.000000002804313e-07 -1.000000002804313e-07 -1.000000002804313e-07 10.0000001 10.0000001 10.0000001 1 1 6 -1 2 -3 4 -5 6 
+$EndEntities
+$Nodes
+15 14 1 14
+0 1 0 1
+1
+0 0 10
+0 2 0 1
+2
+0 0 0
+0 3 0 1
+3
+0 10 10
+0 4 0 1
+4
+0 10 0
+0 5 0 1
+5
+10 0 10
+0 6 0 1
+6
+10 0 0
+0 7 0 1
+7
+10 10 10
+0 8 0 1
+8
+10 10 0
+2 1 0 1
+9
+0 5 5
+2 2 0 1
+10
+10 5 5
+2 3 0 1
+11
+5 0 5
+2 4 0 1
+12
+5 10 5
+2 5 0 1
+13
+5 5 0
+2 6 0 1
+14
+5 5 10
+3 1 0 0
+$EndNodes
+$Elements
+2 28 1 28
+2 5 2 4
+1 2 4 13 
+2 6 2 13 
+3 4 8 13 
+4 8 6 13 
+3 1 4 24
+5 12 9 11 14 
+6 9 13 12 11 
+7 13 12 11 10 
+8 14 11 12 10 
+9 13 4 12 8 
+10 13 2 9 4 
+11 12 4 9 3 
+12 1 9 3 14 
+13 9 2 11 1 
+14 2 13 11 6 
+15 14 1 11 5 
+16 12 3 14 7 
+17 7 5 14 10 
+18 8 7 12 10 
+19 10 5 11 6 
+20 10 13 8 6 
+21 1 11 9 14 
+22 9 12 3 14 
+23 9 13 4 12 
+24 9 2 13 11 
+25 11 14 5 10 
+26 7 14 12 10 
+27 12 13 8 10 
+28 10 11 13 6 
+$EndElements
+"#;
+
+#[test]
+fn gmsh_files_written_by_gmsh_read_the_same_in_both_versions() {
+    let o = ReadOptions::default();
+    let a = read_mesh_bytes(GMSH_BOX_22.as_bytes(), MeshFormat::Gmsh, &o).unwrap();
+    let b = read_mesh_bytes(GMSH_BOX_41.as_bytes(), MeshFormat::Gmsh, &o).unwrap();
+    assert_same(&a, &b, "gmsh 2.2 vs 4.1");
+    // Gmsh's API reports 14 nodes, 24 tetrahedra, bottom-face nodes with tags 2 4 6 8 13.
+    assert_eq!(a.points.len(), 14);
+    assert_eq!(a.count_by_kind().get(&CellKind::Tetra), Some(&24));
+    assert_eq!(a.element_sets["block"], (0..24).collect::<Vec<u32>>());
+    assert_eq!(a.node_sets["bottom face"], vec![1, 3, 5, 7, 12]);
+    assert!(a.node_sets["bottom face"].iter().all(|&n| a.points[n as usize][2] == 0.0));
+    // Gmsh's tetra order is VTK's: every tetra has positive volume and they fill the 1000 mm³ box.
+    let vol: Vec<f64> = a
+        .cells
+        .iter()
+        .map(|c| {
+            let p = a.cell_points(c);
+            let d = |i: usize| [p[i][0] - p[0][0], p[i][1] - p[0][1], p[i][2] - p[0][2]];
+            let (u, v, w) = (d(1), d(2), d(3));
+            (u[0] * (v[1] * w[2] - v[2] * w[1]) - u[1] * (v[0] * w[2] - v[2] * w[0])
+                + u[2] * (v[0] * w[1] - v[1] * w[0]))
+                / 6.0
+        })
+        .collect();
+    assert!(vol.iter().all(|&v| v > 0.0), "{vol:?}");
+    assert!((vol.iter().sum::<f64>() - 1000.0).abs() < 1e-9);
+}
+
+// The Gmsh box above, converted to .vtk by atlasmorph, then read and written by VTK 9.7.2 itself
+// (vtkUnstructuredGridWriter ASCII = legacy 5.1; vtkXMLUnstructuredGridWriter binary + zlib, and appended
+// base64 with UInt32 headers), with a cell array `cell id` (int, 7·i) and a point array `height`
+// (float, z/3) added in VTK.
+const VTK_BOX_51: &str = r#"# vtk DataFile Version 5.1
+vtk output
+ASCII
+DATASET UNSTRUCTURED_GRID
+POINTS 14 double
+0 0 10 0 0 0 0 10 10 
+0 10 0 10 0 10 10 0 0 
+10 10 10 10 10 0 0 5 5 
+10 5 5 5 0 5 5 10 5 
+5 5 0 5 5 10 
+CELLS 25 96
+OFFSETS vtktypeint64
+0 4 8 12 16 20 24 28 32 
+36 40 44 48 52 56 60 64 68 
+72 76 80 84 88 92 96 
+CONNECTIVITY vtktypeint64
+11 8 10 13 8 12 11 10 12 
+11 10 9 13 10 11 9 12 3 
+11 7 12 1 8 3 11 3 8 
+2 0 8 2 13 8 1 10 0 
+1 12 10 5 13 0 10 4 11 
+2 13 6 6 4 13 9 7 6 
+11 9 9 4 10 5 9 12 7 
+5 0 10 8 13 8 11 2 13 
+8 12 3 11 8 1 12 10 10 
+13 4 9 6 13 11 9 11 12 
+7 9 9 10 12 5 
+CELL_TYPES 24
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+10
+
+CELL_DATA 24
+COLOR_SCALARS elset:block 1
+0.00392157 0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 0.00392157 
+0.00392157 
+FIELD FieldData 1
+cell%20id 1 24 int
+0 7 14 21 28 35 42 49 56 
+63 70 77 84 91 98 105 112 119 
+126 133 140 147 154 161 
+POINT_DATA 14
+COLOR_SCALARS nset:bottom%20face 1
+0 0.00392157 0 
+0.00392157 0 
+0.00392157 0 
+0.00392157 0 
+0 0 
+0 0.00392157 
+0 
+FIELD FieldData 1
+height 1 14 float
+3.33333 0 3.33333 0 3.33333 0 3.33333 0 1.66667 
+1.66667 1.66667 1.66667 0 3.33333 
+"#;
+const VTK_BOX_VTU_ZLIB: &str = r#"<?xml version="1.0"?>
+<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian" header_type="UInt32" compressor="vtkZLibDataCompressor">
+  <UnstructuredGrid>
+    <Piece NumberOfPoints="14" NumberOfCells="24">
+      <PointData Scalars="nset:bottom face">
+        <DataArray type="UInt8" Name="nset:bottom face" format="binary" RangeMin="0" RangeMax="1">
+          AQAAAACAAAAOAAAAEAAAAA==eF5jYGSAQCBgZAAAADgABg==
+        </DataArray>
+        <DataArray type="Float32" Name="height" format="binary" RangeMin="0" RangeMax="3.3333332538604736">
+          AQAAAACAAAA4AAAAFwAAAA==eF4LDQ11YACCUJz0VXtkDJMDAEpYDTQ=
+        </DataArray>
+      </PointData>
+      <CellData Scalars="elset:block">
+        <DataArray type="UInt8" Name="elset:block" format="binary" RangeMin="1" RangeMax="1">
+          AQAAAACAAAAYAAAACwAAAA==eF5jZMQOAAFEABk=
+        </DataArray>
+        <DataArray type="Int32" Name="cell id" format="binary" RangeMin="0" RangeMax="161">
+          AQAAAACAAABgAAAAQAAAAA==eF4Nw5ESgEAUAMBnZ9lZlmXZWZZlWZZlWZadZVnWn7Y7sxERycZsa2fvYHF0cnZxdXP38PSyevv4+vkD+/AHjQ==
+        </DataArray>
+      </CellData>
+      <Points>
+        <DataArray type="Float64" Name="Points" NumberOfComponents="3" format="binary" RangeMin="0" RangeMax="17.320508075688775">
+          AQAAAACAAABQAQAALQAAAA==eF5jYMAGVBywCmMAmDp09cTycdmDLo+LRgciDqg0TB26OIyGAerpAwBQUwnN
+          <InformationKey name="L2_NORM_RANGE" location="vtkDataArray" length="2">
+            <Value index="0">
+              0
+            </Value>
+            <Value index="1">
+              17.320508076
+            </Value>
+          </InformationKey>
+        </DataArray>
+      </Points>
+      <Cells>
+        <DataArray type="Int64" Name="connectivity" format="binary" RangeMin="0" RangeMax="13">
+          AQAAAACAAAAAAwAAhgAAAA==eF510ksSg1AIRFHzNcZk/9vNQM4gt0omXY8GpFv25YjX4Hvwm/xncE/dWX4bNEdeHV7/Lfwa/jJon9Z746/LfzRffebbU8jbA/8YNEfg74P263efQfV4/vBBXf2D+rtffTYPL/Txo/6c6eh99L/U3/rYe6PD3nTjq9+7+upP75X+H6UEAxE=
+        </DataArray>
+        <DataArray type="Int64" Name="offsets" format="binary" RangeMin="4" RangeMax="96">
+          AQAAAACAAADAAAAARAAAAA==eF4txRECgDAAAMBgEAyCIAiCIAiCIBgEQTAYBEHQ/18RdCcXql/t6MatO/cePHry7MWrNyfvPnw6u/jy7cevP0XPBLE=
+        </DataArray>
+        <DataArray type="UInt8" Name="types" format="binary" RangeMin="10" RangeMax="10">
+          AQAAAACAAAAYAAAACwAAAA==eF7j4sIOAAvQAPE=
+        </DataArray>
+      </Cells>
+    </Piece>
+  </UnstructuredGrid>
+</VTKFile>
+"#;
+const VTK_BOX_VTU_APPENDED_B64: &str = r#"<?xml version="1.0"?>
+<VTKFile type="UnstructuredGrid" version="0.1" byte_order="LittleEndian" header_type="UInt32">
+  <UnstructuredGrid>
+    <Piece NumberOfPoints="14"                   NumberOfCells="24"                  >
+      <PointData Scalars="nset:bottom face">
+        <DataArray type="UInt8" Name="nset:bottom face" format="appended" RangeMin="0"                    RangeMax="1"                    offset="0"                   >
+        </DataArray>
+        <DataArray type="Float32" Name="height" format="appended" RangeMin="0"                    RangeMax="3.3333332539"         offset="24"                  >
+        </DataArray>
+      </PointData>
+      <CellData Scalars="elset:block">
+        <DataArray type="UInt8" Name="elset:block" format="appended" RangeMin="1"                    RangeMax="1"                    offset="104"                 >
+        </DataArray>
+        <DataArray type="Int32" Name="cell id" format="appended" RangeMin="0"                    RangeMax="161"                  offset="144"                 >
+        </DataArray>
+      </CellData>
+      <Points>
+        <DataArray type="Float64" Name="Points" NumberOfComponents="3" format="appended" RangeMin="0"                    RangeMax="17.320508076"         offset="280"                 >
+          <InformationKey name="L2_NORM_RANGE" location="vtkDataArray" length="2">
+            <Value index="0">
+              0
+            </Value>
+            <Value index="1">
+              17.320508076
+            </Value>
+          </InformationKey>
+        </DataArray>
+      </Points>
+      <Cells>
+        <DataArray type="Int64" Name="connectivity" format="appended" RangeMin=""                     RangeMax=""                     offset="736"                 />
+        <DataArray type="Int64" Name="offsets" format="appended" RangeMin=""                     RangeMax=""                     offset="1768"                />
+        <DataArray type="UInt8" Name="types" format="appended" RangeMin=""                     RangeMax=""                     offset="2032"                >
+        </DataArray>
+      </Cells>
+    </Piece>
+  </UnstructuredGrid>
+  <AppendedData encoding="base64">
+   _DgAAAAABAAEAAQABAAAAAAEAOAAAAFVVVUAAAAAAVVVVQAAAAABVVVVAAAAAAFVVVUAAAAAAVVXVP1VV1T9VVdU/VVXVPwAAAABVVVVAGAAAAAEBAQEBAQEBAQEBAQEBAQEBAQEBAQEBAQ==YAAAAAAAAAAHAAAADgAAABUAAAAcAAAAIwAAACoAAAAxAAAAOAAAAD8AAABGAAAATQAAAFQAAABbAAAAYgAAAGkAAABwAAAAdwAAAH4AAACFAAAAjAAAAJMAAACaAAAAoQAAAA==UAEAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAkQAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAJEAAAAAAAAAkQAAAAAAAAAAAAAAAAAAAJEAAAAAAAAAAAAAAAAAAACRAAAAAAAAAAAAAAAAAAAAkQAAAAAAAACRAAAAAAAAAAAAAAAAAAAAAAAAAAAAAACRAAAAAAAAAJEAAAAAAAAAkQAAAAAAAACRAAAAAAAAAJEAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAFEAAAAAAAAAUQAAAAAAAACRAAAAAAAAAFEAAAAAAAAAUQAAAAAAAABRAAAAAAAAAAAAAAAAAAAAUQAAAAAAAABRAAAAAAAAAJEAAAAAAAAAUQAAAAAAAABRAAAAAAAAAFEAAAAAAAAAAAAAAAAAAABRAAAAAAAAAFEAAAAAAAAAkQA==AAMAAAsAAAAAAAAACAAAAAAAAAAKAAAAAAAAAA0AAAAAAAAACAAAAAAAAAAMAAAAAAAAAAsAAAAAAAAACgAAAAAAAAAMAAAAAAAAAAsAAAAAAAAACgAAAAAAAAAJAAAAAAAAAA0AAAAAAAAACgAAAAAAAAALAAAAAAAAAAkAAAAAAAAADAAAAAAAAAADAAAAAAAAAAsAAAAAAAAABwAAAAAAAAAMAAAAAAAAAAEAAAAAAAAACAAAAAAAAAADAAAAAAAAAAsAAAAAAAAAAwAAAAAAAAAIAAAAAAAAAAIAAAAAAAAAAAAAAAAAAAAIAAAAAAAAAAIAAAAAAAAADQAAAAAAAAAIAAAAAAAAAAEAAAAAAAAACgAAAAAAAAAAAAAAAAAAAAEAAAAAAAAADAAAAAAAAAAKAAAAAAAAAAUAAAAAAAAADQAAAAAAAAAAAAAAAAAAAAoAAAAAAAAABAAAAAAAAAALAAAAAAAAAAIAAAAAAAAADQAAAAAAAAAGAAAAAAAAAAYAAAAAAAAABAAAAAAAAAANAAAAAAAAAAkAAAAAAAAABwAAAAAAAAAGAAAAAAAAAAsAAAAAAAAACQAAAAAAAAAJAAAAAAAAAAQAAAAAAAAACgAAAAAAAAAFAAAAAAAAAAkAAAAAAAAADAAAAAAAAAAHAAAAAAAAAAUAAAAAAAAAAAAAAAAAAAAKAAAAAAAAAAgAAAAAAAAADQAAAAAAAAAIAAAAAAAAAAsAAAAAAAAAAgAAAAAAAAANAAAAAAAAAAgAAAAAAAAADAAAAAAAAAADAAAAAAAAAAsAAAAAAAAACAAAAAAAAAABAAAAAAAAAAwAAAAAAAAACgAAAAAAAAAKAAAAAAAAAA0AAAAAAAAABAAAAAAAAAAJAAAAAAAAAAYAAAAAAAAADQAAAAAAAAALAAAAAAAAAAkAAAAAAAAACwAAAAAAAAAMAAAAAAAAAAcAAAAAAAAACQAAAAAAAAAJAAAAAAAAAAoAAAAAAAAADAAAAAAAAAAFAAAAAAAAAA==wAAAAAQAAAAAAAAACAAAAAAAAAAMAAAAAAAAABAAAAAAAAAAFAAAAAAAAAAYAAAAAAAAABwAAAAAAAAAIAAAAAAAAAAkAAAAAAAAACgAAAAAAAAALAAAAAAAAAAwAAAAAAAAADQAAAAAAAAAOAAAAAAAAAA8AAAAAAAAAEAAAAAAAAAARAAAAAAAAABIAAAAAAAAAEwAAAAAAAAAUAAAAAAAAABUAAAAAAAAAFgAAAAAAAAAXAAAAAAAAABgAAAAAAAAAA==GAAAAAoKCgoKCgoKCgoKCgoKCgoKCgoKCgoKCg==
+  </AppendedData>
+</VTKFile>
+"#;
+
+#[test]
+fn files_written_by_vtk_read_like_the_gmsh_box() {
+    let o = ReadOptions::default();
+    let want = read_mesh_bytes(GMSH_BOX_41.as_bytes(), MeshFormat::Gmsh, &o).unwrap();
+    for (text, format) in [
+        (VTK_BOX_51, MeshFormat::Vtk),
+        (VTK_BOX_VTU_ZLIB, MeshFormat::Vtu),
+        (VTK_BOX_VTU_APPENDED_B64, MeshFormat::Vtu),
+    ] {
+        let m = read_mesh_bytes(text.as_bytes(), format, &o).unwrap_or_else(|e| panic!("{format:?}: {e}"));
+        assert_eq!(m.points, want.points, "{format:?}");
+        assert_eq!(m.cells, want.cells, "{format:?}");
+        // The elset:/nset: arrays written by atlasmorph survived VTK and come back as sets.
+        assert_eq!(m.element_sets, want.element_sets, "{format:?}");
+        assert_eq!(m.node_sets, want.node_sets, "{format:?}");
+        let id = array(&m.cell_data, "cell id");
+        assert_eq!(id.stored, ScalarType::Int32);
+        assert_eq!(id.values, (0..24).map(|i| f64::from(i * 7)).collect::<Vec<_>>());
+        let h = array(&m.point_data, "height");
+        assert_eq!(h.stored, ScalarType::Float32);
+        for (v, p) in h.values.iter().zip(&m.points) {
+            // VTK's legacy ASCII writer prints floats with 6 significant digits; binary is exact.
+            let tol = if format == MeshFormat::Vtk { 1e-5 } else { 0.0 };
+            assert!((*v - f64::from((p[2] / 3.0) as f32)).abs() <= tol, "{format:?}: {v}");
+        }
+    }
+}
