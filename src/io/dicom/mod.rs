@@ -27,9 +27,11 @@
 //! Patient identity attributes (names, IDs, birth dates) are never read, so they can never reach a
 //! listing, a log line or an error message.
 
+mod codecs;
 mod enhanced;
 mod error;
 mod header;
+mod jpeg12;
 pub mod pixels;
 mod preflight;
 mod scan;

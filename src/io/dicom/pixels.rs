@@ -18,6 +18,7 @@ use dicom_pixeldata::{PixelDecoder, PlanarConfiguration};
 use dicom_transfer_syntax_registry::TransferSyntaxRegistry;
 
 use super::header::{dtype_name, int, names, Source};
+use super::{codecs, jpeg12};
 use super::scan::{error_chain, parse_source};
 use super::{guard, DicomError};
 
@@ -165,6 +166,11 @@ fn ts_name(uid: &str) -> String {
     }
 }
 
+/// JPEG Baseline / Extended (the lossy DCT processes).
+fn is_lossy_jpeg(uid: &str) -> bool {
+    matches!(uid, "1.2.840.10008.1.2.4.50" | "1.2.840.10008.1.2.4.51")
+}
+
 /// Decode the stored values of a fully parsed object.
 pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<StoredPixels, DicomError> {
     let file_s = || file.to_string();
@@ -231,17 +237,48 @@ pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<Stor
         _ => return Err(DicomError::UnsupportedTransferSyntax { file: file_s(), name: ts_name(&ts_uid), uid: ts_uid }),
     }
 
-    let decoded = guard(file, "decoding pixel data", || {
-        obj.decode_pixel_data().map_err(|e| DicomError::Decode { file: file_s(), message: error_chain(&e) })
-    })?;
     let bytes_per_sample = (bits_allocated as usize).div_ceil(8);
-    let data = decoded.data();
+    let decode_err = |message: String| DicomError::Decode { file: file_s(), message };
+    let plane = rows * columns;
+    // Our own codecs first (RLE always; JPEG when 12-bit), else the dicom-rs adapters.
+    let own: Option<Vec<u8>> = if ts_uid == codecs::RLE_LOSSLESS && bits_allocated >= 8 {
+        Some(codecs::decode_rle(obj, frames, plane, spp, bytes_per_sample).map_err(decode_err)?)
+    } else if is_lossy_jpeg(&ts_uid) && bits_allocated == 16 {
+        let fragments = codecs::frame_fragments(obj, frames).map_err(decode_err)?;
+        if fragments.first().and_then(|f| jpeg12::sof_precision(f)) == Some(12) {
+            let mut out = Vec::with_capacity(samples * 2);
+            for (n, f) in fragments.iter().enumerate() {
+                let img = jpeg12::decode(f, rows, columns).map_err(|e| decode_err(format!("frame {}: {e}", n + 1)))?;
+                if img.components != spp {
+                    return Err(decode_err(format!("JPEG has {} components, header says {spp}", img.components)));
+                }
+                out.extend(img.samples.iter().flat_map(|v| v.to_ne_bytes()));
+            }
+            Some(out)
+        } else {
+            None
+        }
+    } else {
+        None
+    };
+    let decoded = match own {
+        Some(_) => None,
+        None => Some(guard(file, "decoding pixel data", || {
+            obj.decode_pixel_data().map_err(|e| DicomError::Decode { file: file_s(), message: error_chain(&e) })
+        })?),
+    };
+    let data: &[u8] = match (&own, &decoded) {
+        (Some(d), _) => d,
+        (None, Some(d)) => d.data(),
+        (None, None) => &[],
+    };
     let expected = samples * bytes_per_sample;
     if data.len() < expected {
         return Err(DicomError::PixelDataSize { file: file_s(), expected: expected as u64, got: data.len() as u64 });
     }
     let data = &data[..expected];
-    let planar = spp > 1 && decoded.planar_configuration() == PlanarConfiguration::PixelFirst;
+    let planar =
+        spp > 1 && decoded.as_ref().is_some_and(|d| d.planar_configuration() == PlanarConfiguration::PixelFirst);
     let values = convert(data, bits_allocated, bits_stored, signed, planar, rows * columns, spp);
     let mut shape = if frames > 1 { vec![frames, rows, columns] } else { vec![rows, columns] };
     if spp > 1 {
@@ -254,7 +291,10 @@ pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<Stor
         columns,
         frames,
         samples_per_pixel: spp,
-        photometric_interpretation: decoded.photometric_interpretation().to_string(),
+        photometric_interpretation: match &decoded {
+            Some(d) => d.photometric_interpretation().to_string(),
+            None => super::header::string(obj, tags::PHOTOMETRIC_INTERPRETATION).unwrap_or_default(),
+        },
         transfer_syntax_uid: ts_uid,
         values,
     })

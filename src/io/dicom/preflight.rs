@@ -29,6 +29,8 @@ enum Syntax {
 struct Walker<'a> {
     b: &'a [u8],
     syntax: Syntax,
+    /// Stop at the top-level Pixel Data (a header-only parse never reads it).
+    until_pixels: bool,
 }
 
 /// Why the walk stopped early: a definite problem, or a structure it does not follow (left to dicom-rs,
@@ -102,6 +104,9 @@ impl Walker<'_> {
             if tag == ITEM_END && until_item_end {
                 return Ok(value);
             }
+            if self.until_pixels && depth == 0 && tag == (0x7FE0, 0x0010) {
+                return Ok(at);
+            }
             if len == UNDEFINED {
                 // UN of undefined length is implicit VR inside an explicit data set: not followed.
                 if vr == Some(*b"UN") || !(Self::is_sequence(tag, vr, len) || tag == (0x7FE0, 0x0010)) {
@@ -169,16 +174,17 @@ impl Walker<'_> {
 }
 
 /// Check the structure of a Part 10 file body (`bytes` starts at the `DICM` magic).
-pub(crate) fn check(bytes: &[u8]) -> Result<(), String> {
-    match walk(bytes) {
+/// With `until_pixels`, the walk ends at the top-level Pixel Data element (headers-only parses).
+pub(crate) fn check(bytes: &[u8], until_pixels: bool) -> Result<(), String> {
+    match walk(bytes, until_pixels) {
         Ok(()) | Err(Stop::GiveUp) => Ok(()),
         Err(Stop::Bad(why)) => Err(why),
     }
 }
 
-fn walk(bytes: &[u8]) -> Res<()> {
+fn walk(bytes: &[u8], until_pixels: bool) -> Res<()> {
     let body = bytes.get(4..).ok_or(Stop::GiveUp)?;
-    let mut w = Walker { b: body, syntax: Syntax::ExplicitLe };
+    let mut w = Walker { b: body, syntax: Syntax::ExplicitLe, until_pixels };
     let meta_end = w.dataset(0, body.len(), 0, false, true)?;
     let ts = transfer_syntax(body, meta_end).unwrap_or_default();
     w.syntax = match ts.as_str() {
@@ -193,7 +199,7 @@ fn walk(bytes: &[u8]) -> Res<()> {
 
 /// The TransferSyntaxUID (0002,0010) value in the meta group `body[..meta_end]`.
 fn transfer_syntax(body: &[u8], meta_end: usize) -> Option<String> {
-    let w = Walker { b: body, syntax: Syntax::ExplicitLe };
+    let w = Walker { b: body, syntax: Syntax::ExplicitLe, until_pixels: false };
     let mut at = 0;
     while at < meta_end {
         let (tag, _, len, h) = w.header(at, Syntax::ExplicitLe).ok()?;

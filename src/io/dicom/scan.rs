@@ -103,9 +103,9 @@ pub(crate) fn parse_source(
         // A full parse reads every byte anyway: read them first so the structure can be pre-checked.
         Source::File(path) => {
             let bytes = std::fs::read(path).map_err(io_err(path))?;
-            parse_bytes(label, &bytes, options)
+            parse_bytes(label, &bytes, options, false)
         }
-        Source::Memory(bytes) => parse_bytes(label, bytes, options),
+        Source::Memory(bytes) => parse_bytes(label, bytes, options, until_pixels),
     }
 }
 
@@ -114,10 +114,11 @@ fn parse_bytes(
     label: &Path,
     bytes: &[u8],
     options: OpenFileOptions,
+    until_pixels: bool,
 ) -> Result<Option<DefaultDicomObject>, DicomError> {
     let Some(offset) = dicm_offset(bytes) else { return Ok(None) };
     let body = bytes.get(offset..).unwrap_or_default();
-    preflight::check(body).map_err(|message| DicomError::Parse { file: label.to_path_buf(), message })?;
+    preflight::check(body, until_pixels).map_err(|message| DicomError::Parse { file: label.to_path_buf(), message })?;
     let options = options.read_preamble(ReadPreamble::Never);
     let parse_err =
         |e: dicom_object::ReadError| DicomError::Parse { file: label.to_path_buf(), message: error_chain(&e) };
