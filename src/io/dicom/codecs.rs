@@ -108,7 +108,9 @@ pub(crate) fn decode_rle(
         for s in 0..nseg {
             let start = word(s + 1)?;
             let end = if s + 1 < nseg { word(s + 2)? } else { data.len() };
-            let seg = data.get(start..end.max(start)).ok_or_else(|| format!("frame {}: segment {s} out of range", f + 1))?;
+            let seg = data
+                .get(start..end.max(start))
+                .ok_or_else(|| format!("frame {}: segment {s} out of range", f + 1))?;
             packbits(seg, &mut seg_buf).map_err(|e| format!("frame {}: segment {s}: {e}", f + 1))?;
             // Segment s holds byte (bps - 1 - s % bps) (most significant first) of sample s / bps.
             let (sample, byte_from_msb) = (s / bytes_per_sample, s % bytes_per_sample);

@@ -35,7 +35,8 @@ fn from_groups(groups: &InMemDicomObject) -> FrameGeometry {
 /// Groups Sequence (a classic instance). A per-frame value wins over the shared one.
 pub(crate) fn frame_geometries(obj: &InMemDicomObject) -> Option<Vec<FrameGeometry>> {
     let per_frame = obj.get(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE)?.items()?;
-    let shared = first_item(obj, tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE).map(from_groups).unwrap_or_default();
+    let shared =
+        first_item(obj, tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE).map(from_groups).unwrap_or_default();
     Some(
         per_frame
             .iter()

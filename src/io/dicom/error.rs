@@ -120,7 +120,9 @@ pub enum DicomError {
         other_size: [u16; 2],
     },
     /// Two instances of the series have different samples per pixel, bit depth or signedness.
-    #[error("mixed pixel formats in one series: {first} stores {first_format} but {other} stores {other_format}")]
+    #[error(
+        "mixed pixel formats in one series: {first} stores {first_format} but {other} stores {other_format}"
+    )]
     MixedPixelFormat {
         /// The first instance.
         first: String,
@@ -140,11 +142,11 @@ pub enum DicomError {
         /// The first slice.
         first: String,
         /// Its orientation (row then column direction cosines).
-        first_iop: [f64; 6],
+        first_iop: Vec<f64>,
         /// A slice that differs by more than the tolerance (1e-3 per cosine).
         other: String,
         /// Its orientation.
-        other_iop: [f64; 6],
+        other_iop: Vec<f64>,
     },
     /// Two slices of the series have different PixelSpacing.
     #[error("mixed pixel spacing in one series: {first} has {first_spacing:?} mm but {other} has {other_spacing:?} mm")]

@@ -229,7 +229,11 @@ pub(crate) fn extract(
         modality: string(obj, tags::MODALITY).unwrap_or_default(),
         series_description: string(obj, tags::SERIES_DESCRIPTION).unwrap_or_default(),
         instance_number: int(obj, tags::INSTANCE_NUMBER),
-        transfer_syntax_uid: obj.meta().transfer_syntax().trim_matches(|c: char| c == '\0' || c == ' ').to_string(),
+        transfer_syntax_uid: obj
+            .meta()
+            .transfer_syntax()
+            .trim_matches(|c: char| c == '\0' || c == ' ')
+            .to_string(),
         rows: u16::try_from(rows).unwrap_or(0),
         columns: u16::try_from(columns).unwrap_or(0),
         samples_per_pixel: u16_of(tags::SAMPLES_PER_PIXEL, 1),

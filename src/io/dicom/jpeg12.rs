@@ -7,9 +7,9 @@
 
 /// Natural (row-major) index of the k-th zig-zag coefficient.
 const ZIGZAG: [usize; 64] = [
-    0, 1, 8, 16, 9, 2, 3, 10, 17, 24, 32, 25, 18, 11, 4, 5, 12, 19, 26, 33, 40, 48, 41, 34, 27, 20, 13, 6, 7, 14,
-    21, 28, 35, 42, 49, 56, 57, 50, 43, 36, 29, 22, 15, 23, 30, 37, 44, 51, 58, 59, 52, 45, 38, 31, 39, 46, 53, 60,
-    61, 54, 47, 55, 62, 63,
+    0, 1, 8, 16, 9, 2, 3, 10, 17, 24, 32, 25, 18, 11, 4, 5, 12, 19, 26, 33, 40, 48, 41, 34, 27, 20, 13, 6, 7,
+    14, 21, 28, 35, 42, 49, 56, 57, 50, 43, 36, 29, 22, 15, 23, 30, 37, 44, 51, 58, 59, 52, 45, 38, 31, 39,
+    46, 53, 60, 61, 54, 47, 55, 62, 63,
 ];
 
 type Res<T> = Result<T, String>;
@@ -254,7 +254,9 @@ pub(crate) fn decode(d: &[u8], rows: usize, columns: usize) -> Res<Image> {
                 width = u16::from_be_bytes([s[3], s[4]]) as usize;
                 let nf = s[5] as usize;
                 if (height, width) != (rows, columns) {
-                    return Err(format!("JPEG frame is {width} × {height} but the header says {columns} × {rows}"));
+                    return Err(format!(
+                        "JPEG frame is {width} × {height} but the header says {columns} × {rows}"
+                    ));
                 }
                 if !comps.is_empty() || !(1..=4).contains(&nf) || s.len() < 6 + 3 * nf {
                     return Err("bad SOF".into());
@@ -265,7 +267,16 @@ pub(crate) fn decode(d: &[u8], rows: usize, columns: usize) -> Res<Image> {
                     if !(1..=4).contains(&h) || !(1..=4).contains(&v) || b[2] > 3 {
                         return Err("bad SOF component".into());
                     }
-                    comps.push(Component { id: b[0], h, v, tq: b[2] as usize, bw: 0, bh: 0, plane: Vec::new(), pred: 0 });
+                    comps.push(Component {
+                        id: b[0],
+                        h,
+                        v,
+                        tq: b[2] as usize,
+                        bw: 0,
+                        bh: 0,
+                        plane: Vec::new(),
+                        pred: 0,
+                    });
                 }
                 hmax = comps.iter().map(|c| c.h).max().unwrap_or(1);
                 vmax = comps.iter().map(|c| c.v).max().unwrap_or(1);
@@ -285,7 +296,8 @@ pub(crate) fn decode(d: &[u8], rows: usize, columns: usize) -> Res<Image> {
                 let mut i = 0;
                 while i < s.len() {
                     let tc_th = s[i];
-                    let counts: [u8; 16] = s.get(i + 1..i + 17).ok_or("short DHT")?.try_into().map_err(|_| "short DHT")?;
+                    let counts: [u8; 16] =
+                        s.get(i + 1..i + 17).ok_or("short DHT")?.try_into().map_err(|_| "short DHT")?;
                     let n: usize = counts.iter().map(|&c| c as usize).sum();
                     let vals = s.get(i + 17..i + 17 + n).ok_or("short DHT")?.to_vec();
                     let h = Huffman::new(&counts, vals)?;
@@ -313,7 +325,11 @@ pub(crate) fn decode(d: &[u8], rows: usize, columns: usize) -> Res<Image> {
                     let size = if pq == 0 { 64 } else { 128 };
                     let t = s.get(i + 1..i + 1 + size).ok_or("short DQT")?;
                     for k in 0..64 {
-                        qt[tq][k] = if pq == 0 { u16::from(t[k]) } else { u16::from_be_bytes([t[2 * k], t[2 * k + 1]]) };
+                        qt[tq][k] = if pq == 0 {
+                            u16::from(t[k])
+                        } else {
+                            u16::from_be_bytes([t[2 * k], t[2 * k + 1]])
+                        };
                     }
                     i += 1 + size;
                 }
@@ -321,7 +337,9 @@ pub(crate) fn decode(d: &[u8], rows: usize, columns: usize) -> Res<Image> {
             }
             0xDD => {
                 let s = seg(pos)?;
-                restart_interval = u16::from_be_bytes([*s.first().ok_or("short DRI")?, *s.get(1).ok_or("short DRI")?]) as usize;
+                restart_interval =
+                    u16::from_be_bytes([*s.first().ok_or("short DRI")?, *s.get(1).ok_or("short DRI")?])
+                        as usize;
                 pos += 4 + s.len();
             }
             0xDA => {
@@ -333,7 +351,8 @@ pub(crate) fn decode(d: &[u8], rows: usize, columns: usize) -> Res<Image> {
                 let mut scan = Vec::new();
                 for k in 0..ns {
                     let b = s.get(1 + 2 * k..3 + 2 * k).ok_or("short SOS")?;
-                    let ci = comps.iter().position(|c| c.id == b[0]).ok_or("SOS names an unknown component")?;
+                    let ci =
+                        comps.iter().position(|c| c.id == b[0]).ok_or("SOS names an unknown component")?;
                     scan.push((ci, (b[1] >> 4) as usize & 3, (b[1] & 15) as usize & 3));
                 }
                 if scan.is_empty() {
@@ -352,7 +371,10 @@ pub(crate) fn decode(d: &[u8], rows: usize, columns: usize) -> Res<Image> {
                     let bh = (height * c.v).div_ceil(vmax).div_ceil(8);
                     (bw * bh, vec![(scan[0].0, bw, bh)])
                 } else {
-                    (width.div_ceil(8 * hmax) * height.div_ceil(8 * vmax), scan.iter().map(|s| (s.0, 0, 0)).collect())
+                    (
+                        width.div_ceil(8 * hmax) * height.div_ceil(8 * vmax),
+                        scan.iter().map(|s| (s.0, 0, 0)).collect(),
+                    )
                 };
                 let mcux = width.div_ceil(8 * hmax);
                 let mut coef = [0f32; 64];
@@ -370,8 +392,11 @@ pub(crate) fn decode(d: &[u8], rows: usize, columns: usize) -> Res<Image> {
                         for by in 0..v {
                             for bx in 0..h {
                                 // Block position in the component's block grid.
-                                let (gx, gy) =
-                                    if scan.len() == 1 { (u % bw, u / bw) } else { ((u % mcux) * h + bx, (u / mcux) * v + by) };
+                                let (gx, gy) = if scan.len() == 1 {
+                                    (u % bw, u / bw)
+                                } else {
+                                    ((u % mcux) * h + bx, (u / mcux) * v + by)
+                                };
                                 coef.fill(0.0);
                                 let q = &qt[comps[ci].tq];
                                 let t = bits.decode(&dc[td])? as u32;
@@ -411,7 +436,9 @@ pub(crate) fn decode(d: &[u8], rows: usize, columns: usize) -> Res<Image> {
                 }
                 // Continue at the marker that ends the scan.
                 pos = bits.pos;
-                while pos + 1 < d.len() && !(d[pos] == 0xFF && d[pos + 1] != 0 && !(0xD0..=0xD7).contains(&d[pos + 1])) {
+                while pos + 1 < d.len()
+                    && !(d[pos] == 0xFF && d[pos + 1] != 0 && !(0xD0..=0xD7).contains(&d[pos + 1]))
+                {
                     pos += 1;
                 }
             }

@@ -12,14 +12,14 @@ use std::path::Path;
 use std::sync::Arc;
 
 use dicom_dictionary_std::tags;
-use dicom_transfer_syntax_registry::TransferSyntaxIndex;
 use dicom_object::DefaultDicomObject;
 use dicom_pixeldata::{PixelDecoder, PlanarConfiguration};
+use dicom_transfer_syntax_registry::TransferSyntaxIndex;
 use dicom_transfer_syntax_registry::TransferSyntaxRegistry;
 
 use super::header::{dtype_name, int, names, Source};
-use super::{codecs, jpeg12};
 use super::scan::{error_chain, parse_source};
+use super::{codecs, jpeg12};
 use super::{guard, DicomError};
 
 /// Most samples (rows × columns × frames × samples per pixel) one instance or series may hold:
@@ -195,7 +195,10 @@ pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<Stor
     let columns = dim(tags::COLUMNS, names::COLUMNS)?;
     let spp = int(obj, tags::SAMPLES_PER_PIXEL).unwrap_or(1);
     if !(1..=4).contains(&spp) {
-        return Err(DicomError::UnsupportedPixelFormat { file: file_s(), what: format!("SamplesPerPixel {spp}") });
+        return Err(DicomError::UnsupportedPixelFormat {
+            file: file_s(),
+            what: format!("SamplesPerPixel {spp}"),
+        });
     }
     let spp = spp as usize;
     let bits_allocated = int(obj, tags::BITS_ALLOCATED)
@@ -234,7 +237,13 @@ pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<Stor
     let ts_uid = obj.meta().transfer_syntax().trim_matches(|c: char| c == '\0' || c == ' ').to_string();
     match TransferSyntaxRegistry.get(&ts_uid) {
         Some(ts) if ts.can_decode_all() => {}
-        _ => return Err(DicomError::UnsupportedTransferSyntax { file: file_s(), name: ts_name(&ts_uid), uid: ts_uid }),
+        _ => {
+            return Err(DicomError::UnsupportedTransferSyntax {
+                file: file_s(),
+                name: ts_name(&ts_uid),
+                uid: ts_uid,
+            })
+        }
     }
 
     let bytes_per_sample = (bits_allocated as usize).div_ceil(8);
@@ -248,9 +257,13 @@ pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<Stor
         if fragments.first().and_then(|f| jpeg12::sof_precision(f)) == Some(12) {
             let mut out = Vec::with_capacity(samples * 2);
             for (n, f) in fragments.iter().enumerate() {
-                let img = jpeg12::decode(f, rows, columns).map_err(|e| decode_err(format!("frame {}: {e}", n + 1)))?;
+                let img = jpeg12::decode(f, rows, columns)
+                    .map_err(|e| decode_err(format!("frame {}: {e}", n + 1)))?;
                 if img.components != spp {
-                    return Err(decode_err(format!("JPEG has {} components, header says {spp}", img.components)));
+                    return Err(decode_err(format!(
+                        "JPEG has {} components, header says {spp}",
+                        img.components
+                    )));
                 }
                 out.extend(img.samples.iter().flat_map(|v| v.to_ne_bytes()));
             }
@@ -264,7 +277,8 @@ pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<Stor
     let decoded = match own {
         Some(_) => None,
         None => Some(guard(file, "decoding pixel data", || {
-            obj.decode_pixel_data().map_err(|e| DicomError::Decode { file: file_s(), message: error_chain(&e) })
+            obj.decode_pixel_data()
+                .map_err(|e| DicomError::Decode { file: file_s(), message: error_chain(&e) })
         })?),
     };
     let data: &[u8] = match (&own, &decoded) {
@@ -274,11 +288,15 @@ pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<Stor
     };
     let expected = samples * bytes_per_sample;
     if data.len() < expected {
-        return Err(DicomError::PixelDataSize { file: file_s(), expected: expected as u64, got: data.len() as u64 });
+        return Err(DicomError::PixelDataSize {
+            file: file_s(),
+            expected: expected as u64,
+            got: data.len() as u64,
+        });
     }
     let data = &data[..expected];
-    let planar =
-        spp > 1 && decoded.as_ref().is_some_and(|d| d.planar_configuration() == PlanarConfiguration::PixelFirst);
+    let planar = spp > 1
+        && decoded.as_ref().is_some_and(|d| d.planar_configuration() == PlanarConfiguration::PixelFirst);
     let values = convert(data, bits_allocated, bits_stored, signed, planar, rows * columns, spp);
     let mut shape = if frames > 1 { vec![frames, rows, columns] } else { vec![rows, columns] };
     if spp > 1 {

@@ -5,11 +5,14 @@
 //! visits every element header (meta group, data set, sequences, items, encapsulated fragments) and
 //! rejects any defined length that runs past the end of its container, and nesting deeper than
 //! [`MAX_DEPTH`]. It reads no values except the transfer syntax UID. Deflated data sets are not
-//! walked (their bytes are compressed); everything else is.
+//! inflated (at most [`MAX_INFLATED`] bytes) and then walked.
 
 use dicom_core::dictionary::DataDictionary;
 use dicom_core::{Tag, VR};
 use dicom_dictionary_std::StandardDataDictionary;
+
+/// Largest inflated size of a deflated data set (bytes): 4 GiB of f32 samples plus headers.
+pub const MAX_INFLATED: u64 = 1 << 32;
 
 /// Deepest sequence/item nesting accepted.
 pub const MAX_DEPTH: usize = 32;
@@ -42,6 +45,9 @@ enum Stop {
 
 type Res<T> = Result<T, Stop>;
 
+/// An element header: tag (group, element), explicit VR if any, value length, header size in bytes.
+type Header = ((u16, u16), Option<[u8; 2]>, u32, usize);
+
 impl Walker<'_> {
     fn u16_at(&self, at: usize, big: bool) -> Res<u16> {
         let s = self.b.get(at..at + 2).ok_or(Stop::GiveUp)?;
@@ -55,7 +61,7 @@ impl Walker<'_> {
     }
 
     /// Element header at `at`: (tag, vr if explicit, value length, header size).
-    fn header(&self, at: usize, syntax: Syntax) -> Res<((u16, u16), Option<[u8; 2]>, u32, usize)> {
+    fn header(&self, at: usize, syntax: Syntax) -> Res<Header> {
         let big = syntax == Syntax::ExplicitBe;
         let tag = (self.u16_at(at, big)?, self.u16_at(at + 2, big)?);
         if tag.0 == 0xFFFE || syntax == Syntax::ImplicitLe {
@@ -63,10 +69,32 @@ impl Walker<'_> {
         }
         let vr = self.b.get(at + 4..at + 6).ok_or(Stop::GiveUp)?;
         let vr = [vr[0], vr[1]];
-        let long = matches!(
+        // As dicom-rs reads it: an unknown VR is UN, which has the long (4-byte) length form.
+        let short = matches!(
             &vr,
-            b"OB" | b"OD" | b"OF" | b"OL" | b"OV" | b"OW" | b"SQ" | b"UC" | b"UN" | b"UR" | b"UT" | b"SV" | b"UV"
+            b"AE"
+                | b"AS"
+                | b"AT"
+                | b"CS"
+                | b"DA"
+                | b"DS"
+                | b"DT"
+                | b"FL"
+                | b"FD"
+                | b"IS"
+                | b"LO"
+                | b"LT"
+                | b"PN"
+                | b"SH"
+                | b"SL"
+                | b"SS"
+                | b"ST"
+                | b"TM"
+                | b"UI"
+                | b"UL"
+                | b"US"
         );
+        let long = !short;
         if long {
             Ok((tag, Some(vr), self.u32_at(at + 8, big)?, 12))
         } else {
@@ -80,14 +108,23 @@ impl Walker<'_> {
             Some(v) => &v == b"SQ" || (&v == b"UN" && len == UNDEFINED),
             None => {
                 len == UNDEFINED
-                    || StandardDataDictionary.by_tag(Tag(tag.0, tag.1)).is_some_and(|e| e.vr.relaxed() == VR::SQ)
+                    || StandardDataDictionary
+                        .by_tag(Tag(tag.0, tag.1))
+                        .is_some_and(|e| e.vr.relaxed() == VR::SQ)
             }
         }
     }
 
     /// Walk a data set from `at` up to `end`; with `until_item_end`, stop after an item delimiter.
     /// Returns the offset after the last element consumed.
-    fn dataset(&self, mut at: usize, end: usize, depth: usize, until_item_end: bool, meta: bool) -> Res<usize> {
+    fn dataset(
+        &self,
+        mut at: usize,
+        end: usize,
+        depth: usize,
+        until_item_end: bool,
+        meta: bool,
+    ) -> Res<usize> {
         if depth > MAX_DEPTH {
             return Err(Stop::Bad(format!("sequences nested deeper than {MAX_DEPTH} at offset {at}")));
         }
@@ -190,7 +227,26 @@ fn walk(bytes: &[u8], until_pixels: bool) -> Res<()> {
     w.syntax = match ts.as_str() {
         "1.2.840.10008.1.2" => Syntax::ImplicitLe,
         "1.2.840.10008.1.2.2" => Syntax::ExplicitBe,
-        "1.2.840.10008.1.2.1.99" => return Ok(()),
+        "1.2.840.10008.1.2.1.99" => {
+            // Walk the inflated data set (raw deflate, explicit VR little endian), inflating at most
+            // MAX_INFLATED bytes: a deflate bomb is an error here, before dicom-rs inflates it.
+            use std::io::Read;
+            let mut inflated = Vec::new();
+            let rest = body.get(meta_end..).unwrap_or_default();
+            let read =
+                flate2::read::DeflateDecoder::new(rest).take(MAX_INFLATED + 1).read_to_end(&mut inflated);
+            if read.is_err() {
+                return Err(Stop::GiveUp);
+            }
+            if inflated.len() as u64 > MAX_INFLATED {
+                return Err(Stop::Bad(format!(
+                    "deflated data set inflates to more than {MAX_INFLATED} bytes"
+                )));
+            }
+            let w = Walker { b: &inflated, syntax: Syntax::ExplicitLe, until_pixels };
+            w.dataset(0, inflated.len(), 0, false, false)?;
+            return Ok(());
+        }
         _ => Syntax::ExplicitLe,
     };
     w.dataset(meta_end, body.len(), 0, false, false)?;
@@ -205,7 +261,9 @@ fn transfer_syntax(body: &[u8], meta_end: usize) -> Option<String> {
         let (tag, _, len, h) = w.header(at, Syntax::ExplicitLe).ok()?;
         let v = body.get(at + h..at + h + len as usize)?;
         if tag == (0x0002, 0x0010) {
-            return Some(String::from_utf8_lossy(v).trim_matches(|c: char| c == '\0' || c == ' ').to_string());
+            return Some(
+                String::from_utf8_lossy(v).trim_matches(|c: char| c == '\0' || c == ' ').to_string(),
+            );
         }
         at += h + len as usize;
     }

@@ -118,10 +118,13 @@ fn parse_bytes(
 ) -> Result<Option<DefaultDicomObject>, DicomError> {
     let Some(offset) = dicm_offset(bytes) else { return Ok(None) };
     let body = bytes.get(offset..).unwrap_or_default();
-    preflight::check(body, until_pixels).map_err(|message| DicomError::Parse { file: label.to_path_buf(), message })?;
+    preflight::check(body, until_pixels)
+        .map_err(|message| DicomError::Parse { file: label.to_path_buf(), message })?;
     let options = options.read_preamble(ReadPreamble::Never);
-    let parse_err =
-        |e: dicom_object::ReadError| DicomError::Parse { file: label.to_path_buf(), message: error_chain(&e) };
+    let parse_err = |e: dicom_object::ReadError| DicomError::Parse {
+        file: label.to_path_buf(),
+        message: error_chain(&e),
+    };
     let label_text = label.display().to_string();
     guard(&label_text, "parsing the header", || options.from_reader(body).map_err(parse_err)).map(Some)
 }
@@ -204,7 +207,8 @@ pub(crate) fn collect_path(
 }
 
 fn is_dicomdir(obj: &DefaultDicomObject) -> bool {
-    header::sop_class(obj) == header::MEDIA_STORAGE_DIRECTORY || obj.get(tags::DIRECTORY_RECORD_SEQUENCE).is_some()
+    header::sop_class(obj) == header::MEDIA_STORAGE_DIRECTORY
+        || obj.get(tags::DIRECTORY_RECORD_SEQUENCE).is_some()
 }
 
 /// Every regular file under a folder, recursively, in name order. Symbolic links to folders are not
@@ -228,7 +232,9 @@ fn collect_folder(root: &Path) -> Result<(Vec<Input>, Vec<SkippedFile>), DicomEr
             } else if lmeta.file_type().is_symlink() {
                 match std::fs::metadata(&p) {
                     Ok(m) if m.is_file() => inputs.push(p),
-                    Ok(_) => skipped.push(SkippedFile { file: p, reason: "symbolic link to a folder".into() }),
+                    Ok(_) => {
+                        skipped.push(SkippedFile { file: p, reason: "symbolic link to a folder".into() })
+                    }
                     Err(_) => skipped.push(SkippedFile { file: p, reason: "broken symbolic link".into() }),
                 }
             } else if lmeta.is_file() {
@@ -241,7 +247,8 @@ fn collect_folder(root: &Path) -> Result<(Vec<Input>, Vec<SkippedFile>), DicomEr
     let mut out = Vec::with_capacity(inputs.len());
     for p in inputs {
         if is_zip(&read_head(&p, 4)?) {
-            skipped.push(SkippedFile { file: p, reason: "zip archive inside a folder (not expanded)".into() });
+            skipped
+                .push(SkippedFile { file: p, reason: "zip archive inside a folder (not expanded)".into() });
         } else {
             out.push(Input { label: p.clone(), source: Source::File(p) });
         }
@@ -315,7 +322,8 @@ pub(crate) fn zip_entries<R: Read + Seek>(
     limits: &ScanLimits,
     budget: &mut u64,
 ) -> Result<(Vec<Input>, Vec<SkippedFile>), DicomError> {
-    let zip_err = |e: zip::result::ZipError| DicomError::Zip { path: label.to_path_buf(), message: e.to_string() };
+    let zip_err =
+        |e: zip::result::ZipError| DicomError::Zip { path: label.to_path_buf(), message: e.to_string() };
     let mut archive = zip::ZipArchive::new(reader).map_err(zip_err)?;
     if archive.len() > limits.max_zip_entries {
         return Err(DicomError::ZipTooManyEntries {
@@ -330,7 +338,8 @@ pub(crate) fn zip_entries<R: Read + Seek>(
         let mut entry = match archive.by_index(i) {
             Ok(e) => e,
             Err(zip::result::ZipError::UnsupportedArchive(msg)) => {
-                skipped.push(SkippedFile { file: label.join(format!("entry #{i}")), reason: msg.to_string() });
+                skipped
+                    .push(SkippedFile { file: label.join(format!("entry #{i}")), reason: msg.to_string() });
                 continue;
             }
             Err(e) => return Err(zip_err(e)),
@@ -344,8 +353,11 @@ pub(crate) fn zip_entries<R: Read + Seek>(
             skipped.push(SkippedFile { file, reason: "encrypted zip entry".into() });
             continue;
         }
-        let too_large =
-            || DicomError::ZipTooLarge { path: label.to_path_buf(), entry: name.clone(), limit: limits.max_zip_total_bytes };
+        let too_large = || DicomError::ZipTooLarge {
+            path: label.to_path_buf(),
+            entry: name.clone(),
+            limit: limits.max_zip_total_bytes,
+        };
         if entry.size() > *budget {
             return Err(too_large());
         }

@@ -75,13 +75,17 @@ fn norm(a: [f64; 3]) -> f64 {
     dot(a, a).sqrt()
 }
 
+/// A slice's validated geometry: position (LPS mm), IOP as stored, unit row and column directions,
+/// PixelSpacing (row spacing, column spacing; mm).
+type PlaneGeometry = ([f64; 3], [f64; 6], [f64; 3], [f64; 3], [f64; 2]);
+
 /// The geometry tags of one slice, validated: position, normalised (row, column) cosines, spacing.
 fn validate_geometry(
     label: &str,
     ipp: Option<&Vec<f64>>,
     iop: Option<&Vec<f64>>,
     ps: Option<&Vec<f64>>,
-) -> Result<([f64; 3], [f64; 6], [f64; 3], [f64; 3], [f64; 2]), DicomError> {
+) -> Result<PlaneGeometry, DicomError> {
     let mut missing = Vec::new();
     if ipp.is_none() {
         missing.push(names::IPP);
@@ -311,17 +315,20 @@ pub(crate) fn assemble(candidate: &SeriesCandidate) -> Result<LoadedImage, Dicom
     let s0 = slices.first().ok_or_else(|| DicomError::EmptySeries(uid.clone()))?;
     let (row, col, iop0, ps0, label0) = (s0.row, s0.col, s0.iop, s0.pixel_spacing, s0.label.clone());
     for s in &slices {
-        let diff = (0..3).map(|a| (s.row[a] - row[a]).abs().max((s.col[a] - col[a]).abs())).fold(0.0, f64::max);
+        let diff =
+            (0..3).map(|a| (s.row[a] - row[a]).abs().max((s.col[a] - col[a]).abs())).fold(0.0, f64::max);
         if diff > ORIENTATION_TOL {
             return Err(DicomError::MixedOrientation {
                 first: label0,
-                first_iop: iop0,
+                first_iop: iop0.to_vec(),
                 other: s.label.clone(),
-                other_iop: s.iop,
+                other_iop: s.iop.to_vec(),
             });
         }
         let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(b.abs());
-        if rel(s.pixel_spacing[0], ps0[0]) > SPACING_REL_TOL || rel(s.pixel_spacing[1], ps0[1]) > SPACING_REL_TOL {
+        if rel(s.pixel_spacing[0], ps0[0]) > SPACING_REL_TOL
+            || rel(s.pixel_spacing[1], ps0[1]) > SPACING_REL_TOL
+        {
             return Err(DicomError::MixedPixelSpacing {
                 first: label0,
                 first_spacing: ps0,
@@ -347,7 +354,11 @@ pub(crate) fn assemble(candidate: &SeriesCandidate) -> Result<LoadedImage, Dicom
 
     let samples = (cols * rows * spp) as u64 * nk as u64;
     if samples > MAX_SAMPLES {
-        return Err(DicomError::TooLarge { what: format!("series {uid}"), voxels: samples, limit: MAX_SAMPLES });
+        return Err(DicomError::TooLarge {
+            what: format!("series {uid}"),
+            voxels: samples,
+            limit: MAX_SAMPLES,
+        });
     }
     let data = decode_stack(instances, &slices, rows * cols, spp)?;
     let frames = if spp == 1 {
@@ -356,8 +367,11 @@ pub(crate) fn assemble(candidate: &SeriesCandidate) -> Result<LoadedImage, Dicom
         let plane = rows * cols;
         (0..spp)
             .map(|c| {
-                let comp: Vec<f32> =
-                    data.chunks_exact(plane * spp).flat_map(|k| &k[c * plane..(c + 1) * plane]).copied().collect();
+                let comp: Vec<f32> = data
+                    .chunks_exact(plane * spp)
+                    .flat_map(|k| &k[c * plane..(c + 1) * plane])
+                    .copied()
+                    .collect();
                 volume(uid, geometry.clone(), comp)
             })
             .collect::<Result<_, _>>()?
@@ -387,7 +401,9 @@ pub(crate) fn assemble(candidate: &SeriesCandidate) -> Result<LoadedImage, Dicom
 
 fn volume(uid: &str, geometry: Geometry, data: Vec<f32>) -> Result<Volume, DicomError> {
     Volume::from_vec(geometry, data).map_err(|e| match e {
-        crate::volume::VolumeError::Geometry(source) => DicomError::Geometry { series: uid.to_string(), source },
+        crate::volume::VolumeError::Geometry(source) => {
+            DicomError::Geometry { series: uid.to_string(), source }
+        }
         other => DicomError::Decode { file: format!("series {uid}"), message: other.to_string() },
     })
 }
@@ -402,15 +418,18 @@ fn decode_stack(
 ) -> Result<Vec<f32>, DicomError> {
     let mut data = vec![0f32; plane * spp * sorted.len()];
     // Group the k planes by instance so that a multi-frame file is decoded once.
-    let mut groups: Vec<Vec<(usize, Rescale, &mut [f32])>> = (0..instances.len()).map(|_| Vec::new()).collect();
+    let mut groups: Vec<Vec<(usize, Rescale, &mut [f32])>> =
+        (0..instances.len()).map(|_| Vec::new()).collect();
     for (chunk, s) in data.chunks_mut(plane * spp).zip(sorted) {
         groups[s.inst].push((s.frame, s.rescale, chunk));
     }
     groups.into_par_iter().enumerate().filter(|(_, g)| !g.is_empty()).try_for_each(|(inst, group)| {
         let h = &instances[inst];
         let label = h.label();
-        let obj = parse_source(&h.file, &h.source, false)?
-            .ok_or_else(|| DicomError::Parse { file: h.file.clone(), message: "DICM magic no longer present".into() })?;
+        let obj = parse_source(&h.file, &h.source, false)?.ok_or_else(|| DicomError::Parse {
+            file: h.file.clone(),
+            message: "DICM magic no longer present".into(),
+        })?;
         let px = decode_object(&obj, &label)?;
         if (px.rows, px.columns, px.samples_per_pixel) != (h.rows as usize, h.columns as usize, spp) {
             return Err(DicomError::PixelDataSize {
