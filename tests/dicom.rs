@@ -659,6 +659,43 @@ fn uneven_spacing_is_rejected_beyond_tolerance_only() {
     }
 }
 
+/// Gantry tilt: every slice origin shifts by the same in-plane step, so the k axis is the mean step
+/// vector (a sheared grid) and the last voxel sits exactly at the last slice's position; a shift that
+/// varies from slice to slice is rejected.
+#[test]
+fn sheared_stack_keeps_positions_and_inconsistent_shift_is_rejected() {
+    let tilt = |dx: &dyn Fn(usize) -> f64| {
+        let files: Vec<_> = ct_files()
+            .into_iter()
+            .enumerate()
+            .map(|(i, (n, b))| {
+                let m = 9 - i; // position along the normal (slice009 is lowest)
+                let z = 115.5 - 2.0 * i as f64;
+                let b = edit(&b, |o| {
+                    o.put(DataElement::new(
+                        tags::IMAGE_POSITION_PATIENT,
+                        VR::DS,
+                        ds(&[-250.0 + dx(m), -164.0, z]),
+                    ));
+                });
+                (n, b)
+            })
+            .collect();
+        load_mem(files)
+    };
+    let img = tilt(&|m| 0.5 * m as f64).unwrap();
+    let g = &img.volume().geometry;
+    assert_close("k spacing", g.spacing[2], (0.25f64 + 4.0).sqrt());
+    let last = g.index_to_world([0.0, 0.0, 9.0]);
+    for (a, w) in [(0, -250.0 + 4.5), (1, -164.0), (2, 115.5)] {
+        assert_close(&format!("last[{a}]"), last[a], w);
+    }
+    match tilt(&|m| if m == 4 { 0.5 } else { 0.0 }) {
+        Err(DicomError::MisalignedSlices { shift_mm, .. }) => assert_close("shift", shift_mm, 0.5),
+        other => panic!("{other:?}"),
+    }
+}
+
 #[test]
 fn mixed_orientation_is_rejected() {
     let mut files = ct_files();
@@ -956,18 +993,33 @@ mod malformed {
         .collect()
     }
 
-    /// Everything a malformed upload can reach: listing, loading, stored-value decoding.
+    /// Everything a malformed upload can reach: listing, loading, stored-value decoding. A panic fails
+    /// the test; so does a panic caught at the codec boundary (LibraryPanic): the inputs tried here must
+    /// be rejected by our own checks.
     fn exercise(bytes: Vec<u8>) {
-        if let Ok(series) = read_series_from_memory(vec![("fuzz.dcm".into(), bytes.clone())]) {
-            for s in series {
-                let _ = s.load();
+        let no_library_panic = |r: &Result<_, DicomError>| {
+            if let Err(e @ DicomError::LibraryPanic { .. }) = r {
+                panic!("a codec panicked: {e}");
             }
+        };
+        match read_series_from_memory(vec![("fuzz.dcm".into(), bytes.clone())]) {
+            Ok(series) => {
+                for s in series {
+                    no_library_panic(&s.load().map(|_| ()));
+                }
+            }
+            Err(e) => no_library_panic(&Err::<(), _>(e)),
         }
-        let _ = stored_values_from_memory("fuzz.dcm", bytes);
+        no_library_panic(&stored_values_from_memory("fuzz.dcm", bytes).map(|_| ()));
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 96, failure_persistence: None, ..ProptestConfig::default() })]
+        // 96 cases by default; PROPTEST_CASES=N for a longer search.
+        #![proptest_config(ProptestConfig {
+            cases: std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(96),
+            failure_persistence: None,
+            ..ProptestConfig::default()
+        })]
 
         #[test]
         fn truncated_files_give_errors_not_panics(which in 0usize..9, cut in 0.0f64..1.0) {

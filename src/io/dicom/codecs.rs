@@ -126,3 +126,71 @@ pub(crate) fn decode_rle(
     }
     Ok(out)
 }
+
+/// JPEG 2000 transfer syntaxes (Part 1 and High-Throughput).
+pub(crate) fn is_jpeg2000(uid: &str) -> bool {
+    matches!(
+        uid,
+        "1.2.840.10008.1.2.4.90"
+            | "1.2.840.10008.1.2.4.91"
+            | "1.2.840.10008.1.2.4.201"
+            | "1.2.840.10008.1.2.4.202"
+            | "1.2.840.10008.1.2.4.203"
+    )
+}
+
+/// Check a JPEG 2000 frame's SIZ marker against the DICOM header before the dicom-rs adapter sees it:
+/// the adapter writes the decoded image into a buffer sized from Rows × Columns and indexes past its
+/// end (panics) when the codestream's image is larger or has more components.
+pub(crate) fn check_j2k_frame(data: &[u8], rows: usize, columns: usize, spp: usize) -> Result<(), String> {
+    let head = &data[..data.len().min(4096)];
+    let at = head
+        .windows(4)
+        .position(|w| w == [0xFF, 0x4F, 0xFF, 0x51])
+        .ok_or("no JPEG 2000 codestream (SOC + SIZ markers) found")?;
+    let siz = data.get(at + 4..).ok_or("truncated SIZ marker")?;
+    let be32 = |o: usize| -> Result<usize, String> {
+        let b = siz.get(o..o + 4).ok_or("truncated SIZ marker")?;
+        Ok(u32::from_be_bytes([b[0], b[1], b[2], b[3]]) as usize)
+    };
+    // Lsiz(2) Rsiz(2) Xsiz Ysiz XOsiz YOsiz XTsiz YTsiz XTOsiz YTOsiz (4 each) Csiz(2) ...
+    let (x, y, x0, y0) = (be32(4)?, be32(8)?, be32(12)?, be32(16)?);
+    let c =
+        siz.get(36..38).map(|b| u16::from_be_bytes([b[0], b[1]]) as usize).ok_or("truncated SIZ marker")?;
+    let (w, h) = (x.saturating_sub(x0), y.saturating_sub(y0));
+    if (w, h) != (columns, rows) {
+        return Err(format!("JPEG 2000 image is {w} × {h} but the header says {columns} × {rows}"));
+    }
+    if c != spp {
+        return Err(format!("JPEG 2000 image has {c} components but SamplesPerPixel is {spp}"));
+    }
+    for k in 0..c {
+        let b = siz.get(38 + 3 * k..41 + 3 * k).ok_or("truncated SIZ marker")?;
+        if b[1] != 1 || b[2] != 1 {
+            return Err(format!("JPEG 2000 component {k} is subsampled ({} × {})", b[1], b[2]));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::packbits;
+
+    /// The PackBits example of PS3.5 G.3.1 style: literal run, replicate run, no-op byte.
+    #[test]
+    fn packbits_decodes_literal_and_replicate_runs() {
+        let seg = [2u8, 10, 11, 12, 0xFD, 7, 0x80, 0, 9];
+        let mut out = [0u8; 8];
+        packbits(&seg, &mut out).unwrap();
+        assert_eq!(out, [10, 11, 12, 7, 7, 7, 7, 9]);
+    }
+
+    #[test]
+    fn packbits_rejects_runs_past_either_end() {
+        let mut out = [0u8; 4];
+        assert!(packbits(&[5u8, 1, 2], &mut out).is_err(), "literal past the segment");
+        assert!(packbits(&[0xF0u8, 1], &mut out).is_err(), "replicate past the frame");
+        assert!(packbits(&[0u8, 1], &mut out).is_err(), "segment too short for the frame");
+    }
+}

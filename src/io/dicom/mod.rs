@@ -140,12 +140,17 @@ fn group(
     Ok(out)
 }
 
-/// Run a call into dicom-rs. (Kept as one place to put a panic boundary should dicom-rs ever be
-/// found to panic on malformed input; the fuzz/proptest suites exercise this path.)
+/// Run a third-party pixel codec (the dicom-rs adapters over jpeg-decoder and openjp2) behind a panic
+/// boundary. Last resort: the panics found by the malformed-input tests (dicom-rs's RLE adapter, and its
+/// JPEG 2000 adapter on a codestream larger than Rows × Columns) are prevented by our own RLE decoder
+/// and a SIZ check, but these codecs are not ours to audit, so a panic still left in them becomes
+/// [`DicomError::LibraryPanic`] instead of taking the process down. (Under `cargo fuzz` the panic hook
+/// aborts first, so the fuzzer still reports such panics.)
 pub(crate) fn guard<T>(
-    _file: &str,
-    _stage: &'static str,
+    file: &str,
+    stage: &'static str,
     f: impl FnOnce() -> Result<T, DicomError>,
 ) -> Result<T, DicomError> {
-    f()
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f))
+        .unwrap_or_else(|_| Err(DicomError::LibraryPanic { file: file.to_string(), stage }))
 }

@@ -7,6 +7,12 @@
 //! configuration 1 is re-interleaved); JPEG YCbCr converted to RGB by the decoder; signed samples
 //! sign-extended from BitsStored and unsigned samples masked to BitsStored; 1-bit samples as 0/1.
 //! Siemens mosaics are returned as stored (one 2-D frame of tiles); they are not de-mosaiced.
+//!
+//! Codecs: native and deflated data sets are dicom-rs's; RLE Lossless and 12-bit JPEG are ours
+//! ([`super::codecs`], [`super::jpeg12`]); 8-bit JPEG (baseline, lossless) goes through jpeg-decoder and
+//! JPEG 2000 through openjp2 (after a SIZ check against Rows/Columns). JPEG-LS (…4.80 / …4.81) would need
+//! dicom-rs's `charls` feature (CharLS, a C++ library built with cmake); it is not enabled, so those
+//! files give [`DicomError::UnsupportedTransferSyntax`] naming the UID and "JPEG-LS".
 
 use std::path::Path;
 use std::sync::Arc;
@@ -274,6 +280,12 @@ pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<Stor
     } else {
         None
     };
+    if own.is_none() && codecs::is_jpeg2000(&ts_uid) {
+        for (n, f) in codecs::frame_fragments(obj, frames).map_err(decode_err)?.iter().enumerate() {
+            codecs::check_j2k_frame(f, rows, columns, spp)
+                .map_err(|e| decode_err(format!("frame {}: {e}", n + 1)))?;
+        }
+    }
     let decoded = match own {
         Some(_) => None,
         None => Some(guard(file, "decoding pixel data", || {

@@ -269,3 +269,51 @@ fn transfer_syntax(body: &[u8], meta_end: usize) -> Option<String> {
     }
     None
 }
+
+#[cfg(test)]
+mod tests {
+    use super::check;
+
+    /// `DICM` + a meta group with the transfer syntax + one data set element.
+    fn file(ts: &str, element: &[u8]) -> Vec<u8> {
+        let mut uid = ts.as_bytes().to_vec();
+        if uid.len() % 2 == 1 {
+            uid.push(0);
+        }
+        let mut b = b"DICM".to_vec();
+        b.extend_from_slice(&[0x02, 0x00, 0x10, 0x00, b'U', b'I']);
+        b.extend_from_slice(&(uid.len() as u16).to_le_bytes());
+        b.extend_from_slice(&uid);
+        b.extend_from_slice(element);
+        b
+    }
+
+    #[test]
+    fn accepts_consistent_lengths_and_rejects_overlong_ones() {
+        // (0010,0010) PN "AB" then (0028,0010) US 2 bytes: fine.
+        let ok =
+            [0x10, 0x00, 0x10, 0x00, b'P', b'N', 2, 0, b'A', b'B', 0x28, 0, 0x10, 0, b'U', b'S', 2, 0, 1, 0];
+        assert!(check(&file("1.2.840.10008.1.2.1", &ok), false).is_ok());
+        // (7FE0,0010) OW claiming 4 GiB − 2 in a tiny file.
+        let bad = [0xE0, 0x7F, 0x10, 0x00, b'O', b'W', 0, 0, 0xFE, 0xFF, 0xFF, 0xFF];
+        let err = check(&file("1.2.840.10008.1.2.1", &bad), false).unwrap_err();
+        assert!(err.contains("(7FE0,0010)") && err.contains("claims 4294967294 bytes"), "{err}");
+        // A header-only walk stops before the Pixel Data.
+        assert!(check(&file("1.2.840.10008.1.2.1", &bad), true).is_ok());
+        // Implicit VR: tag + 4-byte length.
+        let implicit = [0x28, 0x00, 0x10, 0x00, 0x00, 0x00, 0x00, 0x10];
+        assert!(check(&file("1.2.840.10008.1.2", &implicit), false).is_err());
+    }
+
+    #[test]
+    fn rejects_deep_nesting() {
+        // Nested undefined-length sequences (0008,1115) SQ, each holding one undefined-length item.
+        let mut el = Vec::new();
+        for _ in 0..40 {
+            el.extend_from_slice(&[0x08, 0x00, 0x15, 0x11, b'S', b'Q', 0, 0, 0xFF, 0xFF, 0xFF, 0xFF]);
+            el.extend_from_slice(&[0xFE, 0xFF, 0x00, 0xE0, 0xFF, 0xFF, 0xFF, 0xFF]);
+        }
+        let err = check(&file("1.2.840.10008.1.2.1", &el), false).unwrap_err();
+        assert!(err.contains("nested deeper"), "{err}");
+    }
+}

@@ -15,7 +15,7 @@ use dicom_object::{DefaultDicomObject, OpenFileOptions};
 use rayon::prelude::*;
 
 use super::header::{self, InstanceHeader, Source};
-use super::{guard, preflight, DicomError};
+use super::{preflight, DicomError};
 
 /// Limits on what a scan will read into memory (zip-bomb guards).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -91,14 +91,13 @@ pub(crate) fn parse_source(
     if until_pixels {
         options = options.read_until(tags::PIXEL_DATA);
     }
-    let label_text = label.display().to_string();
     match source {
         // Headers of files on disk are streamed (only the bytes before the Pixel Data are read).
         Source::File(path) if until_pixels => {
             let Some(offset) = dicm_offset(&read_head(path, 132)?) else { return Ok(None) };
             let preamble = if offset == 128 { ReadPreamble::Always } else { ReadPreamble::Never };
             let options = options.read_preamble(preamble);
-            guard(&label_text, "parsing the header", || options.open_file(path).map_err(parse_err)).map(Some)
+            options.open_file(path).map_err(parse_err).map(Some)
         }
         // A full parse reads every byte anyway: read them first so the structure can be pre-checked.
         Source::File(path) => {
@@ -125,8 +124,7 @@ fn parse_bytes(
         file: label.to_path_buf(),
         message: error_chain(&e),
     };
-    let label_text = label.display().to_string();
-    guard(&label_text, "parsing the header", || options.from_reader(body).map_err(parse_err)).map(Some)
+    options.from_reader(body).map_err(parse_err).map(Some)
 }
 
 /// An error and its sources as one line (dicom-rs errors nest their causes).
