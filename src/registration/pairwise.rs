@@ -9,10 +9,11 @@
 //! this a metric-like term, but not a metric over labels when `r ≠ 0` (`V(a, a) = λ|r| ≠ 0`), so
 //! expansion moves on it can be non-submodular.
 //!
-//! The min-sum messages `min_b h[b] + λ|c + d_a − d_b|` are computed by a SIMD-friendly `O(L²)`
-//! kernel (structure-of-arrays label coordinates, 8 lanes; AVX2 when the CPU has it).
+//! The min-sum messages `min_b h[b] + λ|c + d_a − d_b|` are computed by the SIMD kernel of
+//! [`crate::registration::mrf`]'s Euclidean min-convolution (`O(L²)`, AVX2 when the CPU has it).
 
 use super::labels::LabelSet;
+use super::mrf::euclidean::Points;
 use super::mrf::Pairwise;
 
 /// Errors building the pairwise term.
@@ -45,14 +46,9 @@ pub struct DisplacementPairwise {
     labels: Vec<[f32; 3]>,
     /// `r_pq = R(p) − R(q)` per edge (mm, LPS).
     edge_offsets: Vec<[f32; 3]>,
-    /// Label coordinates, structure of arrays, padded to a multiple of [`LANES`] with zeros.
-    lx: Vec<f32>,
-    ly: Vec<f32>,
-    lz: Vec<f32>,
+    /// `λ · d_l` for the message kernel.
+    points: Points,
 }
-
-/// SIMD width of the message kernel (f32 lanes).
-const LANES: usize = 8;
 
 impl DisplacementPairwise {
     /// The term for weight `lambda` (≥ 0, energy per mm), label vectors `labels` (mm) and per-edge
@@ -73,17 +69,9 @@ impl DisplacementPairwise {
         check("edge offset", edge_offsets)?;
         let to32 = |d: &[f64; 3]| [d[0] as f32, d[1] as f32, d[2] as f32];
         let labels: Vec<[f32; 3]> = labels.iter().map(to32).collect();
-        let padded = labels.len().div_ceil(LANES) * LANES;
-        let soa = |c: usize| {
-            let mut v: Vec<f32> = labels.iter().map(|d| d[c]).collect();
-            v.resize(padded, 0.0);
-            v
-        };
         Ok(Self {
             lambda: lambda as f32,
-            lx: soa(0),
-            ly: soa(1),
-            lz: soa(2),
+            points: Points::new(&labels, lambda as f32),
             labels,
             edge_offsets: edge_offsets.iter().map(to32).collect(),
         })
@@ -116,105 +104,9 @@ impl DisplacementPairwise {
     /// The message kernel on one edge: `c = r` for messages to the first node, `−r` to the second.
     fn kernel(&self, edge: usize, h: &[f32], out: &mut [f32], arg: Option<&mut [u16]>, from_first: bool) {
         let r = self.edge_offsets[edge];
-        let c = if from_first { [-r[0], -r[1], -r[2]] } else { r };
-        let n = self.labels.len();
-        let padded = self.lx.len();
-        let mut stack = [f32::INFINITY; 64];
-        let mut heap = Vec::new();
-        let hp: &mut [f32] = if padded <= stack.len() {
-            &mut stack[..padded]
-        } else {
-            heap.resize(padded, f32::INFINITY);
-            &mut heap
-        };
-        hp[..n].copy_from_slice(&h[..n]);
-        let k = Kernel { lambda: self.lambda, c, lx: &self.lx, ly: &self.ly, lz: &self.lz, h: hp, n };
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-                unsafe { k.run_avx2(out, arg) };
-                return;
-            }
-        }
-        k.run(out, arg);
-    }
-}
-
-/// Inputs of the message kernel `out[a] = min_b h[b] + λ |c + d_a − d_b|`.
-struct Kernel<'a> {
-    lambda: f32,
-    c: [f32; 3],
-    lx: &'a [f32],
-    ly: &'a [f32],
-    lz: &'a [f32],
-    /// `h` padded with +∞ to the length of `lx`.
-    h: &'a [f32],
-    n: usize,
-}
-
-impl Kernel<'_> {
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn run_avx2(&self, out: &mut [f32], arg: Option<&mut [u16]>) {
-        self.run(out, arg)
-    }
-
-    #[inline(always)]
-    fn run(&self, out: &mut [f32], arg: Option<&mut [u16]>) {
-        match arg {
-            Some(arg) => {
-                for a in 0..self.n {
-                    let (v, b) = self.row::<true>(a);
-                    out[a] = v;
-                    arg[a] = b;
-                }
-            }
-            None => {
-                for (a, o) in out.iter_mut().enumerate().take(self.n) {
-                    *o = self.row::<false>(a).0;
-                }
-            }
-        }
-    }
-
-    /// `min_b h[b] + λ |c + d_a − d_b|` and (with `ARG`) the smallest minimising `b`.
-    #[inline(always)]
-    fn row<const ARG: bool>(&self, a: usize) -> (f32, u16) {
-        let vx = self.c[0] + self.lx[a];
-        let vy = self.c[1] + self.ly[a];
-        let vz = self.c[2] + self.lz[a];
-        let lam = self.lambda;
-        let mut best = [f32::INFINITY; LANES];
-        let mut best_b = [0u32; LANES];
-        let chunks = self.lx.len() / LANES;
-        for ch in 0..chunks {
-            let o = ch * LANES;
-            let (x, y, z, h) =
-                (&self.lx[o..o + LANES], &self.ly[o..o + LANES], &self.lz[o..o + LANES], &self.h[o..o + LANES]);
-            for l in 0..LANES {
-                let ex = vx - x[l];
-                let ey = vy - y[l];
-                let ez = vz - z[l];
-                let v = h[l] + lam * (ex * ex + ey * ey + ez * ez).sqrt();
-                if ARG {
-                    let better = v < best[l];
-                    best[l] = if better { v } else { best[l] };
-                    best_b[l] = if better { (o + l) as u32 } else { best_b[l] };
-                } else {
-                    best[l] = if v < best[l] { v } else { best[l] };
-                }
-            }
-        }
-        let mut m = best[0];
-        let mut mb = best_b[0];
-        for l in 1..LANES {
-            if best[l] < m || (ARG && best[l] == m && best_b[l] < mb) {
-                m = best[l];
-                mb = best_b[l];
-            }
-        }
-        (m, mb as u16)
+        let l = self.lambda;
+        let c = if from_first { [-l * r[0], -l * r[1], -l * r[2]] } else { [l * r[0], l * r[1], l * r[2]] };
+        self.points.min_conv(c, h, out, arg);
     }
 }
 

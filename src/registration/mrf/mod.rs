@@ -35,10 +35,12 @@
 //! assert!((sol.energy - 0.5).abs() < 1e-6);
 //! ```
 
+pub(crate) mod euclidean;
 pub mod expansion;
 mod graph;
 pub mod icm;
 pub mod maxflow;
+pub mod synthetic;
 pub mod tree;
 pub mod trws;
 
