@@ -136,6 +136,13 @@ impl Pairwise for DisplacementPairwise {
     fn min_sum_argmin(&self, edge: usize, h: &[f32], out: &mut [f32], arg: &mut [u16], from_first: bool) {
         self.kernel(edge, h, out, Some(arg), from_first);
     }
+
+    fn add_cost_row(&self, edge: usize, other: usize, this_is_first: bool, out: &mut [f32]) {
+        // this first: λ|r + d_k − d_o|; this second: λ|r + d_o − d_k| = λ|−r + d_k − d_o|.
+        let r = self.edge_offsets[edge];
+        let l = if this_is_first { self.lambda } else { -self.lambda };
+        self.points.add_row([l * r[0], l * r[1], l * r[2]], other, out);
+    }
 }
 
 #[cfg(test)]
@@ -195,6 +202,14 @@ mod tests {
                     pw.min_sum(e, &h, &mut o1, from_first);
                     for i in 0..n {
                         assert!((o1[i] - o2[i]).abs() <= 1e-5 * (1.0 + o2[i].abs()));
+                    }
+                    // Cost rows: this node first (row over lp) or second (row over lq).
+                    let other = (e * 7) % n;
+                    let mut row = h.clone();
+                    pw.add_cost_row(e, other, from_first, &mut row);
+                    for k in 0..n {
+                        let c = if from_first { pw.cost(e, k, other) } else { pw.cost(e, other, k) };
+                        assert!((row[k] - (h[k] + c)).abs() <= 1e-5 * (1.0 + row[k].abs()));
                     }
                 }
             }

@@ -9,7 +9,7 @@
 /// SIMD width (f32 lanes).
 pub(crate) const LANES: usize = 8;
 
-/// Label points, structure of arrays, padded with zeros to a multiple of [`LANES`].
+/// Label points, structure of arrays, padded with zeros to a multiple of `2 · LANES`.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Points {
     pub x: Vec<f32>,
@@ -25,7 +25,8 @@ impl Points {
     /// Points `scale · p` for the given points.
     pub fn new(points: &[[f32; 3]], scale: f32) -> Self {
         let n = points.len();
-        let padded = n.div_ceil(LANES) * LANES;
+        // Two SIMD vectors per step in the AVX2 kernel.
+        let padded = n.div_ceil(2 * LANES) * 2 * LANES;
         let col = |c: usize| {
             let mut v: Vec<f32> = points.iter().map(|p| scale * p[c]).collect();
             v.resize(padded, 0.0);
@@ -41,6 +42,15 @@ impl Points {
             }
         }
         Self { x: col(0), y: col(1), z: col(2), n, axes }
+    }
+
+    /// `out[a] += |c + p_a − p_b|` for all `a` (exact `f32` square root).
+    pub fn add_row(&self, c: [f32; 3], b: usize, out: &mut [f32]) {
+        let (bx, by, bz) = (c[0] - self.x[b], c[1] - self.y[b], c[2] - self.z[b]);
+        for (((o, &x), &y), &z) in out.iter_mut().zip(&self.x).zip(&self.y).zip(&self.z) {
+            let (ex, ey, ez) = (bx + x, by + y, bz + z);
+            *o += (ex * ex + ey * ey + ez * ez).sqrt();
+        }
     }
 
     /// `out[a] = min_b h[b] + |c + p_a − p_b|` (and the smallest minimising `b` per `a` into `arg`).
@@ -144,67 +154,77 @@ mod avx2 {
         }
     }
 
-    /// AVX2 + FMA kernel, vectorised over the output labels `a` (8 at a time) so that no horizontal
-    /// reduction is needed; `b` runs in increasing order so ties keep the smallest `b`. When every
-    /// label point lies on a coordinate axis the squared distance to `b` on axis `k` is
-    /// `(v_k − t_b)² + (|v|² − v_k²)`: two operations instead of six. Callers must check the CPU.
+    /// AVX2 + FMA kernel, vectorised over the output labels `a` (16 at a time: two independent
+    /// 8-lane chains keep the pipeline busy) so that no horizontal reduction is needed; `b` runs in
+    /// increasing order so ties keep the smallest `b`. When every label point lies on a coordinate
+    /// axis the squared distance to `b` on axis `k` is `(v_k − t_b)² + (|v|² − v_k²)`: two operations
+    /// instead of six. Callers must check the CPU.
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn min_conv<const ARG: bool>(p: &Points, c: [f32; 3], h: &[f32], out: &mut [f32], arg: &mut [u16]) {
+        const W: usize = 2 * LANES;
         let n = out.len();
         let padded = p.x.len();
-        assert!(n <= p.n && h.len() >= p.n && p.y.len() == padded && p.z.len() == padded);
+        assert!(n <= p.n && h.len() >= p.n && p.y.len() == padded && p.z.len() == padded && padded % W == 0);
         assert!(!ARG || arg.len() >= n);
-        for ch in 0..n.div_ceil(LANES) {
-            let o = ch * LANES;
-            assert!(o + LANES <= padded);
-            // SAFETY: o + LANES ≤ padded, the length of the coordinate arrays (asserted).
-            let (px, py, pz) = unsafe {
-                (
-                    _mm256_loadu_ps(p.x.as_ptr().add(o)),
-                    _mm256_loadu_ps(p.y.as_ptr().add(o)),
-                    _mm256_loadu_ps(p.z.as_ptr().add(o)),
-                )
-            };
-            let v = [
-                _mm256_add_ps(_mm256_set1_ps(c[0]), px),
-                _mm256_add_ps(_mm256_set1_ps(c[1]), py),
-                _mm256_add_ps(_mm256_set1_ps(c[2]), pz),
-            ];
-            let mut best = _mm256_set1_ps(f32::INFINITY);
-            let mut best_b = _mm256_setzero_si256();
+        for o in (0..n).step_by(W) {
+            // SAFETY: o + 2·LANES ≤ padded, the length of the coordinate arrays (asserted: padded is a
+            // multiple of 2·LANES and o < n ≤ padded).
+            let load = |v: &[f32], off: usize| unsafe { _mm256_loadu_ps(v.as_ptr().add(o + off)) };
+            let mut v = [[_mm256_setzero_ps(); 3]; 2];
+            for (j, vj) in v.iter_mut().enumerate() {
+                *vj = [
+                    _mm256_add_ps(_mm256_set1_ps(c[0]), load(&p.x, j * LANES)),
+                    _mm256_add_ps(_mm256_set1_ps(c[1]), load(&p.y, j * LANES)),
+                    _mm256_add_ps(_mm256_set1_ps(c[2]), load(&p.z, j * LANES)),
+                ];
+            }
+            let mut best = [_mm256_set1_ps(f32::INFINITY); 2];
+            let mut best_b = [_mm256_setzero_si256(); 2];
             match &p.axes {
                 Some(groups) => {
-                    let sq = [_mm256_mul_ps(v[0], v[0]), _mm256_mul_ps(v[1], v[1]), _mm256_mul_ps(v[2], v[2])];
-                    let rest =
-                        [_mm256_add_ps(sq[1], sq[2]), _mm256_add_ps(sq[0], sq[2]), _mm256_add_ps(sq[0], sq[1])];
+                    let rest = |vj: &[__m256; 3], k: usize| {
+                        let (a, b) = ((k + 1) % 3, (k + 2) % 3);
+                        _mm256_fmadd_ps(vj[a], vj[a], _mm256_mul_ps(vj[b], vj[b]))
+                    };
                     for (k, group) in groups.iter().enumerate() {
+                        let (v0, v1) = (v[0][k], v[1][k]);
+                        let (r0, r1) = (rest(&v[0], k), rest(&v[1], k));
                         for &(b, t) in group {
-                            let e = _mm256_sub_ps(v[k], _mm256_set1_ps(t));
-                            let d2 = _mm256_fmadd_ps(e, e, rest[k]);
-                            let val = sqrt_plus(d2, _mm256_set1_ps(h[b as usize]));
-                            keep_best::<ARG>(val, b as usize, &mut best, &mut best_b);
+                            let tt = _mm256_set1_ps(t);
+                            let hb = _mm256_set1_ps(h[b as usize]);
+                            let e0 = _mm256_sub_ps(v0, tt);
+                            let e1 = _mm256_sub_ps(v1, tt);
+                            let x0 = sqrt_plus(_mm256_fmadd_ps(e0, e0, r0), hb);
+                            let x1 = sqrt_plus(_mm256_fmadd_ps(e1, e1, r1), hb);
+                            keep_best::<ARG>(x0, b as usize, &mut best[0], &mut best_b[0]);
+                            keep_best::<ARG>(x1, b as usize, &mut best[1], &mut best_b[1]);
                         }
                     }
                 }
                 None => {
                     for b in 0..p.n {
-                        let ex = _mm256_sub_ps(v[0], _mm256_set1_ps(p.x[b]));
-                        let ey = _mm256_sub_ps(v[1], _mm256_set1_ps(p.y[b]));
-                        let ez = _mm256_sub_ps(v[2], _mm256_set1_ps(p.z[b]));
-                        let d2 = _mm256_fmadd_ps(ex, ex, _mm256_fmadd_ps(ey, ey, _mm256_mul_ps(ez, ez)));
-                        let val = sqrt_plus(d2, _mm256_set1_ps(h[b]));
-                        keep_best::<ARG>(val, b, &mut best, &mut best_b);
+                        let (bx, by, bz) = (_mm256_set1_ps(p.x[b]), _mm256_set1_ps(p.y[b]), _mm256_set1_ps(p.z[b]));
+                        let hb = _mm256_set1_ps(h[b]);
+                        for j in 0..2 {
+                            let ex = _mm256_sub_ps(v[j][0], bx);
+                            let ey = _mm256_sub_ps(v[j][1], by);
+                            let ez = _mm256_sub_ps(v[j][2], bz);
+                            let d2 = _mm256_fmadd_ps(ex, ex, _mm256_fmadd_ps(ey, ey, _mm256_mul_ps(ez, ez)));
+                            keep_best::<ARG>(sqrt_plus(d2, hb), b, &mut best[j], &mut best_b[j]);
+                        }
                     }
                 }
             }
-            let mut lanes = [0f32; LANES];
-            let mut lanes_b = [0u32; LANES];
-            // SAFETY: both arrays hold exactly 8 elements of 4 bytes.
+            let mut lanes = [0f32; W];
+            let mut lanes_b = [0u32; W];
+            // SAFETY: both arrays hold exactly 16 elements of 4 bytes; each store writes 8.
             unsafe {
-                _mm256_storeu_ps(lanes.as_mut_ptr(), best);
-                _mm256_storeu_si256(lanes_b.as_mut_ptr() as *mut __m256i, best_b);
+                for j in 0..2 {
+                    _mm256_storeu_ps(lanes.as_mut_ptr().add(j * LANES), best[j]);
+                    _mm256_storeu_si256(lanes_b.as_mut_ptr().add(j * LANES) as *mut __m256i, best_b[j]);
+                }
             }
-            let m = (n - o).min(LANES);
+            let m = (n - o).min(W);
             out[o..o + m].copy_from_slice(&lanes[..m]);
             if ARG {
                 for l in 0..m {

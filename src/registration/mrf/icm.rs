@@ -13,38 +13,45 @@ use super::{Pairwise, Problem};
 /// Below this many nodes in a class, update it on one thread.
 const PAR_MIN: usize = 2048;
 
+/// Local energy of node `p` with label `k` (its unary and edges), in `f64`.
+fn local_energy<P: Pairwise + ?Sized>(problem: &Problem<'_, P>, adj: &Adjacency, labels: &[u16], p: usize, k: usize) -> f64 {
+    let pw = problem.pairwise();
+    let mut e = problem.unary_of(p)[k] as f64;
+    for inc in adj.of(p) {
+        let lo = labels[inc.other as usize] as usize;
+        let c = if inc.first { pw.cost(inc.edge as usize, k, lo) } else { pw.cost(inc.edge as usize, lo, k) };
+        e += c as f64;
+    }
+    e
+}
+
 /// The label of node `p` that minimises its local energy given its neighbours' labels; keeps the
-/// current label unless another one is strictly better.
+/// current label unless another one is strictly better. The search uses `f32` cost rows; the
+/// winner is confirmed in `f64`, so a change always lowers the energy.
 pub(crate) fn best_local_label<P: Pairwise + ?Sized>(
     problem: &Problem<'_, P>,
     adj: &Adjacency,
     labels: &[u16],
     p: usize,
+    row: &mut Vec<f32>,
 ) -> u16 {
-    let u = problem.unary_of(p);
-    let pw = problem.pairwise();
-    let local = |k: usize| -> f64 {
-        let mut e = u[k] as f64;
-        for inc in adj.of(p) {
-            let lo = labels[inc.other as usize] as usize;
-            let c = if inc.first { pw.cost(inc.edge as usize, k, lo) } else { pw.cost(inc.edge as usize, lo, k) };
-            e += c as f64;
-        }
-        e
-    };
+    row.clear();
+    row.extend_from_slice(problem.unary_of(p));
+    for inc in adj.of(p) {
+        problem.pairwise().add_cost_row(inc.edge as usize, labels[inc.other as usize] as usize, inc.first, row);
+    }
     let cur = labels[p] as usize;
     let mut best = cur;
-    let mut best_e = local(cur);
-    for k in 0..problem.n_labels() {
-        if k != cur {
-            let e = local(k);
-            if e < best_e {
-                best_e = e;
-                best = k;
-            }
+    for (k, &v) in row.iter().enumerate() {
+        if v < row[best] {
+            best = k;
         }
     }
-    best as u16
+    if best != cur && local_energy(problem, adj, labels, p, best) < local_energy(problem, adj, labels, p, cur) {
+        best as u16
+    } else {
+        cur as u16
+    }
 }
 
 /// Run ICM sweeps over the colour classes until no node changes or `max_sweeps` sweeps are done.
@@ -62,14 +69,15 @@ pub(crate) fn icm_with<P: Pairwise + ?Sized>(
         for class in classes {
             updates.clear();
             let lab: &[u16] = labels;
-            let f = |&p: &u32| {
-                let b = best_local_label(problem, adj, lab, p as usize);
+            let f = |row: &mut Vec<f32>, &p: &u32| {
+                let b = best_local_label(problem, adj, lab, p as usize, row);
                 (b != lab[p as usize]).then_some((p, b))
             };
             if class.len() >= PAR_MIN {
-                updates.par_extend(class.par_iter().filter_map(f));
+                updates.par_extend(class.par_iter().map_init(Vec::new, f).flatten_iter());
             } else {
-                updates.extend(class.iter().filter_map(f));
+                let mut row = Vec::new();
+                updates.extend(class.iter().filter_map(|p| f(&mut row, p)));
             }
             changed += updates.len();
             for &(p, b) in &updates {
@@ -118,7 +126,7 @@ mod tests {
         // Local minimum: no single-node change improves.
         let adj = Adjacency::new(n, &edges);
         for q in 0..n {
-            assert_eq!(best_local_label(&p, &adj, &labels, q), labels[q]);
+            assert_eq!(best_local_label(&p, &adj, &labels, q, &mut Vec::new()), labels[q]);
         }
     }
 }

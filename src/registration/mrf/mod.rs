@@ -173,6 +173,14 @@ pub trait Pairwise: Sync {
         }
     }
 
+    /// Add the costs of edge `edge` over this node's labels, the other node having label `other`:
+    /// `out[k] += cost(edge, k, other)` when this node is the first, `cost(edge, other, k)` otherwise.
+    fn add_cost_row(&self, edge: usize, other: usize, this_is_first: bool, out: &mut [f32]) {
+        for (k, o) in out.iter_mut().enumerate() {
+            *o += if this_is_first { self.cost(edge, k, other) } else { self.cost(edge, other, k) };
+        }
+    }
+
     /// [`Pairwise::min_sum`] that also returns, per output label, the minimising label of `h`
     /// (the smallest one on ties).
     fn min_sum_argmin(&self, edge: usize, h: &[f32], out: &mut [f32], arg: &mut [u16], from_first: bool) {
@@ -207,6 +215,9 @@ impl<T: Pairwise + ?Sized> Pairwise for &T {
     }
     fn min_sum_argmin(&self, edge: usize, h: &[f32], out: &mut [f32], arg: &mut [u16], from_first: bool) {
         (**self).min_sum_argmin(edge, h, out, arg, from_first)
+    }
+    fn add_cost_row(&self, edge: usize, other: usize, this_is_first: bool, out: &mut [f32]) {
+        (**self).add_cost_row(edge, other, this_is_first, out)
     }
 }
 

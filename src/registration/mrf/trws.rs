@@ -224,10 +224,7 @@ impl<P: Pairwise + ?Sized> PassCtx<'_, '_, P> {
                 }
             } else {
                 let lo = self.done_labels[inc.other as usize - self.labels_offset] as usize;
-                let e = inc.edge as usize;
-                for (k, c) in s.cond.iter_mut().enumerate() {
-                    *c += if inc.first { pw.cost(e, k, lo) } else { pw.cost(e, lo, k) };
-                }
+                pw.add_cost_row(inc.edge as usize, lo, inc.first, &mut s.cond);
             }
         }
         *label = argmin(&s.cond) as u16;
