@@ -3,8 +3,8 @@
 use atlasmorph::registration::labels::LabelSet;
 use atlasmorph::registration::mrf::synthetic::{SplitMix, SyntheticProblem};
 use atlasmorph::registration::mrf::{
-    energy, grid_edges, Expansion, ExpansionParams, Pairwise, Problem, Solution, Solver, TreeDp, TreeDpParams,
-    Trws, TrwsParams,
+    energy, grid_edges, Expansion, ExpansionParams, Pairwise, Problem, Solution, Solver, SolverKind, TreeDp,
+    TreeDpParams, Trws, TrwsParams,
 };
 use atlasmorph::registration::pairwise::DisplacementPairwise;
 
@@ -309,76 +309,56 @@ fn bad_initial_labelling_is_an_error() {
     assert!(TreeDp::default().solve(&p, Some(&[0, 0, 0, 9])).is_err());
 }
 
-/// Solver comparison on registration-like problems of realistic sizes; prints a table.
-/// Run: `cargo test --release --test mrf -- --ignored --nocapture solver_table`.
+/// CPU time of this process, all threads (s), from /proc (Linux; 0 elsewhere). 10 ms resolution.
+fn process_cpu() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = s.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (tick(11) + tick(12)) / 100.0
+}
+
+/// Solver comparison on registration-like problems of realistic sizes; prints a table with the
+/// wall-clock and CPU (all threads) time of each solve.
+/// Run: `cargo test --test mrf -- --ignored --nocapture solver_table` (the test profile is
+/// optimised).
 #[test]
 #[ignore]
 fn solver_table() {
     let sizes: [([usize; 3], f64); 3] = [([14, 14, 9], 20.0), ([27, 27, 17], 10.0), ([50, 50, 32], 5.0)];
-    println!("| solver | nodes | E(all-zero) | E | bound | gap % | s |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("| solver | nodes | E(all-zero) | E | bound | gap % | wall s | CPU s |");
+    println!("|---|---|---|---|---|---|---|---|");
     for (shape, delta) in sizes {
         let sp = SyntheticProblem::registration_like(shape, delta, 5, 1.0, 7).unwrap();
         let p = sp.problem().unwrap();
-        let runs: Vec<(String, Solution)> = vec![
-            ("trws 5 it".into(), Trws { params: TrwsParams { max_iterations: 5, ..Default::default() } }),
-            ("trws 10 it".into(), Trws { params: TrwsParams { max_iterations: 10, ..Default::default() } }),
-            ("trws 30 it".into(), Trws { params: TrwsParams { max_iterations: 30, ..Default::default() } }),
-        ]
-        .into_iter()
-        .map(|(n, s)| (n, s.solve(&p, None).unwrap()))
-        .chain([
-            ("tree_dp+icm".to_string(), TreeDp::default().solve(&p, None).unwrap()),
-            ("expansion".to_string(), Expansion::default().solve(&p, None).unwrap()),
-        ])
-        .collect();
-        let best_bound = runs.iter().filter_map(|(_, s)| s.lower_bound).fold(f64::NEG_INFINITY, f64::max);
-        for (name, s) in &runs {
+        let trws = |it, parallel| SolverKind::Trws(TrwsParams { max_iterations: it, parallel, ..Default::default() });
+        let tree = |parallel| SolverKind::TreeDp(TreeDpParams { parallel, ..Default::default() });
+        let kinds: Vec<(&str, SolverKind)> = vec![
+            ("trws 5 it", trws(5, true)),
+            ("trws 5 it, 1 thread", trws(5, false)),
+            ("trws 10 it", trws(10, true)),
+            ("trws 30 it", trws(30, true)),
+            ("tree_dp+icm", tree(true)),
+            ("tree_dp+icm, 1 thread", tree(false)),
+            ("expansion", SolverKind::Expansion(ExpansionParams::default())),
+        ];
+        let runs: Vec<(&str, Solution, f64)> = kinds
+            .into_iter()
+            .map(|(name, k)| {
+                let cpu = process_cpu();
+                let s = k.solve(&p, None).unwrap();
+                (name, s, process_cpu() - cpu)
+            })
+            .collect();
+        let best_bound = runs.iter().filter_map(|(_, s, _)| s.lower_bound).fold(f64::NEG_INFINITY, f64::max);
+        for (name, s, cpu) in &runs {
             let gap = 100.0 * (s.energy - best_bound).max(0.0) / s.energy.abs();
             let bound = s.lower_bound.map_or("—".to_string(), |b| format!("{b:.2}"));
             println!(
-                "| {name} | {}×{}×{} | {:.2} | {:.2} | {bound} | {gap:.3} | {:.4} |",
+                "| {name} | {}×{}×{} | {:.2} | {:.2} | {bound} | {gap:.3} | {:.3} | {cpu:.2} |",
                 shape[0], shape[1], shape[2], s.initial_energy, s.energy, s.seconds
             );
         }
     }
     println!("gap % is against the best TRW-S bound of the same problem");
-}
-
-#[test]
-#[ignore]
-fn profile_tree() {
-    let sp = SyntheticProblem::registration_like([50, 50, 32], 5.0, 5, 1.0, 7).unwrap();
-    let p = sp.problem().unwrap();
-    let which = std::env::var("WHICH").unwrap_or_default();
-    for _ in 0..3 {
-        if which.contains("tree") {
-            let s = TreeDp { params: TreeDpParams { icm_sweeps: 0, parallel: false } }.solve(&p, None).unwrap();
-            println!("tree {}", s.seconds);
-        }
-        if which.contains("trws") {
-            let params = TrwsParams { max_iterations: 2, icm_sweeps: 0, parallel: false, relative_gap: 0.0 };
-            let s = Trws { params }.solve(&p, None).unwrap();
-            println!("trws {}", s.seconds);
-        }
-    }
-}
-
-#[test]
-#[ignore]
-fn profile_kernel() {
-    let sp = SyntheticProblem::registration_like([50, 50, 32], 5.0, 5, 1.0, 7).unwrap();
-    let p = sp.problem().unwrap();
-    let h: Vec<f32> = p.unary()[..31].to_vec();
-    let mut out = vec![0.0f32; 31];
-    let mut acc = 0.0;
-    for _ in 0..3 {
-        let t = std::time::Instant::now();
-        for e in 0..200_000 {
-            p.pairwise().min_sum(e, &h, &mut out, e % 2 == 0);
-            acc += out[3];
-        }
-        let dt = t.elapsed().as_secs_f64();
-        println!("{:.1} ns per message ({acc})", dt / 200_000.0 * 1e9);
-    }
 }

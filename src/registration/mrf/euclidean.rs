@@ -283,6 +283,15 @@ mod tests {
 mod timing {
     use super::*;
 
+    /// CPU time of this thread (s), from /proc (Linux; 0 elsewhere).
+    fn thread_cpu() -> f64 {
+        let s = std::fs::read_to_string("/proc/thread-self/stat").unwrap_or_default();
+        let after = s.rsplit(')').next().unwrap_or("");
+        let f: Vec<&str> = after.split_whitespace().collect();
+        let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+        (tick(11) + tick(12)) / 100.0
+    }
+
     /// Alternate the kernels in one process so that both see the same machine load.
     /// `cargo test --lib kernel_timing -- --ignored --nocapture`
     #[test]
@@ -315,10 +324,13 @@ mod timing {
                 }
                 let tp = t.elapsed().as_secs_f64() / reps as f64 * 1e9;
                 let t = std::time::Instant::now();
-                for r in 0..reps {
+                let cpu = thread_cpu();
+                for r in 0..10 * reps {
                     p.min_conv([r as f32 * 1e-6, 0.1, 0.2], &h[..31], &mut out, None);
                 }
-                let ta = t.elapsed().as_secs_f64() / reps as f64 * 1e9;
+                let ta = t.elapsed().as_secs_f64() / (10 * reps) as f64 * 1e9;
+                let tc = (thread_cpu() - cpu) / (10 * reps) as f64 * 1e9;
+                line += &format!("[cpu {tc:.0} ns] ");
                 let t = std::time::Instant::now();
                 for r in 0..reps {
                     p.min_conv([r as f32 * 1e-6, 0.1, 0.2], &h[..31], &mut out, Some(&mut arg));

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use super::graph::{colour_classes, Adjacency};
 use super::icm::icm_with;
-use super::{finish, initial_labels, MrfError, Pairwise, Problem, Solution, Solver};
+use super::{energy_unchecked, finish, initial_labels, MrfError, Pairwise, Problem, Solution, Solver};
 
 /// Parameters of [`TreeDp`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -237,7 +237,7 @@ impl Solver for TreeDp {
         init: Option<&[u16]>,
     ) -> Result<Solution, MrfError> {
         let start = Instant::now();
-        let _ = initial_labels(problem, init)?;
+        let start_labels = init.map(|_| initial_labels(problem, init)).transpose()?;
         let n = problem.n_nodes();
         let l = problem.n_labels();
         let amin: Vec<usize> = (0..n)
@@ -263,6 +263,12 @@ impl Solver for TreeDp {
             let adj = Adjacency::new(n, problem.edges());
             let classes = colour_classes(&adj);
             sweeps = icm_with(problem, &adj, &classes, &mut labels, self.params.icm_sweeps);
+        }
+        // A given start labelling is a candidate too: never return something worse than it.
+        if let Some(s) = start_labels {
+            if energy_unchecked(problem, &s) < energy_unchecked(problem, &labels) {
+                labels = s;
+            }
         }
         Ok(finish(problem, labels, None, 1 + sweeps, start))
     }

@@ -48,7 +48,7 @@ pub struct TrwsParams {
 
 impl Default for TrwsParams {
     fn default() -> Self {
-        Self { max_iterations: 10, relative_gap: 1e-4, icm_sweeps: 5, parallel: true }
+        Self { max_iterations: 5, relative_gap: 1e-4, icm_sweeps: 5, parallel: true }
     }
 }
 
@@ -210,8 +210,10 @@ impl<P: Pairwise + ?Sized> PassCtx<'_, '_, P> {
             &buf[(slot - off) * l..(slot - off + 1) * l]
         };
 
-        s.theta.copy_from_slice(u);
-        s.cond.copy_from_slice(u);
+        for ((t, c), &x) in s.theta.iter_mut().zip(s.cond.iter_mut()).zip(u) {
+            *t = x;
+            *c = x;
+        }
         for inc in incs {
             let pending = inc.later == self.forward;
             let m = msg(inc, pending);
