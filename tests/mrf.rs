@@ -77,28 +77,19 @@ fn brute_force<P: Pairwise + ?Sized>(p: &Problem<'_, P>) -> (f64, Vec<u16>) {
     }
 }
 
-fn solvers() -> Vec<(&'static str, Box<dyn Fn(&Problem<'_, DisplacementPairwise>) -> Solution>)> {
+fn solvers() -> Vec<(&'static str, SolverKind)> {
     vec![
-        ("expansion", Box::new(|p| Expansion::default().solve(p, None).unwrap())),
+        ("expansion", SolverKind::Expansion(ExpansionParams::default())),
         (
             "trws",
-            Box::new(|p| {
-                let params = TrwsParams { max_iterations: 50, relative_gap: 1e-9, ..Default::default() };
-                Trws { params }.solve(p, None).unwrap()
-            }),
+            SolverKind::Trws(TrwsParams { max_iterations: 50, relative_gap: 1e-9, ..Default::default() }),
         ),
         (
             "trws-no-icm",
-            Box::new(|p| {
-                let params = TrwsParams { max_iterations: 3, icm_sweeps: 0, ..Default::default() };
-                Trws { params }.solve(p, None).unwrap()
-            }),
+            SolverKind::Trws(TrwsParams { max_iterations: 3, icm_sweeps: 0, ..Default::default() }),
         ),
-        ("tree_dp", Box::new(|p| TreeDp::default().solve(p, None).unwrap())),
-        (
-            "tree_dp-no-icm",
-            Box::new(|p| TreeDp { params: TreeDpParams { icm_sweeps: 0, parallel: true } }.solve(p, None).unwrap()),
-        ),
+        ("tree_dp", SolverKind::TreeDp(TreeDpParams::default())),
+        ("tree_dp-no-icm", SolverKind::TreeDp(TreeDpParams { icm_sweeps: 0, parallel: true })),
     ]
 }
 
@@ -130,12 +121,19 @@ fn bound_below_brute_force_optimum_below_every_solver() {
                 let p = rp.problem();
                 let (opt, _) = brute_force(&p);
                 total += 1;
-                for (name, solve) in solvers() {
-                    let s = solve(&p);
+                for (name, solver) in solvers() {
+                    let s = solver.solve(&p, None).unwrap();
                     check_solution(&p, &s, name);
-                    assert!(opt <= s.energy + 1e-9, "{name} {shape:?} L={l}: {} below optimum {opt}", s.energy);
+                    assert!(
+                        opt <= s.energy + 1e-9,
+                        "{name} {shape:?} L={l}: {} below optimum {opt}",
+                        s.energy
+                    );
                     if let Some(lb) = s.lower_bound {
-                        assert!(lb <= opt + tol(opt), "{name} {shape:?} L={l} λ={lambda}: bound {lb} > optimum {opt}");
+                        assert!(
+                            lb <= opt + tol(opt),
+                            "{name} {shape:?} L={l} λ={lambda}: bound {lb} > optimum {opt}"
+                        );
                     }
                     if name == "trws" && s.energy <= opt + 1e-9 {
                         trws_optimal += 1;
@@ -186,13 +184,24 @@ fn tree_structured_problems_are_solved_exactly_by_trws_and_tree_dp() {
             let rp = random_problem(tree, n, l, 1.5, 3.0, 1000 + case as u64 * 10 + l as u64);
             let p = rp.problem();
             let (opt, _) = brute_force(&p);
-            let trws = Trws { params: TrwsParams { max_iterations: 200, relative_gap: 1e-7, icm_sweeps: 0, parallel: true } };
+            let trws = Trws {
+                params: TrwsParams { max_iterations: 200, relative_gap: 1e-7, icm_sweeps: 0, parallel: true },
+            };
             let s = trws.solve(&p, None).unwrap();
-            assert!((s.energy - opt).abs() <= 1e-9 * (1.0 + opt), "TRW-S {shape:?} L={l}: {} vs {opt}", s.energy);
+            assert!(
+                (s.energy - opt).abs() <= 1e-9 * (1.0 + opt),
+                "TRW-S {shape:?} L={l}: {} vs {opt}",
+                s.energy
+            );
             let lb = s.lower_bound.unwrap();
             assert!((lb - opt).abs() <= tol(opt), "TRW-S bound {lb} vs optimum {opt}");
-            let s = TreeDp { params: TreeDpParams { icm_sweeps: 0, parallel: true } }.solve(&p, None).unwrap();
-            assert!((s.energy - opt).abs() <= 1e-9 * (1.0 + opt), "tree DP {shape:?} L={l}: {} vs {opt}", s.energy);
+            let s =
+                TreeDp { params: TreeDpParams { icm_sweeps: 0, parallel: true } }.solve(&p, None).unwrap();
+            assert!(
+                (s.energy - opt).abs() <= 1e-9 * (1.0 + opt),
+                "tree DP {shape:?} L={l}: {} vs {opt}",
+                s.energy
+            );
         }
     }
 }
@@ -209,8 +218,8 @@ fn lambda_zero_gives_the_per_node_argmin() {
             (0..31).fold(0, |b, k| if u[k] < u[b] { k } else { b }) as u16
         })
         .collect();
-    for (name, solve) in solvers() {
-        let s = solve(&p);
+    for (name, solver) in solvers() {
+        let s = solver.solve(&p, None).unwrap();
         assert_eq!(s.labels, want, "{name}");
         if let Some(lb) = s.lower_bound {
             assert!((lb - s.energy).abs() <= tol(s.energy), "{name}: bound {lb} vs {}", s.energy);
@@ -225,7 +234,14 @@ fn expansion_is_exact_on_binary_problems_for_any_offsets() {
     for (i, shape) in [[2, 2, 2], [3, 2, 2], [4, 3, 1]].into_iter().enumerate() {
         for seed in 0..4 {
             let n: usize = shape.iter().product();
-            let rp = random_problem(grid_edges(shape).unwrap(), n, 2, 1.0 + seed as f64, 4.0, 300 + 10 * i as u64 + seed);
+            let rp = random_problem(
+                grid_edges(shape).unwrap(),
+                n,
+                2,
+                1.0 + seed as f64,
+                4.0,
+                300 + 10 * i as u64 + seed,
+            );
             let p = rp.problem();
             let (opt, _) = brute_force(&p);
             let s = Expansion::default().solve(&p, None).unwrap();
@@ -249,7 +265,11 @@ fn expansion_with_zero_offsets_is_expansion_optimal() {
                 let moved: Vec<u16> =
                     (0..n).map(|i| if mask >> i & 1 == 1 { alpha } else { s.labels[i] }).collect();
                 let e = energy_seq(&p, &moved);
-                assert!(e >= s.energy - 1e-9, "seed {seed}: move α={alpha} mask {mask:b} gives {e} < {}", s.energy);
+                assert!(
+                    e >= s.energy - 1e-9,
+                    "seed {seed}: move α={alpha} mask {mask:b} gives {e} < {}",
+                    s.energy
+                );
             }
         }
     }
@@ -260,8 +280,8 @@ fn no_solver_is_worse_than_all_zero_on_larger_problems() {
     for (seed, r_max, lambda) in [(1u64, 0.0, 1.0), (2, 3.0, 1.0), (3, 8.0, 5.0), (4, 20.0, 20.0)] {
         let rp = random_problem(grid_edges([10, 10, 6]).unwrap(), 600, 31, lambda, r_max, seed);
         let p = rp.problem();
-        for (name, solve) in solvers() {
-            let s = solve(&p);
+        for (name, solver) in solvers() {
+            let s = solver.solve(&p, None).unwrap();
             check_solution(&p, &s, name);
         }
         // Starting from a bad labelling must not matter either.
@@ -273,8 +293,8 @@ fn no_solver_is_worse_than_all_zero_on_larger_problems() {
     // Registration-like problems too.
     let sp = SyntheticProblem::registration_like([10, 10, 6], 10.0, 5, 1.0, 3).unwrap();
     let p = sp.problem().unwrap();
-    for (name, solve) in solvers() {
-        check_solution(&p, &solve(&p), name);
+    for (name, solver) in solvers() {
+        check_solution(&p, &solver.solve(&p, None).unwrap(), name);
     }
 }
 
@@ -286,7 +306,7 @@ fn a_labelling_worse_than_all_zero_falls_back_to_all_zero() {
     // the start is a labelling with every other node displaced.
     let bad: Vec<u16> = (0..60).map(|i| if i % 2 == 0 { 3 } else { 0 }).collect();
     let e_bad = energy(&p, &bad).unwrap();
-    let e0 = energy(&p, &vec![0; 60]).unwrap();
+    let e0 = energy(&p, &[0; 60]).unwrap();
     assert!(e_bad > e0, "the test needs a start worse than all-zero");
     // No sweeps / iterations: the solvers would return the start.
     let s = Expansion { params: ExpansionParams { max_sweeps: 0 } }.solve(&p, Some(&bad)).unwrap();
@@ -331,7 +351,9 @@ fn solver_table() {
     for (shape, delta) in sizes {
         let sp = SyntheticProblem::registration_like(shape, delta, 5, 1.0, 7).unwrap();
         let p = sp.problem().unwrap();
-        let trws = |it, parallel| SolverKind::Trws(TrwsParams { max_iterations: it, parallel, ..Default::default() });
+        let trws = |it, parallel| {
+            SolverKind::Trws(TrwsParams { max_iterations: it, parallel, ..Default::default() })
+        };
         let tree = |parallel| SolverKind::TreeDp(TreeDpParams { parallel, ..Default::default() });
         let kinds: Vec<(&str, SolverKind)> = vec![
             ("trws 5 it", trws(5, true)),

@@ -147,8 +147,8 @@ mod tests {
         for k in 1..=5 {
             assert_eq!(l.vectors()[k], [2.0 * k as f64, 0.0, 0.0]);
             assert_eq!(l.vectors()[5 + k], [-2.0 * k as f64, 0.0, 0.0]);
-            assert_eq!(l.vectors()[10 + k], [0.0, 1.0 * k as f64, 0.0]);
-            assert_eq!(l.vectors()[15 + k], [0.0, -1.0 * k as f64, 0.0]);
+            assert_eq!(l.vectors()[10 + k], [0.0, k as f64, 0.0]);
+            assert_eq!(l.vectors()[15 + k], [0.0, -(k as f64), 0.0]);
             assert_eq!(l.vectors()[20 + k], [0.0, 0.0, 0.5 * k as f64]);
             assert_eq!(l.vectors()[25 + k], [0.0, 0.0, -0.5 * k as f64]);
         }
@@ -163,8 +163,8 @@ mod tests {
                     let lab = l.label_of(axis, positive, k).unwrap() as usize;
                     let v = l.vector(lab).unwrap();
                     let want = if positive { 2.0 * k as f64 } else { -2.0 * k as f64 };
-                    for c in 0..3 {
-                        assert_eq!(v[c], if c == axis { want } else { 0.0 });
+                    for (c, &vc) in v.iter().enumerate() {
+                        assert_eq!(vc, if c == axis { want } else { 0.0 });
                     }
                 }
             }

@@ -61,9 +61,9 @@ impl DisplacementPairwise {
             return Err(PairwiseError::LabelCount(labels.len()));
         }
         let check = |what, v: &[[f64; 3]]| {
-            v.iter().position(|d| !d.iter().all(|c| c.is_finite())).map_or(Ok(()), |index| {
-                Err(PairwiseError::NotFinite { what, index, value: v[index] })
-            })
+            v.iter()
+                .position(|d| !d.iter().all(|c| c.is_finite()))
+                .map_or(Ok(()), |index| Err(PairwiseError::NotFinite { what, index, value: v[index] }))
         };
         check("label", labels)?;
         check("edge offset", edge_offsets)?;
@@ -158,11 +158,12 @@ mod tests {
     #[test]
     fn cost_is_lambda_times_norm_of_offset_plus_label_difference() {
         let labels = LabelSet::axis_aligned(2, 4.0).unwrap(); // ±2, ±4 mm
-        let pw = DisplacementPairwise::from_label_set(0.5, &labels, &[[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]]).unwrap();
+        let pw =
+            DisplacementPairwise::from_label_set(0.5, &labels, &[[1.0, 0.0, 0.0], [0.0, 3.0, 0.0]]).unwrap();
         let px2 = labels.label_of(0, true, 1).unwrap() as usize; // +2 mm x
         let nx2 = labels.label_of(0, false, 1).unwrap() as usize; // −2 mm x
         let py4 = labels.label_of(1, true, 2).unwrap() as usize; // +4 mm y
-        // edge 0: r = (1,0,0); labels (+2x, −2x): |(1+2+2, 0, 0)| = 5
+                                                                 // edge 0: r = (1,0,0); labels (+2x, −2x): |(1+2+2, 0, 0)| = 5
         assert_eq!(pw.cost(0, px2, nx2), 2.5);
         // V(a, a) = λ|r|
         assert_eq!(pw.cost(0, py4, py4), 0.5);
@@ -179,8 +180,9 @@ mod tests {
         for n_steps in [1usize, 2, 5, 12] {
             let labels = LabelSet::axis_aligned(n_steps, [6.0, 4.0, 2.5]).unwrap();
             let n = labels.len();
-            let offsets: Vec<[f64; 3]> =
-                (0..4).map(|_| [lcg(&mut s) * 8.0 - 4.0, lcg(&mut s) * 8.0 - 4.0, lcg(&mut s) * 2.0 - 1.0]).collect();
+            let offsets: Vec<[f64; 3]> = (0..4)
+                .map(|_| [lcg(&mut s) * 8.0 - 4.0, lcg(&mut s) * 8.0 - 4.0, lcg(&mut s) * 2.0 - 1.0])
+                .collect();
             let pw = DisplacementPairwise::from_label_set(0.7, &labels, &offsets).unwrap();
             // The same costs as a table, per edge, through the generic default methods.
             for (e, _) in offsets.iter().enumerate() {
@@ -193,10 +195,16 @@ mod tests {
                     pw.min_sum_argmin(e, &h, &mut o1, &mut a1, from_first);
                     generic.min_sum_argmin(0, &h, &mut o2, &mut a2, from_first);
                     for i in 0..n {
-                        assert!((o1[i] - o2[i]).abs() <= 1e-5 * (1.0 + o2[i].abs()), "{} vs {}", o1[i], o2[i]);
+                        assert!(
+                            (o1[i] - o2[i]).abs() <= 1e-5 * (1.0 + o2[i].abs()),
+                            "{} vs {}",
+                            o1[i],
+                            o2[i]
+                        );
                         // The fast argmin attains the minimum (ties may pick another label).
                         let b = a1[i] as usize;
-                        let attained = if from_first { h[b] + pw.cost(e, b, i) } else { pw.cost(e, i, b) + h[b] };
+                        let attained =
+                            if from_first { h[b] + pw.cost(e, b, i) } else { pw.cost(e, i, b) + h[b] };
                         assert!((attained - o2[i]).abs() <= 1e-5 * (1.0 + o2[i].abs()));
                     }
                     pw.min_sum(e, &h, &mut o1, from_first);

@@ -91,7 +91,8 @@ fn portable(p: &Points, c: [f32; 3], h: &[f32], out: &mut [f32], mut arg: Option
         let mut best_b = [0u32; LANES];
         for ch in 0..chunks {
             let o = ch * LANES;
-            let (x, y, z, hh) = (&p.x[o..o + LANES], &p.y[o..o + LANES], &p.z[o..o + LANES], &h[o..o + LANES]);
+            let (x, y, z, hh) =
+                (&p.x[o..o + LANES], &p.y[o..o + LANES], &p.z[o..o + LANES], &h[o..o + LANES]);
             for l in 0..LANES {
                 let (ex, ey, ez) = (vx - x[l], vy - y[l], vz - z[l]);
                 let v = hh[l] + (ex * ex + ey * ey + ez * ez).sqrt();
@@ -160,7 +161,13 @@ mod avx2 {
     /// axis the squared distance to `b` on axis `k` is `(v_k − t_b)² + (|v|² − v_k²)`: two operations
     /// instead of six. Callers must check the CPU.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) fn min_conv<const ARG: bool>(p: &Points, c: [f32; 3], h: &[f32], out: &mut [f32], arg: &mut [u16]) {
+    pub(super) fn min_conv<const ARG: bool>(
+        p: &Points,
+        c: [f32; 3],
+        h: &[f32],
+        out: &mut [f32],
+        arg: &mut [u16],
+    ) {
         const W: usize = 2 * LANES;
         let n = out.len();
         let padded = p.x.len();
@@ -202,9 +209,10 @@ mod avx2 {
                     }
                 }
                 None => {
-                    for b in 0..p.n {
-                        let (bx, by, bz) = (_mm256_set1_ps(p.x[b]), _mm256_set1_ps(p.y[b]), _mm256_set1_ps(p.z[b]));
-                        let hb = _mm256_set1_ps(h[b]);
+                    for (b, &hv) in h.iter().enumerate().take(p.n) {
+                        let (bx, by, bz) =
+                            (_mm256_set1_ps(p.x[b]), _mm256_set1_ps(p.y[b]), _mm256_set1_ps(p.z[b]));
+                        let hb = _mm256_set1_ps(hv);
                         for j in 0..2 {
                             let ex = _mm256_sub_ps(v[j][0], bx);
                             let ey = _mm256_sub_ps(v[j][1], by);
@@ -255,7 +263,8 @@ mod tests {
             let (mut out, mut arg) = (vec![0.0; n], vec![0u16; n]);
             p.min_conv(c, &h, &mut out, Some(&mut arg));
             let (mut out_p, mut arg_p) = (vec![0.0; n], vec![0u16; n]);
-            let padded_h: Vec<f32> = h.iter().copied().chain(std::iter::repeat(f32::INFINITY)).take(p.x.len()).collect();
+            let padded_h: Vec<f32> =
+                h.iter().copied().chain(std::iter::repeat(f32::INFINITY)).take(p.x.len()).collect();
             portable(&p, c, &padded_h, &mut out_p, Some(&mut arg_p));
             for a in 0..n {
                 let want = (0..n)
@@ -336,7 +345,8 @@ mod timing {
                     p.min_conv([r as f32 * 1e-6, 0.1, 0.2], &h[..31], &mut out, Some(&mut arg));
                 }
                 let tg = t.elapsed().as_secs_f64() / reps as f64 * 1e9;
-                line += &format!("{name}: portable {tp:.0} ns, dispatched {ta:.0} ns, with argmin {tg:.0} ns; ");
+                line +=
+                    &format!("{name}: portable {tp:.0} ns, dispatched {ta:.0} ns, with argmin {tg:.0} ns; ");
             }
             println!("{line}");
         }

@@ -14,7 +14,13 @@ use super::{Pairwise, Problem};
 const PAR_MIN: usize = 2048;
 
 /// Local energy of node `p` with label `k` (its unary and edges), in `f64`.
-fn local_energy<P: Pairwise + ?Sized>(problem: &Problem<'_, P>, adj: &Adjacency, labels: &[u16], p: usize, k: usize) -> f64 {
+fn local_energy<P: Pairwise + ?Sized>(
+    problem: &Problem<'_, P>,
+    adj: &Adjacency,
+    labels: &[u16],
+    p: usize,
+    k: usize,
+) -> f64 {
     let pw = problem.pairwise();
     let mut e = problem.unary_of(p)[k] as f64;
     for inc in adj.of(p) {
@@ -38,7 +44,12 @@ pub(crate) fn best_local_label<P: Pairwise + ?Sized>(
     row.clear();
     row.extend_from_slice(problem.unary_of(p));
     for inc in adj.of(p) {
-        problem.pairwise().add_cost_row(inc.edge as usize, labels[inc.other as usize] as usize, inc.first, row);
+        problem.pairwise().add_cost_row(
+            inc.edge as usize,
+            labels[inc.other as usize] as usize,
+            inc.first,
+            row,
+        );
     }
     let cur = labels[p] as usize;
     let mut best = cur;
@@ -47,7 +58,8 @@ pub(crate) fn best_local_label<P: Pairwise + ?Sized>(
             best = k;
         }
     }
-    if best != cur && local_energy(problem, adj, labels, p, best) < local_energy(problem, adj, labels, p, cur) {
+    if best != cur && local_energy(problem, adj, labels, p, best) < local_energy(problem, adj, labels, p, cur)
+    {
         best as u16
     } else {
         cur as u16

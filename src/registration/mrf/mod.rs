@@ -233,7 +233,11 @@ pub struct TablePairwise {
 impl TablePairwise {
     /// A table `table[lp * n_labels + lq]` used on every edge; `None` when its size is not `L²`.
     pub fn new(n_labels: usize, table: Vec<f32>) -> Option<Self> {
-        (n_labels.checked_mul(n_labels) == Some(table.len())).then_some(Self { n_labels, table, weights: None })
+        (n_labels.checked_mul(n_labels) == Some(table.len())).then_some(Self {
+            n_labels,
+            table,
+            weights: None,
+        })
     }
 
     /// The Potts term: `weight` when the labels differ, 0 when equal.
@@ -298,7 +302,11 @@ impl<'a, P: Pairwise + ?Sized> Problem<'a, P> {
             return Err(MrfError::UnarySize { n_nodes, n_labels, want, got: unary.len() });
         }
         if let Some(i) = unary.iter().position(|u| !u.is_finite()) {
-            return Err(MrfError::UnaryNotFinite { node: i / n_labels, label: i % n_labels, value: unary[i] });
+            return Err(MrfError::UnaryNotFinite {
+                node: i / n_labels,
+                label: i % n_labels,
+                value: unary[i],
+            });
         }
         for (edge, &[p, q]) in edges.iter().enumerate() {
             if p as usize >= n_nodes || q as usize >= n_nodes {
@@ -377,7 +385,11 @@ pub(crate) fn energy_unchecked<P: Pairwise + ?Sized>(problem: &Problem<'_, P>, l
         .enumerate()
         .map(|(c, chunk)| {
             let base = c * SUM_CHUNK;
-            chunk.iter().enumerate().map(|(i, &lab)| problem.unary[(base + i) * l + lab as usize] as f64).sum()
+            chunk
+                .iter()
+                .enumerate()
+                .map(|(i, &lab)| problem.unary[(base + i) * l + lab as usize] as f64)
+                .sum()
         })
         .collect();
     let pair: Vec<f64> = problem

@@ -93,12 +93,17 @@ impl SyntheticProblem {
         for k in 0..nz {
             for j in 0..ny {
                 for i in 0..nx {
-                    let t: Vec<f64> = (0..3).map(|c| field(&target[c], i, j, k) + rng.range(-0.2, 0.2) * max).collect();
+                    let t: Vec<f64> =
+                        (0..3).map(|c| field(&target[c], i, j, k) + rng.range(-0.2, 0.2) * max).collect();
                     for d in labels.vectors() {
                         let dist2: f64 = (0..3).map(|c| (d[c] - t[c]).powi(2)).sum();
                         unary.push((dist2 / (max * max) + rng.range(0.0, 0.5)) as f32);
                     }
-                    r_field.push([field(&prev[0], i, j, k), field(&prev[1], i, j, k), field(&prev[2], i, j, k)]);
+                    r_field.push([
+                        field(&prev[0], i, j, k),
+                        field(&prev[1], i, j, k),
+                        field(&prev[2], i, j, k),
+                    ]);
                 }
             }
         }

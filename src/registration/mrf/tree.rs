@@ -135,8 +135,11 @@ impl Forest {
             pos_of[v] = fill[d] as u32;
             fill[d] += 1;
         }
-        let parent: Vec<u32> =
-            order.iter().map(|&v| par_node[v as usize]).map(|p| if p == u32::MAX { p } else { pos_of[p as usize] }).collect();
+        let parent: Vec<u32> = order
+            .iter()
+            .map(|&v| par_node[v as usize])
+            .map(|p| if p == u32::MAX { p } else { pos_of[p as usize] })
+            .collect();
         let parent_edge = order.iter().map(|&v| par_edge[v as usize]).collect();
         let is_first = order.iter().map(|&v| first[v as usize]).collect();
         let mut child_start = vec![0usize; n + 1];
@@ -210,7 +213,9 @@ impl TreeDp {
                     .for_each_init(Vec::new, |h, (k, ((o, g), lab))| up(a + k, o, g, lab, h));
             } else {
                 let mut h = Vec::with_capacity(l);
-                for (k, ((o, g), lab)) in own.chunks_mut(l).zip(own_arg.chunks_mut(l)).zip(own_lab).enumerate() {
+                for (k, ((o, g), lab)) in
+                    own.chunks_mut(l).zip(own_arg.chunks_mut(l)).zip(own_lab).enumerate()
+                {
                     up(a + k, o, g, lab, &mut h);
                 }
             }

@@ -30,7 +30,9 @@ use serde::{Deserialize, Serialize};
 
 use super::graph::{colour_classes, wavefront_levels, Adjacency};
 use super::icm::icm_with;
-use super::{energy_unchecked, finish, initial_labels, relative_gap, MrfError, Pairwise, Problem, Solution, Solver};
+use super::{
+    energy_unchecked, finish, initial_labels, relative_gap, MrfError, Pairwise, Problem, Solution, Solver,
+};
 
 /// Parameters of [`Trws`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -341,7 +343,9 @@ impl Trws {
                     );
             } else {
                 let mut s = Scratch::new(l);
-                for (k, ((own, lab), c)) in chunks.into_iter().zip(lab_own.iter_mut()).zip(contrib).enumerate() {
+                for (k, ((own, lab), c)) in
+                    chunks.into_iter().zip(lab_own.iter_mut()).zip(contrib).enumerate()
+                {
                     *c = ctx.update(a + k, own, lab, &mut s);
                 }
             }
@@ -368,7 +372,12 @@ impl Solver for Trws {
         let adj = Adjacency::new(n, problem.edges());
         let sched = Schedule::new(&adj, problem.edges().len());
         let n_msgs = problem.edges().len() * l;
-        let mut st = State { fwd: vec![0.0; n_msgs], bwd: vec![0.0; n_msgs], labels: vec![0; n], contrib: vec![0.0; n] };
+        let mut st = State {
+            fwd: vec![0.0; n_msgs],
+            bwd: vec![0.0; n_msgs],
+            labels: vec![0; n],
+            contrib: vec![0.0; n],
+        };
         let mut lower = f64::NEG_INFINITY;
         let mut iterations = 0;
         let mut by_node = vec![0u16; n];
