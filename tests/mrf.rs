@@ -10,6 +10,7 @@ use atlasmorph::registration::pairwise::DisplacementPairwise;
 
 /// The data of a random displacement problem (Eq. 10 pairwise term).
 struct Random {
+    shape: Option<[usize; 3]>,
     n: usize,
     l: usize,
     unary: Vec<f32>,
@@ -18,8 +19,13 @@ struct Random {
 }
 
 impl Random {
+    /// The problem, declared a grid when it is one (so that line sweeps run).
     fn problem(&self) -> Problem<'_, DisplacementPairwise> {
-        Problem::new(self.n, self.l, &self.unary, &self.edges, &self.pw).unwrap()
+        let p = Problem::new(self.n, self.l, &self.unary, &self.edges, &self.pw).unwrap();
+        match self.shape {
+            Some(shape) => p.on_grid(shape).unwrap(),
+            None => p,
+        }
     }
 }
 
@@ -36,7 +42,10 @@ fn random_problem(edges: Vec<[u32; 2]>, n: usize, l: usize, lambda: f64, r_max: 
         .map(|_| [rng.range(-r_max, r_max), rng.range(-r_max, r_max), rng.range(-r_max, r_max)])
         .collect();
     let pw = DisplacementPairwise::new(lambda, labels, &offsets).unwrap();
-    Random { n, l, unary, edges, pw }
+    let shape = [[n, 1, 1], [2, 2, 1], [3, 2, 1], [2, 2, 2], [3, 2, 2], [4, 3, 1], [5, 4, 3], [10, 10, 6]]
+        .into_iter()
+        .find(|&sh| sh.iter().product::<usize>() == n && grid_edges(sh).as_deref() == Some(edges.as_slice()));
+    Random { shape, n, l, unary, edges, pw }
 }
 
 /// Sequential energy (same terms as `energy`, without its parallel machinery).
@@ -89,7 +98,7 @@ fn solvers() -> Vec<(&'static str, SolverKind)> {
             SolverKind::Trws(TrwsParams { max_iterations: 3, icm_sweeps: 0, ..Default::default() }),
         ),
         ("tree_dp", SolverKind::TreeDp(TreeDpParams::default())),
-        ("tree_dp-no-icm", SolverKind::TreeDp(TreeDpParams { icm_sweeps: 0, parallel: true })),
+        ("tree_dp-no-icm", SolverKind::TreeDp(TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true })),
     ]
 }
 
@@ -185,7 +194,7 @@ fn tree_structured_problems_are_solved_exactly_by_trws_and_tree_dp() {
             let p = rp.problem();
             let (opt, _) = brute_force(&p);
             let trws = Trws {
-                params: TrwsParams { max_iterations: 200, relative_gap: 1e-7, icm_sweeps: 0, parallel: true },
+                params: TrwsParams { max_iterations: 200, relative_gap: 1e-7, line_rounds: 0, icm_sweeps: 0, parallel: true },
             };
             let s = trws.solve(&p, None).unwrap();
             assert!(
@@ -196,7 +205,7 @@ fn tree_structured_problems_are_solved_exactly_by_trws_and_tree_dp() {
             let lb = s.lower_bound.unwrap();
             assert!((lb - opt).abs() <= tol(opt), "TRW-S bound {lb} vs optimum {opt}");
             let s =
-                TreeDp { params: TreeDpParams { icm_sweeps: 0, parallel: true } }.solve(&p, None).unwrap();
+                TreeDp { params: TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true } }.solve(&p, None).unwrap();
             assert!(
                 (s.energy - opt).abs() <= 1e-9 * (1.0 + opt),
                 "tree DP {shape:?} L={l}: {} vs {opt}",

@@ -36,6 +36,7 @@
 //! ```
 
 pub(crate) mod euclidean;
+pub mod chains;
 pub mod expansion;
 mod graph;
 pub mod icm;
@@ -116,6 +117,14 @@ pub enum MrfError {
         got: usize,
         /// Count in the problem.
         want: usize,
+    },
+    /// [`Problem::on_grid`] was given a shape that does not match the problem.
+    #[error("MRF: the problem is not the {shape:?} grid: {reason}")]
+    NotTheGrid {
+        /// The shape given.
+        shape: [usize; 3],
+        /// What does not match.
+        reason: &'static str,
     },
     /// An initial labelling has the wrong length.
     #[error("MRF: labelling has {got} labels but the problem has {want} nodes")]
@@ -273,14 +282,23 @@ impl Pairwise for TablePairwise {
 
 /// A checked MRF problem: `n_nodes` nodes, `n_labels` labels, unary costs (node-major:
 /// `unary[p * n_labels + l]`), edges `[p, q]` and their pairwise term.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug)]
 pub struct Problem<'a, P: Pairwise + ?Sized> {
     n_nodes: usize,
     n_labels: usize,
     unary: &'a [f32],
     edges: &'a [[u32; 2]],
     pairwise: &'a P,
+    grid: Option<[usize; 3]>,
 }
+
+impl<P: Pairwise + ?Sized> Clone for Problem<'_, P> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<P: Pairwise + ?Sized> Copy for Problem<'_, P> {}
 
 impl<'a, P: Pairwise + ?Sized> Problem<'a, P> {
     /// Check sizes, ranges and finiteness and wrap the problem.
@@ -322,7 +340,28 @@ impl<'a, P: Pairwise + ?Sized> Problem<'a, P> {
         if let Some(got) = pairwise.n_labels().filter(|&g| g != n_labels) {
             return Err(MrfError::PairwiseShape { what: "labels", got, want: n_labels });
         }
-        Ok(Self { n_nodes, n_labels, unary, edges, pairwise })
+        Ok(Self { n_nodes, n_labels, unary, edges, pairwise, grid: None })
+    }
+
+    /// Declare that the problem is the `nx × ny × nz` grid whose edges are exactly
+    /// [`grid_edges`]`(shape)` (checked). Solvers can then use grid lines (see [`chains`]).
+    pub fn on_grid(mut self, shape: [usize; 3]) -> Result<Self, MrfError> {
+        let nodes = shape.iter().try_fold(1usize, |a, &b| a.checked_mul(b));
+        if nodes != Some(self.n_nodes) {
+            return Err(MrfError::NotTheGrid { shape, reason: "the node count differs" });
+        }
+        match grid_edges(shape) {
+            Some(e) if e.as_slice() == self.edges => {
+                self.grid = Some(shape);
+                Ok(self)
+            }
+            _ => Err(MrfError::NotTheGrid { shape, reason: "the edges are not grid_edges(shape)" }),
+        }
+    }
+
+    /// The grid shape, when declared with [`Problem::on_grid`].
+    pub fn grid(&self) -> Option<[usize; 3]> {
+        self.grid
     }
 
     /// Number of nodes.
@@ -544,6 +583,27 @@ pub(crate) fn initial_labels<P: Pairwise + ?Sized>(
         }
         None => Ok(vec![0; problem.n_nodes]),
     }
+}
+
+/// Polish a labelling: `line_rounds` rounds of line sweeps (grid problems only, see [`chains`]),
+/// then up to `icm_sweeps` ICM sweeps. Returns the sweeps run (line rounds + ICM sweeps).
+pub(crate) fn polish<P: Pairwise + ?Sized>(
+    problem: &Problem<'_, P>,
+    adj: &graph::Adjacency,
+    labels: &mut [u16],
+    line_rounds: usize,
+    icm_sweeps: usize,
+    parallel: bool,
+) -> usize {
+    let mut sweeps = 0;
+    if let (Some(shape), true) = (problem.grid(), line_rounds > 0) {
+        sweeps += chains::refine_lines_with(problem, adj, shape, labels, line_rounds, parallel);
+    }
+    if icm_sweeps > 0 {
+        let classes = graph::colour_classes(adj);
+        sweeps += icm::icm_with(problem, adj, &classes, labels, icm_sweeps);
+    }
+    sweeps
 }
 
 /// Score `labels` and enforce the guarantee: never worse than all-zero.

@@ -118,9 +118,9 @@ impl SyntheticProblem {
         Some(Self { shape, labels, unary, edges, pairwise })
     }
 
-    /// The checked problem.
+    /// The checked problem, declared a grid.
     pub fn problem(&self) -> Result<Problem<'_, DisplacementPairwise>, MrfError> {
         let n = self.shape.iter().product();
-        Problem::new(n, self.labels.len(), &self.unary, &self.edges, &self.pairwise)
+        Problem::new(n, self.labels.len(), &self.unary, &self.edges, &self.pairwise)?.on_grid(self.shape)
     }
 }

@@ -16,15 +16,17 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::graph::{colour_classes, Adjacency};
-use super::icm::icm_with;
-use super::{energy_unchecked, finish, initial_labels, MrfError, Pairwise, Problem, Solution, Solver};
+use super::graph::Adjacency;
+use super::{energy_unchecked, finish, initial_labels, polish, MrfError, Pairwise, Problem, Solution, Solver};
 
 /// Parameters of [`TreeDp`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct TreeDpParams {
-    /// ICM sweeps on the full graph after the tree solution (0 = none).
+    /// Rounds of line sweeps ([`super::chains`]) on the full graph after the tree solution, for
+    /// problems declared with [`Problem::on_grid`] (0 = none).
+    pub line_rounds: usize,
+    /// ICM sweeps on the full graph after the line sweeps (0 = none).
     pub icm_sweeps: usize,
     /// Process the nodes of one depth level in parallel (same result).
     pub parallel: bool,
@@ -32,7 +34,7 @@ pub struct TreeDpParams {
 
 impl Default for TreeDpParams {
     fn default() -> Self {
-        Self { icm_sweeps: 5, parallel: true }
+        Self { line_rounds: 2, icm_sweeps: 5, parallel: true }
     }
 }
 
@@ -263,12 +265,9 @@ impl Solver for TreeDp {
         for (pos, &v) in forest.order.iter().enumerate() {
             labels[v as usize] = by_pos[pos];
         }
-        let mut sweeps = 0;
-        if self.params.icm_sweeps > 0 {
-            let adj = Adjacency::new(n, problem.edges());
-            let classes = colour_classes(&adj);
-            sweeps = icm_with(problem, &adj, &classes, &mut labels, self.params.icm_sweeps);
-        }
+        let adj = Adjacency::new(n, problem.edges());
+        let p = &self.params;
+        let sweeps = polish(problem, &adj, &mut labels, p.line_rounds, p.icm_sweeps, p.parallel);
         // A given start labelling is a candidate too: never return something worse than it.
         if let Some(s) = start_labels {
             if energy_unchecked(problem, &s) < energy_unchecked(problem, &labels) {
@@ -292,7 +291,7 @@ mod tests {
         let table = vec![0.0, 1.0, 2.5, 1.5, 0.0, 1.0, 2.0, 1.0, 0.0];
         let pw = TablePairwise::new(3, table).unwrap();
         let p = Problem::new(4, 3, &unary, &edges, &pw).unwrap();
-        let sol = TreeDp { params: TreeDpParams { icm_sweeps: 0, parallel: true } }.solve(&p, None).unwrap();
+        let sol = TreeDp { params: TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true } }.solve(&p, None).unwrap();
         let mut best = f64::INFINITY;
         for code in 0..81usize {
             let lab: Vec<u16> = (0..4).map(|i| ((code / 3usize.pow(i)) % 3) as u16).collect();

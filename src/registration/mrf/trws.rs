@@ -28,10 +28,10 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::graph::{colour_classes, wavefront_levels, Adjacency};
-use super::icm::icm_with;
+use super::graph::{wavefront_levels, Adjacency};
 use super::{
-    energy_unchecked, finish, initial_labels, relative_gap, MrfError, Pairwise, Problem, Solution, Solver,
+    energy_unchecked, finish, initial_labels, polish, relative_gap, MrfError, Pairwise, Problem, Solution,
+    Solver,
 };
 
 /// Parameters of [`Trws`].
@@ -42,7 +42,10 @@ pub struct TrwsParams {
     pub max_iterations: usize,
     /// Stop when `(E_best − lower_bound) / |E_best|` is at most this.
     pub relative_gap: f64,
-    /// ICM sweeps on the final labelling (0 = none).
+    /// Rounds of line sweeps ([`super::chains`]) on the final labelling, for problems declared
+    /// with [`Problem::on_grid`] (0 = none).
+    pub line_rounds: usize,
+    /// ICM sweeps on the final labelling, after the line sweeps (0 = none).
     pub icm_sweeps: usize,
     /// Update the nodes of a wavefront in parallel (same result as sequential).
     pub parallel: bool,
@@ -50,7 +53,7 @@ pub struct TrwsParams {
 
 impl Default for TrwsParams {
     fn default() -> Self {
-        Self { max_iterations: 5, relative_gap: 1e-4, icm_sweeps: 5, parallel: true }
+        Self { max_iterations: 5, relative_gap: 1e-4, line_rounds: 2, icm_sweeps: 5, parallel: true }
     }
 }
 
@@ -399,10 +402,8 @@ impl Solver for Trws {
                 break;
             }
         }
-        if self.params.icm_sweeps > 0 {
-            let classes = colour_classes(&adj);
-            icm_with(problem, &adj, &classes, &mut best, self.params.icm_sweeps);
-        }
+        let p = &self.params;
+        polish(problem, &adj, &mut best, p.line_rounds, p.icm_sweeps, p.parallel);
         let bound = (iterations > 0).then_some(lower);
         Ok(finish(problem, best, bound, iterations, start))
     }
@@ -420,7 +421,7 @@ mod tests {
         let unary: Vec<f32> = (0..18).map(|i| ((i * 7) % 5) as f32).collect();
         let pw = TablePairwise::new(3, vec![0.0, 1.0, 3.0, 1.0, 0.0, 1.0, 3.0, 1.0, 0.0]).unwrap();
         let p = Problem::new(6, 3, &unary, &edges, &pw).unwrap();
-        let trws = Trws { params: TrwsParams { max_iterations: 1, icm_sweeps: 0, ..Default::default() } };
+        let trws = Trws { params: TrwsParams { max_iterations: 1, icm_sweeps: 0, line_rounds: 0, ..Default::default() } };
         let sol = trws.solve(&p, None).unwrap();
         // Brute force over 3^6 labellings.
         let mut best = f64::INFINITY;
@@ -444,7 +445,7 @@ mod tests {
         let pw = TablePairwise::new(l, table).unwrap();
         let p = Problem::new(n, l, &unary, &edges, &pw).unwrap();
         let run = |parallel| {
-            let params = TrwsParams { max_iterations: 4, relative_gap: 0.0, icm_sweeps: 0, parallel };
+            let params = TrwsParams { max_iterations: 4, relative_gap: 0.0, line_rounds: 0, icm_sweeps: 0, parallel };
             Trws { params }.solve(&p, None).unwrap()
         };
         let (a, b) = (run(true), run(false));
