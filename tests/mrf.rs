@@ -360,17 +360,24 @@ fn solver_table() {
     for (shape, delta) in sizes {
         let sp = SyntheticProblem::registration_like(shape, delta, 5, 1.0, 7).unwrap();
         let p = sp.problem().unwrap();
-        let trws = |it, parallel| {
-            SolverKind::Trws(TrwsParams { max_iterations: it, parallel, ..Default::default() })
+        let trws = |it, line_rounds, parallel| {
+            SolverKind::Trws(TrwsParams { max_iterations: it, line_rounds, parallel, ..Default::default() })
         };
-        let tree = |parallel| SolverKind::TreeDp(TreeDpParams { parallel, ..Default::default() });
+        let tree = |line_rounds, parallel| {
+            SolverKind::TreeDp(TreeDpParams { line_rounds, parallel, ..Default::default() })
+        };
         let kinds: Vec<(&str, SolverKind)> = vec![
-            ("trws 5 it", trws(5, true)),
-            ("trws 5 it, 1 thread", trws(5, false)),
-            ("trws 10 it", trws(10, true)),
-            ("trws 30 it", trws(30, true)),
-            ("tree_dp+icm", tree(true)),
-            ("tree_dp+icm, 1 thread", tree(false)),
+            ("trws 2 it + lines + icm", trws(2, 2, true)),
+            ("trws 5 it + lines + icm", trws(5, 2, true)),
+            ("trws 5 it + lines + icm, 1 thread", trws(5, 2, false)),
+            ("trws 5 it + icm", trws(5, 0, true)),
+            ("trws 10 it + lines + icm", trws(10, 2, true)),
+            ("trws 30 it + lines + icm", trws(30, 2, true)),
+            ("tree_dp + icm", tree(0, true)),
+            ("tree_dp + 1 line round + icm", tree(1, true)),
+            ("tree_dp + 2 line rounds + icm", tree(2, true)),
+            ("tree_dp + 2 line rounds + icm, 1 thread", tree(2, false)),
+            ("tree_dp + 5 line rounds + icm", tree(5, true)),
             ("expansion", SolverKind::Expansion(ExpansionParams::default())),
         ];
         let runs: Vec<(&str, Solution, f64)> = kinds

@@ -129,7 +129,8 @@ fn solve_line<P: Pairwise + ?Sized>(
 }
 
 /// Line sweeps on a grid problem: `rounds` rounds over the three axes (fewer when a round changes
-/// nothing). Returns the rounds run.
+/// nothing). A line is solved again only when a label on it or next to it changed since it was
+/// last solved. Returns the rounds run.
 pub(crate) fn refine_lines_with<P: Pairwise + ?Sized>(
     problem: &Problem<'_, P>,
     adj: &Adjacency,
@@ -139,6 +140,12 @@ pub(crate) fn refine_lines_with<P: Pairwise + ?Sized>(
     parallel: bool,
 ) -> usize {
     let strides = [1, shape[0], shape[0] * shape[1]];
+    // Step (class processed) at which each node last changed, and each line was last solved
+    // (0 = never).
+    let mut changed_at = vec![0u64; labels.len()];
+    let mut solved_at: [Vec<u64>; 3] =
+        std::array::from_fn(|axis| vec![0u64; shape[(axis + 1) % 3] * shape[(axis + 2) % 3]]);
+    let mut step = 0u64;
     for round in 0..rounds {
         let mut changed = 0usize;
         for axis in 0..3 {
@@ -148,14 +155,26 @@ pub(crate) fn refine_lines_with<P: Pairwise + ?Sized>(
             }
             let (a, b) = ((axis + 1) % 3, (axis + 2) % 3);
             for parity in 0..2 {
-                let starts: Vec<usize> = (0..shape[a] * shape[b])
+                step += 1;
+                let dirty = |start: usize, since: u64| {
+                    since == 0
+                        || (0..len).any(|i| {
+                            let p = start + i * strides[axis];
+                            changed_at[p] > since || adj.of(p).iter().any(|inc| changed_at[inc.other as usize] > since)
+                        })
+                };
+                let starts: Vec<(usize, usize)> = (0..shape[a] * shape[b])
                     .filter_map(|m| {
                         let (ca, cb) = (m % shape[a], m / shape[a]);
-                        ((ca + cb) % 2 == parity).then_some(ca * strides[a] + cb * strides[b])
+                        let start = ca * strides[a] + cb * strides[b];
+                        ((ca + cb) % 2 == parity && dirty(start, solved_at[axis][m])).then_some((m, start))
                     })
                     .collect();
+                for &(m, _) in &starts {
+                    solved_at[axis][m] = step;
+                }
                 let lab: &[u16] = labels;
-                let solve = |s: &mut LineScratch, &start: &usize| {
+                let solve = |s: &mut LineScratch, &(_, start): &(usize, usize)| {
                     solve_line(problem, adj, lab, start, strides[axis], len, s).map(|new| (start, new))
                 };
                 let updates: Vec<(usize, Vec<u16>)> = if parallel && starts.len() >= 16 {
@@ -167,7 +186,11 @@ pub(crate) fn refine_lines_with<P: Pairwise + ?Sized>(
                 changed += updates.len();
                 for (start, new) in updates {
                     for (i, &v) in new.iter().enumerate() {
-                        labels[start + i * strides[axis]] = v;
+                        let p = start + i * strides[axis];
+                        if labels[p] != v {
+                            labels[p] = v;
+                            changed_at[p] = step;
+                        }
                     }
                 }
             }
