@@ -98,7 +98,10 @@ fn solvers() -> Vec<(&'static str, SolverKind)> {
             SolverKind::Trws(TrwsParams { max_iterations: 3, icm_sweeps: 0, ..Default::default() }),
         ),
         ("tree_dp", SolverKind::TreeDp(TreeDpParams::default())),
-        ("tree_dp-no-icm", SolverKind::TreeDp(TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true })),
+        (
+            "tree_dp-no-icm",
+            SolverKind::TreeDp(TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true }),
+        ),
     ]
 }
 
@@ -194,7 +197,13 @@ fn tree_structured_problems_are_solved_exactly_by_trws_and_tree_dp() {
             let p = rp.problem();
             let (opt, _) = brute_force(&p);
             let trws = Trws {
-                params: TrwsParams { max_iterations: 200, relative_gap: 1e-7, line_rounds: 0, icm_sweeps: 0, parallel: true },
+                params: TrwsParams {
+                    max_iterations: 200,
+                    relative_gap: 1e-7,
+                    line_rounds: 0,
+                    icm_sweeps: 0,
+                    parallel: true,
+                },
             };
             let s = trws.solve(&p, None).unwrap();
             assert!(
@@ -204,8 +213,9 @@ fn tree_structured_problems_are_solved_exactly_by_trws_and_tree_dp() {
             );
             let lb = s.lower_bound.unwrap();
             assert!((lb - opt).abs() <= tol(opt), "TRW-S bound {lb} vs optimum {opt}");
-            let s =
-                TreeDp { params: TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true } }.solve(&p, None).unwrap();
+            let s = TreeDp { params: TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true } }
+                .solve(&p, None)
+                .unwrap();
             assert!(
                 (s.energy - opt).abs() <= 1e-9 * (1.0 + opt),
                 "tree DP {shape:?} L={l}: {} vs {opt}",

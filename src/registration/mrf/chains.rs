@@ -48,7 +48,11 @@ fn line_energy<P: Pairwise + ?Sized>(
                 continue;
             }
             let lo = if on_next { lab[i + 1] as usize } else { labels[o] as usize };
-            let c = if inc.first { pw.cost(inc.edge as usize, lp, lo) } else { pw.cost(inc.edge as usize, lo, lp) };
+            let c = if inc.first {
+                pw.cost(inc.edge as usize, lp, lo)
+            } else {
+                pw.cost(inc.edge as usize, lo, lp)
+            };
             e += c as f64;
         }
     }
@@ -124,7 +128,8 @@ fn solve_line<P: Pairwise + ?Sized>(
     if old == s.new {
         return None;
     }
-    let (e_old, e_new) = (line_energy(problem, adj, labels, s, &old), line_energy(problem, adj, labels, s, &s.new));
+    let (e_old, e_new) =
+        (line_energy(problem, adj, labels, s, &old), line_energy(problem, adj, labels, s, &s.new));
     (e_new < e_old).then(|| s.new.clone())
 }
 
@@ -160,7 +165,8 @@ pub(crate) fn refine_lines_with<P: Pairwise + ?Sized>(
                     since == 0
                         || (0..len).any(|i| {
                             let p = start + i * strides[axis];
-                            changed_at[p] > since || adj.of(p).iter().any(|inc| changed_at[inc.other as usize] > since)
+                            changed_at[p] > since
+                                || adj.of(p).iter().any(|inc| changed_at[inc.other as usize] > since)
                         })
                 };
                 let starts: Vec<(usize, usize)> = (0..shape[a] * shape[b])

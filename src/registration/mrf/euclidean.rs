@@ -46,11 +46,15 @@ impl Points {
 
     /// `out[a] += |c + p_a − p_b|` for all `a` (exact `f32` square root).
     pub fn add_row(&self, c: [f32; 3], b: usize, out: &mut [f32]) {
-        let (bx, by, bz) = (c[0] - self.x[b], c[1] - self.y[b], c[2] - self.z[b]);
-        for (((o, &x), &y), &z) in out.iter_mut().zip(&self.x).zip(&self.y).zip(&self.z) {
-            let (ex, ey, ez) = (bx + x, by + y, bz + z);
-            *o += (ex * ex + ey * ey + ez * ez).sqrt();
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                unsafe { avx2::add_row(self, c, b, out) };
+                return;
+            }
         }
+        add_row_portable(self, c, b, out);
     }
 
     /// `out[a] = min_b h[b] + |c + p_a − p_b|` (and the smallest minimising `b` per `a` into `arg`).
@@ -109,6 +113,16 @@ fn portable(p: &Points, c: [f32; 3], h: &[f32], out: &mut [f32], mut arg: Option
     }
 }
 
+/// [`Points::add_row`] without target features.
+#[inline(always)]
+fn add_row_portable(p: &Points, c: [f32; 3], b: usize, out: &mut [f32]) {
+    let (bx, by, bz) = (c[0] - p.x[b], c[1] - p.y[b], c[2] - p.z[b]);
+    for (((o, &x), &y), &z) in out.iter_mut().zip(&p.x).zip(&p.y).zip(&p.z) {
+        let (ex, ey, ez) = (bx + x, by + y, bz + z);
+        *o += (ex * ex + ey * ey + ez * ez).sqrt();
+    }
+}
+
 /// Minimum over lanes, the smallest index on ties.
 #[inline(always)]
 fn reduce(best: &[f32; LANES], best_b: &[u32; LANES]) -> (f32, u32) {
@@ -126,6 +140,45 @@ fn reduce(best: &[f32; LANES], best_b: &[u32; LANES]) -> (f32, u32) {
 mod avx2 {
     use super::{Points, LANES};
     use std::arch::x86_64::*;
+
+    /// [`Points::add_row`] with AVX2: 8 labels at a time, `rsqrt` + one Newton step as in the
+    /// message kernel. Callers must check the CPU.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn add_row(p: &Points, c: [f32; 3], b: usize, out: &mut [f32]) {
+        let n = out.len().min(p.n);
+        let padded = p.x.len();
+        assert!(p.y.len() == padded && p.z.len() == padded && padded % LANES == 0 && b < p.n);
+        let (bx, by, bz) =
+            (_mm256_set1_ps(c[0] - p.x[b]), _mm256_set1_ps(c[1] - p.y[b]), _mm256_set1_ps(c[2] - p.z[b]));
+        let dist = |o: usize, acc: __m256| {
+            // SAFETY: o + LANES ≤ padded (o < n ≤ padded, padded a multiple of LANES).
+            let (x, y, z) = unsafe {
+                (
+                    _mm256_loadu_ps(p.x.as_ptr().add(o)),
+                    _mm256_loadu_ps(p.y.as_ptr().add(o)),
+                    _mm256_loadu_ps(p.z.as_ptr().add(o)),
+                )
+            };
+            let ex = _mm256_add_ps(bx, x);
+            let ey = _mm256_add_ps(by, y);
+            let ez = _mm256_add_ps(bz, z);
+            sqrt_plus(_mm256_fmadd_ps(ex, ex, _mm256_fmadd_ps(ey, ey, _mm256_mul_ps(ez, ez))), acc)
+        };
+        let full = n / LANES * LANES;
+        for o in (0..full).step_by(LANES) {
+            let chunk = &mut out[o..o + LANES];
+            // SAFETY: `chunk` holds exactly LANES values.
+            unsafe { _mm256_storeu_ps(chunk.as_mut_ptr(), dist(o, _mm256_loadu_ps(chunk.as_ptr()))) };
+        }
+        if full < n {
+            let mut buf = [0f32; LANES];
+            let m = n - full;
+            buf[..m].copy_from_slice(&out[full..n]);
+            // SAFETY: `buf` holds LANES values.
+            unsafe { _mm256_storeu_ps(buf.as_mut_ptr(), dist(full, _mm256_loadu_ps(buf.as_ptr()))) };
+            out[full..n].copy_from_slice(&buf[..m]);
+        }
+    }
 
     /// `λ|…|` from a squared distance `d2` plus `h`: `sqrt(d2)` is `z = d2 · rsqrt(d2)` refined by one
     /// Newton step, `z (3/2 − z · rsqrt(d2) / 2)`; `d2` is clamped to 1e-30 so that 0 gives ~0.
@@ -284,6 +337,13 @@ mod tests {
             let mut out2 = vec![0.0; n];
             p.min_conv(c, &h, &mut out2, None);
             assert_eq!(out, out2);
+            let b = n / 2;
+            let mut row = h.clone();
+            p.add_row(c, b, &mut row);
+            for a in 0..n {
+                let d: f32 = (0..3).map(|k| (c[k] + scale * (pts[a][k] - pts[b][k])).powi(2)).sum();
+                assert!((row[a] - h[a] - d.sqrt()).abs() <= 1e-5 * (1.0 + row[a]), "row {a}");
+            }
         }
     }
 }

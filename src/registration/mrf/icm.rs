@@ -67,7 +67,8 @@ pub(crate) fn best_local_label<P: Pairwise + ?Sized>(
 }
 
 /// Run ICM sweeps over the colour classes until no node changes or `max_sweeps` sweeps are done.
-/// Returns the number of sweeps run.
+/// A node is evaluated again only when a neighbour changed since its last evaluation. Returns the
+/// number of sweeps run.
 pub(crate) fn icm_with<P: Pairwise + ?Sized>(
     problem: &Problem<'_, P>,
     adj: &Adjacency,
@@ -75,25 +76,41 @@ pub(crate) fn icm_with<P: Pairwise + ?Sized>(
     labels: &mut [u16],
     max_sweeps: usize,
 ) -> usize {
+    let n = labels.len();
+    // Step (class processed) at which each node last changed / was last evaluated (0 = never).
+    let mut changed_at = vec![0u64; n];
+    let mut seen_at = vec![0u64; n];
+    let mut step = 0u64;
+    let mut todo: Vec<u32> = Vec::new();
     let mut updates: Vec<(u32, u16)> = Vec::new();
     for sweep in 0..max_sweeps {
         let mut changed = 0usize;
         for class in classes {
+            step += 1;
+            todo.clear();
+            todo.extend(class.iter().copied().filter(|&p| {
+                let since = seen_at[p as usize];
+                since == 0 || adj.of(p as usize).iter().any(|inc| changed_at[inc.other as usize] > since)
+            }));
+            for &p in &todo {
+                seen_at[p as usize] = step;
+            }
             updates.clear();
             let lab: &[u16] = labels;
             let f = |row: &mut Vec<f32>, &p: &u32| {
                 let b = best_local_label(problem, adj, lab, p as usize, row);
                 (b != lab[p as usize]).then_some((p, b))
             };
-            if class.len() >= PAR_MIN {
-                updates.par_extend(class.par_iter().map_init(Vec::new, f).flatten_iter());
+            if todo.len() >= PAR_MIN {
+                updates.par_extend(todo.par_iter().map_init(Vec::new, f).flatten_iter());
             } else {
                 let mut row = Vec::new();
-                updates.extend(class.iter().filter_map(|p| f(&mut row, p)));
+                updates.extend(todo.iter().filter_map(|p| f(&mut row, p)));
             }
             changed += updates.len();
             for &(p, b) in &updates {
                 labels[p as usize] = b;
+                changed_at[p as usize] = step;
             }
         }
         if changed == 0 {

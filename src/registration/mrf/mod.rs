@@ -16,7 +16,16 @@
 //! - [`Trws`]: sequential tree-reweighted message passing (Kolmogorov 2006) giving a lower bound at
 //!   every iteration; nodes of one wavefront are updated in parallel (exactly the sequential result).
 //! - [`TreeDp`]: exact dynamic programming on a maximum spanning tree of the graph (deeds' approach),
-//!   scored on the full graph, then ICM on the full graph.
+//!   scored on the full graph.
+//!
+//! TRW-S and tree DP polish their labelling with line sweeps ([`chains`]: exact DP along every grid
+//! line given its surroundings; needs [`Problem::on_grid`]) and then ICM ([`icm`]), both monotone.
+//! Their inner loop is the min-sum message of the Euclidean pairwise term, an `O(L²)` AVX2 kernel.
+//!
+//! Which solver: on registration-like problems (`tests/mrf.rs`, `solver_table`) TRW-S reaches
+//! within ~0.05–0.1 % of its lower bound in 5 iterations, tree DP + one line round within ~0.4–0.6 %
+//! at a fifth of the time, and α-expansion within ~0.7–0.9 % and is the slowest on large grids.
+//! [`SolverKind::default`] is tree DP (the time budget of a registration cycle).
 //!
 //! Every solver returns a labelling whose energy is at most that of the all-zero labelling (label 0
 //! everywhere, i.e. "do not move"): if it found nothing better it returns all-zero.
@@ -35,8 +44,8 @@
 //! assert!((sol.energy - 0.5).abs() < 1e-6);
 //! ```
 
-pub(crate) mod euclidean;
 pub mod chains;
+pub(crate) mod euclidean;
 pub mod expansion;
 mod graph;
 pub mod icm;
@@ -516,7 +525,7 @@ pub enum SolverKind {
 
 impl Default for SolverKind {
     fn default() -> Self {
-        SolverKind::Trws(TrwsParams::default())
+        SolverKind::TreeDp(TreeDpParams::default())
     }
 }
 

@@ -17,7 +17,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::graph::Adjacency;
-use super::{energy_unchecked, finish, initial_labels, polish, MrfError, Pairwise, Problem, Solution, Solver};
+use super::{
+    energy_unchecked, finish, initial_labels, polish, MrfError, Pairwise, Problem, Solution, Solver,
+};
 
 /// Parameters of [`TreeDp`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -34,7 +36,7 @@ pub struct TreeDpParams {
 
 impl Default for TreeDpParams {
     fn default() -> Self {
-        Self { line_rounds: 2, icm_sweeps: 5, parallel: true }
+        Self { line_rounds: 1, icm_sweeps: 3, parallel: true }
     }
 }
 
@@ -79,8 +81,19 @@ impl Forest {
     fn max_spanning<P: Pairwise + ?Sized>(problem: &Problem<'_, P>, weight: &[f32]) -> Self {
         let n = problem.n_nodes();
         let edges = problem.edges();
-        let mut idx: Vec<u32> = (0..edges.len() as u32).collect();
-        idx.sort_by(|&a, &b| weight[b as usize].total_cmp(&weight[a as usize]).then(a.cmp(&b)));
+        // Sort by decreasing weight, then increasing index: one u64 key per edge, the high half the
+        // complemented order-preserving bits of the weight.
+        let mut keys: Vec<u64> = weight
+            .iter()
+            .enumerate()
+            .map(|(e, &w)| {
+                let b = w.to_bits();
+                let ordered = if b >> 31 == 1 { !b } else { b | 0x8000_0000 };
+                (u64::from(!ordered) << 32) | e as u64
+            })
+            .collect();
+        keys.sort_unstable();
+        let idx: Vec<u32> = keys.iter().map(|&k| k as u32).collect();
         let mut uf: Vec<u32> = (0..n as u32).collect();
         let mut tree_edges: Vec<[u32; 2]> = Vec::with_capacity(n.saturating_sub(1));
         let mut tree_ids: Vec<u32> = Vec::with_capacity(n.saturating_sub(1));
@@ -291,7 +304,9 @@ mod tests {
         let table = vec![0.0, 1.0, 2.5, 1.5, 0.0, 1.0, 2.0, 1.0, 0.0];
         let pw = TablePairwise::new(3, table).unwrap();
         let p = Problem::new(4, 3, &unary, &edges, &pw).unwrap();
-        let sol = TreeDp { params: TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true } }.solve(&p, None).unwrap();
+        let sol = TreeDp { params: TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true } }
+            .solve(&p, None)
+            .unwrap();
         let mut best = f64::INFINITY;
         for code in 0..81usize {
             let lab: Vec<u16> = (0..4).map(|i| ((code / 3usize.pow(i)) % 3) as u16).collect();

@@ -53,7 +53,7 @@ pub struct TrwsParams {
 
 impl Default for TrwsParams {
     fn default() -> Self {
-        Self { max_iterations: 5, relative_gap: 1e-4, line_rounds: 2, icm_sweeps: 5, parallel: true }
+        Self { max_iterations: 5, relative_gap: 1e-4, line_rounds: 1, icm_sweeps: 3, parallel: true }
     }
 }
 
@@ -421,7 +421,9 @@ mod tests {
         let unary: Vec<f32> = (0..18).map(|i| ((i * 7) % 5) as f32).collect();
         let pw = TablePairwise::new(3, vec![0.0, 1.0, 3.0, 1.0, 0.0, 1.0, 3.0, 1.0, 0.0]).unwrap();
         let p = Problem::new(6, 3, &unary, &edges, &pw).unwrap();
-        let trws = Trws { params: TrwsParams { max_iterations: 1, icm_sweeps: 0, line_rounds: 0, ..Default::default() } };
+        let trws = Trws {
+            params: TrwsParams { max_iterations: 1, icm_sweeps: 0, line_rounds: 0, ..Default::default() },
+        };
         let sol = trws.solve(&p, None).unwrap();
         // Brute force over 3^6 labellings.
         let mut best = f64::INFINITY;
@@ -445,7 +447,8 @@ mod tests {
         let pw = TablePairwise::new(l, table).unwrap();
         let p = Problem::new(n, l, &unary, &edges, &pw).unwrap();
         let run = |parallel| {
-            let params = TrwsParams { max_iterations: 4, relative_gap: 0.0, line_rounds: 0, icm_sweeps: 0, parallel };
+            let params =
+                TrwsParams { max_iterations: 4, relative_gap: 0.0, line_rounds: 0, icm_sweeps: 0, parallel };
             Trws { params }.solve(&p, None).unwrap()
         };
         let (a, b) = (run(true), run(false));
