@@ -270,15 +270,21 @@ fn expansion_is_exact_on_binary_problems_for_any_offsets() {
 }
 
 #[test]
-fn expansion_with_zero_offsets_is_expansion_optimal() {
+fn expansion_with_zero_offsets_is_expansion_optimal_and_finds_tiny_optima() {
     // r = 0 makes λ|d_a − d_b| a metric: every move is submodular and the result must be a local
     // minimum for all expansion moves — checked by enumerating every move of every label.
     let shape = [2, 2, 2];
     let n = 8;
-    for (seed, l) in [(1u64, 5usize), (2, 7), (3, 7), (4, 6)] {
+    let mut optimal = 0;
+    let cases: Vec<(u64, usize)> = (0..10).map(|i| (i, 3 + (i as usize % 5))).collect();
+    for &(seed, l) in &cases {
         let rp = random_problem(grid_edges(shape).unwrap(), n, l, 2.0, 0.0, 700 + seed);
         let p = rp.problem();
         let s = Expansion { params: ExpansionParams { max_sweeps: 20 } }.solve(&p, None).unwrap();
+        let (opt, _) = brute_force(&p);
+        assert!(opt <= s.energy + 1e-9);
+        // Expansion is a 2-approximation for metrics, not exact: report how often it is optimal.
+        optimal += usize::from(s.energy <= opt + 1e-9);
         for alpha in 0..l as u16 {
             for mask in 0..(1u32 << n) {
                 let moved: Vec<u16> =
@@ -292,6 +298,9 @@ fn expansion_with_zero_offsets_is_expansion_optimal() {
             }
         }
     }
+    // Not a theorem (expansion is a 2-approximation for metrics), but on problems this small it finds
+    // the optimum every time (10 of 10 when written); a failure points at the move construction.
+    assert_eq!(optimal, cases.len(), "expansion (r = 0) optimal on {optimal} of {} problems", cases.len());
 }
 
 #[test]

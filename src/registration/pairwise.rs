@@ -67,7 +67,20 @@ impl DisplacementPairwise {
         };
         check("label", labels)?;
         check("edge offset", edge_offsets)?;
+        // Values finite in f64 may still overflow f32.
+        if !(lambda as f32).is_finite() {
+            return Err(PairwiseError::Lambda(lambda));
+        }
         let to32 = |d: &[f64; 3]| [d[0] as f32, d[1] as f32, d[2] as f32];
+        let check32 = |what, v: &[[f64; 3]]| {
+            let bad =
+                |d: &[f64; 3]| to32(d).iter().any(|c| !c.is_finite() || (lambda as f32 * c).is_infinite());
+            v.iter()
+                .position(bad)
+                .map_or(Ok(()), |index| Err(PairwiseError::NotFinite { what, index, value: v[index] }))
+        };
+        check32("label", labels)?;
+        check32("edge offset", edge_offsets)?;
         let labels: Vec<[f32; 3]> = labels.iter().map(to32).collect();
         Ok(Self {
             lambda: lambda as f32,
@@ -233,5 +246,8 @@ mod tests {
             DisplacementPairwise::new(1.0, &l, &[[0.0, f64::NAN, 0.0]]),
             Err(PairwiseError::NotFinite { what: "edge offset", index: 0, .. })
         ));
+        // Finite in f64, not in f32.
+        assert!(DisplacementPairwise::new(1.0, &l, &[[0.0, 1e300, 0.0]]).is_err());
+        assert!(DisplacementPairwise::new(1e300, &l, &[]).is_err());
     }
 }

@@ -249,13 +249,11 @@ pub struct TablePairwise {
 }
 
 impl TablePairwise {
-    /// A table `table[lp * n_labels + lq]` used on every edge; `None` when its size is not `L²`.
+    /// A table `table[lp * n_labels + lq]` used on every edge; `None` when its size is not `L²` or a
+    /// value is not finite.
     pub fn new(n_labels: usize, table: Vec<f32>) -> Option<Self> {
-        (n_labels.checked_mul(n_labels) == Some(table.len())).then_some(Self {
-            n_labels,
-            table,
-            weights: None,
-        })
+        let ok = n_labels.checked_mul(n_labels) == Some(table.len()) && table.iter().all(|v| v.is_finite());
+        ok.then_some(Self { n_labels, table, weights: None })
     }
 
     /// The Potts term: `weight` when the labels differ, 0 when equal.
@@ -266,10 +264,12 @@ impl TablePairwise {
         Self { n_labels, table, weights: None }
     }
 
-    /// Multiply the table by a per-edge weight.
-    pub fn with_edge_weights(mut self, weights: Vec<f32>) -> Self {
-        self.weights = Some(weights);
-        self
+    /// Multiply the table by a per-edge weight; `None` when a weight is not finite.
+    pub fn with_edge_weights(mut self, weights: Vec<f32>) -> Option<Self> {
+        weights.iter().all(|w| w.is_finite()).then(|| {
+            self.weights = Some(weights);
+            self
+        })
     }
 }
 
@@ -674,7 +674,7 @@ mod tests {
         );
         let three = TablePairwise::potts(3, 1.0);
         assert!(matches!(Problem::new(2, 2, &u, &e, &three), Err(MrfError::PairwiseShape { .. })));
-        let weighted = TablePairwise::potts(2, 1.0).with_edge_weights(vec![1.0, 2.0]);
+        let weighted = TablePairwise::potts(2, 1.0).with_edge_weights(vec![1.0, 2.0]).unwrap();
         assert!(matches!(Problem::new(2, 2, &u, &e, &weighted), Err(MrfError::PairwiseShape { .. })));
         let p = Problem::new(2, 2, &u, &e, &potts).unwrap();
         assert_eq!(energy(&p, &[0]), Err(MrfError::LabellingSize { want: 2, got: 1 }));
@@ -682,11 +682,41 @@ mod tests {
     }
 
     #[test]
+    fn degenerate_problems_are_solved() {
+        // No nodes; one node without edges; one label.
+        let potts = TablePairwise::potts(3, 1.0);
+        let empty = Problem::new(0, 3, &[], &[], &potts).unwrap();
+        let one = Problem::new(1, 3, &[2.0, 1.0, 3.0], &[], &potts).unwrap();
+        let single = TablePairwise::potts(1, 1.0);
+        let u1 = [4.0f32, 5.0];
+        let e1 = [[0u32, 1]];
+        let one_label = Problem::new(2, 1, &u1, &e1, &single).unwrap().on_grid([2, 1, 1]).unwrap();
+        let solvers = [
+            SolverKind::Expansion(ExpansionParams::default()),
+            SolverKind::Trws(TrwsParams::default()),
+            SolverKind::TreeDp(TreeDpParams::default()),
+        ];
+        for s in &solvers {
+            let a = s.solve(&empty, None).unwrap();
+            assert!(a.labels.is_empty() && a.energy == 0.0);
+            let b = s.solve(&one, None).unwrap();
+            assert_eq!((b.labels, b.energy), (vec![1], 1.0), "{}", s.name());
+            let c = s.solve(&one_label, None).unwrap();
+            assert_eq!((c.labels, c.energy), (vec![0, 0], 9.0), "{}", s.name());
+        }
+        assert!(TablePairwise::new(2, vec![0.0, f32::INFINITY, 0.0, 0.0]).is_none());
+        assert!(TablePairwise::potts(2, 1.0).with_edge_weights(vec![f32::NAN]).is_none());
+    }
+
+    #[test]
     fn energy_sums_unary_and_pairwise() {
         // 3 nodes in a chain, 2 labels
         let u = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0];
         let e = [[0u32, 1], [1, 2]];
-        let t = TablePairwise::new(2, vec![0.0, 10.0, 20.0, 0.0]).unwrap().with_edge_weights(vec![1.0, 0.5]);
+        let t = TablePairwise::new(2, vec![0.0, 10.0, 20.0, 0.0])
+            .unwrap()
+            .with_edge_weights(vec![1.0, 0.5])
+            .unwrap();
         let p = Problem::new(3, 2, &u, &e, &t).unwrap();
         assert_eq!(energy(&p, &[0, 0, 0]).unwrap(), 1.0 + 3.0 + 5.0);
         // labels 0,1,0: unary 1+4+5, edge0 (0,1)=10, edge1 (1,0)=0.5*20
