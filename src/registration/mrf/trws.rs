@@ -398,6 +398,7 @@ impl Solver for Trws {
                     best.copy_from_slice(&by_node);
                 }
             }
+            tracing::debug!(iteration = iterations, energy = best_e, lower_bound = lower, "TRW-S iteration");
             if relative_gap(best_e, lower) <= self.params.relative_gap {
                 break;
             }
