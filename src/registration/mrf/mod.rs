@@ -16,7 +16,16 @@
 //! - [`Trws`]: sequential tree-reweighted message passing (Kolmogorov 2006) giving a lower bound at
 //!   every iteration; nodes of one wavefront are updated in parallel (exactly the sequential result).
 //! - [`TreeDp`]: exact dynamic programming on a maximum spanning tree of the graph (deeds' approach),
-//!   scored on the full graph, then ICM on the full graph.
+//!   scored on the full graph.
+//!
+//! TRW-S and tree DP polish their labelling with line sweeps ([`chains`]: exact DP along every grid
+//! line given its surroundings; needs [`Problem::on_grid`]) and then ICM ([`icm`]), both monotone.
+//! Their inner loop is the min-sum message of the Euclidean pairwise term, an `O(L²)` AVX2 kernel.
+//!
+//! Which solver: on registration-like problems (`tests/mrf.rs`, `solver_table`) TRW-S reaches
+//! within ~0.05–0.1 % of its lower bound in 5 iterations, tree DP + one line round within ~0.4–0.6 %
+//! at a fifth of the time, and α-expansion within ~0.7–0.9 % and is the slowest on large grids.
+//! [`SolverKind::default`] is tree DP (the time budget of a registration cycle).
 //!
 //! Every solver returns a labelling whose energy is at most that of the all-zero labelling (label 0
 //! everywhere, i.e. "do not move"): if it found nothing better it returns all-zero.
@@ -35,10 +44,13 @@
 //! assert!((sol.energy - 0.5).abs() < 1e-6);
 //! ```
 
+pub mod chains;
+pub(crate) mod euclidean;
 pub mod expansion;
 mod graph;
 pub mod icm;
 pub mod maxflow;
+pub mod synthetic;
 pub mod tree;
 pub mod trws;
 
@@ -115,6 +127,14 @@ pub enum MrfError {
         /// Count in the problem.
         want: usize,
     },
+    /// [`Problem::on_grid`] was given a shape that does not match the problem.
+    #[error("MRF: the problem is not the {shape:?} grid: {reason}")]
+    NotTheGrid {
+        /// The shape given.
+        shape: [usize; 3],
+        /// What does not match.
+        reason: &'static str,
+    },
     /// An initial labelling has the wrong length.
     #[error("MRF: labelling has {got} labels but the problem has {want} nodes")]
     LabellingSize {
@@ -171,6 +191,14 @@ pub trait Pairwise: Sync {
         }
     }
 
+    /// Add the costs of edge `edge` over this node's labels, the other node having label `other`:
+    /// `out[k] += cost(edge, k, other)` when this node is the first, `cost(edge, other, k)` otherwise.
+    fn add_cost_row(&self, edge: usize, other: usize, this_is_first: bool, out: &mut [f32]) {
+        for (k, o) in out.iter_mut().enumerate() {
+            *o += if this_is_first { self.cost(edge, k, other) } else { self.cost(edge, other, k) };
+        }
+    }
+
     /// [`Pairwise::min_sum`] that also returns, per output label, the minimising label of `h`
     /// (the smallest one on ties).
     fn min_sum_argmin(&self, edge: usize, h: &[f32], out: &mut [f32], arg: &mut [u16], from_first: bool) {
@@ -206,6 +234,9 @@ impl<T: Pairwise + ?Sized> Pairwise for &T {
     fn min_sum_argmin(&self, edge: usize, h: &[f32], out: &mut [f32], arg: &mut [u16], from_first: bool) {
         (**self).min_sum_argmin(edge, h, out, arg, from_first)
     }
+    fn add_cost_row(&self, edge: usize, other: usize, this_is_first: bool, out: &mut [f32]) {
+        (**self).add_cost_row(edge, other, this_is_first, out)
+    }
 }
 
 /// A pairwise term given by one `L × L` table (row = first node's label) shared by every edge and
@@ -218,13 +249,11 @@ pub struct TablePairwise {
 }
 
 impl TablePairwise {
-    /// A table `table[lp * n_labels + lq]` used on every edge; `None` when its size is not `L²`.
+    /// A table `table[lp * n_labels + lq]` used on every edge; `None` when its size is not `L²` or a
+    /// value is not finite.
     pub fn new(n_labels: usize, table: Vec<f32>) -> Option<Self> {
-        (n_labels.checked_mul(n_labels) == Some(table.len())).then_some(Self {
-            n_labels,
-            table,
-            weights: None,
-        })
+        let ok = n_labels.checked_mul(n_labels) == Some(table.len()) && table.iter().all(|v| v.is_finite());
+        ok.then_some(Self { n_labels, table, weights: None })
     }
 
     /// The Potts term: `weight` when the labels differ, 0 when equal.
@@ -235,10 +264,12 @@ impl TablePairwise {
         Self { n_labels, table, weights: None }
     }
 
-    /// Multiply the table by a per-edge weight.
-    pub fn with_edge_weights(mut self, weights: Vec<f32>) -> Self {
-        self.weights = Some(weights);
-        self
+    /// Multiply the table by a per-edge weight; `None` when a weight is not finite.
+    pub fn with_edge_weights(mut self, weights: Vec<f32>) -> Option<Self> {
+        weights.iter().all(|w| w.is_finite()).then(|| {
+            self.weights = Some(weights);
+            self
+        })
     }
 }
 
@@ -260,14 +291,23 @@ impl Pairwise for TablePairwise {
 
 /// A checked MRF problem: `n_nodes` nodes, `n_labels` labels, unary costs (node-major:
 /// `unary[p * n_labels + l]`), edges `[p, q]` and their pairwise term.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug)]
 pub struct Problem<'a, P: Pairwise + ?Sized> {
     n_nodes: usize,
     n_labels: usize,
     unary: &'a [f32],
     edges: &'a [[u32; 2]],
     pairwise: &'a P,
+    grid: Option<[usize; 3]>,
 }
+
+impl<P: Pairwise + ?Sized> Clone for Problem<'_, P> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<P: Pairwise + ?Sized> Copy for Problem<'_, P> {}
 
 impl<'a, P: Pairwise + ?Sized> Problem<'a, P> {
     /// Check sizes, ranges and finiteness and wrap the problem.
@@ -309,7 +349,28 @@ impl<'a, P: Pairwise + ?Sized> Problem<'a, P> {
         if let Some(got) = pairwise.n_labels().filter(|&g| g != n_labels) {
             return Err(MrfError::PairwiseShape { what: "labels", got, want: n_labels });
         }
-        Ok(Self { n_nodes, n_labels, unary, edges, pairwise })
+        Ok(Self { n_nodes, n_labels, unary, edges, pairwise, grid: None })
+    }
+
+    /// Declare that the problem is the `nx × ny × nz` grid whose edges are exactly
+    /// [`grid_edges`]`(shape)` (checked). Solvers can then use grid lines (see [`chains`]).
+    pub fn on_grid(mut self, shape: [usize; 3]) -> Result<Self, MrfError> {
+        let nodes = shape.iter().try_fold(1usize, |a, &b| a.checked_mul(b));
+        if nodes != Some(self.n_nodes) {
+            return Err(MrfError::NotTheGrid { shape, reason: "the node count differs" });
+        }
+        match grid_edges(shape) {
+            Some(e) if e.as_slice() == self.edges => {
+                self.grid = Some(shape);
+                Ok(self)
+            }
+            _ => Err(MrfError::NotTheGrid { shape, reason: "the edges are not grid_edges(shape)" }),
+        }
+    }
+
+    /// The grid shape, when declared with [`Problem::on_grid`].
+    pub fn grid(&self) -> Option<[usize; 3]> {
+        self.grid
     }
 
     /// Number of nodes.
@@ -464,7 +525,7 @@ pub enum SolverKind {
 
 impl Default for SolverKind {
     fn default() -> Self {
-        SolverKind::Trws(TrwsParams::default())
+        SolverKind::TreeDp(TreeDpParams::default())
     }
 }
 
@@ -533,6 +594,27 @@ pub(crate) fn initial_labels<P: Pairwise + ?Sized>(
     }
 }
 
+/// Polish a labelling: `line_rounds` rounds of line sweeps (grid problems only, see [`chains`]),
+/// then up to `icm_sweeps` ICM sweeps. Returns the sweeps run (line rounds + ICM sweeps).
+pub(crate) fn polish<P: Pairwise + ?Sized>(
+    problem: &Problem<'_, P>,
+    adj: &graph::Adjacency,
+    labels: &mut [u16],
+    line_rounds: usize,
+    icm_sweeps: usize,
+    parallel: bool,
+) -> usize {
+    let mut sweeps = 0;
+    if let (Some(shape), true) = (problem.grid(), line_rounds > 0) {
+        sweeps += chains::refine_lines_with(problem, adj, shape, labels, line_rounds, parallel);
+    }
+    if icm_sweeps > 0 {
+        let classes = graph::colour_classes(adj);
+        sweeps += icm::icm_with(problem, adj, &classes, labels, icm_sweeps);
+    }
+    sweeps
+}
+
 /// Score `labels` and enforce the guarantee: never worse than all-zero.
 pub(crate) fn finish<P: Pairwise + ?Sized>(
     problem: &Problem<'_, P>,
@@ -592,7 +674,7 @@ mod tests {
         );
         let three = TablePairwise::potts(3, 1.0);
         assert!(matches!(Problem::new(2, 2, &u, &e, &three), Err(MrfError::PairwiseShape { .. })));
-        let weighted = TablePairwise::potts(2, 1.0).with_edge_weights(vec![1.0, 2.0]);
+        let weighted = TablePairwise::potts(2, 1.0).with_edge_weights(vec![1.0, 2.0]).unwrap();
         assert!(matches!(Problem::new(2, 2, &u, &e, &weighted), Err(MrfError::PairwiseShape { .. })));
         let p = Problem::new(2, 2, &u, &e, &potts).unwrap();
         assert_eq!(energy(&p, &[0]), Err(MrfError::LabellingSize { want: 2, got: 1 }));
@@ -600,11 +682,41 @@ mod tests {
     }
 
     #[test]
+    fn degenerate_problems_are_solved() {
+        // No nodes; one node without edges; one label.
+        let potts = TablePairwise::potts(3, 1.0);
+        let empty = Problem::new(0, 3, &[], &[], &potts).unwrap();
+        let one = Problem::new(1, 3, &[2.0, 1.0, 3.0], &[], &potts).unwrap();
+        let single = TablePairwise::potts(1, 1.0);
+        let u1 = [4.0f32, 5.0];
+        let e1 = [[0u32, 1]];
+        let one_label = Problem::new(2, 1, &u1, &e1, &single).unwrap().on_grid([2, 1, 1]).unwrap();
+        let solvers = [
+            SolverKind::Expansion(ExpansionParams::default()),
+            SolverKind::Trws(TrwsParams::default()),
+            SolverKind::TreeDp(TreeDpParams::default()),
+        ];
+        for s in &solvers {
+            let a = s.solve(&empty, None).unwrap();
+            assert!(a.labels.is_empty() && a.energy == 0.0);
+            let b = s.solve(&one, None).unwrap();
+            assert_eq!((b.labels, b.energy), (vec![1], 1.0), "{}", s.name());
+            let c = s.solve(&one_label, None).unwrap();
+            assert_eq!((c.labels, c.energy), (vec![0, 0], 9.0), "{}", s.name());
+        }
+        assert!(TablePairwise::new(2, vec![0.0, f32::INFINITY, 0.0, 0.0]).is_none());
+        assert!(TablePairwise::potts(2, 1.0).with_edge_weights(vec![f32::NAN]).is_none());
+    }
+
+    #[test]
     fn energy_sums_unary_and_pairwise() {
         // 3 nodes in a chain, 2 labels
         let u = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0];
         let e = [[0u32, 1], [1, 2]];
-        let t = TablePairwise::new(2, vec![0.0, 10.0, 20.0, 0.0]).unwrap().with_edge_weights(vec![1.0, 0.5]);
+        let t = TablePairwise::new(2, vec![0.0, 10.0, 20.0, 0.0])
+            .unwrap()
+            .with_edge_weights(vec![1.0, 0.5])
+            .unwrap();
         let p = Problem::new(3, 2, &u, &e, &t).unwrap();
         assert_eq!(energy(&p, &[0, 0, 0]).unwrap(), 1.0 + 3.0 + 5.0);
         // labels 0,1,0: unary 1+4+5, edge0 (0,1)=10, edge1 (1,0)=0.5*20

@@ -16,15 +16,19 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::graph::{colour_classes, Adjacency};
-use super::icm::icm_with;
-use super::{finish, initial_labels, MrfError, Pairwise, Problem, Solution, Solver};
+use super::graph::Adjacency;
+use super::{
+    energy_unchecked, finish, initial_labels, polish, MrfError, Pairwise, Problem, Solution, Solver,
+};
 
 /// Parameters of [`TreeDp`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct TreeDpParams {
-    /// ICM sweeps on the full graph after the tree solution (0 = none).
+    /// Rounds of line sweeps ([`super::chains`]) on the full graph after the tree solution, for
+    /// problems declared with [`Problem::on_grid`] (0 = none).
+    pub line_rounds: usize,
+    /// ICM sweeps on the full graph after the line sweeps (0 = none).
     pub icm_sweeps: usize,
     /// Process the nodes of one depth level in parallel (same result).
     pub parallel: bool,
@@ -32,7 +36,7 @@ pub struct TreeDpParams {
 
 impl Default for TreeDpParams {
     fn default() -> Self {
-        Self { icm_sweeps: 5, parallel: true }
+        Self { line_rounds: 1, icm_sweeps: 3, parallel: true }
     }
 }
 
@@ -77,8 +81,19 @@ impl Forest {
     fn max_spanning<P: Pairwise + ?Sized>(problem: &Problem<'_, P>, weight: &[f32]) -> Self {
         let n = problem.n_nodes();
         let edges = problem.edges();
-        let mut idx: Vec<u32> = (0..edges.len() as u32).collect();
-        idx.sort_by(|&a, &b| weight[b as usize].total_cmp(&weight[a as usize]).then(a.cmp(&b)));
+        // Sort by decreasing weight, then increasing index: one u64 key per edge, the high half the
+        // complemented order-preserving bits of the weight.
+        let mut keys: Vec<u64> = weight
+            .iter()
+            .enumerate()
+            .map(|(e, &w)| {
+                let b = w.to_bits();
+                let ordered = if b >> 31 == 1 { !b } else { b | 0x8000_0000 };
+                (u64::from(!ordered) << 32) | e as u64
+            })
+            .collect();
+        keys.sort_unstable();
+        let idx: Vec<u32> = keys.iter().map(|&k| k as u32).collect();
         let mut uf: Vec<u32> = (0..n as u32).collect();
         let mut tree_edges: Vec<[u32; 2]> = Vec::with_capacity(n.saturating_sub(1));
         let mut tree_ids: Vec<u32> = Vec::with_capacity(n.saturating_sub(1));
@@ -242,7 +257,7 @@ impl Solver for TreeDp {
         init: Option<&[u16]>,
     ) -> Result<Solution, MrfError> {
         let start = Instant::now();
-        let _ = initial_labels(problem, init)?;
+        let start_labels = init.map(|_| initial_labels(problem, init)).transpose()?;
         let n = problem.n_nodes();
         let l = problem.n_labels();
         let amin: Vec<usize> = (0..n)
@@ -263,11 +278,14 @@ impl Solver for TreeDp {
         for (pos, &v) in forest.order.iter().enumerate() {
             labels[v as usize] = by_pos[pos];
         }
-        let mut sweeps = 0;
-        if self.params.icm_sweeps > 0 {
-            let adj = Adjacency::new(n, problem.edges());
-            let classes = colour_classes(&adj);
-            sweeps = icm_with(problem, &adj, &classes, &mut labels, self.params.icm_sweeps);
+        let adj = Adjacency::new(n, problem.edges());
+        let p = &self.params;
+        let sweeps = polish(problem, &adj, &mut labels, p.line_rounds, p.icm_sweeps, p.parallel);
+        // A given start labelling is a candidate too: never return something worse than it.
+        if let Some(s) = start_labels {
+            if energy_unchecked(problem, &s) < energy_unchecked(problem, &labels) {
+                labels = s;
+            }
         }
         Ok(finish(problem, labels, None, 1 + sweeps, start))
     }
@@ -286,7 +304,9 @@ mod tests {
         let table = vec![0.0, 1.0, 2.5, 1.5, 0.0, 1.0, 2.0, 1.0, 0.0];
         let pw = TablePairwise::new(3, table).unwrap();
         let p = Problem::new(4, 3, &unary, &edges, &pw).unwrap();
-        let sol = TreeDp { params: TreeDpParams { icm_sweeps: 0, parallel: true } }.solve(&p, None).unwrap();
+        let sol = TreeDp { params: TreeDpParams { line_rounds: 0, icm_sweeps: 0, parallel: true } }
+            .solve(&p, None)
+            .unwrap();
         let mut best = f64::INFINITY;
         for code in 0..81usize {
             let lab: Vec<u16> = (0..4).map(|i| ((code / 3usize.pow(i)) % 3) as u16).collect();

@@ -28,10 +28,10 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::graph::{colour_classes, wavefront_levels, Adjacency};
-use super::icm::icm_with;
+use super::graph::{wavefront_levels, Adjacency};
 use super::{
-    energy_unchecked, finish, initial_labels, relative_gap, MrfError, Pairwise, Problem, Solution, Solver,
+    energy_unchecked, finish, initial_labels, polish, relative_gap, MrfError, Pairwise, Problem, Solution,
+    Solver,
 };
 
 /// Parameters of [`Trws`].
@@ -42,7 +42,10 @@ pub struct TrwsParams {
     pub max_iterations: usize,
     /// Stop when `(E_best − lower_bound) / |E_best|` is at most this.
     pub relative_gap: f64,
-    /// ICM sweeps on the final labelling (0 = none).
+    /// Rounds of line sweeps ([`super::chains`]) on the final labelling, for problems declared
+    /// with [`Problem::on_grid`] (0 = none).
+    pub line_rounds: usize,
+    /// ICM sweeps on the final labelling, after the line sweeps (0 = none).
     pub icm_sweeps: usize,
     /// Update the nodes of a wavefront in parallel (same result as sequential).
     pub parallel: bool,
@@ -50,7 +53,7 @@ pub struct TrwsParams {
 
 impl Default for TrwsParams {
     fn default() -> Self {
-        Self { max_iterations: 10, relative_gap: 1e-4, icm_sweeps: 5, parallel: true }
+        Self { max_iterations: 5, relative_gap: 1e-4, line_rounds: 1, icm_sweeps: 3, parallel: true }
     }
 }
 
@@ -212,8 +215,10 @@ impl<P: Pairwise + ?Sized> PassCtx<'_, '_, P> {
             &buf[(slot - off) * l..(slot - off + 1) * l]
         };
 
-        s.theta.copy_from_slice(u);
-        s.cond.copy_from_slice(u);
+        for ((t, c), &x) in s.theta.iter_mut().zip(s.cond.iter_mut()).zip(u) {
+            *t = x;
+            *c = x;
+        }
         for inc in incs {
             let pending = inc.later == self.forward;
             let m = msg(inc, pending);
@@ -226,10 +231,7 @@ impl<P: Pairwise + ?Sized> PassCtx<'_, '_, P> {
                 }
             } else {
                 let lo = self.done_labels[inc.other as usize - self.labels_offset] as usize;
-                let e = inc.edge as usize;
-                for (k, c) in s.cond.iter_mut().enumerate() {
-                    *c += if inc.first { pw.cost(e, k, lo) } else { pw.cost(e, lo, k) };
-                }
+                pw.add_cost_row(inc.edge as usize, lo, inc.first, &mut s.cond);
             }
         }
         *label = argmin(&s.cond) as u16;
@@ -396,14 +398,13 @@ impl Solver for Trws {
                     best.copy_from_slice(&by_node);
                 }
             }
+            tracing::debug!(iteration = iterations, energy = best_e, lower_bound = lower, "TRW-S iteration");
             if relative_gap(best_e, lower) <= self.params.relative_gap {
                 break;
             }
         }
-        if self.params.icm_sweeps > 0 {
-            let classes = colour_classes(&adj);
-            icm_with(problem, &adj, &classes, &mut best, self.params.icm_sweeps);
-        }
+        let p = &self.params;
+        polish(problem, &adj, &mut best, p.line_rounds, p.icm_sweeps, p.parallel);
         let bound = (iterations > 0).then_some(lower);
         Ok(finish(problem, best, bound, iterations, start))
     }
@@ -421,7 +422,9 @@ mod tests {
         let unary: Vec<f32> = (0..18).map(|i| ((i * 7) % 5) as f32).collect();
         let pw = TablePairwise::new(3, vec![0.0, 1.0, 3.0, 1.0, 0.0, 1.0, 3.0, 1.0, 0.0]).unwrap();
         let p = Problem::new(6, 3, &unary, &edges, &pw).unwrap();
-        let trws = Trws { params: TrwsParams { max_iterations: 1, icm_sweeps: 0, ..Default::default() } };
+        let trws = Trws {
+            params: TrwsParams { max_iterations: 1, icm_sweeps: 0, line_rounds: 0, ..Default::default() },
+        };
         let sol = trws.solve(&p, None).unwrap();
         // Brute force over 3^6 labellings.
         let mut best = f64::INFINITY;
@@ -445,7 +448,8 @@ mod tests {
         let pw = TablePairwise::new(l, table).unwrap();
         let p = Problem::new(n, l, &unary, &edges, &pw).unwrap();
         let run = |parallel| {
-            let params = TrwsParams { max_iterations: 4, relative_gap: 0.0, icm_sweeps: 0, parallel };
+            let params =
+                TrwsParams { max_iterations: 4, relative_gap: 0.0, line_rounds: 0, icm_sweeps: 0, parallel };
             Trws { params }.solve(&p, None).unwrap()
         };
         let (a, b) = (run(true), run(false));
