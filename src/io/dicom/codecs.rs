@@ -127,6 +127,31 @@ pub(crate) fn decode_rle(
     Ok(out)
 }
 
+/// JPEG (ISO 10918) transfer syntaxes: baseline, extended, lossless.
+pub(crate) fn is_jpeg(uid: &str) -> bool {
+    matches!(
+        uid,
+        "1.2.840.10008.1.2.4.50"
+            | "1.2.840.10008.1.2.4.51"
+            | "1.2.840.10008.1.2.4.57"
+            | "1.2.840.10008.1.2.4.70"
+    )
+}
+
+/// Check a JPEG frame's SOF marker against the DICOM header before the dicom-rs adapter sees it: the
+/// adapter copies the decoded image into a buffer sized from Rows × Columns without checking (panics)
+/// when the stream's image is larger.
+pub(crate) fn check_jpeg_frame(data: &[u8], rows: usize, columns: usize, spp: usize) -> Result<(), String> {
+    let (_, _, h, w, c) = super::jpeg12::sof_info(data).ok_or("no JPEG SOF marker found")?;
+    if (w, h) != (columns, rows) {
+        return Err(format!("JPEG image is {w} × {h} but the header says {columns} × {rows}"));
+    }
+    if c != spp {
+        return Err(format!("JPEG image has {c} components but SamplesPerPixel is {spp}"));
+    }
+    Ok(())
+}
+
 /// JPEG 2000 transfer syntaxes (Part 1 and High-Throughput).
 pub(crate) fn is_jpeg2000(uid: &str) -> bool {
     matches!(

@@ -149,8 +149,8 @@ pub(crate) struct Image {
     pub(crate) samples: Vec<u16>,
 }
 
-/// The sample precision declared by the first SOF marker, if it is a sequential Huffman one.
-pub(crate) fn sof_precision(d: &[u8]) -> Option<u8> {
+/// What the first SOF marker of a JPEG stream declares: (marker, precision, rows, columns, components).
+pub(crate) fn sof_info(d: &[u8]) -> Option<(u8, u8, usize, usize, usize)> {
     let mut pos = 2;
     while pos + 4 < d.len() {
         if d[pos] != 0xFF {
@@ -162,15 +162,20 @@ pub(crate) fn sof_precision(d: &[u8]) -> Option<u8> {
             continue;
         }
         let len = u16::from_be_bytes([d[pos + 2], d[pos + 3]]) as usize;
-        if matches!(m, 0xC0 | 0xC1) {
-            return d.get(pos + 4).copied();
-        }
-        if (0xC2..=0xCF).contains(&m) && m != 0xC4 && m != 0xC8 && m != 0xCC {
-            return None;
+        if (0xC0..=0xCF).contains(&m) && !matches!(m, 0xC4 | 0xC8 | 0xCC) {
+            let s = d.get(pos + 4..pos + 10)?;
+            let rows = u16::from_be_bytes([s[1], s[2]]) as usize;
+            let columns = u16::from_be_bytes([s[3], s[4]]) as usize;
+            return Some((m, s[0], rows, columns, s[5] as usize));
         }
         pos += 2 + len;
     }
     None
+}
+
+/// The sample precision of a sequential Huffman (SOF0 / SOF1) stream.
+pub(crate) fn sof_precision(d: &[u8]) -> Option<u8> {
+    sof_info(d).filter(|i| matches!(i.0, 0xC0 | 0xC1)).map(|i| i.1)
 }
 
 fn idct_table() -> [[f32; 8]; 8] {

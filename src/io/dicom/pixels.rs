@@ -280,10 +280,11 @@ pub(crate) fn decode_object(obj: &DefaultDicomObject, file: &str) -> Result<Stor
     } else {
         None
     };
-    if own.is_none() && codecs::is_jpeg2000(&ts_uid) {
+    // The dicom-rs JPEG and JPEG 2000 adapters trust the codestream's size: check it first.
+    if own.is_none() && (codecs::is_jpeg2000(&ts_uid) || codecs::is_jpeg(&ts_uid)) {
+        let check = if codecs::is_jpeg(&ts_uid) { codecs::check_jpeg_frame } else { codecs::check_j2k_frame };
         for (n, f) in codecs::frame_fragments(obj, frames).map_err(decode_err)?.iter().enumerate() {
-            codecs::check_j2k_frame(f, rows, columns, spp)
-                .map_err(|e| decode_err(format!("frame {}: {e}", n + 1)))?;
+            check(f, rows, columns, spp).map_err(|e| decode_err(format!("frame {}: {e}", n + 1)))?;
         }
     }
     let decoded = match own {
