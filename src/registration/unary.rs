@@ -15,6 +15,9 @@ use serde::{Deserialize, Serialize};
 use super::ffd::ControlGrid;
 use crate::volume::Geometry;
 
+/// Variance regulariser of NCC (normalised intensity², i.e. a standard deviation of 1 % of the range).
+const NCC_EPS: f64 = 1e-4;
+
 /// Matching criterion S between fixed and warped-atlas intensities.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -335,13 +338,15 @@ fn label_costs(
                     let (sj, sjj, sij) = (raw[3 * p] / w, raw[3 * p + 1] / w, raw[3 * p + 2] / w);
                     let vi = (sii - si * si).max(0.0);
                     let vj = (sjj - sj * sj).max(0.0);
-                    let denom = (vi * vj).sqrt();
-                    // Flat patches carry no information: cost 1 (NCC = 0) for every label.
-                    if denom < 1e-12 {
-                        1.0
-                    } else {
-                        1.0 - ((sij - si * sj) / denom).clamp(-1.0, 1.0)
+                    // The fixed patch's variance is ε-regularised: a flat subject patch (std ≪ 1 % of
+                    // the normalised range) correlates with nothing, so every label costs ~1 there
+                    // instead of round-off noise; the moving side is not, so NCC stays invariant to
+                    // the moving patch's contrast (a shifted ramp scores as the ramp itself).
+                    if vj < 1e-12 {
+                        return 1.0;
                     }
+                    let denom = ((vi + NCC_EPS) * vj).sqrt();
+                    1.0 - ((sij - si * sj) / denom).clamp(-1.0, 1.0)
                 })
                 .collect()
         }
