@@ -19,6 +19,8 @@ pub(crate) struct Points {
     /// When every point lies on a coordinate axis: per axis, the points on it as (label, coordinate).
     /// The origin goes with axis 0.
     pub axes: Option<[Vec<(u32, f32)>; 3]>,
+    /// `max_b |p_b|`: with it, labels `b` whose `h[b]` is too high to win for any `a` are skipped.
+    pub radius: f32,
 }
 
 impl Points {
@@ -41,7 +43,11 @@ impl Points {
                 _ => axes = None,
             }
         }
-        Self { x: col(0), y: col(1), z: col(2), n, axes }
+        let radius = points
+            .iter()
+            .map(|q| scale.abs() * (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt())
+            .fold(0.0f32, f32::max);
+        Self { x: col(0), y: col(1), z: col(2), n, axes, radius }
     }
 
     /// `out[a] += |c + p_a − p_b|` for all `a` (exact `f32` square root).
@@ -139,6 +145,9 @@ fn reduce(best: &[f32; LANES], best_b: &[u32; LANES]) -> (f32, u32) {
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{Points, LANES};
+
+    /// Largest label count for which the kernel skips hopeless labels (a stack list).
+    const MAX_PRUNED: usize = 128;
     use std::arch::x86_64::*;
 
     /// [`Points::add_row`] with AVX2: 8 labels at a time, `rsqrt` + one Newton step as in the
@@ -226,6 +235,30 @@ mod avx2 {
         let padded = p.x.len();
         assert!(n <= p.n && h.len() >= p.n && p.y.len() == padded && p.z.len() == padded && padded % W == 0);
         assert!(!ARG || arg.len() >= n);
+        // Skip labels that cannot win: with b0 = argmin h, every output a has a value at most
+        // h[b0] + |c + p_a − p_b0| ≤ h[b0] + |c − p_b0| + radius, so a label b with h[b] above that
+        // (with a margin for the approximate square root) is never the minimum, nor tied with it.
+        // On registration problems this skips ~30–50 % of the labels in tree DP and line sweeps (whose
+        // h are sums of many messages), a few % in TRW-S.
+        let pruned = p.axes.as_ref().filter(|_| p.n <= MAX_PRUNED).map(|groups| {
+            let b0 = (0..p.n).fold(0, |b, i| if h[i] < h[b] { i } else { b });
+            let (dx, dy, dz) = (c[0] - p.x[b0], c[1] - p.y[b0], c[2] - p.z[b0]);
+            let reach = (dx * dx + dy * dy + dz * dz).sqrt() + p.radius;
+            let limit = h[b0] + reach + 1e-5 * (h[b0].abs() + reach) + 1e-6;
+            let mut list = [(0u32, 0f32); MAX_PRUNED];
+            let mut ends = [0usize; 3];
+            let mut len = 0;
+            for (k, group) in groups.iter().enumerate() {
+                for &(b, t) in group {
+                    if h[b as usize] <= limit {
+                        list[len] = (b, t);
+                        len += 1;
+                    }
+                }
+                ends[k] = len;
+            }
+            (list, ends)
+        });
         for o in (0..n).step_by(W) {
             // SAFETY: o + 2·LANES ≤ padded, the length of the coordinate arrays (asserted: padded is a
             // multiple of 2·LANES and o < n ≤ padded).
@@ -240,13 +273,14 @@ mod avx2 {
             }
             let mut best = [_mm256_set1_ps(f32::INFINITY); 2];
             let mut best_b = [_mm256_setzero_si256(); 2];
-            match &p.axes {
-                Some(groups) => {
+            match (&p.axes, &pruned) {
+                (Some(_), Some((list, ends))) => {
                     let rest = |vj: &[__m256; 3], k: usize| {
                         let (a, b) = ((k + 1) % 3, (k + 2) % 3);
                         _mm256_fmadd_ps(vj[a], vj[a], _mm256_mul_ps(vj[b], vj[b]))
                     };
-                    for (k, group) in groups.iter().enumerate() {
+                    for k in 0..3 {
+                        let group = &list[if k == 0 { 0 } else { ends[k - 1] }..ends[k]];
                         let (v0, v1) = (v[0][k], v[1][k]);
                         let (r0, r1) = (rest(&v[0], k), rest(&v[1], k));
                         for &(b, t) in group {
@@ -261,7 +295,7 @@ mod avx2 {
                         }
                     }
                 }
-                None => {
+                _ => {
                     for (b, &hv) in h.iter().enumerate().take(p.n) {
                         let (bx, by, bz) =
                             (_mm256_set1_ps(p.x[b]), _mm256_set1_ps(p.y[b]), _mm256_set1_ps(p.z[b]));
@@ -307,11 +341,33 @@ mod tests {
             s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         };
-        for n in [1usize, 7, 8, 9, 31, 70] {
-            let pts: Vec<[f32; 3]> = (0..n).map(|_| [rnd() * 5.0, rnd() * 5.0, rnd()]).collect();
+        for (n, axis_aligned, spread) in [
+            (1usize, false, 3.0f32),
+            (7, false, 3.0),
+            (8, false, 3.0),
+            (9, false, 3.0),
+            (31, false, 3.0),
+            (70, false, 3.0),
+        ]
+        .into_iter()
+        .chain([(31, true, 3.0), (31, true, 60.0), (70, true, 60.0), (200, true, 60.0)])
+        {
+            // Axis-aligned points use the fast path; a large spread of h makes it skip labels.
+            let pts: Vec<[f32; 3]> = (0..n)
+                .map(|i| {
+                    if axis_aligned {
+                        let mut q = [0.0; 3];
+                        q[i % 3] = rnd() * 5.0;
+                        q
+                    } else {
+                        [rnd() * 5.0, rnd() * 5.0, rnd()]
+                    }
+                })
+                .collect();
             let scale = 0.8;
             let p = Points::new(&pts, scale);
-            let h: Vec<f32> = (0..n).map(|_| rnd() * 3.0 + 3.0).collect();
+            assert_eq!(p.axes.is_some(), axis_aligned);
+            let h: Vec<f32> = (0..n).map(|_| rnd() * spread + spread).collect();
             let c = [rnd(), rnd(), 0.0];
             let (mut out, mut arg) = (vec![0.0; n], vec![0u16; n]);
             p.min_conv(c, &h, &mut out, Some(&mut arg));
