@@ -228,7 +228,9 @@ pub fn register(
             let grid = ControlGrid::covering(&fixed.geometry, delta);
             let tents = Tents::new(&work, &grid);
             let weight_sums = tents.weight_sums();
-            let edges = grid.edges();
+            // The 6-neighbour control grid in the solvers' canonical order (so they can sweep lines).
+            let edges = super::mrf::grid_edges(grid.dims)
+                .ok_or_else(|| RegistrationError::Image("control grid too large".into()))?;
             let mut disp = exact_displacement(&transform, &work);
             for cycle in 0..stage.cycles {
                 if cancel.load(Ordering::Relaxed) {
@@ -273,6 +275,7 @@ pub fn register(
                     &edge_offsets,
                     &labels,
                     stage.lambda,
+                    grid.dims,
                     &params.solver,
                 )?;
                 let solver_seconds = ts.elapsed().as_secs_f64();

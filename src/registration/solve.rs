@@ -13,12 +13,14 @@ pub fn label(
     edge_offsets: &[[f64; 3]],
     labels: &[[f64; 3]],
     lambda: f64,
+    grid_shape: [usize; 3],
     solver: &SolverKind,
 ) -> Result<Labelling, RegistrationError> {
     let n_labels = labels.len();
     let pairwise = DisplacementPairwise::new(lambda, labels, edge_offsets)
         .map_err(|e| RegistrationError::Image(e.to_string()))?;
     let problem = Problem::new(unary.len() / n_labels.max(1), n_labels, unary, edges, &pairwise)
+        .and_then(|p| p.on_grid(grid_shape))
         .map_err(|e| RegistrationError::Image(format!("MRF problem: {e}")))?;
     let s = solver.solve(&problem, None).map_err(|e| RegistrationError::Image(format!("MRF solver: {e}")))?;
     Ok(Labelling {
