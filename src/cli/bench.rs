@@ -69,6 +69,18 @@ pub fn run(args: BenchArgs) -> Result<(), CliError> {
     let (dense, cache_err) = reg.dense_on(&pair.subject.geometry, 2000);
     let dense_s = t.elapsed().as_secs_f64();
     let j = dense.jacobian_stats();
+    let te = Instant::now();
+    let exact = crate::registration::transform::DenseTransform::new(&reg.transform, &pair.subject.geometry);
+    let exact_s = te.elapsed().as_secs_f64();
+    let diffs: Vec<f64> = exact
+        .displacement
+        .iter()
+        .zip(&dense.displacement)
+        .map(|(a, b)| (0..3).map(|r| (a[r] - b[r]).abs() as f64).fold(0.0, f64::max))
+        .collect();
+    let mean_diff = diffs.iter().sum::<f64>() / diffs.len().max(1) as f64;
+    let over = diffs.iter().filter(|d| **d > 0.1).count();
+    println!("  exact dense T on the subject grid: {exact_s:.2} s; cache vs exact: mean {mean_diff:.4} mm, {over} voxels > 0.1 mm");
     println!(
         "  dense T on the subject grid {dense_s:.2} s (cache vs exact ≤ {cache_err:.2e} mm); det ∇T min {:.3}, max {:.3}, ≤0: {} of {} ({:.2} s)",
         j.min,

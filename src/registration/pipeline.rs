@@ -123,12 +123,18 @@ impl Registration {
             for j in 0..ny {
                 for i in 0..nx {
                     let x = g.index_to_world([i as f64, j as f64, k as f64]);
-                    let d = trilinear3(&cache.displacement, cache.geometry.shape, to_c.apply(x));
-                    let y = self.transform.apply_affine([
-                        x[0] + d[0] as f64,
-                        x[1] + d[1] as f64,
-                        x[2] + d[2] as f64,
-                    ]);
+                    let q = to_c.apply(x);
+                    // Outside the cache's voxel centres: the exact transform (no extrapolation).
+                    let y = if inside(q, cache.geometry.shape) {
+                        let d = trilinear3(&cache.displacement, cache.geometry.shape, q);
+                        self.transform.apply_affine([
+                            x[0] + d[0] as f64,
+                            x[1] + d[1] as f64,
+                            x[2] + d[2] as f64,
+                        ])
+                    } else {
+                        self.transform.apply(x)
+                    };
                     s[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
                 }
             }
@@ -283,7 +289,7 @@ pub fn register(
                     grid: grid.clone(),
                     coefficients: lab.labels.iter().map(|&l| labels[l as usize]).collect(),
                 };
-                disp = compose_cache(&ffd, &work, &disp);
+                disp = compose_cache(&ffd, &work, &disp, &transform);
                 transform.elementary.push(ffd);
                 cycles.push(CycleReport {
                     ffd_stage: si,
@@ -372,7 +378,9 @@ fn exact_displacement(t: &Transform, g: &Geometry) -> Vec<[f32; 3]> {
 }
 
 /// New cache after appending `E`: `disp'(x) = D_E(x) + disp(x + D_E(x))` (trilinear in `disp`).
-fn compose_cache(e: &BSplineFfd, g: &Geometry, disp: &[[f32; 3]]) -> Vec<[f32; 3]> {
+/// Where `x + D_E(x)` leaves the working grid the old part is evaluated exactly from `before` (the
+/// transform before `E`), so the cache never extrapolates.
+fn compose_cache(e: &BSplineFfd, g: &Geometry, disp: &[[f32; 3]], before: &Transform) -> Vec<[f32; 3]> {
     let de = e.dense(g);
     let to_idx = g.world_to_index_map();
     let [nx, ny, nz] = g.shape;
@@ -383,13 +391,25 @@ fn compose_cache(e: &BSplineFfd, g: &Geometry, disp: &[[f32; 3]]) -> Vec<[f32; 3
                 let o = i + nx * j + nx * ny * k;
                 let d = de[o];
                 let x = g.index_to_world([i as f64, j as f64, k as f64]);
-                let q = to_idx.apply([x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64]);
-                let old = trilinear3(disp, g.shape, q);
+                let y = [x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64];
+                let q = to_idx.apply(y);
+                let old = if inside(q, g.shape) {
+                    trilinear3(disp, g.shape, q)
+                } else {
+                    let z = before.apply_nonrigid(y);
+                    [(z[0] - y[0]) as f32, (z[1] - y[1]) as f32, (z[2] - y[2]) as f32]
+                };
                 s[i + nx * j] = [d[0] + old[0], d[1] + old[1], d[2] + old[2]];
             }
         }
     });
     out
+}
+
+/// Whether a continuous index lies within the voxel centres of a grid.
+#[inline]
+fn inside(q: [f64; 3], shape: [usize; 3]) -> bool {
+    (0..3).all(|a| q[a] >= 0.0 && q[a] <= (shape[a] - 1) as f64)
 }
 
 /// Trilinear interpolation of a vector field at a continuous index (clamped to the grid).
