@@ -89,6 +89,49 @@ pub fn run(args: BenchArgs) -> Result<(), CliError> {
         j.count,
         t.elapsed().as_secs_f64()
     );
+    lung_pair(args.cycles)
+}
+
+/// The lung CT pair of `../shared/data/lung-ct-pair` (fixed = baseline, moving = follow-up), when
+/// present: register with the lung preset and report Dice of the warped follow-up lung mask.
+fn lung_pair(cycles: bool) -> Result<(), CliError> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/lung-ct-pair");
+    let load = |n: &str| crate::io::nifti::read_nifti(&dir.join(n)).map(|i| i.into_volume());
+    let (Ok(fixed), Ok(moving), Ok(fm), Ok(mm)) = (
+        load("lung_baseline_ct.nii.gz"),
+        load("lung_followup_ct.nii.gz"),
+        load("lung_baseline_lungmask.nii.gz"),
+        load("lung_followup_lungmask.nii.gz"),
+    ) else {
+        println!("lung pair: not found under {} (skipped)", dir.display());
+        return Ok(());
+    };
+    let cancel = AtomicBool::new(false);
+    let t = Instant::now();
+    let reg = register(&fixed, &moving, &RegistrationParams::lung(), &|_| {}, &cancel)
+        .map_err(CliError::internal)?;
+    let total = t.elapsed().as_secs_f64();
+    print_registration("lung CT pair (115×157×129 @ 1.37×1.37×2.5 mm)", &reg, total, cycles);
+    let t = Instant::now();
+    let (dense, err) = reg.dense_on(&fixed.geometry, 2000);
+    let warped =
+        crate::volume::resample(&mm, &fixed.geometry, crate::volume::Interpolation::Nearest, 0.0, |x| {
+            let q = fixed.geometry.world_to_index(x);
+            let o =
+                fixed.geometry.offset(q[0].round() as usize, q[1].round() as usize, q[2].round() as usize);
+            let d = dense.displacement[o];
+            [x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64]
+        });
+    let o = crate::mesh::overlap::overlap(&warped, &fm, crate::mesh::overlap::MaskRule::Threshold)
+        .map_err(CliError::internal)?;
+    let j = dense.jacobian_stats();
+    println!(
+        "  lung Dice {:.4} (dense outputs {:.2} s, cache vs exact ≤ {err:.2} mm); det ∇T min {:.3}, ≤0: {}",
+        o.dice,
+        t.elapsed().as_secs_f64(),
+        j.min,
+        j.non_positive
+    );
     Ok(())
 }
 
