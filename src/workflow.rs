@@ -17,9 +17,9 @@ use crate::mesh::quality::{summarize, QualitySummary};
 use crate::mesh::repair::{repair, RepairParams, RepairReport};
 use crate::mesh::Mesh;
 use crate::registration::params::RegistrationParams;
-use crate::registration::pipeline::{register, ProgressStep, Registration, RegistrationError};
+use crate::registration::pipeline::{register, ProgressStep, RegistrationError};
 use crate::registration::transform::{InverseMap, Transform};
-use crate::volume::{resample, Interpolation, Volume};
+use crate::volume::{Interpolation, Volume};
 
 /// The inputs of one job, already decoded.
 pub struct JobInputs<'a> {
@@ -159,14 +159,14 @@ pub fn run_job(
     let g = &inputs.subject_image.geometry;
     let (dense, dense_err) = reg.dense_on(g, 4000);
     let jac = dense.jacobian_stats();
-    let warped = warp_on_subject(inputs.atlas_image, &dense, Interpolation::Linear);
+    let warped = dense.warp(inputs.atlas_image, Interpolation::Linear);
     timings.push(("dense_outputs".into(), t.elapsed().as_secs_f64()));
     let t = Instant::now();
     write_volume(&out.join("warped_atlas.nii.gz"), &warped, NiftiDtype::Float32)?;
     write_displacement(&out.join("displacement.nii.gz"), g, &dense.displacement)?;
     let overlap_report = match (inputs.atlas_mask, inputs.subject_mask) {
         (Some(am), sm) => {
-            let wm = warp_on_subject(am, &dense, Interpolation::Nearest);
+            let wm = dense.warp(am, Interpolation::Nearest);
             write_volume(&out.join("warped_atlas_mask.nii.gz"), &wm, NiftiDtype::UInt8)?;
             match sm {
                 Some(sm) => {
@@ -185,7 +185,7 @@ pub fn run_job(
     write_json(&out.join("transform.json"), &serde_json::to_value(&reg.transform).unwrap_or_default())?;
     timings.push(("write".into(), t.elapsed().as_secs_f64()));
 
-    let sim = final_similarity(inputs.subject_image, inputs.atlas_image, &reg, &warped);
+    let sim = final_similarity(inputs.subject_image, &warped);
     let summary = JobSummary {
         software_version: env!("CARGO_PKG_VERSION"),
         params: params.clone(),
@@ -204,30 +204,7 @@ pub fn run_job(
     Ok((summary, mesh, reg.transform))
 }
 
-/// The atlas (or its mask) resampled on the subject grid through a dense `T`.
-fn warp_on_subject(
-    atlas: &Volume,
-    dense: &crate::registration::transform::DenseTransform,
-    interp: Interpolation,
-) -> Volume {
-    let g = &dense.geometry;
-    let to_g = g.world_to_index_map();
-    let [nx, ny, _] = g.shape;
-    resample(atlas, g, interp, 0.0, |x| {
-        let q = to_g.apply(x);
-        let (i, j, k) = (q[0].round() as usize, q[1].round() as usize, q[2].round() as usize);
-        let d = dense.displacement[i + nx * (j + ny * k)];
-        [x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64]
-    })
-}
-
-fn final_similarity(
-    subject: &Volume,
-    atlas: &Volume,
-    reg: &Registration,
-    warped: &Volume,
-) -> serde_json::Value {
-    let _ = (atlas, reg);
+fn final_similarity(subject: &Volume, warped: &Volume) -> serde_json::Value {
     let s = subject.as_slice();
     let w = warped.as_slice();
     let (lo, hi, _) = subject.stats();

@@ -114,14 +114,7 @@ fn lung_pair(cycles: bool) -> Result<(), CliError> {
     print_registration("lung CT pair (115×157×129 @ 1.37×1.37×2.5 mm)", &reg, total, cycles);
     let t = Instant::now();
     let (dense, err) = reg.dense_on(&fixed.geometry, 2000);
-    let warped =
-        crate::volume::resample(&mm, &fixed.geometry, crate::volume::Interpolation::Nearest, 0.0, |x| {
-            let q = fixed.geometry.world_to_index(x);
-            let o =
-                fixed.geometry.offset(q[0].round() as usize, q[1].round() as usize, q[2].round() as usize);
-            let d = dense.displacement[o];
-            [x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64]
-        });
+    let warped = dense.warp(&mm, crate::volume::Interpolation::Nearest);
     let o = crate::mesh::overlap::overlap(&warped, &fm, crate::mesh::overlap::MaskRule::Threshold)
         .map_err(CliError::internal)?;
     let j = dense.jacobian_stats();

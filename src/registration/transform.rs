@@ -323,6 +323,23 @@ impl DenseTransform {
         Self { geometry: g.clone(), displacement }
     }
 
+    /// An image of the atlas frame (e.g. the atlas or its mask) resampled on this grid through `T`
+    /// (`J ∘ T`); points outside it get 0.
+    pub fn warp(
+        &self,
+        atlas: &crate::volume::Volume,
+        interp: crate::volume::Interpolation,
+    ) -> crate::volume::Volume {
+        let g = &self.geometry;
+        let to_g = g.world_to_index_map();
+        crate::volume::resample(atlas, g, interp, 0.0, |x| {
+            let q = to_g.apply(x);
+            let o = g.offset(q[0].round() as usize, q[1].round() as usize, q[2].round() as usize);
+            let d = self.displacement[o];
+            [x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64]
+        })
+    }
+
     /// Min / max of `det ∇T` over the voxels and the count ≤ 0, by central differences (mm⁻¹·mm).
     pub fn jacobian_stats(&self) -> JacobianStats {
         let g = &self.geometry;
