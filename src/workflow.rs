@@ -182,7 +182,10 @@ pub fn run_job(
     };
     write_mesh(&out.join("mesh.vtk"), &mesh)?;
     write_json(&out.join("quality.json"), &serde_json::to_value(&quality).unwrap_or_default())?;
-    write_json(&out.join("transform.json"), &serde_json::to_value(&reg.transform).unwrap_or_default())?;
+    // The exact transform (affine + every elementary grid): compact, it is large and read by programs.
+    let t_json = serde_json::to_vec(&reg.transform).unwrap_or_default();
+    let t_path = out.join("transform.json");
+    std::fs::write(&t_path, t_json).map_err(|source| JobError::Io { path: t_path.clone(), source })?;
     timings.push(("write".into(), t.elapsed().as_secs_f64()));
 
     let sim = final_similarity(inputs.subject_image, &warped);

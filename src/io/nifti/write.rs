@@ -25,8 +25,9 @@ const VOX_OFFSET: usize = 352;
 const XFORM_SCANNER: i16 = 1;
 /// `NIFTI_UNITS_MM`.
 const UNITS_MM: u8 = 2;
-/// gzip level: level 6 costs ~2× the time of 3 for a few % on noisy float data.
-const GZIP_LEVEL: u32 = 3;
+/// gzip level: 1 writes a 226 MB float field ~1.7× faster than 3 for ~25 % larger files (results are
+/// written once and read rarely; level 6 would cost ~2× the time of 3 for a few %).
+const GZIP_LEVEL: u32 = 1;
 
 /// What goes into a header besides the geometry.
 pub(crate) struct HeaderSpec {
