@@ -86,15 +86,7 @@ impl Transform {
 
     /// `det ∇T(p)` by the chain rule over the exact parts.
     pub fn jacobian_determinant(&self, p: [f64; 3]) -> f64 {
-        let mut x = p;
-        let mut det = 1.0;
-        for e in self.elementary.iter().rev() {
-            let (d, g) = e.displacement_and_gradient(x);
-            let m = Matrix3::from_fn(|r, c| g[r][c] + if r == c { 1.0 } else { 0.0 });
-            det *= m.determinant();
-            x = [x[0] + d[0], x[1] + d[1], x[2] + d[2]];
-        }
-        det * self.affine_matrix().fixed_view::<3, 3>(0, 0).determinant()
+        self.gradient(p).determinant()
     }
 
     /// `T⁻¹(y)`: atlas point → subject point (mm), with the residual `|T(x) − y|`.
@@ -127,19 +119,9 @@ impl Transform {
 
     /// Min and max of `det ∇T` over the voxel centres of `g`, and how many are ≤ 0.
     pub fn jacobian_stats(&self, g: &Geometry) -> JacobianStats {
-        let [nx, ny, nz] = g.shape;
-        (0..nz)
-            .into_par_iter()
-            .map(|k| {
-                let mut s = JacobianStats::empty();
-                for j in 0..ny {
-                    for i in 0..nx {
-                        s.add(self.jacobian_determinant(g.index_to_world([i as f64, j as f64, k as f64])));
-                    }
-                }
-                s
-            })
-            .reduce(JacobianStats::empty, JacobianStats::merge)
+        JacobianStats::over_grid(g.shape, |i, j, k| {
+            self.jacobian_determinant(g.index_to_world([i as f64, j as f64, k as f64]))
+        })
     }
 }
 
@@ -157,6 +139,23 @@ pub struct JacobianStats {
 }
 
 impl JacobianStats {
+    /// Summarise `det(i, j, k)` over every voxel of a grid (parallel over slices, merged in order).
+    fn over_grid(shape: [usize; 3], det: impl Fn(usize, usize, usize) -> f64 + Sync) -> Self {
+        let [nx, ny, nz] = shape;
+        (0..nz)
+            .into_par_iter()
+            .map(|k| {
+                let mut s = Self::empty();
+                for j in 0..ny {
+                    for i in 0..nx {
+                        s.add(det(i, j, k));
+                    }
+                }
+                s
+            })
+            .reduce(Self::empty, Self::merge)
+    }
+
     fn empty() -> Self {
         Self { min: f64::INFINITY, max: f64::NEG_INFINITY, non_positive: 0, count: 0 }
     }
@@ -347,38 +346,29 @@ impl DenseTransform {
         let lin = g.linear();
         let inv = lin.try_inverse().unwrap_or_else(Matrix3::identity);
         let d = &self.displacement;
-        (0..nz)
-            .into_par_iter()
-            .map(|k| {
-                let mut s = JacobianStats::empty();
-                for j in 0..ny {
-                    for i in 0..nx {
-                        // ∂u/∂(index) along each axis.
-                        let mut du = Matrix3::zeros();
-                        for (a, (idx, n)) in [(i, nx), (j, ny), (k, nz)].into_iter().enumerate() {
-                            if n < 2 {
-                                continue;
-                            }
-                            let (lo, hi) = (idx.saturating_sub(1), (idx + 1).min(n - 1));
-                            let at = |t: usize| {
-                                let mut c = [i, j, k];
-                                c[a] = t;
-                                d[c[0] + nx * (c[1] + ny * c[2])]
-                            };
-                            let (p, m) = (at(hi), at(lo));
-                            let h = (hi - lo) as f64;
-                            for r in 0..3 {
-                                du[(r, a)] = (p[r] - m[r]) as f64 / h;
-                            }
-                        }
-                        // ∇T = I + ∂u/∂x = I + ∂u/∂idx · ∂idx/∂x.
-                        let jac = Matrix3::identity() + du * inv;
-                        s.add(jac.determinant());
-                    }
+        JacobianStats::over_grid(g.shape, |i, j, k| {
+            // ∂u/∂(index) along each axis.
+            let mut du = Matrix3::zeros();
+            for (a, (idx, n)) in [(i, nx), (j, ny), (k, nz)].into_iter().enumerate() {
+                if n < 2 {
+                    continue;
                 }
-                s
-            })
-            .reduce(JacobianStats::empty, JacobianStats::merge)
+                let (lo, hi) = (idx.saturating_sub(1), (idx + 1).min(n - 1));
+                let at = |t: usize| {
+                    let mut c = [i, j, k];
+                    c[a] = t;
+                    d[c[0] + nx * (c[1] + ny * c[2])]
+                };
+                let (p, m) = (at(hi), at(lo));
+                let h = (hi - lo) as f64;
+                for r in 0..3 {
+                    du[(r, a)] = (p[r] - m[r]) as f64 / h;
+                }
+            }
+            // ∇T = I + ∂u/∂x = I + ∂u/∂idx · ∂idx/∂x.
+            let jac = Matrix3::identity() + du * inv;
+            jac.determinant()
+        })
     }
 }
 

@@ -97,6 +97,38 @@ pub(crate) fn wavefront_levels(adj: &Adjacency) -> Vec<u32> {
     level
 }
 
+/// Nodes bucketed by a level number (tree depth, wavefront index): `order` lists the nodes level by
+/// level (ascending node index within a level), level `l` occupies `order[level_start[l]..level_start[l
+/// + 1]]`, and `pos_of[v]` is the position of node `v` in `order`.
+pub(crate) struct LevelBuckets {
+    pub level_start: Vec<usize>,
+    pub order: Vec<u32>,
+    pub pos_of: Vec<u32>,
+}
+
+/// Bucket the nodes `0..levels.len()` by `levels[v]` (a counting sort).
+pub(crate) fn bucket_by_level(levels: &[u32]) -> LevelBuckets {
+    let n = levels.len();
+    let n_levels = levels.iter().max().map_or(0, |&m| m as usize + 1);
+    let mut level_start = vec![0usize; n_levels + 1];
+    for &l in levels {
+        level_start[l as usize + 1] += 1;
+    }
+    for k in 0..n_levels {
+        level_start[k + 1] += level_start[k];
+    }
+    let mut fill = level_start.clone();
+    let mut order = vec![0u32; n];
+    let mut pos_of = vec![0u32; n];
+    for (v, &l) in levels.iter().enumerate() {
+        let l = l as usize;
+        order[fill[l]] = v as u32;
+        pos_of[v] = fill[l] as u32;
+        fill[l] += 1;
+    }
+    LevelBuckets { level_start, order, pos_of }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

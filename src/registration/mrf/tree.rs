@@ -16,7 +16,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::graph::Adjacency;
+use super::graph::{bucket_by_level, Adjacency, LevelBuckets};
 use super::{
     energy_unchecked, finish, initial_labels, polish, MrfError, Pairwise, Problem, Solution, Solver,
 };
@@ -133,23 +133,7 @@ impl Forest {
                 }
             }
         }
-        let n_levels = depth.iter().max().map_or(0, |&d| d as usize + 1);
-        let mut level_start = vec![0usize; n_levels + 1];
-        for &d in &depth {
-            level_start[d as usize + 1] += 1;
-        }
-        for k in 0..n_levels {
-            level_start[k + 1] += level_start[k];
-        }
-        let mut fill = level_start.clone();
-        let mut order = vec![0u32; n];
-        let mut pos_of = vec![0u32; n];
-        for v in 0..n {
-            let d = depth[v] as usize;
-            order[fill[d]] = v as u32;
-            pos_of[v] = fill[d] as u32;
-            fill[d] += 1;
-        }
+        let LevelBuckets { level_start, order, pos_of } = bucket_by_level(&depth);
         let parent: Vec<u32> = order
             .iter()
             .map(|&v| par_node[v as usize])

@@ -28,7 +28,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::graph::{wavefront_levels, Adjacency};
+use super::graph::{bucket_by_level, wavefront_levels, Adjacency, LevelBuckets};
 use super::{
     energy_unchecked, finish, initial_labels, polish, relative_gap, MrfError, Pairwise, Problem, Solution,
     Solver,
@@ -101,23 +101,7 @@ impl Schedule {
     fn new(adj: &Adjacency, n_edges: usize) -> Self {
         let n = adj.n_nodes();
         let levels = wavefront_levels(adj);
-        let n_levels = levels.iter().max().map_or(0, |&m| m as usize + 1);
-        let mut level_start = vec![0usize; n_levels + 1];
-        for &l in &levels {
-            level_start[l as usize + 1] += 1;
-        }
-        for k in 0..n_levels {
-            level_start[k + 1] += level_start[k];
-        }
-        let mut fill = level_start.clone();
-        let mut order = vec![0u32; n];
-        let mut pos_of = vec![0u32; n];
-        for v in 0..n {
-            let l = levels[v] as usize;
-            order[fill[l]] = v as u32;
-            pos_of[v] = fill[l] as u32;
-            fill[l] += 1;
-        }
+        let LevelBuckets { level_start, order, pos_of } = bucket_by_level(&levels);
         let mut slot_f = vec![0u32; n_edges];
         let mut slot_b = vec![0u32; n_edges];
         let mut fwd_start = Vec::with_capacity(n + 1);
