@@ -17,5 +17,6 @@ pub mod mesh;
 pub mod phantom;
 pub mod preview;
 pub mod registration;
+pub mod service;
 pub mod volume;
 pub mod workflow;

@@ -26,6 +26,9 @@ pub struct DemoArgs {
     /// JSON file overriding parameters of the tongue preset (partial).
     #[arg(long)]
     pub params: Option<PathBuf>,
+    /// Write only the inputs (atlas image and mask, subject and subject mask, muscles) and stop.
+    #[arg(long)]
+    pub inputs_only: bool,
 }
 
 /// Run the command.
@@ -50,6 +53,11 @@ pub fn run(args: DemoArgs) -> Result<(), CliError> {
     ] {
         let dtype = if name.ends_with("mask") { NiftiDtype::UInt8 } else { NiftiDtype::Float32 };
         write_volume(&args.out.join(format!("{name}.nii.gz")), v, dtype).map_err(CliError::internal)?;
+    }
+    if args.inputs_only {
+        crate::io::mesh_formats::write_mesh(&args.out.join("atlas_mesh.vtk"), &mesh).map_err(CliError::internal)?;
+        println!("demo inputs written to {}", args.out.display());
+        return Ok(());
     }
     println!(
         "atlasmorph demo — demo-tongue atlas ({} nodes, {} hexahedra, {} muscles), synthetic subject",

@@ -7,6 +7,7 @@ mod inspect;
 mod overlap;
 mod quality;
 pub(crate) mod register;
+mod serve;
 
 use clap::{Parser, Subcommand};
 
@@ -36,6 +37,15 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// Register an atlas onto a subject and morph the atlas mesh into the subject's space.
     Register(register::RegisterArgs),
+    /// Run the HTTP API with in-process job workers (SQLite + local folder by default).
+    Serve(serve::ServiceArgs),
+    /// Run job workers only, against a shared job store (e.g. PostgreSQL).
+    Worker(serve::ServiceArgs),
+    /// Manage API tokens.
+    #[command(subcommand)]
+    Token(serve::TokenCommand),
+    /// Print the OpenAPI document of the HTTP API.
+    Openapi,
 }
 
 /// A failed command: the one line printed on stderr, and the exit code.
@@ -69,6 +79,10 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Register(a) => register::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Demo(a) => demo::run(a),
+        Command::Serve(a) => serve::serve(a),
+        Command::Worker(a) => serve::worker(a),
+        Command::Token(c) => serve::token(c),
+        Command::Openapi => serve::openapi(),
     }
 }
 

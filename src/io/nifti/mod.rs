@@ -19,6 +19,7 @@
 //! [`Geometry`]: crate::volume::Geometry
 //! [`Volume`]: crate::volume::Volume
 
+mod check;
 mod displacement;
 mod header;
 mod read;
@@ -33,6 +34,7 @@ pub use displacement::{
 pub use header::{
     datatype_name, AffineSource, Endianness, NiftiDtype, NiftiHeader, NIFTI1_HEADER_SIZE, NIFTI2_HEADER_SIZE,
 };
+pub use check::{check_nifti_file, NiftiCheck};
 pub use read::{MAX_VOXELS, MAX_VOX_OFFSET};
 pub use write::{volume_to_nii_bytes, write_volume};
 
@@ -149,6 +151,12 @@ pub enum NiftiError {
         need: u64,
         /// Bytes present.
         got: u64,
+    },
+    /// The decompressed stream is longer than allowed (a gzip bomb, or simply too large).
+    #[error("the decompressed file exceeds the limit of {limit} bytes")]
+    DecompressedTooLarge {
+        /// The limit (bytes).
+        limit: u64,
     },
     /// The header of a `.hdr`/`.img` pair, given without its image file.
     #[error("header magic {magic:?} means a .hdr/.img pair whose voxels are in the .img file, which was not given")]

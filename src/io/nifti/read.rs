@@ -131,6 +131,21 @@ impl<'a> Input<'a> {
         self.known_len.is_none()
     }
 
+    /// Bytes consumed so far (decompressed).
+    pub(crate) fn position(&self) -> u64 {
+        self.pos
+    }
+
+    /// The underlying (decompressed) stream.
+    pub(crate) fn reader_mut(&mut self) -> &mut (dyn Read + 'a) {
+        &mut *self.reader
+    }
+
+    /// The error for a failed read at the current position.
+    pub(crate) fn stream_error_at(&self, e: io::Error) -> NiftiError {
+        self.stream_error(e)
+    }
+
     /// Read up to `buf.len()` bytes (fewer only at the end of the stream).
     fn fill(&mut self, buf: &mut [u8]) -> Result<usize, NiftiError> {
         let n = read_up_to(&mut self.reader, buf).map_err(|e| self.stream_error(e))?;

@@ -1,0 +1,140 @@
+//! `atlasmorph serve`, `atlasmorph worker`, `atlasmorph token create`, `atlasmorph openapi`.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand};
+
+use super::CliError;
+use crate::service::config::Config;
+
+/// Flags shared by `serve` and `worker` (each overrides the key of the same name).
+#[derive(Debug, Args)]
+pub struct ServiceArgs {
+    /// Address to listen on (key `listen`; default 127.0.0.1:8080).
+    #[arg(long)]
+    pub listen: Option<String>,
+    /// Data folder: SQLite file and blobs (key `data_dir`).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+    /// Job store URL, `sqlite://…` or `postgres://…` (key `database_url`).
+    #[arg(long)]
+    pub database_url: Option<String>,
+    /// Jobs run at once (key `workers`; default 1).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Rayon threads (key `threads`; default all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// TOML configuration file (every key is documented in the README).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Print the resolved configuration as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+impl ServiceArgs {
+    fn resolve(&self) -> Result<Config, CliError> {
+        let mut o: Vec<(&str, String)> = Vec::new();
+        if let Some(v) = &self.listen {
+            o.push(("listen", v.clone()));
+        }
+        if let Some(v) = &self.data_dir {
+            o.push(("data_dir", v.display().to_string()));
+        }
+        if let Some(v) = &self.database_url {
+            o.push(("database_url", v.clone()));
+        }
+        if let Some(v) = self.workers {
+            o.push(("workers", v.to_string()));
+        }
+        if let Some(v) = self.threads {
+            o.push(("threads", v.to_string()));
+        }
+        Config::load(self.config.as_deref(), &o).map_err(CliError::input)
+    }
+}
+
+/// Token commands.
+#[derive(Debug, Subcommand)]
+pub enum TokenCommand {
+    /// Create an API token for a tenant; prints it once (only its SHA-256 is stored).
+    Create {
+        /// Tenant the token acts for.
+        #[arg(long)]
+        tenant: String,
+        /// A name to recognise the token by.
+        #[arg(long, default_value = "")]
+        name: String,
+        /// Store flags.
+        #[command(flatten)]
+        service: ServiceArgs,
+    },
+}
+
+fn init_logging(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,sqlx=warn,tower_http=warn"));
+    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = if json { b.json().try_init() } else { b.try_init() };
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime, CliError> {
+    tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(CliError::internal)
+}
+
+fn prepare(args: &ServiceArgs) -> Result<Option<Config>, CliError> {
+    let config = args.resolve()?;
+    if args.print_config {
+        print!("{}", toml::to_string(&config).map_err(CliError::internal)?);
+        return Ok(None);
+    }
+    init_logging(config.log_json);
+    super::init_threads((config.threads > 0).then_some(config.threads))?;
+    Ok(Some(config))
+}
+
+/// `serve`.
+pub fn serve(args: ServiceArgs) -> Result<(), CliError> {
+    let Some(config) = prepare(&args)? else { return Ok(()) };
+    runtime()?.block_on(async move {
+        let app = crate::service::Application::build(config).await.map_err(CliError::input)?;
+        let addr = app.local_addr().map_err(CliError::internal)?;
+        println!("atlasmorph listening on http://{addr}");
+        let _ = std::io::stdout().flush();
+        app.run().await.map_err(CliError::internal)
+    })
+}
+
+/// `worker`.
+pub fn worker(args: ServiceArgs) -> Result<(), CliError> {
+    let Some(config) = prepare(&args)? else { return Ok(()) };
+    runtime()?.block_on(async move { crate::service::run_workers(config).await.map_err(CliError::internal) })
+}
+
+/// `token create`.
+pub fn token(cmd: TokenCommand) -> Result<(), CliError> {
+    let TokenCommand::Create { tenant, name, service } = cmd;
+    if tenant.is_empty() || tenant.len() > 100 || tenant == "*" {
+        return Err(CliError::input("--tenant must be 1 to 100 characters and not '*'"));
+    }
+    let config = service.resolve()?;
+    runtime()?.block_on(async move {
+        let state = crate::service::open_state(config).await.map_err(CliError::internal)?;
+        let token = crate::service::auth::new_token();
+        state
+            .repo
+            .add_token(&crate::service::auth::token_hash(&token), &tenant, &name)
+            .await
+            .map_err(CliError::internal)?;
+        println!("{token}");
+        Ok(())
+    })
+}
+
+/// `openapi`: print the OpenAPI document.
+pub fn openapi() -> Result<(), CliError> {
+    print!("{}", crate::service::openapi::document_json());
+    Ok(())
+}

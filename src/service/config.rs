@@ -1,0 +1,199 @@
+//! Service configuration: defaults ← `--config FILE` (TOML) ← environment (`ATLASMORPH_<KEY>`) ←
+//! command-line flags. Every key is one flat field below; `atlasmorph serve --print-config` prints
+//! the resolved values.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// The resolved configuration of `serve` / `worker`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Address to listen on. A non-loopback address requires API tokens on every request.
+    pub listen: String,
+    /// Folder of the embedded store: `atlasmorph.db` (SQLite) and `blobs/`.
+    pub data_dir: PathBuf,
+    /// Job store URL: `sqlite://…` or `postgres://…`. Empty: `sqlite://DATA_DIR/atlasmorph.db`.
+    pub database_url: String,
+    /// Jobs run at the same time by this process (each uses every rayon thread); 0 for an API-only
+    /// `serve` beside separate `worker` processes.
+    pub workers: usize,
+    /// Rayon threads for the numerical work (0: one per core).
+    pub threads: usize,
+    /// Largest request body (bytes).
+    pub max_body_bytes: u64,
+    /// Largest decompressed size of one upload (gzip NIfTI, zip of DICOM) (bytes).
+    pub max_decompressed_bytes: u64,
+    /// Most voxels of one image.
+    pub max_voxels: u64,
+    /// Most elements of an atlas mesh.
+    pub max_mesh_elements: u64,
+    /// Most nodes of an atlas mesh.
+    pub max_mesh_nodes: u64,
+    /// Most entries of one zip upload.
+    pub max_zip_entries: u64,
+    /// Most jobs waiting (queued) before `POST /v1/jobs` answers 429.
+    pub max_queued_jobs: u64,
+    /// Seconds a worker's lease on a job lasts without a heartbeat.
+    pub lease_seconds: u64,
+    /// Most times a job is started (crashes and transient failures count).
+    pub max_attempts: u64,
+    /// Require an API token even on a loopback address.
+    pub require_auth: bool,
+    /// Attempts to deliver a job's callback.
+    pub callback_attempts: u64,
+    /// Seconds before the first callback retry (doubles each time).
+    pub callback_backoff_seconds: f64,
+    /// Log as JSON lines instead of text.
+    pub log_json: bool,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:8080".into(),
+            data_dir: PathBuf::from("atlasmorph-data"),
+            database_url: String::new(),
+            workers: 1,
+            threads: 0,
+            max_body_bytes: 4 << 30,
+            max_decompressed_bytes: 8 << 30,
+            max_voxels: 1 << 28,
+            max_mesh_elements: 5_000_000,
+            max_mesh_nodes: 10_000_000,
+            max_zip_entries: 100_000,
+            max_queued_jobs: 1000,
+            lease_seconds: 30,
+            max_attempts: 3,
+            require_auth: false,
+            callback_attempts: 5,
+            callback_backoff_seconds: 1.0,
+            log_json: false,
+        }
+    }
+}
+
+/// Why a configuration could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    /// The file, an environment variable or a flag holds a bad value.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl Config {
+    /// Defaults, then the TOML file (if any), then `ATLASMORPH_*` variables, then `overrides`
+    /// (flag name → TOML value text).
+    pub fn load(file: Option<&Path>, overrides: &[(&str, String)]) -> Result<Self, ConfigError> {
+        let mut table = match toml::Value::try_from(Config::default()) {
+            Ok(toml::Value::Table(t)) => t,
+            _ => return Err(ConfigError::Invalid("default configuration does not serialise".into())),
+        };
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path)
+                .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+            let file_table: toml::Table =
+                text.parse().map_err(|e| ConfigError::Invalid(format!("{}: {e}", path.display())))?;
+            for (k, v) in file_table {
+                if !table.contains_key(&k) {
+                    return Err(ConfigError::Invalid(format!("{}: unknown key '{k}'", path.display())));
+                }
+                table.insert(k, v);
+            }
+        }
+        let keys: Vec<String> = table.keys().cloned().collect();
+        for k in keys {
+            let var = format!("ATLASMORPH_{}", k.to_ascii_uppercase());
+            if let Ok(text) = std::env::var(&var) {
+                let v = parse_value(&table[&k], &text).map_err(|e| ConfigError::Invalid(format!("{var}: {e}")))?;
+                table.insert(k, v);
+            }
+        }
+        for (k, text) in overrides {
+            let Some(old) = table.get(*k) else {
+                return Err(ConfigError::Invalid(format!("unknown configuration key '{k}'")));
+            };
+            let v = parse_value(old, text).map_err(|e| ConfigError::Invalid(format!("--{k}: {e}")))?;
+            table.insert(k.to_string(), v);
+        }
+        let config: Config =
+            toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| ConfigError::Invalid(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: &str| Err(ConfigError::Invalid(m.to_string()));
+        if self.workers > 64 {
+            return bad("workers must be at most 64 (each job already uses every core)");
+        }
+        if self.lease_seconds < 2 {
+            return bad("lease_seconds must be at least 2");
+        }
+        if self.max_attempts == 0 {
+            return bad("max_attempts must be at least 1");
+        }
+        if self.listen.parse::<std::net::SocketAddr>().is_err() {
+            return bad("listen must be an address and port such as 127.0.0.1:8080");
+        }
+        Ok(())
+    }
+
+    /// The job store URL.
+    pub fn database_url(&self) -> String {
+        if self.database_url.is_empty() {
+            format!("sqlite://{}?mode=rwc", self.data_dir.join("atlasmorph.db").display())
+        } else {
+            self.database_url.clone()
+        }
+    }
+
+    /// Whether the listen address is a loopback address.
+    pub fn is_loopback(&self) -> bool {
+        self.listen.parse::<std::net::SocketAddr>().map(|a| a.ip().is_loopback()).unwrap_or(false)
+    }
+}
+
+/// Parse `text` as a value of the same type as `like` (strings are taken as they are).
+fn parse_value(like: &toml::Value, text: &str) -> Result<toml::Value, String> {
+    use toml::Value;
+    Ok(match like {
+        Value::String(_) => Value::String(text.to_string()),
+        Value::Integer(_) => Value::Integer(text.trim().parse().map_err(|_| format!("'{text}' is not an integer"))?),
+        Value::Float(_) => Value::Float(text.trim().parse().map_err(|_| format!("'{text}' is not a number"))?),
+        Value::Boolean(_) => Value::Boolean(match text.trim() {
+            "1" | "true" | "yes" => true,
+            "0" | "false" | "no" => false,
+            _ => return Err(format!("'{text}' is not true or false")),
+        }),
+        _ => return Err("unsupported type".into()),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn file_env_and_flags_layer_in_order() {
+        let dir = std::env::temp_dir().join(format!("atlasmorph-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("c.toml");
+        std::fs::write(&f, "workers = 3\nmax_voxels = 1000\n").unwrap();
+        let c = Config::load(Some(&f), &[("max_voxels", "2000".into())]).unwrap();
+        assert_eq!(c.workers, 3);
+        assert_eq!(c.max_voxels, 2000);
+        assert_eq!(c.lease_seconds, 30);
+        std::fs::write(&f, "wrkers = 3\n").unwrap();
+        let e = Config::load(Some(&f), &[]).unwrap_err().to_string();
+        assert!(e.contains("unknown key 'wrkers'"), "{e}");
+        let e = Config::load(None, &[("workers", "many".into())]).unwrap_err().to_string();
+        assert!(e.contains("not an integer"), "{e}");
+        let e = Config::load(None, &[("lease_seconds", "1".into())]).unwrap_err().to_string();
+        assert!(e.contains("at least 2"), "{e}");
+    }
+}

@@ -1,0 +1,148 @@
+//! Turning a spooled upload into stored volumes (blocking work, run off the async runtime):
+//! a NIfTI is checked without decoding and kept as it came; DICOM (a zip, or files) is grouped into
+//! series, each decoded once and kept as a float32 NIfTI in the LPS frame.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use super::error::{ApiError, ApiResult};
+use crate::io::dicom::{read_series_with, ScanLimits};
+use crate::io::nifti::{check_nifti_file, write_volume, NiftiDtype};
+use crate::volume::Geometry;
+
+/// Upload limits (from the configuration).
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Largest decompressed size (bytes).
+    pub max_decompressed_bytes: u64,
+    /// Most voxels per image.
+    pub max_voxels: u64,
+    /// Most zip entries.
+    pub max_zip_entries: u64,
+}
+
+/// One image ready to store.
+#[derive(Debug)]
+pub struct Ingested {
+    /// The NIfTI file to store.
+    pub file: PathBuf,
+    /// Whether it is gzip-compressed.
+    pub gzip: bool,
+    /// Stored shape.
+    pub shape: Vec<usize>,
+    /// Grid (LPS mm).
+    pub geometry: Geometry,
+    /// `nifti` or `dicom`.
+    pub format: &'static str,
+    /// DICOM Modality.
+    pub modality: Option<String>,
+    /// DICOM SeriesInstanceUID.
+    pub series_instance_uid: Option<String>,
+}
+
+/// Whether a file starts like NIfTI (plain or gzip) rather than DICOM or zip.
+pub fn sniff_nifti(path: &Path) -> bool {
+    let mut head = [0u8; 4];
+    let n = std::fs::File::open(path).and_then(|mut f| f.read(&mut head)).unwrap_or(0);
+    let h = &head[..n];
+    if h.starts_with(&[0x1f, 0x8b]) {
+        return true;
+    }
+    // sizeof_hdr 348 (NIfTI-1) or 540 (NIfTI-2), either byte order.
+    matches!(h, [0x5c, 0x01, 0, 0] | [0, 0, 0x01, 0x5c] | [0x1c, 0x02, 0, 0] | [0, 0, 0x02, 0x1c])
+}
+
+/// Whether a file starts like a zip archive.
+pub fn sniff_zip(path: &Path) -> bool {
+    let mut head = [0u8; 4];
+    let n = std::fs::File::open(path).and_then(|mut f| f.read(&mut head)).unwrap_or(0);
+    head[..n].starts_with(b"PK\x03\x04") || head[..n].starts_with(b"PK\x05\x06")
+}
+
+/// Check an uploaded NIfTI file.
+pub fn nifti(path: &Path, limits: &Limits) -> ApiResult<Ingested> {
+    let check = check_nifti_file(path, limits.max_decompressed_bytes).map_err(ApiError::nifti)?;
+    let voxels: u64 = check.shape.iter().map(|&d| d as u64).product();
+    if voxels > limits.max_voxels {
+        return Err(ApiError::TooManyVoxels { voxels, limit: limits.max_voxels });
+    }
+    let mut head = [0u8; 2];
+    let n = std::fs::File::open(path).and_then(|mut f| f.read(&mut head)).unwrap_or(0);
+    Ok(Ingested {
+        file: path.to_path_buf(),
+        gzip: head[..n] == [0x1f, 0x8b],
+        shape: check.shape,
+        geometry: check.geometry,
+        format: "nifti",
+        modality: None,
+        series_instance_uid: None,
+    })
+}
+
+/// Check a zip archive before anything reads it: entry count, declared sizes, and entry names
+/// that stay inside their folder.
+pub fn check_zip(path: &Path, limits: &Limits) -> ApiResult<()> {
+    let file = std::fs::File::open(path).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let mut archive =
+        zip::ZipArchive::new(file).map_err(|e| ApiError::InvalidDicom(format!("unreadable zip archive: {e}")))?;
+    if archive.len() as u64 > limits.max_zip_entries {
+        return Err(ApiError::InvalidRequest(format!(
+            "the zip archive has {} entries, more than the limit of {}",
+            archive.len(),
+            limits.max_zip_entries
+        )));
+    }
+    let mut declared = 0u64;
+    for i in 0..archive.len() {
+        let entry = archive
+            .by_index_raw(i)
+            .map_err(|e| ApiError::InvalidDicom(format!("unreadable zip entry {i}: {e}")))?;
+        if entry.enclosed_name().is_none() {
+            let name = entry.name().map(|n| n.chars().take(200).collect()).unwrap_or_default();
+            return Err(ApiError::UnsafeZipEntry(name));
+        }
+        declared = declared.saturating_add(entry.size());
+        if declared > limits.max_decompressed_bytes {
+            return Err(ApiError::DecompressedTooLarge { limit: limits.max_decompressed_bytes });
+        }
+    }
+    Ok(())
+}
+
+/// Group DICOM input (a zip, a folder of files or one file) into series and decode each into a
+/// float32 NIfTI under `out`.
+pub fn dicom(input: &Path, out: &Path, limits: &Limits) -> ApiResult<Vec<Ingested>> {
+    let scan = ScanLimits {
+        max_zip_entries: limits.max_zip_entries as usize,
+        max_zip_total_bytes: limits.max_decompressed_bytes,
+    };
+    let series = read_series_with(input, &scan).map_err(ApiError::dicom)?;
+    let mut result = Vec::with_capacity(series.len());
+    for (n, s) in series.into_iter().enumerate() {
+        let uid = s.series_instance_uid.clone();
+        let modality = s.modality.clone();
+        let voxels: u64 = s
+            .instances
+            .iter()
+            .map(|h| (h.rows as u64) * (h.columns as u64) * (h.number_of_frames.max(1) as u64))
+            .sum();
+        if voxels > limits.max_voxels {
+            return Err(ApiError::TooManyVoxels { voxels, limit: limits.max_voxels });
+        }
+        let image = s.load().map_err(ApiError::dicom)?;
+        let file = out.join(format!("series-{n}.nii"));
+        let shape = image.shape.clone();
+        let volume = image.into_volume();
+        write_volume(&file, &volume, NiftiDtype::Float32).map_err(|e| ApiError::Internal(e.to_string()))?;
+        result.push(Ingested {
+            file,
+            gzip: false,
+            shape,
+            geometry: volume.geometry.clone(),
+            format: "dicom",
+            modality: Some(modality),
+            series_instance_uid: Some(uid),
+        });
+    }
+    Ok(result)
+}

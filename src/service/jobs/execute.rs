@@ -1,0 +1,232 @@
+//! One attempt of a job: fetch its inputs from the stores, run the pipeline on the compute pool
+//! behind a panic boundary, write the previews, store the results.
+
+use std::panic::AssertUnwindSafe;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use tokio::sync::watch;
+
+use crate::io::mesh_formats::{read_mesh, ReadOptions};
+use crate::io::open_image;
+use crate::preview::{preview_png, Plane};
+use crate::registration::pipeline::{ProgressStep, RegistrationError};
+use crate::service::store::{now_ms, Finish, JobFailure, JobRecord, Progress};
+use crate::service::AppState;
+use crate::workflow::{run_job, JobError, JobInputs, JobOptions};
+
+/// Files a succeeded job stores under `results/{id}/`.
+pub const RESULT_FILES: [&str; 11] = [
+    "mesh.vtk",
+    "registration.json",
+    "quality.json",
+    "transform.json",
+    "warped_atlas.nii.gz",
+    "displacement.nii.gz",
+    "warped_atlas_mask.nii.gz",
+    "overlap.json",
+    "preview_sagittal.png",
+    "preview_coronal.png",
+    "preview_axial.png",
+];
+
+fn failure(code: &str, message: impl std::fmt::Display) -> JobFailure {
+    JobFailure { code: code.into(), message: message.to_string() }
+}
+
+fn permanent(code: &str, message: impl std::fmt::Display) -> Finish {
+    Finish::Failed(failure(code, message))
+}
+
+fn transient(state: &AppState, job: &JobRecord, code: &str, message: impl std::fmt::Display) -> Finish {
+    // 2 s, 4 s, 8 s … between attempts.
+    let backoff = 1000i64 << job.attempts.min(10);
+    let _ = state;
+    Finish::Retry { failure: failure(code, message), not_before_ms: now_ms() + backoff }
+}
+
+/// The inputs as local files.
+struct Paths {
+    atlas_image: PathBuf,
+    atlas_mesh: PathBuf,
+    atlas_mask: Option<PathBuf>,
+    subject: PathBuf,
+    subject_mask: Option<PathBuf>,
+}
+
+async fn locate(state: &AppState, job: &JobRecord) -> Result<Paths, Finish> {
+    let spec = &job.spec;
+    let store = |e: crate::service::store::StoreError| transient(state, job, "store_unavailable", e);
+    let atlas = state
+        .repo
+        .atlas(&job.tenant, &spec.atlas_id)
+        .await
+        .map_err(store)?
+        .ok_or_else(|| permanent("input_missing", format!("atlas '{}' no longer exists", spec.atlas_id)))?;
+    let volume = |id: String| async move {
+        let v = state
+            .repo
+            .volume(&job.tenant, &id)
+            .await
+            .map_err(store)?
+            .ok_or_else(|| permanent("input_missing", format!("volume '{id}' no longer exists")))?;
+        blob(state, job, &v.blob_key).await
+    };
+    let subject = volume(spec.subject_volume_id.clone()).await?;
+    let subject_mask = match &spec.subject_mask_volume_id {
+        Some(id) => Some(volume(id.clone()).await?),
+        None => None,
+    };
+    let atlas_mask = if atlas.info.has_mask { Some(blob(state, job, &atlas.mask_key()).await?) } else { None };
+    Ok(Paths {
+        atlas_image: blob(state, job, &atlas.image_key()).await?,
+        atlas_mesh: blob(state, job, &atlas.mesh_key()).await?,
+        atlas_mask,
+        subject,
+        subject_mask,
+    })
+}
+
+async fn blob(state: &AppState, job: &JobRecord, key: &str) -> Result<PathBuf, Finish> {
+    match state.blobs.local_path(key).await {
+        Ok(Some(p)) => Ok(p),
+        Ok(None) => Err(permanent("input_missing", format!("stored input {key} is missing"))),
+        Err(e) => Err(transient(state, job, "store_unavailable", e)),
+    }
+}
+
+/// Named failure points for tests (honoured only in builds with debug assertions):
+/// `ATLASMORPH_FAILPOINT=panic` panics inside the job; `delay_ms:N` waits N ms (cancellable)
+/// before computing; `transient_once` fails the first attempt with a transient error.
+fn failpoint() -> Option<String> {
+    if cfg!(debug_assertions) {
+        std::env::var("ATLASMORPH_FAILPOINT").ok()
+    } else {
+        None
+    }
+}
+
+/// Run one attempt; the returned [`Finish`] says how the job ends (or is retried).
+pub async fn execute(state: &AppState, job: &JobRecord, cancel: Arc<AtomicBool>, progress: watch::Sender<Progress>) -> Finish {
+    let paths = match locate(state, job).await {
+        Ok(p) => p,
+        Err(f) => return f,
+    };
+    let fp = failpoint();
+    if fp.as_deref() == Some("transient_once") && job.attempts == 1 {
+        return transient(state, job, "injected", "injected transient failure");
+    }
+    let work = state.blobs.scratch().join(format!("job-{}-{}", job.id, job.attempts));
+    let params = job.spec.params.clone();
+    let (work2, cancel2) = (work.clone(), cancel.clone());
+    let computed = tokio::task::spawn_blocking(move || {
+        std::panic::catch_unwind(AssertUnwindSafe(|| compute(&paths, &params, &work2, &cancel2, &progress, fp.as_deref())))
+    })
+    .await;
+    let finish = match computed {
+        Ok(Ok(Ok(summary))) => store_results(state, job, &work, summary).await,
+        Ok(Ok(Err(f))) => f,
+        Ok(Err(panic)) => {
+            let what = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown".into());
+            tracing::error!(job = %job.id, panic = %what, "job panicked");
+            permanent("internal_panic", "the computation failed on an internal error (logged); the job was stopped")
+        }
+        Err(e) => permanent("internal_panic", format!("the computation task failed: {e}")),
+    };
+    let _ = tokio::fs::remove_dir_all(&work).await;
+    if cancel.load(Ordering::Relaxed) && !matches!(finish, Finish::Succeeded(_)) {
+        return Finish::Cancelled;
+    }
+    finish
+}
+
+fn compute(
+    paths: &Paths,
+    params: &crate::registration::params::RegistrationParams,
+    work: &Path,
+    cancel: &AtomicBool,
+    progress: &watch::Sender<Progress>,
+    fp: Option<&str>,
+) -> Result<serde_json::Value, Finish> {
+    let input = |what: &str, e: &dyn std::fmt::Display| permanent("invalid_input", format!("{what}: {e}"));
+    if let Some(ms) = fp.and_then(|f| f.strip_prefix("delay_ms:")).and_then(|v| v.parse::<u64>().ok()) {
+        let until = std::time::Instant::now() + std::time::Duration::from_millis(ms);
+        while std::time::Instant::now() < until && !cancel.load(Ordering::Relaxed) {
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+    if fp == Some("panic") {
+        panic!("injected panic");
+    }
+    let image = |p: &Path, what: &str| open_image(p, None).map(|i| i.into_volume()).map_err(|e| input(what, &e));
+    let atlas_image = image(&paths.atlas_image, "atlas image")?;
+    let atlas_mask = paths.atlas_mask.as_deref().map(|p| image(p, "atlas mask")).transpose()?;
+    let subject = image(&paths.subject, "subject volume")?;
+    let subject_mask = paths.subject_mask.as_deref().map(|p| image(p, "subject mask")).transpose()?;
+    let mesh = read_mesh(&paths.atlas_mesh, &ReadOptions::default()).map_err(|e| input("atlas mesh", &e))?;
+    let inputs = JobInputs {
+        atlas_image: &atlas_image,
+        atlas_mesh: &mesh,
+        atlas_mask: atlas_mask.as_ref(),
+        subject_image: &subject,
+        subject_mask: subject_mask.as_ref(),
+    };
+    let report = |s: &ProgressStep| {
+        progress.send_replace(Progress {
+            stage: s.stage.to_string(),
+            level: s.level,
+            cycle: s.cycle,
+            fraction: 0.05 + 0.85 * s.fraction.clamp(0.0, 1.0),
+        });
+    };
+    let (summary, morphed, _) = run_job(&inputs, params, &JobOptions::default(), work, &report, cancel)
+        .map_err(|e| match e {
+            JobError::Registration(RegistrationError::Cancelled) => Finish::Cancelled,
+            JobError::Registration(RegistrationError::Params(m)) => permanent("invalid_params", m),
+            JobError::Registration(RegistrationError::Image(m)) => permanent("registration_failed", m),
+            JobError::Quality(m) => permanent("mesh_quality_failed", m),
+            other => Finish::Retry {
+                failure: failure("write_failed", other),
+                not_before_ms: now_ms() + 2000,
+            },
+        })?;
+    progress.send_replace(Progress { stage: "storing".into(), level: 0, cycle: 0, fraction: 0.95 });
+    for plane in [Plane::Sagittal, Plane::Coronal, Plane::Axial] {
+        let name = format!("preview_{}.png", serde_json::to_value(plane).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default());
+        if let Ok(png) = preview_png(&subject, &morphed, plane) {
+            std::fs::write(work.join(name), png).map_err(|e| Finish::Retry {
+                failure: failure("write_failed", e),
+                not_before_ms: now_ms() + 2000,
+            })?;
+        }
+    }
+    let mut v = serde_json::to_value(&summary).unwrap_or_default();
+    if let Some(o) = v.as_object_mut() {
+        // The per-cycle list is in registration.json; the job view stays small.
+        o.remove("cycles");
+        o.remove("params");
+    }
+    Ok(v)
+}
+
+async fn store_results(state: &AppState, job: &JobRecord, work: &Path, summary: serde_json::Value) -> Finish {
+    let prefix = format!("results/{}", job.id);
+    if let Err(e) = state.blobs.delete_prefix(&prefix).await {
+        return transient(state, job, "store_unavailable", e);
+    }
+    for name in RESULT_FILES {
+        let p = work.join(name);
+        if !p.exists() {
+            continue;
+        }
+        if let Err(e) = state.blobs.put_file(&format!("{prefix}/{name}"), &p).await {
+            return transient(state, job, "store_unavailable", e);
+        }
+    }
+    Finish::Succeeded(summary)
+}

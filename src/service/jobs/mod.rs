@@ -1,0 +1,151 @@
+//! The job runner: workers claim jobs from the [`Repo`](super::store::Repo) under a lease kept
+//! alive by heartbeats, run the pipeline ([`crate::workflow::run_job`]) on the rayon pool behind a
+//! panic boundary, store every result, and only then mark the job `succeeded`.
+//!
+//! Errors are *permanent* (bad input, a registration that cannot run, a panic: the job fails) or
+//! *transient* (storage and I/O: the job is queued again with back-off until its attempts run out).
+//! A worker that dies leaves its lease to expire; the next claim takes the job again.
+
+pub mod callback;
+mod execute;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::watch;
+
+use super::store::{now_ms, Finish, Heartbeat, JobFailure, JobRecord, Progress};
+use super::AppState;
+
+/// Start `n` workers; they stop when `shutdown` turns true (a running job is left to its lease).
+pub fn spawn_workers(state: &AppState, n: usize, shutdown: watch::Receiver<bool>) -> Vec<tokio::task::JoinHandle<()>> {
+    (0..n)
+        .map(|i| {
+            let state = state.clone();
+            let shutdown = shutdown.clone();
+            let id = format!("{}-{}-w{i}", hostname(), std::process::id());
+            tokio::spawn(async move { worker_loop(state, id, shutdown).await })
+        })
+        .collect()
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname").map(|s| s.trim().to_string()).unwrap_or_else(|_| "host".into())
+}
+
+async fn worker_loop(state: AppState, worker: String, mut shutdown: watch::Receiver<bool>) {
+    let lease_ms = state.config.lease_seconds as i64 * 1000;
+    tracing::info!(%worker, "worker started");
+    loop {
+        if *shutdown.borrow() {
+            break;
+        }
+        match state.repo.claim(&worker, now_ms(), lease_ms).await {
+            Ok(Some(job)) => run_one(&state, &worker, job).await,
+            Ok(None) => {
+                tokio::select! {
+                    _ = state.job_notify.notified() => {}
+                    _ = tokio::time::sleep(Duration::from_millis(500)) => {}
+                    _ = shutdown.changed() => {}
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "claiming a job failed");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        }
+    }
+    tracing::info!(%worker, "worker stopped");
+}
+
+/// Run one claimed job to its end.
+async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
+    let id = job.id.clone();
+    tracing::info!(job = %id, attempt = job.attempts, "job started");
+    metrics::counter!("atlasmorph_jobs_started_total").increment(1);
+    let cancel = Arc::new(AtomicBool::new(job.cancel_requested));
+    let lost = Arc::new(AtomicBool::new(false));
+    state.cancels.lock().map(|mut m| m.insert(id.clone(), cancel.clone())).ok();
+
+    // Heartbeats: extend the lease; pick up cancellation from other processes; notice a lost lease.
+    let hb = {
+        let (repo, id, worker) = (state.repo.clone(), id.clone(), worker.to_string());
+        let (cancel, lost) = (cancel.clone(), lost.clone());
+        let lease_ms = state.config.lease_seconds as i64 * 1000;
+        tokio::spawn(async move {
+            let every = Duration::from_millis((lease_ms / 3).max(200) as u64);
+            loop {
+                tokio::time::sleep(every).await;
+                match repo.heartbeat(&id, &worker, now_ms() + lease_ms).await {
+                    Ok(Heartbeat::Held { cancel_requested }) => {
+                        if cancel_requested {
+                            cancel.store(true, Ordering::Relaxed);
+                        }
+                    }
+                    Ok(Heartbeat::Lost) => {
+                        tracing::warn!(job = %id, "lease lost; abandoning the job");
+                        lost.store(true, Ordering::Relaxed);
+                        cancel.store(true, Ordering::Relaxed);
+                        break;
+                    }
+                    Err(e) => tracing::warn!(job = %id, error = %e, "heartbeat failed"),
+                }
+            }
+        })
+    };
+
+    // Progress: the pipeline reports from rayon threads; the latest step is written to the store.
+    let (tx, mut rx) = tokio::sync::watch::channel(Progress { stage: "loading".into(), ..Progress::default() });
+    let writer = {
+        let (repo, id, worker) = (state.repo.clone(), id.clone(), worker.to_string());
+        tokio::spawn(async move {
+            loop {
+                let p = rx.borrow_and_update().clone();
+                if let Err(e) = repo.set_progress(&id, &worker, &p).await {
+                    tracing::warn!(job = %id, error = %e, "progress not recorded");
+                }
+                if rx.changed().await.is_err() {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        })
+    };
+
+    let started = std::time::Instant::now();
+    let finish = execute::execute(state, &job, cancel.clone(), tx).await;
+    let _ = writer.await;
+    hb.abort();
+    state.cancels.lock().map(|mut m| m.remove(&id)).ok();
+    if lost.load(Ordering::Relaxed) {
+        return;
+    }
+    let finish = match finish {
+        Finish::Retry { failure, .. } if job.attempts >= job.max_attempts => Finish::Failed(JobFailure {
+            code: failure.code,
+            message: format!("{} (after {} attempts)", failure.message, job.attempts),
+        }),
+        other => other,
+    };
+    match state.repo.finish(&id, worker, &finish, now_ms()).await {
+        Ok(true) => {
+            let name = match &finish {
+                Finish::Succeeded(_) => "succeeded",
+                Finish::Failed(_) => "failed",
+                Finish::Cancelled => "cancelled",
+                Finish::Retry { .. } => "retry",
+            };
+            tracing::info!(job = %id, outcome = name, seconds = started.elapsed().as_secs_f64(), "job ended");
+            metrics::counter!("atlasmorph_jobs_finished_total", "outcome" => name).increment(1);
+            metrics::histogram!("atlasmorph_job_seconds", "outcome" => name).record(started.elapsed().as_secs_f64());
+            if matches!(finish, Finish::Retry { .. }) {
+                state.job_notify.notify_one();
+            } else {
+                callback::after_end(state, &id).await;
+            }
+        }
+        Ok(false) => tracing::warn!(job = %id, "lease lost before the end was recorded"),
+        Err(e) => tracing::error!(job = %id, error = %e, "the end of the job was not recorded; it will run again"),
+    }
+}

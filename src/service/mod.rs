@@ -1,0 +1,203 @@
+//! The service (DESIGN §7): an axum HTTP API and in-process job workers sharing a job store
+//! ([`store::Repo`]) and a blob store ([`store::BlobStore`]). Embedded default: SQLite +
+//! a local folder, nothing to install; PostgreSQL through `--database-url`, with any number of
+//! `atlasmorph worker` processes beside the API.
+//!
+//! The numerical core never sees any of this: workers call [`crate::workflow::run_job`] on the
+//! rayon pool through `spawn_blocking`, so HTTP stays responsive while every core computes.
+
+pub mod auth;
+pub mod builtin;
+pub mod config;
+pub mod error;
+pub mod ingest;
+pub mod jobs;
+pub mod openapi;
+pub mod routes;
+pub mod store;
+pub mod upload;
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+
+use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+use tokio::net::TcpListener;
+use tokio::sync::{watch, Notify};
+
+pub use config::Config;
+use store::{blob::LocalBlobs, sql::SqlRepo, BlobStore, Repo};
+
+/// What every handler and worker shares.
+#[derive(Clone)]
+pub struct AppState {
+    /// The configuration.
+    pub config: Arc<Config>,
+    /// Metadata store.
+    pub repo: Arc<dyn Repo>,
+    /// Byte store.
+    pub blobs: Arc<dyn BlobStore>,
+    /// Cancel flags of the jobs running in this process.
+    pub cancels: Arc<Mutex<HashMap<String, Arc<AtomicBool>>>>,
+    /// Wakes a waiting worker when a job is queued.
+    pub job_notify: Arc<Notify>,
+    /// Metrics renderer.
+    pub metrics: PrometheusHandle,
+    /// The built-in atlas is ready.
+    pub ready: Arc<AtomicBool>,
+    /// Requests need a token.
+    pub require_auth: bool,
+    /// Client for callbacks.
+    pub http: reqwest::Client,
+}
+
+impl AppState {
+    /// Upload limits from the configuration.
+    pub fn limits(&self) -> ingest::Limits {
+        ingest::Limits {
+            max_decompressed_bytes: self.config.max_decompressed_bytes,
+            max_voxels: self.config.max_voxels,
+            max_zip_entries: self.config.max_zip_entries,
+        }
+    }
+}
+
+/// Why the service could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// A store could not be opened.
+    #[error(transparent)]
+    Store(#[from] store::StoreError),
+    /// The address could not be bound.
+    #[error("cannot listen on {addr}: {source}")]
+    Bind { addr: String, source: std::io::Error },
+    /// Serving failed.
+    #[error("server: {0}")]
+    Serve(std::io::Error),
+    /// A non-loopback address without tokens.
+    #[error("{0}")]
+    Insecure(String),
+}
+
+fn prometheus() -> PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            let builder = PrometheusBuilder::new()
+                .set_buckets(&[0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0])
+                .unwrap_or_else(|_| PrometheusBuilder::new());
+            match builder.install_recorder() {
+                Ok(h) => h,
+                // A recorder is already installed (another server in this process): render our own.
+                Err(_) => PrometheusBuilder::new().build_recorder().handle(),
+            }
+        })
+        .clone()
+}
+
+/// Open the stores of a configuration (creating the data folder).
+pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
+    std::fs::create_dir_all(&config.data_dir)
+        .map_err(|e| store::StoreError::Blob { key: config.data_dir.display().to_string(), source: e })?;
+    let repo = SqlRepo::connect(&config.database_url()).await?;
+    let blobs = LocalBlobs::open(&config.data_dir)?;
+    let require_auth = config.require_auth || !config.is_loopback();
+    Ok(AppState {
+        config: Arc::new(config),
+        repo: Arc::new(repo),
+        blobs: Arc::new(blobs),
+        cancels: Arc::default(),
+        job_notify: Arc::new(Notify::new()),
+        metrics: prometheus(),
+        ready: Arc::new(AtomicBool::new(false)),
+        require_auth,
+        http: reqwest::Client::new(),
+    })
+}
+
+/// The API server with its workers, bound but not yet serving (tests read the port first).
+pub struct Application {
+    listener: TcpListener,
+    state: AppState,
+    workers: usize,
+}
+
+impl Application {
+    /// Open the stores, bind the address (port 0 picks one) and check the security rule.
+    pub async fn build(config: Config) -> Result<Self, ServiceError> {
+        let workers = config.workers;
+        let state = open_state(config).await?;
+        if !state.config.is_loopback() && !state.repo.has_tokens().await? {
+            return Err(ServiceError::Insecure(format!(
+                "listening on {} (not loopback) requires API tokens; create one with \
+                 'atlasmorph token create --tenant NAME' first",
+                state.config.listen
+            )));
+        }
+        let addr = state.config.listen.clone();
+        let listener =
+            TcpListener::bind(&addr).await.map_err(|source| ServiceError::Bind { addr: addr.clone(), source })?;
+        Ok(Self { listener, state, workers })
+    }
+
+    /// The bound address.
+    pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        self.listener.local_addr()
+    }
+
+    /// Serve until SIGINT / SIGTERM; running jobs are left to their leases.
+    pub async fn run(self) -> Result<(), ServiceError> {
+        let (tx, rx) = watch::channel(false);
+        let state = self.state.clone();
+        tokio::spawn(async move {
+            if let Err(e) = builtin::ensure_demo_atlas(&state).await {
+                tracing::error!(error = %e, "the built-in atlas could not be prepared");
+            }
+        });
+        let workers = jobs::spawn_workers(&self.state, self.workers, rx);
+        let app = routes::router(self.state.clone());
+        let serve = axum::serve(self.listener, app).with_graceful_shutdown(async move {
+            shutdown_signal().await;
+            let _ = tx.send(true);
+        });
+        serve.await.map_err(ServiceError::Serve)?;
+        for w in workers {
+            w.abort();
+        }
+        Ok(())
+    }
+}
+
+/// Run workers only (no HTTP), e.g. one `atlasmorph worker` per Kubernetes pod beside the API.
+pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
+    let n = config.workers.max(1);
+    let state = open_state(config).await?;
+    state.ready.store(true, Ordering::Relaxed);
+    let (tx, rx) = watch::channel(false);
+    let handles = jobs::spawn_workers(&state, n, rx);
+    shutdown_signal().await;
+    let _ = tx.send(true);
+    for h in handles {
+        let _ = h.await;
+    }
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}

@@ -1,0 +1,77 @@
+//! The OpenAPI document, generated from the handlers' annotations (committed as
+//! `openapi/openapi.json`; `tests/openapi.rs` fails when that file is stale or incomplete).
+
+use utoipa::OpenApi;
+
+use super::error::Problem;
+use super::routes::{atlases, jobs, ops, results, volumes};
+use super::store::{AtlasInfo, JobFailure, JobState, Priority, Progress, VolumeInfo};
+
+/// The API.
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "atlasmorph",
+        description = "Patient-specific finite-element meshes from an MRI or CT, with no segmentation: an atlas \
+            image is registered onto the subject's image (affine, then multi-level MRF B-spline FFD) and the \
+            atlas FE mesh is moved through the inverse transform. Units: mm, LPS world frame. Errors are \
+            `application/problem+json` with a stable `code`.",
+        license(name = "MIT OR Apache-2.0")
+    ),
+    paths(
+        volumes::upload, volumes::get, volumes::delete,
+        atlases::upload, atlases::list, atlases::get,
+        jobs::create, jobs::list, jobs::get, jobs::cancel, jobs::events,
+        results::mesh, results::quality, results::registration, results::overlap,
+        results::displacement, results::warped_atlas, results::preview,
+        ops::healthz, ops::readyz, ops::metrics, ops::openapi,
+    ),
+    components(schemas(
+        Problem, VolumeInfo, volumes::VolumeList, AtlasInfo, atlases::AtlasList, atlases::AtlasMetadata,
+        atlases::MeshFrame, jobs::CreateJob, jobs::JobView, jobs::JobList, jobs::JobTimings, jobs::JobLinks,
+        JobState, Priority, Progress, JobFailure, results::MeshDownload, ops::Health,
+    )),
+    modifiers(&BearerAuth),
+    security(("bearer" = [])),
+    tags(
+        (name = "volumes", description = "Subject images and masks (NIfTI, DICOM)"),
+        (name = "atlases", description = "Atlas image + FE mesh pairs"),
+        (name = "jobs", description = "Registration and morphing jobs"),
+        (name = "results", description = "Results of a succeeded job"),
+        (name = "operations", description = "Health, metrics, this document"),
+    )
+)]
+pub struct ApiDoc;
+
+struct BearerAuth;
+
+impl utoipa::Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .description(Some(
+                        "API token (`atlasmorph token create`). Required on non-loopback addresses; \
+                         optional on loopback, where requests without one act as the tenant `local`.",
+                    ))
+                    .build(),
+            ),
+        );
+    }
+}
+
+/// The document.
+pub fn document() -> utoipa::openapi::OpenApi {
+    ApiDoc::openapi()
+}
+
+/// The document as pretty JSON with a final newline (the committed form).
+pub fn document_json() -> String {
+    let mut s = document().to_pretty_json().unwrap_or_else(|_| "{}".into());
+    s.push('\n');
+    s
+}

@@ -1,0 +1,330 @@
+//! `/v1/atlases`: an atlas is an image, an FE mesh in the image's world frame, an optional mask and
+//! default parameters. `demo-tongue` is built in.
+
+use std::path::{Path as FsPath, PathBuf};
+
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::volumes::{blocking, multipart};
+use crate::io::mesh_formats::{read_mesh_bytes, write_mesh, MeshFormat, ReadOptions};
+use crate::io::nifti::{read_nifti, write_volume, NiftiDtype};
+use crate::mesh::Mesh;
+use crate::registration::params::{Preset, RegistrationParams};
+use crate::service::auth::Tenant;
+use crate::service::error::{ApiError, ApiResult, Problem};
+use crate::service::ingest::{self, Limits};
+use crate::service::store::{now_ms, rfc3339, AtlasInfo, AtlasRecord};
+use crate::service::upload::{check_content_length, media_type, spool, Budget, ScratchDir};
+use crate::service::AppState;
+use crate::volume::Volume;
+
+/// The `metadata` part of an atlas upload (JSON).
+#[derive(Debug, Default, Deserialize, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct AtlasMetadata {
+    /// Name (default: the id).
+    pub name: Option<String>,
+    /// Free text.
+    pub description: Option<String>,
+    /// Frame of the mesh coordinates: `lps` (default) or `ras` (x and y negated on import).
+    pub mesh_frame: Option<MeshFrame>,
+    /// Mesh format when the `mesh` part has no file name with an extension: `vtk`, `vtu`, `msh`,
+    /// `inp`, `json`.
+    pub mesh_format: Option<String>,
+    /// Preset for jobs that name none: `tongue` (default) or `lung`.
+    #[schema(value_type = Option<String>, example = "tongue")]
+    pub preset: Option<Preset>,
+    /// Partial parameter override for jobs that give none.
+    #[schema(value_type = Object)]
+    pub params: Option<serde_json::Value>,
+}
+
+/// Frame of mesh coordinates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum MeshFrame {
+    /// LPS mm (DICOM / ITK).
+    Lps,
+    /// RAS mm (NIfTI / Slicer).
+    Ras,
+}
+
+/// The parts of an atlas upload.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct AtlasForm {
+    /// Atlas image: NIfTI, or a zip of one DICOM series.
+    #[schema(content_media_type = "application/octet-stream")]
+    image: Vec<u8>,
+    /// Atlas FE mesh (VTK legacy, VTU, Gmsh, Abaqus, atlasmorph JSON; by the part's file name).
+    #[schema(content_media_type = "application/octet-stream")]
+    mesh: Vec<u8>,
+    /// Optional atlas mask (NIfTI).
+    #[schema(content_media_type = "application/octet-stream")]
+    mask: Option<Vec<u8>>,
+    /// Optional metadata.
+    metadata: Option<AtlasMetadata>,
+}
+
+/// Atlases visible to the tenant.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct AtlasList {
+    /// The atlases, built-in first.
+    pub atlases: Vec<AtlasInfo>,
+}
+
+/// Upload an atlas.
+///
+/// `multipart/form-data` with parts `image`, `mesh`, optional `mask` and optional `metadata` (JSON).
+#[utoipa::path(post, path = "/v1/atlases", tag = "atlases",
+    request_body(content = inline(AtlasForm), content_type = "multipart/form-data"),
+    responses(
+        (status = 201, description = "Stored", body = AtlasInfo),
+        (status = 400, description = "Malformed request or missing part", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Over a size limit", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not multipart/form-data", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "An invalid image, mesh or parameters (`invalid_nifti`, `invalid_mesh`, `mesh_too_large`, `invalid_params`, …)", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn upload(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    request: axum::extract::Request,
+) -> ApiResult<(StatusCode, Json<AtlasInfo>)> {
+    let limit = state.config.max_body_bytes;
+    check_content_length(request.headers(), limit)?;
+    let mt = media_type(request.headers());
+    if mt != "multipart/form-data" {
+        return Err(ApiError::UnsupportedMediaType { got: mt, expected: "multipart/form-data" });
+    }
+    let scratch = ScratchDir::new(&state.blobs.scratch())?;
+    let mut mp = multipart(request).await?;
+    let mut budget = Budget { limit, used: 0 };
+    let (mut image, mut mesh, mut mask, mut meta) = (None, None, None, AtlasMetadata::default());
+    let mut mesh_name = String::new();
+    while let Some(field) = mp.next_field().await.map_err(|e| ApiError::InvalidRequest(e.body_text()))? {
+        let name = field.name().unwrap_or("").to_string();
+        let path = scratch.0.join(format!("part-{name}"));
+        match name.as_str() {
+            "image" | "mask" | "mesh" | "metadata" => {}
+            other => {
+                return Err(ApiError::InvalidRequest(format!(
+                    "unexpected part '{other}': an atlas has parts image, mesh, mask, metadata"
+                )))
+            }
+        }
+        if name == "mesh" {
+            mesh_name = field.file_name().unwrap_or("").to_string();
+        }
+        let sp = spool(field, &path, &mut budget).await?;
+        match name.as_str() {
+            "image" => image = Some(sp.path),
+            "mask" => mask = Some(sp.path),
+            "mesh" => mesh = Some(sp.path),
+            _ => {
+                let text = tokio::fs::read(&sp.path).await.map_err(|e| ApiError::Internal(e.to_string()))?;
+                meta = serde_json::from_slice(&text)
+                    .map_err(|e| ApiError::InvalidRequest(format!("metadata part: {e}")))?;
+            }
+        }
+    }
+    let image = image.ok_or_else(|| ApiError::InvalidRequest("the 'image' part is missing".into()))?;
+    let mesh = mesh.ok_or_else(|| ApiError::InvalidRequest("the 'mesh' part is missing".into()))?;
+    let preset = meta.preset.unwrap_or(Preset::Tongue);
+    if let Some(p) = &meta.params {
+        let resolved = crate::cli::register::apply_override(&RegistrationParams::preset(preset), p)
+            .map_err(ApiError::InvalidParams)?;
+        resolved.validate().map_err(ApiError::InvalidParams)?;
+    }
+    let format = mesh_format(&mesh_name, meta.mesh_format.as_deref())?;
+    let limits = state.limits();
+    let (max_elements, max_nodes) = (state.config.max_mesh_elements, state.config.max_mesh_nodes);
+    let frame = meta.mesh_frame.unwrap_or(MeshFrame::Lps);
+    let dir = scratch.0.clone();
+    let prepared = blocking(move || {
+        let image = load_image(&image, &dir, "image", &limits)?;
+        let mask = mask.map(|m| load_image(&m, &dir, "mask", &limits)).transpose()?;
+        let bytes = std::fs::read(&mesh).map_err(|e| ApiError::Internal(e.to_string()))?;
+        let mut mesh = read_mesh_bytes(&bytes, format, &ReadOptions::default())
+            .map_err(|e| ApiError::InvalidMesh(e.to_string()))?;
+        check_mesh(&mesh, max_elements, max_nodes)?;
+        if frame == MeshFrame::Ras {
+            crate::cli::register::ras_to_lps(&mut mesh);
+        }
+        Prepared::write(&dir, image, mask, mesh)
+    })
+    .await?;
+    let id = format!("atl_{}", uuid::Uuid::new_v4().simple());
+    let info = prepared.info(&id, meta.name.unwrap_or_else(|| id.clone()), meta.description.unwrap_or_default(), preset, meta.params, false);
+    let record = AtlasRecord { info, tenant: tenant.0.clone() };
+    prepared.store(&state, &record).await?;
+    state.repo.upsert_atlas(&record).await?;
+    Ok((StatusCode::CREATED, Json(record.info)))
+}
+
+fn mesh_format(file_name: &str, given: Option<&str>) -> ApiResult<MeshFormat> {
+    let name = match given {
+        Some(ext) => format!("mesh.{ext}"),
+        None if !file_name.is_empty() => file_name.to_string(),
+        None => {
+            return Err(ApiError::InvalidRequest(
+                "the mesh part has no file name: give one (e.g. tongue.vtk) or metadata.mesh_format".into(),
+            ))
+        }
+    };
+    match MeshFormat::from_path(FsPath::new(&name)) {
+        Ok(MeshFormat::Ansys) => Err(ApiError::InvalidMesh("ANSYS meshes are two files; convert to .vtk or .msh first".into())),
+        Ok(MeshFormat::Febio) => Err(ApiError::InvalidMesh("FEBio files are written, not read".into())),
+        Ok(f) => Ok(f),
+        Err(e) => Err(ApiError::InvalidMesh(e.to_string())),
+    }
+}
+
+fn check_mesh(mesh: &Mesh, max_elements: u64, max_nodes: u64) -> ApiResult<()> {
+    if mesh.cells.len() as u64 > max_elements {
+        return Err(ApiError::MeshTooLarge { what: "elements", count: mesh.cells.len() as u64, limit: max_elements });
+    }
+    if mesh.points.len() as u64 > max_nodes {
+        return Err(ApiError::MeshTooLarge { what: "nodes", count: mesh.points.len() as u64, limit: max_nodes });
+    }
+    if mesh.cells.is_empty() {
+        return Err(ApiError::InvalidMesh("the mesh has no volume elements".into()));
+    }
+    Ok(())
+}
+
+/// An uploaded image part decoded into a volume (NIfTI, or a zip of one DICOM series).
+fn load_image(path: &FsPath, dir: &FsPath, what: &str, limits: &Limits) -> ApiResult<Volume> {
+    if ingest::sniff_nifti(path) {
+        ingest::nifti(path, limits)?;
+        let img = read_nifti(path).map_err(ApiError::nifti)?;
+        Ok(img.into_volume())
+    } else if ingest::sniff_zip(path) {
+        ingest::check_zip(path, limits)?;
+        let out = dir.join(format!("{what}-dicom"));
+        std::fs::create_dir_all(&out).map_err(|e| ApiError::Internal(e.to_string()))?;
+        let mut series = ingest::dicom(path, &out, limits)?;
+        if series.len() != 1 {
+            return Err(ApiError::InvalidDicom(format!("the {what} zip holds {} series; send exactly one", series.len())));
+        }
+        let s = series.remove(0);
+        Ok(read_nifti(&s.file).map_err(ApiError::nifti)?.into_volume())
+    } else {
+        Err(ApiError::InvalidRequest(format!("the '{what}' part is neither NIfTI nor a zip of DICOM files")))
+    }
+}
+
+/// An atlas written to local files, ready to store.
+pub struct Prepared {
+    image: PathBuf,
+    mesh: PathBuf,
+    mask: Option<PathBuf>,
+    shape: [usize; 3],
+    spacing: [f64; 3],
+    nodes: usize,
+    elements: usize,
+    kinds: std::collections::BTreeMap<String, usize>,
+    sets: Vec<String>,
+}
+
+impl Prepared {
+    /// Write the atlas parts (image and mask as NIfTI float32 / uint8, mesh as JSON) into `dir`.
+    pub fn write(dir: &FsPath, image: Volume, mask: Option<Volume>, mesh: Mesh) -> ApiResult<Self> {
+        let internal = |e: &dyn std::fmt::Display| ApiError::Internal(e.to_string());
+        let image_path = dir.join("atlas-image.nii");
+        write_volume(&image_path, &image, NiftiDtype::Float32).map_err(|e| internal(&e))?;
+        let mask_path = match &mask {
+            Some(m) => {
+                let p = dir.join("atlas-mask.nii");
+                write_volume(&p, m, NiftiDtype::UInt8).map_err(|e| internal(&e))?;
+                Some(p)
+            }
+            None => None,
+        };
+        let mesh_path = dir.join("atlas-mesh.json");
+        write_mesh(&mesh_path, &mesh).map_err(|e| internal(&e))?;
+        let kinds = mesh
+            .count_by_kind()
+            .into_iter()
+            .map(|(k, n)| (serde_json::to_value(k).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(), n))
+            .collect();
+        Ok(Self {
+            image: image_path,
+            mesh: mesh_path,
+            mask: mask_path,
+            shape: image.geometry.shape,
+            spacing: image.geometry.spacing,
+            nodes: mesh.points.len(),
+            elements: mesh.cells.len(),
+            kinds,
+            sets: mesh.element_sets.keys().cloned().collect(),
+        })
+    }
+
+    /// The API view of the atlas.
+    pub fn info(
+        &self,
+        id: &str,
+        name: String,
+        description: String,
+        preset: Preset,
+        params: Option<serde_json::Value>,
+        builtin: bool,
+    ) -> AtlasInfo {
+        AtlasInfo {
+            id: id.to_string(),
+            name,
+            description,
+            nodes: self.nodes,
+            elements: self.elements,
+            element_kinds: self.kinds.clone(),
+            element_sets: self.sets.clone(),
+            has_mask: self.mask.is_some(),
+            image_shape: self.shape,
+            image_spacing: self.spacing,
+            default_preset: preset,
+            default_params: params,
+            builtin,
+            created_at: rfc3339(now_ms()),
+        }
+    }
+
+    /// Put the files into the blob store under the record's keys.
+    pub async fn store(&self, state: &AppState, record: &AtlasRecord) -> ApiResult<()> {
+        state.blobs.put_file(&record.image_key(), &self.image).await?;
+        state.blobs.put_file(&record.mesh_key(), &self.mesh).await?;
+        if let Some(m) = &self.mask {
+            state.blobs.put_file(&record.mask_key(), m).await?;
+        }
+        Ok(())
+    }
+}
+
+/// List atlases.
+#[utoipa::path(get, path = "/v1/atlases", tag = "atlases",
+    responses(
+        (status = 200, description = "The tenant's atlases and the built-in ones", body = AtlasList),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn list(State(state): State<AppState>, tenant: Tenant) -> ApiResult<Json<AtlasList>> {
+    let mut atlases: Vec<AtlasInfo> = state.repo.atlases(&tenant.0).await?.into_iter().map(|a| a.info).collect();
+    atlases.sort_by_key(|a| !a.builtin);
+    Ok(Json(AtlasList { atlases }))
+}
+
+/// Describe an atlas.
+#[utoipa::path(get, path = "/v1/atlases/{id}", tag = "atlases",
+    params(("id" = String, Path, description = "Atlas id (`demo-tongue` is built in)")),
+    responses(
+        (status = 200, description = "The atlas", body = AtlasInfo),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such atlas for this tenant", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<Json<AtlasInfo>> {
+    let a = state.repo.atlas(&tenant.0, &id).await?.ok_or(ApiError::NotFound { what: "atlas", id })?;
+    Ok(Json(a.info))
+}

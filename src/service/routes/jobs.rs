@@ -1,0 +1,423 @@
+//! `/v1/jobs`: create (202, durable before the answer), list, read, cancel, follow (SSE).
+
+use std::convert::Infallible;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use utoipa::{IntoParams, ToSchema};
+
+use crate::registration::params::{Preset, RegistrationParams};
+use crate::service::auth::{hex, Tenant};
+use crate::service::error::{ApiError, ApiResult, Problem};
+use crate::service::store::{now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress};
+use crate::service::AppState;
+
+/// A job request.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateJob {
+    /// The atlas (e.g. `demo-tongue`).
+    pub atlas_id: String,
+    /// The subject image (a volume id).
+    pub subject_volume_id: String,
+    /// A subject mask (a volume id on the subject grid); with an atlas mask gives `/overlap`.
+    pub subject_mask_volume_id: Option<String>,
+    /// Parameter preset, `tongue` or `lung` (default: the atlas's).
+    #[schema(value_type = Option<String>, example = "tongue")]
+    pub preset: Option<Preset>,
+    /// Partial parameter override (only the fields given change; default: the atlas's).
+    #[schema(value_type = Object)]
+    pub params: Option<serde_json::Value>,
+    /// `interactive` (default) runs before every `batch` job.
+    pub priority: Option<Priority>,
+    /// An `http://` URL that receives the job (POST, JSON) when it ends.
+    pub callback_url: Option<String>,
+    /// A free label (at most 200 characters).
+    pub label: Option<String>,
+}
+
+/// Seconds spent.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobTimings {
+    /// From creation to the last start (or to now while queued).
+    pub queued_seconds: Option<f64>,
+    /// From the last start to the end (or to now while running).
+    pub run_seconds: Option<f64>,
+    /// Per pipeline step, once succeeded (`affine`, `ffd`, `morph`, `write`, …).
+    #[schema(value_type = Object)]
+    pub steps: Option<serde_json::Value>,
+}
+
+/// Links of a job.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobLinks {
+    /// This job.
+    #[serde(rename = "self")]
+    pub self_: String,
+    /// Server-sent events.
+    pub events: String,
+    /// Cancel.
+    pub cancel: String,
+    /// Results (exist once `succeeded`).
+    pub mesh: String,
+    /// Quality (paper Tables 1–2).
+    pub quality: String,
+    /// Registration report.
+    pub registration: String,
+    /// Overlap (when both masks were given).
+    pub overlap: String,
+    /// Dense displacement (NIfTI).
+    pub displacement: String,
+    /// Warped atlas (NIfTI).
+    pub warped_atlas: String,
+    /// Preview PNG.
+    pub preview: String,
+}
+
+/// A job as the API shows it.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobView {
+    /// Job id.
+    pub id: String,
+    /// State.
+    pub state: JobState,
+    /// Priority.
+    pub priority: Priority,
+    /// Client label.
+    pub label: Option<String>,
+    /// Atlas.
+    pub atlas_id: String,
+    /// Subject volume.
+    pub subject_volume_id: String,
+    /// Subject mask volume.
+    pub subject_mask_volume_id: Option<String>,
+    /// Preset (`tongue` or `lung`).
+    #[schema(value_type = String)]
+    pub preset: Preset,
+    /// Times started (a crashed worker's job is started again).
+    pub attempts: u64,
+    /// Where it is.
+    pub progress: Progress,
+    /// Why it failed.
+    pub error: Option<JobFailure>,
+    /// A client asked to cancel.
+    pub cancel_requested: bool,
+    /// Seconds spent.
+    pub timings: JobTimings,
+    /// Key figures once succeeded (Jacobian, quality, repair, overlap).
+    #[schema(value_type = Object)]
+    pub summary: Option<serde_json::Value>,
+    /// Created (RFC 3339).
+    pub created_at: String,
+    /// Last started.
+    pub started_at: Option<String>,
+    /// Ended.
+    pub finished_at: Option<String>,
+    /// Where to go next.
+    pub links: JobLinks,
+}
+
+impl JobView {
+    /// The view of a record.
+    pub fn of(j: &JobRecord) -> Self {
+        let base = format!("/v1/jobs/{}", j.id);
+        let now = now_ms();
+        let secs = |a: i64, b: i64| Some((b - a).max(0) as f64 / 1000.0);
+        let queued_seconds = match (j.state, j.started_ms) {
+            (JobState::Queued, None) => secs(j.created_ms, now),
+            (_, Some(s)) => secs(j.created_ms, s),
+            _ => None,
+        };
+        let run_seconds = match (j.started_ms, j.finished_ms, j.state) {
+            (Some(s), Some(f), _) => secs(s, f),
+            (Some(s), None, JobState::Running) => secs(s, now),
+            _ => None,
+        };
+        let steps = j.summary.as_ref().and_then(|s| s.get("timings")).map(|t| {
+            let mut m = serde_json::Map::new();
+            for pair in t.as_array().into_iter().flatten() {
+                if let (Some(k), Some(v)) = (pair.get(0).and_then(|k| k.as_str()), pair.get(1)) {
+                    m.insert(k.to_string(), v.clone());
+                }
+            }
+            serde_json::Value::Object(m)
+        });
+        JobView {
+            id: j.id.clone(),
+            state: j.state,
+            priority: j.priority,
+            label: j.spec.label.clone(),
+            atlas_id: j.spec.atlas_id.clone(),
+            subject_volume_id: j.spec.subject_volume_id.clone(),
+            subject_mask_volume_id: j.spec.subject_mask_volume_id.clone(),
+            preset: j.spec.preset,
+            attempts: j.attempts,
+            progress: j.progress.clone(),
+            error: j.error.clone(),
+            cancel_requested: j.cancel_requested,
+            timings: JobTimings { queued_seconds, run_seconds, steps },
+            summary: j.summary.clone(),
+            created_at: rfc3339(j.created_ms),
+            started_at: j.started_ms.map(rfc3339),
+            finished_at: j.finished_ms.map(rfc3339),
+            links: JobLinks {
+                events: format!("{base}/events"),
+                cancel: format!("{base}/cancel"),
+                mesh: format!("{base}/mesh?format=vtk"),
+                quality: format!("{base}/quality"),
+                registration: format!("{base}/registration"),
+                overlap: format!("{base}/overlap"),
+                displacement: format!("{base}/displacement"),
+                warped_atlas: format!("{base}/warped-atlas"),
+                preview: format!("{base}/preview.png?plane=sagittal"),
+                self_: base,
+            },
+        }
+    }
+}
+
+/// A page of jobs.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobList {
+    /// Newest first.
+    pub jobs: Vec<JobView>,
+    /// Pass as `cursor` for the next page; absent on the last page.
+    pub next_cursor: Option<String>,
+}
+
+/// Filters of `GET /v1/jobs`.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct JobQuery {
+    /// Only jobs in this state.
+    pub state: Option<JobState>,
+    /// Page size, 1–200 (default 50).
+    pub limit: Option<u32>,
+    /// The `next_cursor` of the previous page.
+    pub cursor: Option<String>,
+}
+
+/// Create a job.
+///
+/// The job is recorded before the answer, so it survives a crash from the moment the 202 is sent.
+/// With an `Idempotency-Key` header, a repeated request returns the job the first one made.
+#[utoipa::path(post, path = "/v1/jobs", tag = "jobs",
+    request_body = CreateJob,
+    params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries of this request safe")),
+    responses(
+        (status = 202, description = "Queued (or the job an earlier request with this key made)", body = JobView,
+         headers(("Location" = String, description = "The job's URL"))),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "Unknown atlas or volume", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Idempotency key reused with another body", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid parameters or callback URL", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Queue full; see Retry-After", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn create(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> ApiResult<Response> {
+    let req: CreateJob = serde_json::from_slice(&body).map_err(|e| ApiError::InvalidRequest(format!("job request: {e}")))?;
+    let request_hash = hex(&Sha256::digest(&body));
+    let key = headers.get("idempotency-key").map(|v| v.to_str().map(str::to_string));
+    let key = match key {
+        Some(Ok(k)) if !k.is_empty() && k.len() <= 200 => Some(k),
+        Some(_) => return Err(ApiError::InvalidRequest("Idempotency-Key must be 1–200 visible ASCII characters".into())),
+        None => None,
+    };
+    let atlas = state
+        .repo
+        .atlas(&tenant.0, &req.atlas_id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound { what: "atlas", id: req.atlas_id.clone() })?;
+    for id in std::iter::once(&req.subject_volume_id).chain(req.subject_mask_volume_id.iter()) {
+        if state.repo.volume(&tenant.0, id).await?.is_none() {
+            return Err(ApiError::NotFound { what: "volume", id: id.clone() });
+        }
+    }
+    let preset = req.preset.unwrap_or(atlas.info.default_preset);
+    let mut params = RegistrationParams::preset(preset);
+    for patch in [atlas.info.default_params.as_ref().filter(|_| req.params.is_none()), req.params.as_ref()].into_iter().flatten() {
+        params = crate::cli::register::apply_override(&params, patch).map_err(ApiError::InvalidParams)?;
+    }
+    params.validate().map_err(ApiError::InvalidParams)?;
+    if let Some(url) = &req.callback_url {
+        if !url.starts_with("http://") || url.len() > 2000 || reqwest::Url::parse(url).is_err() {
+            return Err(ApiError::InvalidParams(format!(
+                "callback_url '{}' must be an http:// URL (https is not built into this server; put a TLS proxy in front)",
+                url.chars().take(100).collect::<String>()
+            )));
+        }
+    }
+    if req.label.as_ref().is_some_and(|l| l.chars().count() > 200) {
+        return Err(ApiError::InvalidParams("label must be at most 200 characters".into()));
+    }
+    let job = JobRecord {
+        id: format!("job_{}", uuid::Uuid::new_v4().simple()),
+        tenant: tenant.0.clone(),
+        state: JobState::Queued,
+        priority: req.priority.unwrap_or_default(),
+        spec: JobSpec {
+            atlas_id: req.atlas_id,
+            subject_volume_id: req.subject_volume_id,
+            subject_mask_volume_id: req.subject_mask_volume_id,
+            preset,
+            params,
+            callback_url: req.callback_url,
+            label: req.label,
+        },
+        idempotency_key: key,
+        request_hash: request_hash.clone(),
+        attempts: 0,
+        max_attempts: state.config.max_attempts,
+        lease_owner: None,
+        lease_until_ms: None,
+        not_before_ms: 0,
+        cancel_requested: false,
+        progress: Progress { stage: "queued".into(), ..Progress::default() },
+        summary: None,
+        error: None,
+        created_ms: now_ms(),
+        started_ms: None,
+        finished_ms: None,
+    };
+    let job = match state.repo.insert_job(&job, state.config.max_queued_jobs).await? {
+        Inserted::Created(j) => {
+            tracing::info!(job = %j.id, "job queued");
+            state.job_notify.notify_one();
+            j
+        }
+        Inserted::Existing(j) if j.request_hash == request_hash => j,
+        Inserted::Existing(_) => {
+            return Err(ApiError::Conflict("this Idempotency-Key was used with another request body".into()))
+        }
+        Inserted::QueueFull => {
+            return Err(ApiError::QueueFull { limit: state.config.max_queued_jobs, retry_after_s: 30 })
+        }
+    };
+    let view = JobView::of(&job);
+    let mut resp = (StatusCode::ACCEPTED, Json(&view)).into_response();
+    if let Ok(v) = HeaderValue::from_str(&view.links.self_) {
+        resp.headers_mut().insert(header::LOCATION, v);
+    }
+    Ok(resp)
+}
+
+/// List jobs.
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobQuery),
+    responses(
+        (status = 200, description = "A page of the tenant's jobs, newest first", body = JobList),
+        (status = 400, description = "Bad filter", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn list(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    query: Result<Query<JobQuery>, axum::extract::rejection::QueryRejection>,
+) -> ApiResult<Json<JobList>> {
+    let Query(q) = query.map_err(|e| ApiError::InvalidRequest(e.body_text()))?;
+    let limit = q.limit.unwrap_or(50);
+    if !(1..=200).contains(&limit) {
+        return Err(ApiError::InvalidRequest("limit must be 1 to 200".into()));
+    }
+    let jobs = state.repo.jobs(&tenant.0, q.state, q.cursor.as_deref(), limit + 1).await?;
+    let more = jobs.len() > limit as usize;
+    let jobs: Vec<JobRecord> = jobs.into_iter().take(limit as usize).collect();
+    let next_cursor = if more { jobs.last().map(|j| format!("{}:{}", j.created_ms, j.id)) } else { None };
+    Ok(Json(JobList { jobs: jobs.iter().map(JobView::of).collect(), next_cursor }))
+}
+
+/// Read a job.
+#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses(
+        (status = 200, description = "The job", body = JobView),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
+    let j = state.repo.job(&tenant.0, &id).await?.ok_or(ApiError::NotFound { what: "job", id })?;
+    Ok(Json(JobView::of(&j)))
+}
+
+/// Cancel a job.
+///
+/// A queued job is cancelled at once; a running one stops within one MRF cycle.
+#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses(
+        (status = 202, description = "Cancelled, or cancellation requested", body = JobView),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The job has already ended", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn cancel(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<(StatusCode, Json<JobView>)> {
+    let j = state.repo.job(&tenant.0, &id).await?.ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
+    if j.state.is_terminal() {
+        return Err(ApiError::Conflict(format!("job '{id}' has already {}", j.state.as_str())));
+    }
+    let j = state.repo.request_cancel(&tenant.0, &id, now_ms()).await?.ok_or(ApiError::NotFound { what: "job", id: id.clone() })?;
+    if let Ok(m) = state.cancels.lock() {
+        if let Some(flag) = m.get(&id) {
+            flag.store(true, Ordering::Relaxed);
+        }
+    }
+    if j.state == JobState::Cancelled {
+        crate::service::jobs::callback::after_end(&state, &id).await;
+    }
+    Ok((StatusCode::ACCEPTED, Json(JobView::of(&j))))
+}
+
+/// Follow a job (server-sent events).
+///
+/// An event `job` with the job's JSON each time its state or progress changes; the stream ends
+/// after the event of the final state.
+#[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses(
+        (status = 200, description = "`text/event-stream` of `job` events", content_type = "text/event-stream", body = String),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn events(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+) -> ApiResult<Sse<impl futures_util::Stream<Item = Result<Event, Infallible>>>> {
+    state.repo.job(&tenant.0, &id).await?.ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
+    let stream = async_stream(state, tenant.0, id);
+    Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+}
+
+fn async_stream(state: AppState, tenant: String, id: String) -> impl futures_util::Stream<Item = Result<Event, Infallible>> {
+    // Poll the store: works the same when the worker is another process.
+    futures_util::stream::unfold((state, tenant, id, String::new(), false), |(state, tenant, id, last, done)| async move {
+        if done {
+            return None;
+        }
+        loop {
+            let job = match state.repo.job(&tenant, &id).await {
+                Ok(Some(j)) => j,
+                _ => return None,
+            };
+            let view = JobView::of(&job);
+            let key = format!("{:?}{:?}{}", job.state, job.progress, job.attempts);
+            if key != last {
+                let data = serde_json::to_string(&view).unwrap_or_default();
+                let ev = Event::default().event("job").data(data);
+                return Some((Ok(ev), (state, tenant, id, key, job.state.is_terminal())));
+            }
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        }
+    })
+}

@@ -1,0 +1,77 @@
+//! The HTTP routes, one file per resource, and the router that wires them with their layers.
+
+pub mod atlases;
+pub mod jobs;
+pub mod ops;
+pub mod results;
+pub mod volumes;
+
+use std::time::{Duration, Instant};
+
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request};
+use axum::middleware::Next;
+use axum::response::Response;
+use axum::routing::{get, post};
+use axum::Router;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::trace::TraceLayer;
+
+use super::error::ApiError;
+use super::AppState;
+
+/// The application router.
+pub fn router(state: AppState) -> Router {
+    let uploads = Router::new()
+        .route("/v1/volumes", post(volumes::upload))
+        .route("/v1/atlases", post(atlases::upload).get(atlases::list))
+        .layer(DefaultBodyLimit::disable());
+    let api = Router::new()
+        .route("/v1/volumes/{id}", get(volumes::get).delete(volumes::delete))
+        .route("/v1/atlases/{id}", get(atlases::get))
+        .route("/v1/jobs", post(jobs::create).get(jobs::list))
+        .route("/v1/jobs/{id}", get(jobs::get))
+        .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
+        .route("/v1/jobs/{id}/events", get(jobs::events))
+        .route("/v1/jobs/{id}/mesh", get(results::mesh))
+        .route("/v1/jobs/{id}/quality", get(results::quality))
+        .route("/v1/jobs/{id}/registration", get(results::registration))
+        .route("/v1/jobs/{id}/overlap", get(results::overlap))
+        .route("/v1/jobs/{id}/displacement", get(results::displacement))
+        .route("/v1/jobs/{id}/warped-atlas", get(results::warped_atlas))
+        .route("/v1/jobs/{id}/preview.png", get(results::preview))
+        .route("/healthz", get(ops::healthz))
+        .route("/readyz", get(ops::readyz))
+        .route("/metrics", get(ops::metrics))
+        .route("/openapi.json", get(ops::openapi));
+    let docs = utoipa_swagger_ui::SwaggerUi::new("/docs").url("/docs/openapi.json", super::openapi::document());
+    Router::new()
+        .merge(uploads)
+        .merge(api)
+        .merge(docs)
+        .fallback(|| async { ApiError::NoRoute })
+        .with_state(state)
+        .layer(axum::middleware::from_fn(record_latency))
+        .layer(CatchPanicLayer::custom(|_| {
+            axum::response::IntoResponse::into_response(ApiError::Internal("handler panicked".into()))
+        }))
+        .layer(TraceLayer::new_for_http().make_span_with(|req: &Request| {
+            // Method and path only: query strings and headers may carry identifiers.
+            tracing::info_span!("http", method = %req.method(), path = %req.uri().path())
+        }))
+        .layer(PropagateRequestIdLayer::x_request_id())
+        .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
+        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(Duration::from_secs(3600)))
+}
+
+/// HTTP latency per route template and status.
+async fn record_latency(req: Request, next: Next) -> Response {
+    let route = req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
+    let method = req.method().to_string();
+    let t = Instant::now();
+    let resp = next.run(req).await;
+    metrics::histogram!("atlasmorph_http_request_duration_seconds",
+        "method" => method, "route" => route, "status" => resp.status().as_u16().to_string())
+    .record(t.elapsed().as_secs_f64());
+    resp
+}

@@ -1,0 +1,70 @@
+//! Operations: liveness, readiness, Prometheus metrics, the OpenAPI document.
+
+use std::sync::atomic::Ordering;
+
+use axum::extract::State;
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::service::error::{ApiError, ApiResult, Problem};
+use crate::service::AppState;
+
+/// A health answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Health {
+    /// `ok`.
+    pub status: String,
+    /// Software version.
+    pub version: String,
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/healthz", tag = "operations",
+    responses((status = 200, description = "Alive", body = Health),
+              (status = 500, description = "Never sent by a live process", body = Problem, content_type = "application/problem+json")))]
+pub async fn healthz() -> Json<Health> {
+    Json(Health { status: "ok".into(), version: env!("CARGO_PKG_VERSION").into() })
+}
+
+/// Readiness: the job store answers and the built-in atlas is in place.
+#[utoipa::path(get, path = "/readyz", tag = "operations",
+    responses((status = 200, description = "Ready", body = Health),
+              (status = 503, description = "Not ready yet, or the store is unreachable", body = Problem, content_type = "application/problem+json")))]
+pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
+    state.repo.ping().await.map_err(|e| ApiError::Unavailable(format!("job store unreachable: {e}")))?;
+    if !state.ready.load(Ordering::Relaxed) {
+        return Err(ApiError::Unavailable("the built-in atlas is still being prepared".into()));
+    }
+    Ok(Json(Health { status: "ok".into(), version: env!("CARGO_PKG_VERSION").into() }))
+}
+
+/// Prometheus metrics: queue depth, jobs by state, job and stage durations, HTTP latency.
+#[utoipa::path(get, path = "/metrics", tag = "operations",
+    responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String),
+              (status = 503, description = "The job store is unreachable", body = Problem, content_type = "application/problem+json")))]
+pub async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
+    let counts = state.repo.job_counts().await.map_err(|e| ApiError::Unavailable(e.to_string()))?;
+    for (s, n) in counts {
+        metrics::gauge!("atlasmorph_jobs", "state" => s.as_str()).set(n as f64);
+        if s == crate::service::store::JobState::Queued {
+            metrics::gauge!("atlasmorph_queue_depth").set(n as f64);
+        }
+    }
+    let mut resp = (StatusCode::OK, state.metrics.render()).into_response();
+    resp.headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"));
+    Ok(resp)
+}
+
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = "operations",
+    responses((status = 200, description = "OpenAPI 3.1 document", body = Object),
+              (status = 500, description = "Never sent", body = Problem, content_type = "application/problem+json")))]
+pub async fn openapi() -> Response {
+    let mut resp = crate::service::openapi::document_json().into_response();
+    resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/json"));
+    resp
+}

@@ -1,0 +1,200 @@
+//! A succeeded job's results, streamed from the blob store (409 while the job has not succeeded).
+
+use axum::body::Body;
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderValue};
+use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
+use utoipa::IntoParams;
+
+use super::volumes::blocking;
+use crate::io::mesh_formats::{read_mesh, write_mesh, ReadOptions};
+use crate::preview::Plane;
+use crate::service::auth::Tenant;
+use crate::service::error::{ApiError, ApiResult, Problem};
+use crate::service::store::JobState;
+use crate::service::upload::ScratchDir;
+use crate::service::AppState;
+
+async fn succeeded(state: &AppState, tenant: &Tenant, id: &str) -> ApiResult<()> {
+    let j = state
+        .repo
+        .job(&tenant.0, id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound { what: "job", id: id.to_string() })?;
+    if j.state != JobState::Succeeded {
+        return Err(ApiError::NotFinished { state: j.state.as_str().into() });
+    }
+    Ok(())
+}
+
+async fn send(state: &AppState, key: &str, content_type: &'static str, filename: Option<&str>) -> ApiResult<Response> {
+    let Some((len, reader)) = state.blobs.open(key).await? else {
+        return Err(ApiError::NoSuchResult(format!("this job has no {}", key.rsplit('/').next().unwrap_or(key))));
+    };
+    let body = Body::from_stream(tokio_util::io::ReaderStream::with_capacity(reader, 256 * 1024));
+    let mut resp = body.into_response();
+    let h = resp.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(len));
+    if let Some(name) = filename {
+        if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{name}\"")) {
+            h.insert(header::CONTENT_DISPOSITION, v);
+        }
+    }
+    Ok(resp)
+}
+
+/// Mesh format of a download.
+#[derive(Debug, Clone, Copy, Deserialize, utoipa::ToSchema, Default, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum MeshDownload {
+    /// VTK legacy.
+    #[default]
+    Vtk,
+    /// VTK XML unstructured grid.
+    Vtu,
+    /// Gmsh 4.1.
+    Msh,
+    /// Abaqus.
+    Inp,
+    /// FEBio 4.
+    Feb,
+    /// atlasmorph JSON.
+    Json,
+}
+
+impl MeshDownload {
+    fn ext(self) -> &'static str {
+        match self {
+            MeshDownload::Vtk => "vtk",
+            MeshDownload::Vtu => "vtu",
+            MeshDownload::Msh => "msh",
+            MeshDownload::Inp => "inp",
+            MeshDownload::Feb => "feb",
+            MeshDownload::Json => "json",
+        }
+    }
+    fn content_type(self) -> &'static str {
+        match self {
+            MeshDownload::Vtu | MeshDownload::Feb => "application/xml",
+            MeshDownload::Json => "application/json",
+            _ => "text/plain; charset=utf-8",
+        }
+    }
+}
+
+/// `?format=` of the mesh download.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct MeshQuery {
+    /// `vtk` (default), `vtu`, `msh`, `inp`, `feb` or `json`.
+    pub format: Option<MeshDownload>,
+}
+
+/// `?plane=` of the preview.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct PreviewQuery {
+    /// `sagittal` (default), `coronal` or `axial`.
+    #[param(value_type = Option<String>)]
+    pub plane: Option<Plane>,
+}
+
+/// The morphed FE mesh.
+///
+/// In the subject's LPS frame (mm), with the atlas' element sets, fibres, cell data and per-element
+/// quality arrays.
+#[utoipa::path(get, path = "/v1/jobs/{id}/mesh", tag = "results",
+    params(("id" = String, Path, description = "Job id"), MeshQuery),
+    responses(
+        (status = 200, description = "The mesh file", content_type = "application/octet-stream", body = String),
+        (status = 400, description = "Unknown format", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The job has not succeeded", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn mesh(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+    query: Result<Query<MeshQuery>, axum::extract::rejection::QueryRejection>,
+) -> ApiResult<Response> {
+    let Query(q) = query.map_err(|_| {
+        ApiError::InvalidRequest("format must be one of vtk, vtu, msh, inp, feb, json".into())
+    })?;
+    succeeded(&state, &tenant, &id).await?;
+    let format = q.format.unwrap_or_default();
+    let key = format!("results/{id}/mesh.{}", format.ext());
+    if format != MeshDownload::Vtk && state.blobs.local_path(&key).await?.is_none() {
+        // Converted once from the stored VTK, then kept.
+        let src = state
+            .blobs
+            .local_path(&format!("results/{id}/mesh.vtk"))
+            .await?
+            .ok_or_else(|| ApiError::NoSuchResult("this job has no mesh".into()))?;
+        let scratch = ScratchDir::new(&state.blobs.scratch())?;
+        let out = scratch.0.join(format!("mesh.{}", format.ext()));
+        let out2 = out.clone();
+        blocking(move || {
+            let m = read_mesh(&src, &ReadOptions::default()).map_err(|e| ApiError::Internal(e.to_string()))?;
+            write_mesh(&out2, &m).map_err(|e| ApiError::Internal(e.to_string()))
+        })
+        .await?;
+        state.blobs.put_file(&key, &out).await?;
+    }
+    let name = format!("{id}.{}", format.ext());
+    send(&state, &key, format.content_type(), Some(&name)).await
+}
+
+macro_rules! result_route {
+    ($fn:ident, $path:literal, $file:literal, $ct:literal, $doc:literal, $what:literal) => {
+        #[doc = $doc]
+        #[utoipa::path(get, path = $path, tag = "results",
+            params(("id" = String, Path, description = "Job id")),
+            responses(
+                (status = 200, description = $what, content_type = $ct, body = String),
+                (status = 404, description = "No such job, or the job has no such result", body = Problem, content_type = "application/problem+json"),
+                (status = 409, description = "The job has not succeeded", body = Problem, content_type = "application/problem+json"),
+            ))]
+        pub async fn $fn(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<Response> {
+            succeeded(&state, &tenant, &id).await?;
+            send(&state, &format!("results/{id}/{}", $file), $ct, None).await
+        }
+    };
+}
+
+result_route!(quality, "/v1/jobs/{id}/quality", "quality.json", "application/json",
+    "Quality of the morphed mesh (paper Tables 1–2; the JSON of `atlasmorph quality --json`).", "Quality summary");
+result_route!(registration, "/v1/jobs/{id}/registration", "registration.json", "application/json",
+    "The registration report: parameters, per-cycle MRF energies and bounds, Jacobian, timings.", "Registration report");
+result_route!(overlap, "/v1/jobs/{id}/overlap", "overlap.json", "application/json",
+    "Overlap of the warped atlas mask with the subject mask (Dice, Jaccard, Hausdorff, mean surface distance, mm).", "Overlap figures (only when both masks were given)");
+result_route!(displacement, "/v1/jobs/{id}/displacement", "displacement.nii.gz", "application/gzip",
+    "The dense displacement T(x) − x on the subject grid (NIfTI, intent 1007 vector, LPS mm).", "NIfTI displacement field");
+result_route!(warped_atlas, "/v1/jobs/{id}/warped-atlas", "warped_atlas.nii.gz", "application/gzip",
+    "The atlas image warped onto the subject grid (NIfTI float32).", "NIfTI image");
+
+/// A preview PNG: a subject slice with the morphed mesh's outline (like the paper's Fig. 7).
+#[utoipa::path(get, path = "/v1/jobs/{id}/preview.png", tag = "results",
+    params(("id" = String, Path, description = "Job id"), PreviewQuery),
+    responses(
+        (status = 200, description = "PNG image", content_type = "image/png", body = String),
+        (status = 400, description = "Unknown plane", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The job has not succeeded", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn preview(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+    query: Result<Query<PreviewQuery>, axum::extract::rejection::QueryRejection>,
+) -> ApiResult<Response> {
+    let Query(q) = query.map_err(|_| ApiError::InvalidRequest("plane must be sagittal, coronal or axial".into()))?;
+    succeeded(&state, &tenant, &id).await?;
+    let plane = match q.plane.unwrap_or(Plane::Sagittal) {
+        Plane::Sagittal => "sagittal",
+        Plane::Coronal => "coronal",
+        Plane::Axial => "axial",
+    };
+    send(&state, &format!("results/{id}/preview_{plane}.png"), "image/png", None).await
+}

@@ -1,0 +1,142 @@
+//! What the service stores, behind two small traits: [`Repo`] (metadata: tokens, volumes, atlases,
+//! jobs and their leases) and [`BlobStore`] (bytes: images, meshes, results). The embedded default
+//! is SQLite + a local folder; PostgreSQL is the same [`sql::SqlRepo`] with another URL.
+
+pub mod blob;
+pub mod records;
+pub mod sql;
+
+use std::path::{Path, PathBuf};
+use std::pin::Pin;
+
+use async_trait::async_trait;
+use tokio::io::AsyncRead;
+
+pub use records::*;
+
+/// Errors of the stores (all internal to the client: mapped to 500 / 503).
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The database refused or failed.
+    #[error("database: {0}")]
+    Database(#[from] sqlx::Error),
+    /// Migrations failed.
+    #[error("database migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    /// A blob operation failed.
+    #[error("blob {key}: {source}")]
+    Blob { key: String, source: std::io::Error },
+    /// A stored row does not decode (a bug or a foreign writer).
+    #[error("stored record {0} is corrupt: {1}")]
+    Corrupt(String, String),
+    /// A blob key that names no safe path.
+    #[error("invalid blob key '{0}'")]
+    BadKey(String),
+}
+
+/// What inserting a job did.
+#[derive(Debug)]
+pub enum Inserted {
+    /// The job was recorded.
+    Created(JobRecord),
+    /// A job with this tenant's idempotency key exists (returned as it is now).
+    Existing(JobRecord),
+    /// The queue already holds its limit of waiting jobs.
+    QueueFull,
+}
+
+/// What a heartbeat found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Heartbeat {
+    /// The lease was extended.
+    Held {
+        /// A client asked to cancel.
+        cancel_requested: bool,
+    },
+    /// The lease is no longer this worker's (expired and taken, or the job ended).
+    Lost,
+}
+
+/// How a worker ends a job it holds.
+#[derive(Debug, Clone)]
+pub enum Finish {
+    /// Results are stored; the summary goes into the job.
+    Succeeded(serde_json::Value),
+    /// A permanent failure.
+    Failed(JobFailure),
+    /// Stopped on request.
+    Cancelled,
+    /// A transient failure: queue it again, not before `not_before_ms`.
+    Retry { failure: JobFailure, not_before_ms: i64 },
+}
+
+/// Metadata storage.
+#[async_trait]
+pub trait Repo: Send + Sync {
+    /// Whether the store answers.
+    async fn ping(&self) -> Result<(), StoreError>;
+    /// The tenant of a token hash (hex SHA-256 of the token).
+    async fn tenant_for_token(&self, hash: &str) -> Result<Option<String>, StoreError>;
+    /// Record a token hash for a tenant.
+    async fn add_token(&self, hash: &str, tenant: &str, name: &str) -> Result<(), StoreError>;
+    /// Whether any token exists.
+    async fn has_tokens(&self) -> Result<bool, StoreError>;
+
+    /// Record a volume.
+    async fn insert_volume(&self, v: &VolumeRecord) -> Result<(), StoreError>;
+    /// A tenant's volume.
+    async fn volume(&self, tenant: &str, id: &str) -> Result<Option<VolumeRecord>, StoreError>;
+    /// Delete a tenant's volume record; `false` when it did not exist.
+    async fn delete_volume(&self, tenant: &str, id: &str) -> Result<bool, StoreError>;
+    /// Whether a queued or running job uses the volume.
+    async fn volume_in_use(&self, id: &str) -> Result<bool, StoreError>;
+
+    /// Record an atlas (replacing one with the same id and tenant, for the built-in atlas).
+    async fn upsert_atlas(&self, a: &AtlasRecord) -> Result<(), StoreError>;
+    /// A tenant's atlas, or a built-in one.
+    async fn atlas(&self, tenant: &str, id: &str) -> Result<Option<AtlasRecord>, StoreError>;
+    /// A tenant's atlases and the built-in ones.
+    async fn atlases(&self, tenant: &str) -> Result<Vec<AtlasRecord>, StoreError>;
+
+    /// Record a queued job, unless its idempotency key exists or the queue is full.
+    async fn insert_job(&self, job: &JobRecord, max_queued: u64) -> Result<Inserted, StoreError>;
+    /// A tenant's job.
+    async fn job(&self, tenant: &str, id: &str) -> Result<Option<JobRecord>, StoreError>;
+    /// A job by id alone (workers).
+    async fn job_any_tenant(&self, id: &str) -> Result<Option<JobRecord>, StoreError>;
+    /// A page of a tenant's jobs, newest first, optionally of one state, after a cursor.
+    async fn jobs(&self, tenant: &str, state: Option<JobState>, after: Option<&str>, limit: u32)
+        -> Result<Vec<JobRecord>, StoreError>;
+    /// Ask to cancel: a queued job is cancelled at once, a running one is flagged.
+    async fn request_cancel(&self, tenant: &str, id: &str, now_ms: i64) -> Result<Option<JobRecord>, StoreError>;
+    /// Take the next job: queued (interactive first, oldest first) or running with an expired lease
+    /// and attempts left. Jobs whose lease expired with no attempts left are failed first.
+    async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError>;
+    /// Extend a lease.
+    async fn heartbeat(&self, id: &str, worker: &str, until_ms: i64) -> Result<Heartbeat, StoreError>;
+    /// Record progress of a held job.
+    async fn set_progress(&self, id: &str, worker: &str, p: &Progress) -> Result<(), StoreError>;
+    /// End a held job; `false` when the lease was lost (nothing changes).
+    async fn finish(&self, id: &str, worker: &str, how: &Finish, now_ms: i64) -> Result<bool, StoreError>;
+    /// Count of jobs per state.
+    async fn job_counts(&self) -> Result<Vec<(JobState, u64)>, StoreError>;
+}
+
+/// A readable blob.
+pub type BlobReader = Pin<Box<dyn AsyncRead + Send>>;
+
+/// Byte storage by key (`volumes/{id}/image.nii`, `results/{job}/mesh.vtk`, …).
+#[async_trait]
+pub trait BlobStore: Send + Sync {
+    /// Store a local file under `key`, taking it (the file is moved when possible).
+    async fn put_file(&self, key: &str, src: &Path) -> Result<(), StoreError>;
+    /// A local path holding the blob's bytes (a cached download for remote stores).
+    async fn local_path(&self, key: &str) -> Result<Option<PathBuf>, StoreError>;
+    /// Open a blob for streaming: its length and a reader; `None` when absent.
+    async fn open(&self, key: &str) -> Result<Option<(u64, BlobReader)>, StoreError>;
+    /// Delete every blob whose key starts with `prefix/`.
+    async fn delete_prefix(&self, prefix: &str) -> Result<(), StoreError>;
+    /// A scratch folder on local disk for uploads and job work (same file system as the store when
+    /// local, so puts are renames).
+    fn scratch(&self) -> PathBuf;
+}

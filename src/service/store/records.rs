@@ -1,0 +1,332 @@
+//! The records the service keeps, as the API shows them (JSON) and as the store holds them.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+/// A job's state. Transitions (the only ones [`JobState::can_become`] allows):
+/// `queued → running → succeeded | failed | cancelled`, `running → queued` (retry after a
+/// transient failure or an expired lease), `queued → cancelled`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    /// Waiting for a worker.
+    Queued,
+    /// A worker holds it.
+    Running,
+    /// Results are stored.
+    Succeeded,
+    /// Ended with an error.
+    Failed,
+    /// Stopped on request.
+    Cancelled,
+}
+
+impl JobState {
+    /// Every state.
+    pub const ALL: [JobState; 5] =
+        [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled];
+
+    /// The stored name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+
+    /// Parse a stored name.
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+
+    /// Whether the job has ended.
+    pub fn is_terminal(self) -> bool {
+        matches!(self, JobState::Succeeded | JobState::Failed | JobState::Cancelled)
+    }
+
+    /// The state machine.
+    pub fn can_become(self, next: JobState) -> bool {
+        use JobState::*;
+        matches!(
+            (self, next),
+            (Queued, Running) | (Queued, Cancelled) | (Running, Succeeded) | (Running, Failed)
+                | (Running, Cancelled) | (Running, Queued) | (Running, Running)
+        )
+    }
+}
+
+/// Which jobs go first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Priority {
+    /// A user is waiting (surgical planning): ahead of every batch job.
+    #[default]
+    Interactive,
+    /// Overnight batches.
+    Batch,
+}
+
+impl Priority {
+    /// Sort key: lower runs first.
+    pub fn rank(self) -> i64 {
+        match self {
+            Priority::Interactive => 0,
+            Priority::Batch => 1,
+        }
+    }
+
+    /// From the sort key.
+    pub fn from_rank(r: i64) -> Self {
+        if r == 0 {
+            Priority::Interactive
+        } else {
+            Priority::Batch
+        }
+    }
+}
+
+/// Where a running job is.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Progress {
+    /// Named step: `loading`, `affine`, `ffd`, `morph`, `storing`, `done`.
+    pub stage: String,
+    /// FFD level (0-based) within its stage, when in `ffd`.
+    pub level: usize,
+    /// Cycle within the level, when in `ffd`.
+    pub cycle: usize,
+    /// Fraction of the whole job done, 0–1.
+    pub fraction: f64,
+}
+
+/// Why a job failed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobFailure {
+    /// Stable code (`invalid_input`, `registration_failed`, `internal_panic`, `lease_expired`, …).
+    pub code: String,
+    /// What happened.
+    pub message: String,
+}
+
+/// A volume as the API shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct VolumeInfo {
+    /// Volume id.
+    pub id: String,
+    /// Stored shape (all dimensions; the first three are i, j, k).
+    pub shape: Vec<usize>,
+    /// Voxel spacing along i, j, k (mm).
+    pub spacing: [f64; 3],
+    /// Voxel index → LPS world (mm), row-major 4×4.
+    pub affine_lps: [[f64; 4]; 4],
+    /// DICOM Modality (absent for NIfTI).
+    pub modality: Option<String>,
+    /// DICOM SeriesInstanceUID (absent for NIfTI).
+    pub series_instance_uid: Option<String>,
+    /// `nifti` or `dicom`.
+    pub format: String,
+    /// SHA-256 (hex) of the uploaded bytes (for DICOM, of the whole upload).
+    pub sha256: String,
+    /// Bytes uploaded.
+    pub bytes: u64,
+    /// When it was stored (RFC 3339, UTC).
+    pub created_at: String,
+}
+
+/// A stored volume.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VolumeRecord {
+    /// The API view.
+    pub info: VolumeInfo,
+    /// Owner.
+    pub tenant: String,
+    /// Blob key of the image (a NIfTI file).
+    pub blob_key: String,
+}
+
+/// An atlas as the API shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct AtlasInfo {
+    /// Atlas id (`demo-tongue` for the built-in one).
+    pub id: String,
+    /// Name.
+    pub name: String,
+    /// Free text.
+    pub description: String,
+    /// Mesh nodes.
+    pub nodes: usize,
+    /// Mesh elements.
+    pub elements: usize,
+    /// Elements per kind (`hexahedron`: 946, …).
+    pub element_kinds: std::collections::BTreeMap<String, usize>,
+    /// Element sets (muscles) carried by the mesh.
+    pub element_sets: Vec<String>,
+    /// Whether a mask is stored with the atlas.
+    pub has_mask: bool,
+    /// The atlas image's grid.
+    pub image_shape: [usize; 3],
+    /// The atlas image's spacing (mm).
+    pub image_spacing: [f64; 3],
+    /// Preset used when a job names none (`tongue` or `lung`).
+    #[schema(value_type = String)]
+    pub default_preset: crate::registration::params::Preset,
+    /// Parameter override applied when a job gives none.
+    #[schema(value_type = Object)]
+    pub default_params: Option<serde_json::Value>,
+    /// Built into the service (visible to every tenant, read-only).
+    pub builtin: bool,
+    /// When it was stored (RFC 3339, UTC).
+    pub created_at: String,
+}
+
+/// A stored atlas.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AtlasRecord {
+    /// The API view.
+    pub info: AtlasInfo,
+    /// Owner (`*` for built-in atlases).
+    pub tenant: String,
+}
+
+impl AtlasRecord {
+    /// Blob key of the atlas image (NIfTI float32).
+    pub fn image_key(&self) -> String {
+        format!("atlases/{}/{}/image.nii", self.tenant_dir(), self.info.id)
+    }
+    /// Blob key of the mesh (atlasmorph JSON, LPS mm).
+    pub fn mesh_key(&self) -> String {
+        format!("atlases/{}/{}/mesh.json", self.tenant_dir(), self.info.id)
+    }
+    /// Blob key of the mask (NIfTI).
+    pub fn mask_key(&self) -> String {
+        format!("atlases/{}/{}/mask.nii", self.tenant_dir(), self.info.id)
+    }
+    fn tenant_dir(&self) -> String {
+        if self.tenant == "*" {
+            "builtin".into()
+        } else {
+            super::blob::key_safe(&self.tenant)
+        }
+    }
+}
+
+/// What a client asked for, resolved and validated (stored with the job).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobSpec {
+    /// Atlas id.
+    pub atlas_id: String,
+    /// Subject volume id.
+    pub subject_volume_id: String,
+    /// Subject mask volume id.
+    pub subject_mask_volume_id: Option<String>,
+    /// Preset named (or the atlas default).
+    pub preset: crate::registration::params::Preset,
+    /// The full parameters the job runs with.
+    pub params: crate::registration::params::RegistrationParams,
+    /// Callback URL.
+    pub callback_url: Option<String>,
+    /// Client label.
+    pub label: Option<String>,
+}
+
+/// A stored job.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobRecord {
+    /// Job id.
+    pub id: String,
+    /// Owner.
+    pub tenant: String,
+    /// State.
+    pub state: JobState,
+    /// Priority.
+    pub priority: Priority,
+    /// The resolved request.
+    pub spec: JobSpec,
+    /// Client idempotency key.
+    pub idempotency_key: Option<String>,
+    /// SHA-256 of the request body (to tell a reused key with another body).
+    pub request_hash: String,
+    /// Times started.
+    pub attempts: u64,
+    /// Most starts.
+    pub max_attempts: u64,
+    /// Worker holding the lease.
+    pub lease_owner: Option<String>,
+    /// Lease end (Unix ms).
+    pub lease_until_ms: Option<i64>,
+    /// Not to be started before (Unix ms; retry back-off).
+    pub not_before_ms: i64,
+    /// A client asked to cancel.
+    pub cancel_requested: bool,
+    /// Progress.
+    pub progress: Progress,
+    /// The summary of a succeeded job (`registration.json` without the per-cycle list).
+    pub summary: Option<serde_json::Value>,
+    /// Why it failed (or the last transient failure).
+    pub error: Option<JobFailure>,
+    /// Created (Unix ms).
+    pub created_ms: i64,
+    /// Last started (Unix ms).
+    pub started_ms: Option<i64>,
+    /// Ended (Unix ms).
+    pub finished_ms: Option<i64>,
+}
+
+/// Unix time in milliseconds.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+/// RFC 3339 (UTC, milliseconds) of a Unix time in ms.
+pub fn rfc3339(ms: i64) -> String {
+    let secs = ms.div_euclid(1000);
+    let milli = ms.rem_euclid(1000);
+    let days = secs.div_euclid(86_400);
+    let tod = secs.rem_euclid(86_400);
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{milli:03}Z",
+        tod / 3600,
+        (tod % 3600) / 60,
+        tod % 60
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rfc3339_of_known_instants() {
+        assert_eq!(rfc3339(0), "1970-01-01T00:00:00.000Z");
+        assert_eq!(rfc3339(951_782_400_123), "2000-02-29T00:00:00.123Z");
+        assert_eq!(rfc3339(1_796_774_400_000), "2026-12-09T00:00:00.000Z");
+    }
+
+    #[test]
+    fn state_machine_allows_only_the_documented_moves() {
+        use JobState::*;
+        assert!(Queued.can_become(Running));
+        assert!(Running.can_become(Queued));
+        assert!(!Succeeded.can_become(Running));
+        assert!(!Cancelled.can_become(Queued));
+        assert!(!Queued.can_become(Succeeded));
+        for s in JobState::ALL {
+            assert_eq!(JobState::parse(s.as_str()), Some(s));
+        }
+    }
+}

@@ -1,0 +1,413 @@
+//! [`Repo`] on SQL through sqlx's `Any` driver: SQLite (the embedded default, WAL) or PostgreSQL
+//! (many API and worker processes; jobs are claimed with `FOR UPDATE SKIP LOCKED`). One schema and
+//! one set of statements serve both; only the claim's row lock differs.
+
+use async_trait::async_trait;
+use sqlx::any::{AnyPoolOptions, AnyRow};
+use sqlx::{AnyPool, Executor, Row};
+
+use super::*;
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+
+/// The SQL job store.
+pub struct SqlRepo {
+    pool: AnyPool,
+    postgres: bool,
+}
+
+const JOB_COLUMNS: &str = "id, tenant, state, priority, spec, idempotency_key, request_hash, attempts, \
+    max_attempts, lease_owner, lease_until, not_before, cancel_requested, progress, summary, error, \
+    created_at, started_at, finished_at";
+
+impl SqlRepo {
+    /// Connect (creating a SQLite file if missing) and run the migrations.
+    pub async fn connect(url: &str) -> Result<Self, StoreError> {
+        sqlx::any::install_default_drivers();
+        let postgres = url.starts_with("postgres:") || url.starts_with("postgresql:");
+        let pool = AnyPoolOptions::new()
+            .max_connections(if postgres { 16 } else { 8 })
+            .after_connect(move |conn, _| {
+                Box::pin(async move {
+                    if !postgres {
+                        conn.execute("PRAGMA journal_mode = WAL").await?;
+                        conn.execute("PRAGMA busy_timeout = 10000").await?;
+                        conn.execute("PRAGMA synchronous = NORMAL").await?;
+                    }
+                    Ok(())
+                })
+            })
+            .connect(url)
+            .await?;
+        MIGRATOR.run(&pool).await?;
+        Ok(Self { pool, postgres })
+    }
+
+    fn job_from_row(row: &AnyRow) -> Result<JobRecord, StoreError> {
+        let id: String = row.try_get("id")?;
+        let corrupt = |what: &str| StoreError::Corrupt(format!("job {id}"), what.to_string());
+        let json = |col: &str| -> Result<Option<String>, StoreError> { Ok(row.try_get::<Option<String>, _>(col)?) };
+        let state: String = row.try_get("state")?;
+        Ok(JobRecord {
+            tenant: row.try_get("tenant")?,
+            state: JobState::parse(&state).ok_or_else(|| corrupt("state"))?,
+            priority: Priority::from_rank(row.try_get("priority")?),
+            spec: serde_json::from_str(&row.try_get::<String, _>("spec")?).map_err(|e| corrupt(&e.to_string()))?,
+            idempotency_key: row.try_get("idempotency_key")?,
+            request_hash: row.try_get("request_hash")?,
+            attempts: row.try_get::<i64, _>("attempts")? as u64,
+            max_attempts: row.try_get::<i64, _>("max_attempts")? as u64,
+            lease_owner: row.try_get("lease_owner")?,
+            lease_until_ms: row.try_get("lease_until")?,
+            not_before_ms: row.try_get("not_before")?,
+            cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
+            progress: serde_json::from_str(&row.try_get::<String, _>("progress")?).unwrap_or_default(),
+            summary: json("summary")?.and_then(|s| serde_json::from_str(&s).ok()),
+            error: json("error")?.and_then(|s| serde_json::from_str(&s).ok()),
+            created_ms: row.try_get("created_at")?,
+            started_ms: row.try_get("started_at")?,
+            finished_ms: row.try_get("finished_at")?,
+            id,
+        })
+    }
+}
+
+fn to_json<T: serde::Serialize>(v: &T) -> String {
+    serde_json::to_string(v).unwrap_or_else(|_| "null".into())
+}
+
+#[async_trait]
+impl Repo for SqlRepo {
+    async fn ping(&self) -> Result<(), StoreError> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    async fn tenant_for_token(&self, hash: &str) -> Result<Option<String>, StoreError> {
+        let row = sqlx::query("SELECT tenant FROM tokens WHERE hash = $1").bind(hash).fetch_optional(&self.pool).await?;
+        Ok(row.map(|r| r.try_get("tenant")).transpose()?)
+    }
+
+    async fn add_token(&self, hash: &str, tenant: &str, name: &str) -> Result<(), StoreError> {
+        sqlx::query("INSERT INTO tokens (hash, tenant, name, created_at) VALUES ($1, $2, $3, $4)")
+            .bind(hash)
+            .bind(tenant)
+            .bind(name)
+            .bind(now_ms())
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    async fn has_tokens(&self) -> Result<bool, StoreError> {
+        let row = sqlx::query("SELECT COUNT(*) AS n FROM tokens").fetch_one(&self.pool).await?;
+        Ok(row.try_get::<i64, _>("n")? > 0)
+    }
+
+    async fn insert_volume(&self, v: &VolumeRecord) -> Result<(), StoreError> {
+        sqlx::query("INSERT INTO volumes (id, tenant, info, blob_key, created_at) VALUES ($1, $2, $3, $4, $5)")
+            .bind(&v.info.id)
+            .bind(&v.tenant)
+            .bind(to_json(&v.info))
+            .bind(&v.blob_key)
+            .bind(now_ms())
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    async fn volume(&self, tenant: &str, id: &str) -> Result<Option<VolumeRecord>, StoreError> {
+        let row = sqlx::query("SELECT tenant, info, blob_key FROM volumes WHERE id = $1 AND tenant = $2")
+            .bind(id)
+            .bind(tenant)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.map(|r| {
+            Ok(VolumeRecord {
+                info: serde_json::from_str(&r.try_get::<String, _>("info")?)
+                    .map_err(|e| StoreError::Corrupt(format!("volume {id}"), e.to_string()))?,
+                tenant: r.try_get("tenant")?,
+                blob_key: r.try_get("blob_key")?,
+            })
+        })
+        .transpose()
+    }
+
+    async fn delete_volume(&self, tenant: &str, id: &str) -> Result<bool, StoreError> {
+        let r = sqlx::query("DELETE FROM volumes WHERE id = $1 AND tenant = $2")
+            .bind(id)
+            .bind(tenant)
+            .execute(&self.pool)
+            .await?;
+        Ok(r.rows_affected() > 0)
+    }
+
+    async fn volume_in_use(&self, id: &str) -> Result<bool, StoreError> {
+        let row = sqlx::query(
+            "SELECT COUNT(*) AS n FROM jobs WHERE state IN ('queued', 'running') \
+             AND (subject_volume_id = $1 OR subject_mask_volume_id = $1)",
+        )
+        .bind(id)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(row.try_get::<i64, _>("n")? > 0)
+    }
+
+    async fn upsert_atlas(&self, a: &AtlasRecord) -> Result<(), StoreError> {
+        let mut tx = self.pool.begin().await?;
+        sqlx::query("DELETE FROM atlases WHERE id = $1 AND tenant = $2")
+            .bind(&a.info.id)
+            .bind(&a.tenant)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("INSERT INTO atlases (id, tenant, info, created_at) VALUES ($1, $2, $3, $4)")
+            .bind(&a.info.id)
+            .bind(&a.tenant)
+            .bind(to_json(&a.info))
+            .bind(now_ms())
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn atlas(&self, tenant: &str, id: &str) -> Result<Option<AtlasRecord>, StoreError> {
+        let rows = sqlx::query("SELECT tenant, info FROM atlases WHERE id = $1 AND (tenant = $2 OR tenant = '*')")
+            .bind(id)
+            .bind(tenant)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter().map(atlas_from_row).next().transpose()
+    }
+
+    async fn atlases(&self, tenant: &str) -> Result<Vec<AtlasRecord>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT tenant, info FROM atlases WHERE tenant = $1 OR tenant = '*' ORDER BY created_at, id",
+        )
+        .bind(tenant)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(atlas_from_row).collect()
+    }
+
+    async fn insert_job(&self, job: &JobRecord, max_queued: u64) -> Result<Inserted, StoreError> {
+        if let Some(key) = &job.idempotency_key {
+            if let Some(existing) = self.job_by_key(&job.tenant, key).await? {
+                return Ok(Inserted::Existing(existing));
+            }
+        }
+        let row = sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE state = 'queued'").fetch_one(&self.pool).await?;
+        if row.try_get::<i64, _>("n")? as u64 >= max_queued {
+            return Ok(Inserted::QueueFull);
+        }
+        let result = sqlx::query(
+            "INSERT INTO jobs (id, tenant, state, priority, spec, idempotency_key, request_hash, attempts, \
+             max_attempts, not_before, cancel_requested, progress, created_at, subject_volume_id, \
+             subject_mask_volume_id) VALUES ($1, $2, $3, $4, $5, $6, $7, 0, $8, $9, 0, $10, $11, $12, $13)",
+        )
+        .bind(&job.id)
+        .bind(&job.tenant)
+        .bind(job.state.as_str())
+        .bind(job.priority.rank())
+        .bind(to_json(&job.spec))
+        .bind(&job.idempotency_key)
+        .bind(&job.request_hash)
+        .bind(job.max_attempts as i64)
+        .bind(job.not_before_ms)
+        .bind(to_json(&job.progress))
+        .bind(job.created_ms)
+        .bind(&job.spec.subject_volume_id)
+        .bind(&job.spec.subject_mask_volume_id)
+        .execute(&self.pool)
+        .await;
+        match result {
+            Ok(_) => Ok(Inserted::Created(job.clone())),
+            // Two requests with one key at once: the other one won.
+            Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
+                match self.job_by_key(&job.tenant, job.idempotency_key.as_deref().unwrap_or("")).await? {
+                    Some(existing) => Ok(Inserted::Existing(existing)),
+                    None => Err(StoreError::Corrupt(format!("job {}", job.id), "duplicate id".into())),
+                }
+            }
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    async fn job(&self, tenant: &str, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1 AND tenant = $2");
+        let row = sqlx::query(sqlx::AssertSqlSafe(q)).bind(id).bind(tenant).fetch_optional(&self.pool).await?;
+        row.as_ref().map(Self::job_from_row).transpose()
+    }
+
+    async fn job_any_tenant(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
+        let row = sqlx::query(sqlx::AssertSqlSafe(q)).bind(id).fetch_optional(&self.pool).await?;
+        row.as_ref().map(Self::job_from_row).transpose()
+    }
+
+    async fn jobs(
+        &self,
+        tenant: &str,
+        state: Option<JobState>,
+        after: Option<&str>,
+        limit: u32,
+    ) -> Result<Vec<JobRecord>, StoreError> {
+        // Cursor: "created_ms:id" of the last job of the previous page.
+        let (c_ms, c_id) = match after.and_then(|c| c.split_once(':')) {
+            Some((ms, id)) => (ms.parse::<i64>().unwrap_or(i64::MAX), id.to_string()),
+            None => (i64::MAX, String::new()),
+        };
+        let q = format!(
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE tenant = $1 AND ($2 = '' OR state = $2) \
+             AND (created_at < $3 OR (created_at = $3 AND id < $4) OR $4 = '') \
+             ORDER BY created_at DESC, id DESC LIMIT $5"
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(tenant)
+            .bind(state.map(|s| s.as_str()).unwrap_or(""))
+            .bind(c_ms)
+            .bind(c_id)
+            .bind(limit as i64)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter().map(Self::job_from_row).collect()
+    }
+
+    async fn request_cancel(&self, tenant: &str, id: &str, now: i64) -> Result<Option<JobRecord>, StoreError> {
+        sqlx::query(
+            "UPDATE jobs SET state = 'cancelled', finished_at = $3, cancel_requested = 1 \
+             WHERE id = $1 AND tenant = $2 AND state = 'queued'",
+        )
+        .bind(id)
+        .bind(tenant)
+        .bind(now)
+        .execute(&self.pool)
+        .await?;
+        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND tenant = $2 AND state = 'running'")
+            .bind(id)
+            .bind(tenant)
+            .execute(&self.pool)
+            .await?;
+        self.job(tenant, id).await
+    }
+
+    async fn claim(&self, worker: &str, now: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError> {
+        // Expired leases first: cancelled on request, failed when out of attempts.
+        sqlx::query(
+            "UPDATE jobs SET state = 'cancelled', finished_at = $1, lease_owner = NULL \
+             WHERE state = 'running' AND lease_until < $1 AND cancel_requested = 1",
+        )
+        .bind(now)
+        .execute(&self.pool)
+        .await?;
+        let abandoned = JobFailure {
+            code: "lease_expired".into(),
+            message: "the worker running this job stopped answering and no attempts are left".into(),
+        };
+        sqlx::query(
+            "UPDATE jobs SET state = 'failed', finished_at = $1, lease_owner = NULL, error = $2 \
+             WHERE state = 'running' AND lease_until < $1 AND attempts >= max_attempts",
+        )
+        .bind(now)
+        .bind(to_json(&abandoned))
+        .execute(&self.pool)
+        .await?;
+        let lock = if self.postgres { "FOR UPDATE SKIP LOCKED" } else { "" };
+        let q = format!(
+            "UPDATE jobs SET state = 'running', lease_owner = $1, lease_until = $2, attempts = attempts + 1, \
+             started_at = $3 WHERE id = (SELECT id FROM jobs WHERE cancel_requested = 0 AND \
+             ((state = 'queued' AND not_before <= $3) OR (state = 'running' AND lease_until < $3 AND \
+             attempts < max_attempts)) ORDER BY priority, created_at, id LIMIT 1 {lock}) \
+             RETURNING {JOB_COLUMNS}"
+        );
+        let row = sqlx::query(sqlx::AssertSqlSafe(q)).bind(worker).bind(now + lease_ms).bind(now).fetch_optional(&self.pool).await?;
+        row.as_ref().map(Self::job_from_row).transpose()
+    }
+
+    async fn heartbeat(&self, id: &str, worker: &str, until: i64) -> Result<Heartbeat, StoreError> {
+        let row = sqlx::query(
+            "UPDATE jobs SET lease_until = $3 WHERE id = $1 AND lease_owner = $2 AND state = 'running' \
+             RETURNING cancel_requested",
+        )
+        .bind(id)
+        .bind(worker)
+        .bind(until)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(match row {
+            Some(r) => Heartbeat::Held { cancel_requested: r.try_get::<i64, _>("cancel_requested")? != 0 },
+            None => Heartbeat::Lost,
+        })
+    }
+
+    async fn set_progress(&self, id: &str, worker: &str, p: &Progress) -> Result<(), StoreError> {
+        sqlx::query("UPDATE jobs SET progress = $3 WHERE id = $1 AND lease_owner = $2 AND state = 'running'")
+            .bind(id)
+            .bind(worker)
+            .bind(to_json(p))
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    async fn finish(&self, id: &str, worker: &str, how: &Finish, now: i64) -> Result<bool, StoreError> {
+        let (state, summary, error, not_before) = match how {
+            Finish::Succeeded(s) => ("succeeded", Some(to_json(s)), None, None),
+            Finish::Failed(f) => ("failed", None, Some(to_json(f)), None),
+            Finish::Cancelled => ("cancelled", None, None, None),
+            Finish::Retry { failure, not_before_ms } => ("queued", None, Some(to_json(failure)), Some(*not_before_ms)),
+        };
+        let finished = if not_before.is_some() { None } else { Some(now) };
+        let progress = if state == "succeeded" {
+            Some(to_json(&Progress { stage: "done".into(), level: 0, cycle: 0, fraction: 1.0 }))
+        } else {
+            None
+        };
+        let r = sqlx::query(
+            "UPDATE jobs SET state = $3, summary = COALESCE($4, summary), error = $5, \
+             not_before = COALESCE($6, not_before), finished_at = $7, lease_owner = NULL, lease_until = NULL, \
+             progress = COALESCE($8, progress) WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
+        )
+        .bind(id)
+        .bind(worker)
+        .bind(state)
+        .bind(summary)
+        .bind(error)
+        .bind(not_before)
+        .bind(finished)
+        .bind(progress)
+        .execute(&self.pool)
+        .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    async fn job_counts(&self) -> Result<Vec<(JobState, u64)>, StoreError> {
+        let rows = sqlx::query("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state").fetch_all(&self.pool).await?;
+        let mut out: Vec<(JobState, u64)> = JobState::ALL.iter().map(|&s| (s, 0)).collect();
+        for r in rows {
+            let s: String = r.try_get("state")?;
+            if let (Some(k), Ok(n)) = (JobState::parse(&s), r.try_get::<i64, _>("n")) {
+                if let Some(e) = out.iter_mut().find(|(st, _)| *st == k) {
+                    e.1 = n as u64;
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+impl SqlRepo {
+    async fn job_by_key(&self, tenant: &str, key: &str) -> Result<Option<JobRecord>, StoreError> {
+        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE tenant = $1 AND idempotency_key = $2");
+        let row = sqlx::query(sqlx::AssertSqlSafe(q)).bind(tenant).bind(key).fetch_optional(&self.pool).await?;
+        row.as_ref().map(Self::job_from_row).transpose()
+    }
+}
+
+fn atlas_from_row(r: &AnyRow) -> Result<AtlasRecord, StoreError> {
+    Ok(AtlasRecord {
+        tenant: r.try_get("tenant")?,
+        info: serde_json::from_str(&r.try_get::<String, _>("info")?)
+            .map_err(|e| StoreError::Corrupt("atlas".into(), e.to_string()))?,
+    })
+}

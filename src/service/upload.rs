@@ -1,0 +1,110 @@
+//! Request bodies streamed to disk with a byte limit and a running SHA-256, so an upload never
+//! sits in memory and an over-limit body stops as soon as it crosses the limit.
+
+use std::path::{Path, PathBuf};
+
+use axum::body::Body;
+use futures_util::StreamExt;
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+
+use super::auth::hex;
+use super::error::{ApiError, ApiResult};
+
+/// A body written to a file.
+#[derive(Debug)]
+pub struct Spooled {
+    /// Where it is.
+    pub path: PathBuf,
+    /// Its length.
+    pub bytes: u64,
+    /// Hex SHA-256.
+    pub sha256: String,
+}
+
+/// A scratch folder removed when dropped.
+pub struct ScratchDir(pub PathBuf);
+
+impl ScratchDir {
+    /// A new folder under `root`.
+    pub fn new(root: &Path) -> ApiResult<Self> {
+        let p = root.join(uuid::Uuid::new_v4().simple().to_string());
+        std::fs::create_dir_all(&p).map_err(|e| ApiError::Internal(format!("{}: {e}", p.display())))?;
+        Ok(Self(p))
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Running total across the parts of one request.
+pub struct Budget {
+    /// Bytes allowed in all.
+    pub limit: u64,
+    /// Bytes taken so far.
+    pub used: u64,
+}
+
+/// Write a stream of chunks to `path`, counting against `budget`.
+pub async fn spool<S, E>(mut stream: S, path: &Path, budget: &mut Budget) -> ApiResult<Spooled>
+where
+    S: futures_util::Stream<Item = Result<bytes::Bytes, E>> + Unpin,
+    E: std::fmt::Display,
+{
+    let mut file = tokio::fs::File::create(path).await.map_err(|e| ApiError::Internal(e.to_string()))?;
+    let mut hasher = Sha256::new();
+    let mut bytes = 0u64;
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| {
+            let text = e.to_string();
+            if text.contains("length limit") {
+                ApiError::BodyTooLarge { limit: budget.limit }
+            } else {
+                ApiError::InvalidRequest(format!("the request body could not be read: {text}"))
+            }
+        })?;
+        bytes += chunk.len() as u64;
+        budget.used += chunk.len() as u64;
+        if budget.used > budget.limit {
+            return Err(ApiError::BodyTooLarge { limit: budget.limit });
+        }
+        hasher.update(&chunk);
+        file.write_all(&chunk).await.map_err(|e| ApiError::Internal(e.to_string()))?;
+    }
+    file.flush().await.map_err(|e| ApiError::Internal(e.to_string()))?;
+    Ok(Spooled { path: path.to_path_buf(), bytes, sha256: hex(&hasher.finalize()) })
+}
+
+/// Write a whole body to `path` under `limit` bytes.
+pub async fn spool_body(body: Body, path: &Path, limit: u64) -> ApiResult<Spooled> {
+    let mut budget = Budget { limit, used: 0 };
+    spool(body.into_data_stream(), path, &mut budget).await
+}
+
+/// Reject early when `Content-Length` already exceeds the limit.
+pub fn check_content_length(headers: &axum::http::HeaderMap, limit: u64) -> ApiResult<()> {
+    let len = headers
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    match len {
+        Some(n) if n > limit => Err(ApiError::BodyTooLarge { limit }),
+        _ => Ok(()),
+    }
+}
+
+/// The media type of a request, lower-cased, without parameters.
+pub fn media_type(headers: &axum::http::HeaderMap) -> String {
+    headers
+        .get(axum::http::header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase()
+}

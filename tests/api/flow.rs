@@ -1,0 +1,175 @@
+//! The full flow: upload an atlas and a subject, create a job, follow it, download every result.
+
+use std::time::Duration;
+
+use futures_util::StreamExt;
+use reqwest::multipart::Form;
+use serde_json::{json, Value};
+
+use crate::helpers::*;
+use atlasmorph::io::mesh_formats::{read_mesh_bytes, MeshFormat, ReadOptions};
+
+/// A tiny HTTP receiver for callbacks: the bodies it got.
+async fn callback_receiver() -> (String, tokio::sync::mpsc::UnboundedReceiver<Value>) {
+    let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+    let app = axum::Router::new().route(
+        "/hook",
+        axum::routing::post(move |axum::Json(v): axum::Json<Value>| {
+            let tx = tx.clone();
+            async move {
+                let _ = tx.send(v);
+                "ok"
+            }
+        }),
+    );
+    let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("http://{}/hook", l.local_addr().unwrap());
+    tokio::spawn(async move { axum::serve(l, app).await.unwrap() });
+    (url, rx)
+}
+
+#[tokio::test]
+async fn upload_atlas_and_subject_run_a_job_and_download_every_result() {
+    let inputs = demo_inputs();
+    let app = spawn_app().await;
+    let read = |n: &str| std::fs::read(inputs.join(n)).unwrap();
+
+    // The atlas: image, mesh, mask and metadata.
+    let form = Form::new()
+        .part("image", part(read("atlas_image.nii.gz"), "atlas.nii.gz"))
+        .part("mesh", part(read("atlas_mesh.vtk"), "tongue.vtk"))
+        .part("mask", part(read("atlas_mask.nii.gz"), "mask.nii.gz"))
+        .part("metadata", part(serde_json::to_vec(&json!({"name": "uploaded tongue", "params": quick_params()})).unwrap(), "m.json"));
+    let r = app.post_form("/v1/atlases", form).await;
+    assert_eq!(r.status(), 201, "{}", r.text().await.unwrap());
+    let atlas: Value = r.json().await.unwrap();
+    assert_eq!(atlas["nodes"], 1299);
+    assert_eq!(atlas["elements"], 946);
+    assert_eq!(atlas["has_mask"], true);
+    assert_eq!(atlas["element_sets"].as_array().unwrap().len(), 21);
+    let list: Value = app.get("/v1/atlases").await.json().await.unwrap();
+    let ids: Vec<&str> = list["atlases"].as_array().unwrap().iter().map(|a| a["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, ["demo-tongue", atlas["id"].as_str().unwrap()]);
+
+    let subject = app.upload_nifti(&inputs.join("subject.nii.gz")).await;
+    let mask = app.upload_nifti(&inputs.join("subject_mask.nii.gz")).await;
+    assert_eq!(subject["format"], "nifti");
+    assert_eq!(subject["spacing"][2].as_f64().unwrap(), 5.0);
+    let again: Value = app.get(&format!("/v1/volumes/{}", subject["id"].as_str().unwrap())).await.json().await.unwrap();
+    assert_eq!(again, subject);
+
+    let (hook, mut hooks) = callback_receiver().await;
+    let (status, job) = app
+        .create_job(&json!({
+            "atlas_id": atlas["id"], "subject_volume_id": subject["id"], "subject_mask_volume_id": mask["id"],
+            "label": "flow", "callback_url": hook,
+        }))
+        .await;
+    assert_eq!(status, 202, "{job}");
+    assert_eq!(job["state"], "queued");
+    let id = job["id"].as_str().unwrap().to_string();
+
+    // Follow the server-sent events to the end.
+    let resp = app.client.get(app.url(&format!("/v1/jobs/{id}/events"))).send().await.unwrap();
+    assert_eq!(resp.headers()["content-type"], "text/event-stream");
+    let mut stream = resp.bytes_stream();
+    let mut text = String::new();
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
+    while let Ok(Some(chunk)) = tokio::time::timeout_at(deadline, stream.next()).await {
+        text.push_str(&String::from_utf8_lossy(&chunk.unwrap()));
+    }
+    let events: Vec<Value> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("data: "))
+        .map(|d| serde_json::from_str(d).unwrap())
+        .collect();
+    let states: Vec<&str> = events.iter().map(|e| e["state"].as_str().unwrap()).collect();
+    assert_eq!(states.last(), Some(&"succeeded"), "{states:?}");
+    assert!(states.contains(&"running"), "{states:?}");
+    let fractions: Vec<f64> = events.iter().map(|e| e["progress"]["fraction"].as_f64().unwrap()).collect();
+    assert!(fractions.windows(2).all(|w| w[1] >= w[0]), "progress went back: {fractions:?}");
+    assert!(events.iter().any(|e| e["progress"]["stage"] == "ffd"), "no ffd progress: {states:?}");
+
+    let done = app.job(&id).await;
+    assert_eq!(done["state"], "succeeded");
+    assert_eq!(done["attempts"], 1);
+    assert_eq!(done["summary"]["jacobian"]["non_positive_voxels"], 0);
+    assert!(done["timings"]["run_seconds"].as_f64().unwrap() > 0.0);
+
+    // Every mesh format parses back to the atlas' nodes and elements.
+    for (fmt, mf) in [
+        ("vtk", MeshFormat::Vtk),
+        ("vtu", MeshFormat::Vtu),
+        ("msh", MeshFormat::Gmsh),
+        ("inp", MeshFormat::Abaqus),
+        ("json", MeshFormat::Json),
+    ] {
+        let r = app.get(&format!("/v1/jobs/{id}/mesh?format={fmt}")).await;
+        assert_eq!(r.status(), 200, "{fmt}");
+        let bytes = r.bytes().await.unwrap();
+        let mesh = read_mesh_bytes(&bytes, mf, &ReadOptions::default()).unwrap_or_else(|e| panic!("{fmt}: {e}"));
+        assert_eq!(mesh.points.len(), 1299, "{fmt}");
+        assert_eq!(mesh.cells.len(), 946, "{fmt}");
+    }
+    let feb = app.get(&format!("/v1/jobs/{id}/mesh?format=feb")).await;
+    assert_eq!(feb.status(), 200);
+    assert!(feb.text().await.unwrap().contains("<febio_spec"));
+
+    let quality: Value = app.get(&format!("/v1/jobs/{id}/quality")).await.json().await.unwrap();
+    assert_eq!(quality["irregular"], 0, "{quality}");
+    assert_eq!(quality["elements"]["total"], 946, "{quality}");
+    let reg: Value = app.get(&format!("/v1/jobs/{id}/registration")).await.json().await.unwrap();
+    assert!(!reg["cycles"].as_array().unwrap().is_empty());
+    let overlap: Value = app.get(&format!("/v1/jobs/{id}/overlap")).await.json().await.unwrap();
+    assert!(overlap["dice"].as_f64().unwrap() > 0.9, "{overlap}");
+
+    for path in ["displacement", "warped-atlas"] {
+        let r = app.get(&format!("/v1/jobs/{id}/{path}")).await;
+        assert_eq!(r.status(), 200);
+        let img = atlasmorph::io::nifti::read_nifti_bytes(&r.bytes().await.unwrap()).unwrap();
+        assert_eq!(&img.shape[..3], subject["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect::<Vec<_>>().as_slice(), "{path}");
+    }
+    for plane in ["sagittal", "coronal", "axial"] {
+        let r = app.get(&format!("/v1/jobs/{id}/preview.png?plane={plane}")).await;
+        assert_eq!(r.status(), 200);
+        assert_eq!(r.headers()["content-type"], "image/png");
+        assert_eq!(&r.bytes().await.unwrap()[..8], b"\x89PNG\r\n\x1a\n");
+    }
+    let (s, code) = problem(app.get(&format!("/v1/jobs/{id}/preview.png?plane=oblique")).await).await;
+    assert_eq!((s, code.as_str()), (400, "invalid_request"));
+
+    // The callback got the final job, once.
+    let hook = tokio::time::timeout(Duration::from_secs(20), hooks.recv()).await.unwrap().unwrap();
+    assert_eq!(hook["id"], id.as_str());
+    assert_eq!(hook["state"], "succeeded");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert!(hooks.try_recv().is_err());
+
+    // Listing and metrics see it.
+    let list: Value = app.get("/v1/jobs?state=succeeded").await.json().await.unwrap();
+    assert_eq!(list["jobs"][0]["id"], id.as_str());
+    let metrics = app.get("/metrics").await.text().await.unwrap();
+    assert!(metrics.contains("atlasmorph_jobs{state=\"succeeded\"} 1"), "{metrics}");
+    assert!(metrics.contains("atlasmorph_http_request_duration_seconds"), "{metrics}");
+}
+
+#[tokio::test]
+async fn the_builtin_atlas_registers_the_demo_subject() {
+    let inputs = demo_inputs();
+    let app = spawn_app().await;
+    let a: Value = app.get("/v1/atlases/demo-tongue").await.json().await.unwrap();
+    assert_eq!(a["builtin"], true);
+    assert_eq!(a["nodes"], 1299);
+    let subject = app.upload_nifti(&inputs.join("subject.nii.gz")).await;
+    let (s, job) = app
+        .create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params(), "priority": "batch"}))
+        .await;
+    assert_eq!(s, 202, "{job}");
+    let id = job["id"].as_str().unwrap();
+    let done = app.wait_state(id, &["succeeded", "failed"], Duration::from_secs(300)).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert_eq!(done["priority"], "batch");
+    // No masks: no overlap.
+    let (s, code) = problem(app.get(&format!("/v1/jobs/{id}/overlap")).await).await;
+    assert_eq!((s, code.as_str()), (404, "no_such_result"));
+}

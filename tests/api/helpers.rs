@@ -1,0 +1,235 @@
+//! Typed helpers: start a server, upload, create jobs, wait for them.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use reqwest::multipart::{Form, Part};
+use serde_json::{json, Value};
+
+/// The shared test data.
+pub fn data(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(rel)
+}
+
+/// The demo inputs (atlas image, mask, mesh, subject, subject mask), written once per test run.
+pub fn demo_inputs() -> PathBuf {
+    static LOCK: Mutex<()> = Mutex::new(());
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("api-demo-inputs");
+    if !dir.join("atlas_mesh.vtk").exists() {
+        let st = Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+            .args(["demo", "--inputs-only", "--out"])
+            .arg(&dir)
+            .stdout(Stdio::null())
+            .status()
+            .expect("run demo");
+        assert!(st.success());
+    }
+    dir
+}
+
+/// Parameters that keep test jobs short: one FFD level of few cycles.
+pub fn quick_params() -> Value {
+    json!({"stages": [{"levels": 2, "cycles": 2}]})
+}
+
+/// A fresh data folder.
+pub fn fresh_dir(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join("api")
+        .join(format!("{name}-{}", uuid::Uuid::new_v4().simple()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A running server.
+pub struct TestApp {
+    /// `http://127.0.0.1:PORT`.
+    pub base: String,
+    /// Its data folder.
+    pub dir: PathBuf,
+    /// The process.
+    pub child: Child,
+    /// HTTP client.
+    pub client: reqwest::Client,
+    /// Token sent with every request.
+    pub token: Option<String>,
+}
+
+impl Drop for TestApp {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Start a server with a fresh data folder.
+pub async fn spawn_app() -> TestApp {
+    spawn_app_with(&fresh_dir("app"), &[]).await
+}
+
+/// Start a server on `dir` with extra environment (`ATLASMORPH_*` keys, failpoints).
+pub async fn spawn_app_with(dir: &Path, env: &[(&str, &str)]) -> TestApp {
+    let log = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("server.log")).unwrap();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_atlasmorph"));
+    cmd.args(["serve", "--listen", "127.0.0.1:0", "--threads", "2", "--data-dir"])
+        .arg(dir)
+        .env("RUST_LOG", "info,sqlx=warn")
+        .stdout(Stdio::piped())
+        .stderr(log);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let mut child = cmd.spawn().expect("start server");
+    let stdout = child.stdout.take().unwrap();
+    let line = tokio::task::spawn_blocking(move || {
+        let mut line = String::new();
+        BufReader::new(stdout).read_line(&mut line).map(|_| line)
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    let base = line.trim().strip_prefix("atlasmorph listening on ").unwrap_or_else(|| panic!("server said {line:?}")).to_string();
+    let app = TestApp { base, dir: dir.to_path_buf(), child, client: reqwest::Client::new(), token: None };
+    app.wait_ready().await;
+    app
+}
+
+impl TestApp {
+    /// A URL on the server.
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    fn auth(&self, r: reqwest::RequestBuilder) -> reqwest::RequestBuilder {
+        match &self.token {
+            Some(t) => r.bearer_auth(t),
+            None => r,
+        }
+    }
+
+    /// GET.
+    pub async fn get(&self, path: &str) -> reqwest::Response {
+        self.auth(self.client.get(self.url(path))).send().await.unwrap()
+    }
+
+    /// POST JSON.
+    pub async fn post_json(&self, path: &str, body: &Value) -> reqwest::Response {
+        self.auth(self.client.post(self.url(path))).json(body).send().await.unwrap()
+    }
+
+    /// POST a body with a content type.
+    pub async fn post_bytes(&self, path: &str, content_type: &str, body: Vec<u8>) -> reqwest::Response {
+        self.auth(self.client.post(self.url(path)).header("content-type", content_type).body(body))
+            .send()
+            .await
+            .unwrap()
+    }
+
+    /// POST a multipart form.
+    pub async fn post_form(&self, path: &str, form: Form) -> reqwest::Response {
+        self.auth(self.client.post(self.url(path))).multipart(form).send().await.unwrap()
+    }
+
+    /// DELETE.
+    pub async fn delete(&self, path: &str) -> reqwest::Response {
+        self.auth(self.client.delete(self.url(path))).send().await.unwrap()
+    }
+
+    /// Wait for `/readyz`.
+    pub async fn wait_ready(&self) {
+        let t = Instant::now();
+        loop {
+            if let Ok(r) = self.client.get(self.url("/readyz")).send().await {
+                if r.status() == 200 {
+                    return;
+                }
+            }
+            assert!(t.elapsed() < Duration::from_secs(120), "server not ready; see {}", self.dir.join("server.log").display());
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// Upload a NIfTI file; the one volume's JSON.
+    pub async fn upload_nifti(&self, path: &Path) -> Value {
+        let r = self.post_bytes("/v1/volumes", "application/octet-stream", std::fs::read(path).unwrap()).await;
+        assert_eq!(r.status(), 201, "{}", r.text().await.unwrap());
+        let v: Value = r.json().await.unwrap();
+        v["volumes"][0].clone()
+    }
+
+    /// Create a job; (status, body).
+    pub async fn create_job(&self, body: &Value) -> (u16, Value) {
+        let r = self.post_json("/v1/jobs", body).await;
+        let s = r.status().as_u16();
+        (s, r.json().await.unwrap_or(Value::Null))
+    }
+
+    /// The job's JSON.
+    pub async fn job(&self, id: &str) -> Value {
+        self.get(&format!("/v1/jobs/{id}")).await.json().await.unwrap()
+    }
+
+    /// Poll until the job is in one of `states`.
+    pub async fn wait_state(&self, id: &str, states: &[&str], timeout: Duration) -> Value {
+        let t = Instant::now();
+        loop {
+            let j = self.job(id).await;
+            if states.contains(&j["state"].as_str().unwrap_or("")) {
+                return j;
+            }
+            assert!(t.elapsed() < timeout, "job {id} still {j}; log {}", self.dir.join("server.log").display());
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// Every file under the data folder's `blobs/` and `tmp/` (to check nothing changed).
+    pub fn stored_files(&self) -> Vec<PathBuf> {
+        fn walk(d: &Path, out: &mut Vec<PathBuf>) {
+            if let Ok(rd) = std::fs::read_dir(d) {
+                for e in rd.flatten() {
+                    let p = e.path();
+                    if p.is_dir() {
+                        walk(&p, out);
+                    }
+                    out.push(p);
+                }
+            }
+        }
+        let mut out = Vec::new();
+        walk(&self.dir.join("blobs"), &mut out);
+        walk(&self.dir.join("tmp"), &mut out);
+        out.sort();
+        out
+    }
+}
+
+/// A multipart part from bytes.
+pub fn part(bytes: Vec<u8>, name: &str) -> Part {
+    Part::bytes(bytes).file_name(name.to_string())
+}
+
+/// Create an API token for a tenant in a data folder (before the server starts).
+pub fn create_token(dir: &Path, tenant: &str) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+        .args(["token", "create", "--tenant", tenant, "--data-dir"])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap().trim().to_string()
+}
+
+/// The problem+json of a response, checked for its content type; (status, code).
+pub async fn problem(r: reqwest::Response) -> (u16, String) {
+    let s = r.status().as_u16();
+    let ct = r.headers().get("content-type").and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+    let body: Value = r.json().await.unwrap_or(Value::Null);
+    assert_eq!(ct, "application/problem+json", "{body}");
+    assert_eq!(body["status"], s, "{body}");
+    assert!(!body["detail"].as_str().unwrap_or("").is_empty(), "{body}");
+    (s, body["code"].as_str().unwrap_or("").to_string())
+}

@@ -1,0 +1,178 @@
+//! The job queue: cancellation, a killed server, panics, transient failures, the queue bound,
+//! idempotency.
+
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Value};
+
+use crate::helpers::*;
+
+async fn subject(app: &TestApp) -> Value {
+    app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await
+}
+
+fn demo_job(subject: &Value) -> Value {
+    json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params()})
+}
+
+#[tokio::test]
+async fn cancelling_a_running_job_stops_it_and_a_queued_one_at_once() {
+    let dir = fresh_dir("cancel");
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_FAILPOINT", "delay_ms:60000")]).await;
+    let s = subject(&app).await;
+    let (_, running) = app.create_job(&demo_job(&s)).await;
+    let (_, queued) = app.create_job(&demo_job(&s)).await;
+    let rid = running["id"].as_str().unwrap();
+    let qid = queued["id"].as_str().unwrap();
+    app.wait_state(rid, &["running"], Duration::from_secs(30)).await;
+
+    let r = app.post_json(&format!("/v1/jobs/{qid}/cancel"), &json!({})).await;
+    assert_eq!(r.status(), 202);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["state"], "cancelled");
+
+    let t = Instant::now();
+    let r = app.post_json(&format!("/v1/jobs/{rid}/cancel"), &json!({})).await;
+    assert_eq!(r.status(), 202);
+    let done = app.wait_state(rid, &["cancelled", "failed", "succeeded"], Duration::from_secs(20)).await;
+    assert_eq!(done["state"], "cancelled", "{done}");
+    assert!(t.elapsed() < Duration::from_secs(5), "cancel took {:?}", t.elapsed());
+    let (s, code) = problem(app.post_json(&format!("/v1/jobs/{rid}/cancel"), &json!({})).await).await;
+    assert_eq!((s, code.as_str()), (409, "conflict"));
+    let (s, code) = problem(app.get(&format!("/v1/jobs/{rid}/mesh")).await).await;
+    assert_eq!((s, code.as_str()), (409, "job_not_finished"));
+}
+
+#[tokio::test]
+async fn cancelling_during_registration_stops_within_a_cycle() {
+    let app = spawn_app().await;
+    let s = subject(&app).await;
+    // The full tongue preset: long enough to catch it in the FFD stage.
+    let (_, job) = app.create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": s["id"]})).await;
+    let id = job["id"].as_str().unwrap();
+    let t = Instant::now();
+    loop {
+        let j = app.job(id).await;
+        if j["progress"]["stage"] == "ffd" {
+            break;
+        }
+        assert!(j["state"] != "succeeded", "finished before the FFD stage was seen");
+        assert!(t.elapsed() < Duration::from_secs(120));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    app.post_json(&format!("/v1/jobs/{id}/cancel"), &json!({})).await;
+    let done = app.wait_state(id, &["cancelled", "succeeded", "failed"], Duration::from_secs(60)).await;
+    assert_eq!(done["state"], "cancelled", "{done}");
+}
+
+#[tokio::test]
+async fn a_job_survives_a_killed_server_and_finishes_exactly_once() {
+    let dir = fresh_dir("restart");
+    let env = [("ATLASMORPH_LEASE_SECONDS", "2")];
+    let mut first = spawn_app_with(&dir, &[env[0], ("ATLASMORPH_FAILPOINT", "delay_ms:600000")]).await;
+    let s = subject(&first).await;
+    let (status, job) = first.create_job(&demo_job(&s)).await;
+    assert_eq!(status, 202);
+    let id = job["id"].as_str().unwrap().to_string();
+    first.wait_state(&id, &["running"], Duration::from_secs(30)).await;
+    first.child.kill().unwrap();
+    first.child.wait().unwrap();
+    drop(first);
+
+    let second = spawn_app_with(&dir, &env).await;
+    let done = second.wait_state(&id, &["succeeded", "failed"], Duration::from_secs(300)).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert_eq!(done["attempts"], 2, "{done}");
+    let list: Value = second.get("/v1/jobs").await.json().await.unwrap();
+    assert_eq!(list["jobs"].as_array().unwrap().len(), 1);
+    let r = second.get(&format!("/v1/jobs/{id}/quality")).await;
+    assert_eq!(r.status(), 200);
+}
+
+#[tokio::test]
+async fn a_panic_fails_the_job_not_the_server() {
+    let dir = fresh_dir("panic");
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_FAILPOINT", "panic")]).await;
+    let s = subject(&app).await;
+    let (_, job) = app.create_job(&demo_job(&s)).await;
+    let id = job["id"].as_str().unwrap();
+    let done = app.wait_state(id, &["failed", "succeeded"], Duration::from_secs(60)).await;
+    assert_eq!(done["state"], "failed");
+    assert_eq!(done["error"]["code"], "internal_panic");
+    assert_eq!(done["attempts"], 1);
+    assert_eq!(app.get("/healthz").await.status(), 200);
+    let (_, next) = app.create_job(&demo_job(&s)).await;
+    assert_eq!(next["state"], "queued");
+}
+
+#[tokio::test]
+async fn a_transient_failure_is_retried() {
+    let dir = fresh_dir("transient");
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_FAILPOINT", "transient_once")]).await;
+    let s = subject(&app).await;
+    let (_, job) = app.create_job(&demo_job(&s)).await;
+    let id = job["id"].as_str().unwrap();
+    let done = app.wait_state(id, &["failed", "succeeded"], Duration::from_secs(300)).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert_eq!(done["attempts"], 2);
+}
+
+#[tokio::test]
+async fn a_full_queue_answers_429_and_keys_make_retries_safe() {
+    let dir = fresh_dir("queue");
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_MAX_QUEUED_JOBS", "1"), ("ATLASMORPH_FAILPOINT", "delay_ms:60000")]).await;
+    let s = subject(&app).await;
+    let (_, first) = app.create_job(&demo_job(&s)).await;
+    app.wait_state(first["id"].as_str().unwrap(), &["running"], Duration::from_secs(30)).await;
+
+    let keyed = |key: &str, body: &Value| {
+        app.client.post(app.url("/v1/jobs")).header("Idempotency-Key", key).json(body).send()
+    };
+    let a = keyed("k1", &demo_job(&s)).await.unwrap();
+    assert_eq!(a.status(), 202);
+    let a: Value = a.json().await.unwrap();
+    let b: Value = keyed("k1", &demo_job(&s)).await.unwrap().json().await.unwrap();
+    assert_eq!(a["id"], b["id"], "the retry made a second job");
+
+    let full = app.post_json("/v1/jobs", &demo_job(&s)).await;
+    assert_eq!(full.headers()["retry-after"], "30");
+    let (st, code) = problem(full).await;
+    assert_eq!((st, code.as_str()), (429, "queue_full"));
+
+    let mut other = demo_job(&s);
+    other["label"] = json!("different");
+    let (st, code) = problem(keyed("k1", &other).await.unwrap()).await;
+    assert_eq!((st, code.as_str()), (409, "conflict"));
+    let list: Value = app.get("/v1/jobs").await.json().await.unwrap();
+    assert_eq!(list["jobs"].as_array().unwrap().len(), 2);
+}
+
+#[tokio::test]
+async fn jobs_list_pages_and_filters() {
+    let dir = fresh_dir("pages");
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_FAILPOINT", "delay_ms:60000")]).await;
+    let s = subject(&app).await;
+    let mut ids = Vec::new();
+    for _ in 0..5 {
+        let (_, j) = app.create_job(&demo_job(&s)).await;
+        ids.push(j["id"].as_str().unwrap().to_string());
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let mut seen = Vec::new();
+    let mut cursor = String::new();
+    loop {
+        let q = if cursor.is_empty() { "/v1/jobs?limit=2".to_string() } else { format!("/v1/jobs?limit=2&cursor={cursor}") };
+        let page: Value = app.get(&q).await.json().await.unwrap();
+        seen.extend(page["jobs"].as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap().to_string()));
+        match page["next_cursor"].as_str() {
+            Some(c) => cursor = c.to_string(),
+            None => break,
+        }
+    }
+    ids.reverse();
+    assert_eq!(seen, ids);
+    let (s, code) = problem(app.get("/v1/jobs?state=sleeping").await).await;
+    assert_eq!((s, code.as_str()), (400, "invalid_request"));
+    let (s, code) = problem(app.get("/v1/jobs?limit=0").await).await;
+    assert_eq!((s, code.as_str()), (400, "invalid_request"));
+}

@@ -1,0 +1,11 @@
+//! Black-box tests of `atlasmorph serve`: each test starts the real binary on port 0 with its own
+//! data folder and talks HTTP to it (zero2prod's `spawn_app`).
+
+mod helpers;
+
+mod errors;
+mod flow;
+mod jobs;
+mod postgres;
+mod tenants;
+mod uploads;
