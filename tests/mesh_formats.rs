@@ -1277,3 +1277,32 @@ fn files_written_by_vtk_read_like_the_gmsh_box() {
         }
     }
 }
+
+/// Quality arrays are NaN where a metric does not apply (`tetra_q` of a hexahedron): every format
+/// that carries cell data keeps the defined values and the undefined places.
+#[test]
+fn undefined_cell_values_survive_every_format() {
+    let mut m = read(&mixed_path());
+    atlasmorph::mesh::quality::attach_cell_data(&mut m).unwrap();
+    let tq = m.cell_data.iter().find(|a| a.name == "tetra_q").unwrap().values.clone();
+    let defined = tq.iter().filter(|v| v.is_finite()).count();
+    assert!(defined > 0 && defined < tq.len(), "the mixed mesh has tetrahedra and other kinds");
+    for ext in ["vtk", "vtu", "msh", "json"] {
+        let p = temp(ext);
+        write_mesh(&p, &m).unwrap_or_else(|e| panic!("{ext}: {e}"));
+        let back = read(&p);
+        let got = &back
+            .cell_data
+            .iter()
+            .find(|a| a.name == "tetra_q")
+            .unwrap_or_else(|| panic!("{ext} lost tetra_q"))
+            .values;
+        assert_eq!(got.len(), tq.len(), "{ext}");
+        for (i, (a, b)) in got.iter().zip(&tq).enumerate() {
+            assert!(
+                a.is_nan() == b.is_nan() && (a.is_nan() || (a - b).abs() <= 1e-9 * b.abs().max(1.0)),
+                "{ext} cell {i}: {a} vs {b}"
+            );
+        }
+    }
+}

@@ -38,7 +38,8 @@ fn every_operation_has_a_summary_and_its_error_responses() {
             assert!(op["tags"].as_array().is_some_and(|t| !t.is_empty()), "{what} has no tag");
             let responses = op["responses"].as_object().unwrap_or_else(|| panic!("{what} has no responses"));
             assert!(responses.keys().any(|k| k.starts_with('2')), "{what} has no success response");
-            let errors: Vec<&String> = responses.keys().filter(|k| k.starts_with('4') || k.starts_with('5')).collect();
+            let errors: Vec<&String> =
+                responses.keys().filter(|k| k.starts_with('4') || k.starts_with('5')).collect();
             assert!(!errors.is_empty(), "{what} documents no error response");
             for code in errors {
                 let content = &responses[code]["content"];
@@ -50,7 +51,10 @@ fn every_operation_has_a_summary_and_its_error_responses() {
             for p in path.split('/').filter(|s| s.starts_with('{')) {
                 let name = p.trim_matches(|c| c == '{' || c == '}');
                 let params = op["parameters"].as_array().cloned().unwrap_or_default();
-                assert!(params.iter().any(|q| q["name"] == name && q["in"] == "path"), "{what} does not document {name}");
+                assert!(
+                    params.iter().any(|q| q["name"] == name && q["in"] == "path"),
+                    "{what} does not document {name}"
+                );
             }
         }
     }
@@ -72,8 +76,15 @@ fn document_is_valid_openapi_3() {
                 assert!(ids.insert(id.to_string()), "duplicate operationId {id}");
             }
             for code in op["responses"].as_object().unwrap().keys() {
-                assert!(code == "default" || (code.len() == 3 && code.chars().all(|c| c.is_ascii_digit() || c == 'X')), "{method} {path}: {code}");
-                assert!(op["responses"][code]["description"].is_string(), "{method} {path} {code} needs a description");
+                assert!(
+                    code == "default"
+                        || (code.len() == 3 && code.chars().all(|c| c.is_ascii_digit() || c == 'X')),
+                    "{method} {path}: {code}"
+                );
+                assert!(
+                    op["responses"][code]["description"].is_string(),
+                    "{method} {path} {code} needs a description"
+                );
             }
         }
     }

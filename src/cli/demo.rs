@@ -55,7 +55,8 @@ pub fn run(args: DemoArgs) -> Result<(), CliError> {
         write_volume(&args.out.join(format!("{name}.nii.gz")), v, dtype).map_err(CliError::internal)?;
     }
     if args.inputs_only {
-        crate::io::mesh_formats::write_mesh(&args.out.join("atlas_mesh.vtk"), &mesh).map_err(CliError::internal)?;
+        crate::io::mesh_formats::write_mesh(&args.out.join("atlas_mesh.vtk"), &mesh)
+            .map_err(CliError::internal)?;
         println!("demo inputs written to {}", args.out.display());
         return Ok(());
     }

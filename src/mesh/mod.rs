@@ -117,13 +117,29 @@ pub struct DataArray {
     pub name: String,
     /// Components per tuple: 1 for scalars, 3 for vectors such as fibre directions.
     pub components: usize,
-    /// Values, tuple-major (x0 y0 z0 x1 y1 z1 ...).
+    /// Values, tuple-major (x0 y0 z0 x1 y1 z1 ...). NaN marks "not defined for this element"
+    /// (e.g. `tetra_q` of a hexahedron); in JSON it is `null`.
+    #[serde(serialize_with = "nan_as_null", deserialize_with = "null_as_nan")]
     pub values: Vec<f64>,
     /// Type the values had on disk (integers are exact in f64 up to 2^53).
     pub stored: ScalarType,
     /// Whether the array is a direction field (unit vectors, e.g. muscle fibres) that morphing pushes
     /// forward with the deformation gradient and renormalises; positions and scalars are not.
     pub is_direction: bool,
+}
+
+fn nan_as_null<S: serde::Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
+    use serde::ser::SerializeSeq;
+    let mut seq = s.serialize_seq(Some(v.len()))?;
+    for x in v {
+        seq.serialize_element(&x.is_finite().then_some(*x))?;
+    }
+    seq.end()
+}
+
+fn null_as_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+    let v: Vec<Option<f64>> = Deserialize::deserialize(d)?;
+    Ok(v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
 }
 
 impl DataArray {

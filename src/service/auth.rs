@@ -40,9 +40,9 @@ impl FromRequestParts<AppState> for Tenant {
         match header {
             Some(v) => {
                 let text = v.to_str().unwrap_or("");
-                let token = text
-                    .strip_prefix("Bearer ")
-                    .ok_or_else(|| ApiError::Unauthorized("the Authorization header must be 'Bearer <token>'".into()))?;
+                let token = text.strip_prefix("Bearer ").ok_or_else(|| {
+                    ApiError::Unauthorized("the Authorization header must be 'Bearer <token>'".into())
+                })?;
                 match state.repo.tenant_for_token(&token_hash(token.trim())).await? {
                     Some(t) => Ok(Tenant(t)),
                     None => Err(ApiError::Unauthorized("unknown API token".into())),

@@ -30,7 +30,8 @@ pub async fn ensure_demo_atlas(state: &AppState) -> ApiResult<()> {
         let atlas = crate::demo::demo_atlas().map_err(|e| ApiError::Internal(e.to_string()))?;
         let mut mesh = atlas.mesh.clone();
         let muscles = dir.join("tongue_muscles.json");
-        std::fs::write(&muscles, crate::demo::TONGUE_MUSCLES_JSON).map_err(|e| ApiError::Internal(e.to_string()))?;
+        std::fs::write(&muscles, crate::demo::TONGUE_MUSCLES_JSON)
+            .map_err(|e| ApiError::Internal(e.to_string()))?;
         crate::io::mesh_formats::muscles::attach_muscles(&mut mesh, &muscles)
             .map_err(|e| ApiError::Internal(e.to_string()))?;
         Prepared::write(&dir, atlas.image, Some(atlas.mask), mesh)

@@ -109,7 +109,8 @@ impl Config {
         for k in keys {
             let var = format!("ATLASMORPH_{}", k.to_ascii_uppercase());
             if let Ok(text) = std::env::var(&var) {
-                let v = parse_value(&table[&k], &text).map_err(|e| ConfigError::Invalid(format!("{var}: {e}")))?;
+                let v = parse_value(&table[&k], &text)
+                    .map_err(|e| ConfigError::Invalid(format!("{var}: {e}")))?;
                 table.insert(k, v);
             }
         }
@@ -120,8 +121,9 @@ impl Config {
             let v = parse_value(old, text).map_err(|e| ConfigError::Invalid(format!("--{k}: {e}")))?;
             table.insert(k.to_string(), v);
         }
-        let config: Config =
-            toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| ConfigError::Invalid(e.to_string()))?;
+        let config: Config = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Invalid(e.to_string()))?;
         config.validate()?;
         Ok(config)
     }
@@ -163,8 +165,12 @@ fn parse_value(like: &toml::Value, text: &str) -> Result<toml::Value, String> {
     use toml::Value;
     Ok(match like {
         Value::String(_) => Value::String(text.to_string()),
-        Value::Integer(_) => Value::Integer(text.trim().parse().map_err(|_| format!("'{text}' is not an integer"))?),
-        Value::Float(_) => Value::Float(text.trim().parse().map_err(|_| format!("'{text}' is not a number"))?),
+        Value::Integer(_) => {
+            Value::Integer(text.trim().parse().map_err(|_| format!("'{text}' is not an integer"))?)
+        }
+        Value::Float(_) => {
+            Value::Float(text.trim().parse().map_err(|_| format!("'{text}' is not a number"))?)
+        }
         Value::Boolean(_) => Value::Boolean(match text.trim() {
             "1" | "true" | "yes" => true,
             "0" | "false" | "no" => false,

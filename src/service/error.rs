@@ -137,9 +137,7 @@ impl ApiError {
     pub fn dicom(e: DicomError) -> Self {
         match e {
             DicomError::ZipTooLarge { limit, .. } => ApiError::DecompressedTooLarge { limit },
-            DicomError::TooLarge { voxels, limit, .. } => {
-                ApiError::TooManyVoxels { voxels, limit }
-            }
+            DicomError::TooLarge { voxels, limit, .. } => ApiError::TooManyVoxels { voxels, limit },
             other => ApiError::InvalidDicom(other.to_string()),
         }
     }
@@ -169,8 +167,7 @@ impl IntoResponse for ApiError {
             code: code.to_string(),
         };
         let mut resp = (status, axum::Json(body)).into_response();
-        resp.headers_mut()
-            .insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+        resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
         match &self {
             ApiError::QueueFull { retry_after_s, .. } => {
                 if let Ok(v) = HeaderValue::from_str(&retry_after_s.to_string()) {

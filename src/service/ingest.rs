@@ -83,8 +83,8 @@ pub fn nifti(path: &Path, limits: &Limits) -> ApiResult<Ingested> {
 /// that stay inside their folder.
 pub fn check_zip(path: &Path, limits: &Limits) -> ApiResult<()> {
     let file = std::fs::File::open(path).map_err(|e| ApiError::Internal(e.to_string()))?;
-    let mut archive =
-        zip::ZipArchive::new(file).map_err(|e| ApiError::InvalidDicom(format!("unreadable zip archive: {e}")))?;
+    let mut archive = zip::ZipArchive::new(file)
+        .map_err(|e| ApiError::InvalidDicom(format!("unreadable zip archive: {e}")))?;
     if archive.len() as u64 > limits.max_zip_entries {
         return Err(ApiError::InvalidRequest(format!(
             "the zip archive has {} entries, more than the limit of {}",
@@ -97,9 +97,14 @@ pub fn check_zip(path: &Path, limits: &Limits) -> ApiResult<()> {
         let entry = archive
             .by_index_raw(i)
             .map_err(|e| ApiError::InvalidDicom(format!("unreadable zip entry {i}: {e}")))?;
-        if entry.enclosed_name().is_none() {
-            let name = entry.name().map(|n| n.chars().take(200).collect()).unwrap_or_default();
-            return Err(ApiError::UnsafeZipEntry(name));
+        let raw = entry.name_raw();
+        let text = String::from_utf8_lossy(raw);
+        let escapes = text.starts_with('/')
+            || text.starts_with('\\')
+            || text.split(['/', '\\']).any(|c| c == "..")
+            || text.split(['/', '\\']).next().is_some_and(|c| c.contains(':'));
+        if escapes || entry.enclosed_name().is_none() {
+            return Err(ApiError::UnsafeZipEntry(text.chars().take(200).collect()));
         }
         declared = declared.saturating_add(entry.size());
         if declared > limits.max_decompressed_bytes {

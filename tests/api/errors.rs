@@ -55,19 +55,52 @@ async fn bad_uploads_get_their_codes_and_change_nothing() {
     truncated.extend(vec![0u8; 8000]);
     let cases: Vec<(&str, &str, Vec<u8>, u16, &str)> = vec![
         ("truncated nifti", "application/octet-stream", truncated.clone(), 422, "invalid_nifti"),
-        ("truncated gzip nifti", "application/gzip", gzip(&truncated)[..300].to_vec(), 422, "invalid_nifti"),
+        (
+            "truncated gzip nifti",
+            "application/gzip",
+            {
+                let g = gzip(&truncated);
+                g[..g.len() / 2].to_vec()
+            },
+            422,
+            "invalid_nifti",
+        ),
         ("wrong content type", "text/plain", b"hello".to_vec(), 415, "unsupported_media_type"),
         ("no content type", "", b"hello".to_vec(), 415, "unsupported_media_type"),
         ("over-limit body", "application/octet-stream", vec![0u8; 3_000_001], 413, "body_too_large"),
         // 1000×1000×100 int16 zeros: 200 MB inflated from a ~200 KB body.
-        ("gzip bomb", "application/gzip", {
-            let mut b = nifti_header([1000, 1000, 100]);
-            b.extend(vec![0u8; 200_000_000]);
-            gzip(&b)
-        }, 413, "decompressed_too_large"),
-        ("zip with ../ entries", "application/zip", zip_with(&["ok.dcm", "../../evil.dcm"]), 422, "unsafe_zip_entry"),
-        ("zip with an absolute entry", "application/zip", zip_with(&["/etc/evil.dcm"]), 422, "unsafe_zip_entry"),
-        ("not an image", "application/octet-stream", b"definitely not an image".to_vec(), 422, "invalid_dicom"),
+        (
+            "gzip bomb",
+            "application/gzip",
+            {
+                let mut b = nifti_header([1000, 1000, 100]);
+                b.extend(vec![0u8; 200_000_000]);
+                gzip(&b)
+            },
+            413,
+            "decompressed_too_large",
+        ),
+        (
+            "zip with ../ entries",
+            "application/zip",
+            zip_with(&["ok.dcm", "../../evil.dcm"]),
+            422,
+            "unsafe_zip_entry",
+        ),
+        (
+            "zip with an absolute entry",
+            "application/zip",
+            zip_with(&["/etc/evil.dcm"]),
+            422,
+            "unsafe_zip_entry",
+        ),
+        (
+            "not an image",
+            "application/octet-stream",
+            b"definitely not an image".to_vec(),
+            422,
+            "invalid_dicom",
+        ),
         ("empty body", "application/octet-stream", Vec::new(), 422, "invalid_dicom"),
     ];
     for (what, ct, body, status, code) in cases {
@@ -81,17 +114,20 @@ async fn bad_uploads_get_their_codes_and_change_nothing() {
     assert_eq!((s, c.as_str()), (400, "invalid_request"));
     // Atlas: a mesh that does not parse, a missing part, an unknown parameter.
     let subject = std::fs::read(demo_inputs().join("subject.nii.gz")).unwrap();
-    let form = Form::new().part("image", part(subject.clone(), "a.nii.gz")).part("mesh", part(b"# vtk DataFile\ngarbage".to_vec(), "m.vtk"));
+    let form = Form::new()
+        .part("image", part(subject.clone(), "a.nii.gz"))
+        .part("mesh", part(b"# vtk DataFile\ngarbage".to_vec(), "m.vtk"));
     let (s, c) = problem(app.post_form("/v1/atlases", form).await).await;
     assert_eq!((s, c.as_str()), (422, "invalid_mesh"));
     let form = Form::new().part("image", part(subject.clone(), "a.nii.gz"));
     let (s, c) = problem(app.post_form("/v1/atlases", form).await).await;
     assert_eq!((s, c.as_str()), (400, "invalid_request"));
     let mesh = std::fs::read(demo_inputs().join("atlas_mesh.vtk")).unwrap();
-    let form = Form::new()
-        .part("image", part(subject.clone(), "a.nii.gz"))
-        .part("mesh", part(mesh, "m.vtk"))
-        .part("metadata", part(serde_json::to_vec(&json!({"params": {"stages": [{"lamda": 1}]}})).unwrap(), "m.json"));
+    let form =
+        Form::new().part("image", part(subject.clone(), "a.nii.gz")).part("mesh", part(mesh, "m.vtk")).part(
+            "metadata",
+            part(serde_json::to_vec(&json!({"params": {"stages": [{"lamda": 1}]}})).unwrap(), "m.json"),
+        );
     let (s, c) = problem(app.post_form("/v1/atlases", form).await).await;
     assert_eq!((s, c.as_str()), (422, "invalid_params"));
     let (s, c) = problem(app.post_bytes("/v1/atlases", "application/zip", vec![1, 2, 3]).await).await;
@@ -103,15 +139,27 @@ async fn bad_uploads_get_their_codes_and_change_nothing() {
 #[tokio::test]
 async fn unknown_ids_and_bad_job_requests() {
     let app = spawn_app().await;
-    for path in ["/v1/volumes/vol_nope", "/v1/atlases/atl_nope", "/v1/jobs/job_nope", "/v1/jobs/job_nope/mesh", "/v1/nothing"] {
+    for path in [
+        "/v1/volumes/vol_nope",
+        "/v1/atlases/atl_nope",
+        "/v1/jobs/job_nope",
+        "/v1/jobs/job_nope/mesh",
+        "/v1/nothing",
+    ] {
         let (s, _) = problem(app.get(path).await).await;
         assert_eq!(s, 404, "{path}");
     }
     let (s, c) = problem(app.delete("/v1/volumes/vol_nope").await).await;
     assert_eq!((s, c.as_str()), (404, "not_found"));
-    let (s, c) = problem(app.post_json("/v1/jobs", &json!({"atlas_id": "demo-tongue", "subject_volume_id": "vol_nope"})).await).await;
+    let (s, c) = problem(
+        app.post_json("/v1/jobs", &json!({"atlas_id": "demo-tongue", "subject_volume_id": "vol_nope"})).await,
+    )
+    .await;
     assert_eq!((s, c.as_str()), (404, "not_found"));
-    let (s, c) = problem(app.post_json("/v1/jobs", &json!({"atlas_id": "nope", "subject_volume_id": "vol_nope"})).await).await;
+    let (s, c) = problem(
+        app.post_json("/v1/jobs", &json!({"atlas_id": "nope", "subject_volume_id": "vol_nope"})).await,
+    )
+    .await;
     assert_eq!((s, c.as_str()), (404, "not_found"));
     let (s, c) = problem(app.post_bytes("/v1/jobs", "application/json", b"{not json".to_vec()).await).await;
     assert_eq!((s, c.as_str()), (400, "invalid_request"));

@@ -39,23 +39,31 @@ async fn upload_atlas_and_subject_run_a_job_and_download_every_result() {
         .part("image", part(read("atlas_image.nii.gz"), "atlas.nii.gz"))
         .part("mesh", part(read("atlas_mesh.vtk"), "tongue.vtk"))
         .part("mask", part(read("atlas_mask.nii.gz"), "mask.nii.gz"))
-        .part("metadata", part(serde_json::to_vec(&json!({"name": "uploaded tongue", "params": quick_params()})).unwrap(), "m.json"));
+        .part(
+            "metadata",
+            part(
+                serde_json::to_vec(&json!({"name": "uploaded tongue", "params": quick_params()})).unwrap(),
+                "m.json",
+            ),
+        );
     let r = app.post_form("/v1/atlases", form).await;
     assert_eq!(r.status(), 201, "{}", r.text().await.unwrap());
     let atlas: Value = r.json().await.unwrap();
-    assert_eq!(atlas["nodes"], 1299);
-    assert_eq!(atlas["elements"], 946);
+    assert_eq!(atlas["nodes"], 946);
+    assert_eq!(atlas["elements"], 740);
     assert_eq!(atlas["has_mask"], true);
     assert_eq!(atlas["element_sets"].as_array().unwrap().len(), 21);
     let list: Value = app.get("/v1/atlases").await.json().await.unwrap();
-    let ids: Vec<&str> = list["atlases"].as_array().unwrap().iter().map(|a| a["id"].as_str().unwrap()).collect();
+    let ids: Vec<&str> =
+        list["atlases"].as_array().unwrap().iter().map(|a| a["id"].as_str().unwrap()).collect();
     assert_eq!(ids, ["demo-tongue", atlas["id"].as_str().unwrap()]);
 
     let subject = app.upload_nifti(&inputs.join("subject.nii.gz")).await;
     let mask = app.upload_nifti(&inputs.join("subject_mask.nii.gz")).await;
     assert_eq!(subject["format"], "nifti");
     assert_eq!(subject["spacing"][2].as_f64().unwrap(), 5.0);
-    let again: Value = app.get(&format!("/v1/volumes/{}", subject["id"].as_str().unwrap())).await.json().await.unwrap();
+    let again: Value =
+        app.get(&format!("/v1/volumes/{}", subject["id"].as_str().unwrap())).await.json().await.unwrap();
     assert_eq!(again, subject);
 
     let (hook, mut hooks) = callback_receiver().await;
@@ -107,9 +115,10 @@ async fn upload_atlas_and_subject_run_a_job_and_download_every_result() {
         let r = app.get(&format!("/v1/jobs/{id}/mesh?format={fmt}")).await;
         assert_eq!(r.status(), 200, "{fmt}");
         let bytes = r.bytes().await.unwrap();
-        let mesh = read_mesh_bytes(&bytes, mf, &ReadOptions::default()).unwrap_or_else(|e| panic!("{fmt}: {e}"));
-        assert_eq!(mesh.points.len(), 1299, "{fmt}");
-        assert_eq!(mesh.cells.len(), 946, "{fmt}");
+        let mesh =
+            read_mesh_bytes(&bytes, mf, &ReadOptions::default()).unwrap_or_else(|e| panic!("{fmt}: {e}"));
+        assert_eq!(mesh.points.len(), 946, "{fmt}");
+        assert_eq!(mesh.cells.len(), 740, "{fmt}");
     }
     let feb = app.get(&format!("/v1/jobs/{id}/mesh?format=feb")).await;
     assert_eq!(feb.status(), 200);
@@ -117,7 +126,7 @@ async fn upload_atlas_and_subject_run_a_job_and_download_every_result() {
 
     let quality: Value = app.get(&format!("/v1/jobs/{id}/quality")).await.json().await.unwrap();
     assert_eq!(quality["irregular"], 0, "{quality}");
-    assert_eq!(quality["elements"]["total"], 946, "{quality}");
+    assert_eq!(quality["elements"]["total"], 740, "{quality}");
     let reg: Value = app.get(&format!("/v1/jobs/{id}/registration")).await.json().await.unwrap();
     assert!(!reg["cycles"].as_array().unwrap().is_empty());
     let overlap: Value = app.get(&format!("/v1/jobs/{id}/overlap")).await.json().await.unwrap();
@@ -127,7 +136,17 @@ async fn upload_atlas_and_subject_run_a_job_and_download_every_result() {
         let r = app.get(&format!("/v1/jobs/{id}/{path}")).await;
         assert_eq!(r.status(), 200);
         let img = atlasmorph::io::nifti::read_nifti_bytes(&r.bytes().await.unwrap()).unwrap();
-        assert_eq!(&img.shape[..3], subject["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect::<Vec<_>>().as_slice(), "{path}");
+        assert_eq!(
+            &img.shape[..3],
+            subject["shape"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_u64().unwrap() as usize)
+                .collect::<Vec<_>>()
+                .as_slice(),
+            "{path}"
+        );
     }
     for plane in ["sagittal", "coronal", "axial"] {
         let r = app.get(&format!("/v1/jobs/{id}/preview.png?plane={plane}")).await;
@@ -159,7 +178,7 @@ async fn the_builtin_atlas_registers_the_demo_subject() {
     let app = spawn_app().await;
     let a: Value = app.get("/v1/atlases/demo-tongue").await.json().await.unwrap();
     assert_eq!(a["builtin"], true);
-    assert_eq!(a["nodes"], 1299);
+    assert_eq!(a["nodes"], 946);
     let subject = app.upload_nifti(&inputs.join("subject.nii.gz")).await;
     let (s, job) = app
         .create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params(), "priority": "batch"}))

@@ -92,7 +92,11 @@ pub async fn spawn_app_with(dir: &Path, env: &[(&str, &str)]) -> TestApp {
     .await
     .unwrap()
     .unwrap();
-    let base = line.trim().strip_prefix("atlasmorph listening on ").unwrap_or_else(|| panic!("server said {line:?}")).to_string();
+    let base = line
+        .trim()
+        .strip_prefix("atlasmorph listening on ")
+        .unwrap_or_else(|| panic!("server said {line:?}"))
+        .to_string();
     let app = TestApp { base, dir: dir.to_path_buf(), child, client: reqwest::Client::new(), token: None };
     app.wait_ready().await;
     app
@@ -148,14 +152,19 @@ impl TestApp {
                     return;
                 }
             }
-            assert!(t.elapsed() < Duration::from_secs(120), "server not ready; see {}", self.dir.join("server.log").display());
+            assert!(
+                t.elapsed() < Duration::from_secs(120),
+                "server not ready; see {}",
+                self.dir.join("server.log").display()
+            );
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }
 
     /// Upload a NIfTI file; the one volume's JSON.
     pub async fn upload_nifti(&self, path: &Path) -> Value {
-        let r = self.post_bytes("/v1/volumes", "application/octet-stream", std::fs::read(path).unwrap()).await;
+        let r =
+            self.post_bytes("/v1/volumes", "application/octet-stream", std::fs::read(path).unwrap()).await;
         assert_eq!(r.status(), 201, "{}", r.text().await.unwrap());
         let v: Value = r.json().await.unwrap();
         v["volumes"][0].clone()
@@ -181,7 +190,11 @@ impl TestApp {
             if states.contains(&j["state"].as_str().unwrap_or("")) {
                 return j;
             }
-            assert!(t.elapsed() < timeout, "job {id} still {j}; log {}", self.dir.join("server.log").display());
+            assert!(
+                t.elapsed() < timeout,
+                "job {id} still {j}; log {}",
+                self.dir.join("server.log").display()
+            );
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }

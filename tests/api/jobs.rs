@@ -120,7 +120,11 @@ async fn a_transient_failure_is_retried() {
 #[tokio::test]
 async fn a_full_queue_answers_429_and_keys_make_retries_safe() {
     let dir = fresh_dir("queue");
-    let app = spawn_app_with(&dir, &[("ATLASMORPH_MAX_QUEUED_JOBS", "1"), ("ATLASMORPH_FAILPOINT", "delay_ms:60000")]).await;
+    let app = spawn_app_with(
+        &dir,
+        &[("ATLASMORPH_MAX_QUEUED_JOBS", "1"), ("ATLASMORPH_FAILPOINT", "delay_ms:60000")],
+    )
+    .await;
     let s = subject(&app).await;
     let (_, first) = app.create_job(&demo_job(&s)).await;
     app.wait_state(first["id"].as_str().unwrap(), &["running"], Duration::from_secs(30)).await;
@@ -161,7 +165,11 @@ async fn jobs_list_pages_and_filters() {
     let mut seen = Vec::new();
     let mut cursor = String::new();
     loop {
-        let q = if cursor.is_empty() { "/v1/jobs?limit=2".to_string() } else { format!("/v1/jobs?limit=2&cursor={cursor}") };
+        let q = if cursor.is_empty() {
+            "/v1/jobs?limit=2".to_string()
+        } else {
+            format!("/v1/jobs?limit=2&cursor={cursor}")
+        };
         let page: Value = app.get(&q).await.json().await.unwrap();
         seen.extend(page["jobs"].as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap().to_string()));
         match page["next_cursor"].as_str() {

@@ -12,10 +12,13 @@ use atlasmorph::service::store::{JobRecord, JobSpec, JobState, Priority, Progres
 /// A fresh database; its URL.
 async fn fresh_database() -> String {
     use sqlx::Connection;
-    let admin = std::env::var("ATLASMORPH_TEST_POSTGRES").unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());
-    let mut conn = sqlx::PgConnection::connect(&admin).await.expect("PostgreSQL on 127.0.0.1:5432 (run .ci/run, which starts it)");
+    let admin = std::env::var("ATLASMORPH_TEST_POSTGRES")
+        .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());
+    let mut conn = sqlx::PgConnection::connect(&admin)
+        .await
+        .expect("PostgreSQL on 127.0.0.1:5432 (run .ci/run, which starts it)");
     let name = format!("atlasmorph_{}", uuid::Uuid::new_v4().simple());
-    sqlx::query(&format!("CREATE DATABASE {name}")).execute(&mut conn).await.unwrap();
+    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&mut conn).await.unwrap();
     let base = admin.rsplit_once('/').unwrap().0;
     format!("{base}/{name}")
 }
@@ -108,7 +111,10 @@ async fn claims_follow_priority_then_age_and_expired_leases_return() {
     // Leases expired at 11 000: the next claim takes a job again, attempt 2.
     let again = repo.claim("w2", 20_000, 1_000).await.unwrap().unwrap();
     assert_eq!(again.attempts, 2);
-    assert!(!repo.finish(&again.id, "w", &atlasmorph::service::store::Finish::Cancelled, 20_001).await.unwrap(), "an old lease holder ended the job");
+    assert!(
+        !repo.finish(&again.id, "w", &atlasmorph::service::store::Finish::Cancelled, 20_001).await.unwrap(),
+        "an old lease holder ended the job"
+    );
 }
 
 #[tokio::test]
@@ -117,9 +123,14 @@ async fn the_service_runs_a_job_on_postgres() {
     let dir = fresh_dir("pg");
     let app = spawn_app_with(&dir, &[("ATLASMORPH_DATABASE_URL", url.as_str())]).await;
     let v = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
-    let (s, j) = app.create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": v["id"], "params": quick_params()})).await;
+    let (s, j) = app
+        .create_job(
+            &json!({"atlas_id": "demo-tongue", "subject_volume_id": v["id"], "params": quick_params()}),
+        )
+        .await;
     assert_eq!(s, 202, "{j}");
-    let done = app.wait_state(j["id"].as_str().unwrap(), &["succeeded", "failed"], Duration::from_secs(300)).await;
+    let done =
+        app.wait_state(j["id"].as_str().unwrap(), &["succeeded", "failed"], Duration::from_secs(300)).await;
     assert_eq!(done["state"], "succeeded", "{done}");
     assert!(!dir.join("atlasmorph.db").exists(), "SQLite was used");
 }

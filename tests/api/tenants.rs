@@ -11,7 +11,11 @@ async fn tenants_are_isolated_and_tokens_required() {
     let dir = fresh_dir("tenants");
     let ta = create_token(&dir, "hospital-a");
     let tb = create_token(&dir, "hospital-b");
-    let mut app = spawn_app_with(&dir, &[("ATLASMORPH_REQUIRE_AUTH", "true"), ("ATLASMORPH_FAILPOINT", "delay_ms:60000")]).await;
+    let mut app = spawn_app_with(
+        &dir,
+        &[("ATLASMORPH_REQUIRE_AUTH", "true"), ("ATLASMORPH_FAILPOINT", "delay_ms:60000")],
+    )
+    .await;
 
     let (s, c) = problem(app.get("/v1/atlases").await).await;
     assert_eq!((s, c.as_str()), (401, "unauthorized"));
@@ -30,7 +34,12 @@ async fn tenants_are_isolated_and_tokens_required() {
     let jid = job["id"].as_str().unwrap().to_string();
 
     app.token = Some(tb.clone());
-    for path in [format!("/v1/volumes/{vid}"), format!("/v1/jobs/{jid}"), format!("/v1/jobs/{jid}/quality"), format!("/v1/jobs/{jid}/events")] {
+    for path in [
+        format!("/v1/volumes/{vid}"),
+        format!("/v1/jobs/{jid}"),
+        format!("/v1/jobs/{jid}/quality"),
+        format!("/v1/jobs/{jid}/events"),
+    ] {
         let (s, c) = problem(app.get(&path).await).await;
         assert_eq!((s, c.as_str()), (404, "not_found"), "{path}");
     }
@@ -38,7 +47,10 @@ async fn tenants_are_isolated_and_tokens_required() {
     assert_eq!(s, 404);
     let (s, _) = problem(app.delete(&format!("/v1/volumes/{vid}")).await).await;
     assert_eq!(s, 404);
-    let (s, _) = problem(app.post_json("/v1/jobs", &json!({"atlas_id": "demo-tongue", "subject_volume_id": vid})).await).await;
+    let (s, _) = problem(
+        app.post_json("/v1/jobs", &json!({"atlas_id": "demo-tongue", "subject_volume_id": vid})).await,
+    )
+    .await;
     assert_eq!(s, 404);
     let list: Value = app.get("/v1/jobs").await.json().await.unwrap();
     assert!(list["jobs"].as_array().unwrap().is_empty());

@@ -25,7 +25,8 @@ fn files(series: &str) -> Vec<(String, Vec<u8>)> {
 
 fn check(v: &Value, exp: &Value) {
     let shape: Vec<u64> = v["shape"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
-    let want: Vec<u64> = exp["stacked_shape_ijk"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+    let want: Vec<u64> =
+        exp["stacked_shape_ijk"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
     assert_eq!(shape, want);
     assert_eq!(v["modality"], exp["modality"]);
     assert_eq!(v["format"], "dicom");

@@ -439,25 +439,19 @@ fn assemble(cur: &Cursor, raw: Raw, opts: &ReadOptions) -> Result<Mesh, MeshForm
                 );
                 continue;
             }
-            // A view with fewer entries than entities cannot cover them all (and must not make us
-            // allocate n × components for nothing).
-            if v.values.len() < n {
+            // Gmsh views have 1, 3 or 9 components; anything else is not a field we can hold (and
+            // must not make us allocate n × components for nothing).
+            if v.values.is_empty() || !matches!(v.comps, 1 | 3 | 9) {
                 let at = cur.loc(v.pos);
-                tracing::warn!(file = cur.file, view = v.name, %at, "dropping a {what} view that does not cover every entity");
+                tracing::warn!(file = cur.file, view = v.name, %at, "dropping an empty or non-1/3/9-component {what} view");
                 continue;
             }
+            // Entities the view does not list have no value there (NaN), as Gmsh reads it.
             let mut values = vec![f64::NAN; n * v.comps];
-            let mut seen = vec![false; n];
             for (tag, vals) in &v.values {
                 if let Some(&i) = map.get(tag) {
                     values[i * v.comps..(i + 1) * v.comps].copy_from_slice(vals);
-                    seen[i] = true;
                 }
-            }
-            if seen.iter().any(|s| !s) {
-                let at = cur.loc(v.pos);
-                tracing::warn!(file = cur.file, view = v.name, %at, "dropping a {what} view that does not cover every entity");
-                continue;
             }
             out.push(DataArray {
                 name: v.name,
@@ -600,14 +594,18 @@ pub fn gmsh_bytes(mesh: &Mesh, file: &str) -> Result<Vec<u8>, MeshFormatError> {
     s.push_str("$EndElements\n");
     for (sec, arrays) in [("NodeData", &mesh.point_data), ("ElementData", &mesh.cell_data)] {
         for a in arrays {
-            if a.values.iter().any(|v| !v.is_finite()) {
-                return Err(MeshFormatError::unwritable(
-                    file,
-                    format!("array '{}' has a non-finite value", a.name),
-                ));
+            // Gmsh data sections list (tag, values) pairs: entries that are not defined (NaN, e.g.
+            // `tetra_q` of a hexahedron) are left out, which Gmsh reads as "no value".
+            let tuples = a.values.chunks_exact(a.components.max(1));
+            let defined = tuples.clone().filter(|t| t.iter().all(|v| v.is_finite())).count();
+            if defined == 0 {
+                continue;
             }
-            let _ = writeln!(s, "${sec}\n1\n\"{}\"\n1\n0\n3\n0\n{}\n{}", a.name, a.components, a.len());
-            for (i, t) in a.values.chunks_exact(a.components.max(1)).enumerate() {
+            let _ = writeln!(s, "${sec}\n1\n\"{}\"\n1\n0\n3\n0\n{}\n{}", a.name, a.components, defined);
+            for (i, t) in tuples.enumerate() {
+                if !t.iter().all(|v| v.is_finite()) {
+                    continue;
+                }
                 let _ = write!(s, "{}", i + 1);
                 for &v in t {
                     let _ = write!(s, " {}", fmt_f64(v));

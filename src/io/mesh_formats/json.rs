@@ -65,15 +65,6 @@ pub fn write_json(path: &Path, mesh: &Mesh) -> Result<(), MeshFormatError> {
 /// The JSON text of a mesh; `name` labels errors.
 pub fn json_bytes(mesh: &Mesh, name: &str) -> Result<Vec<u8>, MeshFormatError> {
     check_writable(name, mesh)?;
-    let arrays =
-        mesh.point_data.iter().chain(&mesh.cell_data).chain(mesh.polylines.iter().flat_map(|p| &p.line_data));
-    for a in arrays {
-        if a.values.iter().any(|v| !v.is_finite()) {
-            return Err(MeshFormatError::unwritable(
-                name,
-                format!("array '{}' has a non-finite value", a.name),
-            ));
-        }
-    }
+    // Non-finite values ("not defined here") are written as null and read back as NaN.
     serde_json::to_vec(mesh).map_err(|e| MeshFormatError::unwritable(name, e.to_string()))
 }

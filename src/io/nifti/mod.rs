@@ -28,13 +28,13 @@ mod write;
 use std::io::{self, Read};
 use std::path::{Path, PathBuf};
 
+pub use check::{check_nifti_file, NiftiCheck};
 pub use displacement::{
     displacement_to_nii_bytes, read_displacement, write_displacement, INTENT_DISPVECT, INTENT_VECTOR,
 };
 pub use header::{
     datatype_name, AffineSource, Endianness, NiftiDtype, NiftiHeader, NIFTI1_HEADER_SIZE, NIFTI2_HEADER_SIZE,
 };
-pub use check::{check_nifti_file, NiftiCheck};
 pub use read::{MAX_VOXELS, MAX_VOX_OFFSET};
 pub use write::{volume_to_nii_bytes, write_volume};
 

@@ -58,12 +58,10 @@ struct Paths {
 async fn locate(state: &AppState, job: &JobRecord) -> Result<Paths, Finish> {
     let spec = &job.spec;
     let store = |e: crate::service::store::StoreError| transient(state, job, "store_unavailable", e);
-    let atlas = state
-        .repo
-        .atlas(&job.tenant, &spec.atlas_id)
-        .await
-        .map_err(store)?
-        .ok_or_else(|| permanent("input_missing", format!("atlas '{}' no longer exists", spec.atlas_id)))?;
+    let atlas =
+        state.repo.atlas(&job.tenant, &spec.atlas_id).await.map_err(store)?.ok_or_else(|| {
+            permanent("input_missing", format!("atlas '{}' no longer exists", spec.atlas_id))
+        })?;
     let volume = |id: String| async move {
         let v = state
             .repo
@@ -78,7 +76,8 @@ async fn locate(state: &AppState, job: &JobRecord) -> Result<Paths, Finish> {
         Some(id) => Some(volume(id.clone()).await?),
         None => None,
     };
-    let atlas_mask = if atlas.info.has_mask { Some(blob(state, job, &atlas.mask_key()).await?) } else { None };
+    let atlas_mask =
+        if atlas.info.has_mask { Some(blob(state, job, &atlas.mask_key()).await?) } else { None };
     Ok(Paths {
         atlas_image: blob(state, job, &atlas.image_key()).await?,
         atlas_mesh: blob(state, job, &atlas.mesh_key()).await?,
@@ -108,7 +107,12 @@ fn failpoint() -> Option<String> {
 }
 
 /// Run one attempt; the returned [`Finish`] says how the job ends (or is retried).
-pub async fn execute(state: &AppState, job: &JobRecord, cancel: Arc<AtomicBool>, progress: watch::Sender<Progress>) -> Finish {
+pub async fn execute(
+    state: &AppState,
+    job: &JobRecord,
+    cancel: Arc<AtomicBool>,
+    progress: watch::Sender<Progress>,
+) -> Finish {
     let paths = match locate(state, job).await {
         Ok(p) => p,
         Err(f) => return f,
@@ -121,7 +125,9 @@ pub async fn execute(state: &AppState, job: &JobRecord, cancel: Arc<AtomicBool>,
     let params = job.spec.params.clone();
     let (work2, cancel2) = (work.clone(), cancel.clone());
     let computed = tokio::task::spawn_blocking(move || {
-        std::panic::catch_unwind(AssertUnwindSafe(|| compute(&paths, &params, &work2, &cancel2, &progress, fp.as_deref())))
+        std::panic::catch_unwind(AssertUnwindSafe(|| {
+            compute(&paths, &params, &work2, &cancel2, &progress, fp.as_deref())
+        }))
     })
     .await;
     let finish = match computed {
@@ -134,7 +140,10 @@ pub async fn execute(state: &AppState, job: &JobRecord, cancel: Arc<AtomicBool>,
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown".into());
             tracing::error!(job = %job.id, panic = %what, "job panicked");
-            permanent("internal_panic", "the computation failed on an internal error (logged); the job was stopped")
+            permanent(
+                "internal_panic",
+                "the computation failed on an internal error (logged); the job was stopped",
+            )
         }
         Err(e) => permanent("internal_panic", format!("the computation task failed: {e}")),
     };
@@ -163,7 +172,8 @@ fn compute(
     if fp == Some("panic") {
         panic!("injected panic");
     }
-    let image = |p: &Path, what: &str| open_image(p, None).map(|i| i.into_volume()).map_err(|e| input(what, &e));
+    let image =
+        |p: &Path, what: &str| open_image(p, None).map(|i| i.into_volume()).map_err(|e| input(what, &e));
     let atlas_image = image(&paths.atlas_image, "atlas image")?;
     let atlas_mask = paths.atlas_mask.as_deref().map(|p| image(p, "atlas mask")).transpose()?;
     let subject = image(&paths.subject, "subject volume")?;
@@ -190,14 +200,16 @@ fn compute(
             JobError::Registration(RegistrationError::Params(m)) => permanent("invalid_params", m),
             JobError::Registration(RegistrationError::Image(m)) => permanent("registration_failed", m),
             JobError::Quality(m) => permanent("mesh_quality_failed", m),
-            other => Finish::Retry {
-                failure: failure("write_failed", other),
-                not_before_ms: now_ms() + 2000,
-            },
+            other => {
+                Finish::Retry { failure: failure("write_failed", other), not_before_ms: now_ms() + 2000 }
+            }
         })?;
     progress.send_replace(Progress { stage: "storing".into(), level: 0, cycle: 0, fraction: 0.95 });
     for plane in [Plane::Sagittal, Plane::Coronal, Plane::Axial] {
-        let name = format!("preview_{}.png", serde_json::to_value(plane).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default());
+        let name = format!(
+            "preview_{}.png",
+            serde_json::to_value(plane).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
+        );
         if let Ok(png) = preview_png(&subject, &morphed, plane) {
             std::fs::write(work.join(name), png).map_err(|e| Finish::Retry {
                 failure: failure("write_failed", e),

@@ -19,7 +19,11 @@ use super::store::{now_ms, Finish, Heartbeat, JobFailure, JobRecord, Progress};
 use super::AppState;
 
 /// Start `n` workers; they stop when `shutdown` turns true (a running job is left to its lease).
-pub fn spawn_workers(state: &AppState, n: usize, shutdown: watch::Receiver<bool>) -> Vec<tokio::task::JoinHandle<()>> {
+pub fn spawn_workers(
+    state: &AppState,
+    n: usize,
+    shutdown: watch::Receiver<bool>,
+) -> Vec<tokio::task::JoinHandle<()>> {
     (0..n)
         .map(|i| {
             let state = state.clone();
@@ -96,7 +100,8 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
     };
 
     // Progress: the pipeline reports from rayon threads; the latest step is written to the store.
-    let (tx, mut rx) = tokio::sync::watch::channel(Progress { stage: "loading".into(), ..Progress::default() });
+    let (tx, mut rx) =
+        tokio::sync::watch::channel(Progress { stage: "loading".into(), ..Progress::default() });
     let writer = {
         let (repo, id, worker) = (state.repo.clone(), id.clone(), worker.to_string());
         tokio::spawn(async move {
@@ -138,7 +143,8 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
             };
             tracing::info!(job = %id, outcome = name, seconds = started.elapsed().as_secs_f64(), "job ended");
             metrics::counter!("atlasmorph_jobs_finished_total", "outcome" => name).increment(1);
-            metrics::histogram!("atlasmorph_job_seconds", "outcome" => name).record(started.elapsed().as_secs_f64());
+            metrics::histogram!("atlasmorph_job_seconds", "outcome" => name)
+                .record(started.elapsed().as_secs_f64());
             if matches!(finish, Finish::Retry { .. }) {
                 state.job_notify.notify_one();
             } else {
@@ -146,6 +152,8 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
             }
         }
         Ok(false) => tracing::warn!(job = %id, "lease lost before the end was recorded"),
-        Err(e) => tracing::error!(job = %id, error = %e, "the end of the job was not recorded; it will run again"),
+        Err(e) => {
+            tracing::error!(job = %id, error = %e, "the end of the job was not recorded; it will run again")
+        }
     }
 }

@@ -80,7 +80,7 @@ pub struct AtlasList {
 /// Upload an atlas.
 ///
 /// `multipart/form-data` with parts `image`, `mesh`, optional `mask` and optional `metadata` (JSON).
-#[utoipa::path(post, path = "/v1/atlases", tag = "atlases",
+#[utoipa::path(post, path = "/v1/atlases", operation_id = "upload_atlas", tag = "atlases",
     request_body(content = inline(AtlasForm), content_type = "multipart/form-data"),
     responses(
         (status = 201, description = "Stored", body = AtlasInfo),
@@ -159,7 +159,14 @@ pub async fn upload(
     })
     .await?;
     let id = format!("atl_{}", uuid::Uuid::new_v4().simple());
-    let info = prepared.info(&id, meta.name.unwrap_or_else(|| id.clone()), meta.description.unwrap_or_default(), preset, meta.params, false);
+    let info = prepared.info(
+        &id,
+        meta.name.unwrap_or_else(|| id.clone()),
+        meta.description.unwrap_or_default(),
+        preset,
+        meta.params,
+        false,
+    );
     let record = AtlasRecord { info, tenant: tenant.0.clone() };
     prepared.store(&state, &record).await?;
     state.repo.upsert_atlas(&record).await?;
@@ -177,7 +184,9 @@ fn mesh_format(file_name: &str, given: Option<&str>) -> ApiResult<MeshFormat> {
         }
     };
     match MeshFormat::from_path(FsPath::new(&name)) {
-        Ok(MeshFormat::Ansys) => Err(ApiError::InvalidMesh("ANSYS meshes are two files; convert to .vtk or .msh first".into())),
+        Ok(MeshFormat::Ansys) => {
+            Err(ApiError::InvalidMesh("ANSYS meshes are two files; convert to .vtk or .msh first".into()))
+        }
         Ok(MeshFormat::Febio) => Err(ApiError::InvalidMesh("FEBio files are written, not read".into())),
         Ok(f) => Ok(f),
         Err(e) => Err(ApiError::InvalidMesh(e.to_string())),
@@ -186,10 +195,18 @@ fn mesh_format(file_name: &str, given: Option<&str>) -> ApiResult<MeshFormat> {
 
 fn check_mesh(mesh: &Mesh, max_elements: u64, max_nodes: u64) -> ApiResult<()> {
     if mesh.cells.len() as u64 > max_elements {
-        return Err(ApiError::MeshTooLarge { what: "elements", count: mesh.cells.len() as u64, limit: max_elements });
+        return Err(ApiError::MeshTooLarge {
+            what: "elements",
+            count: mesh.cells.len() as u64,
+            limit: max_elements,
+        });
     }
     if mesh.points.len() as u64 > max_nodes {
-        return Err(ApiError::MeshTooLarge { what: "nodes", count: mesh.points.len() as u64, limit: max_nodes });
+        return Err(ApiError::MeshTooLarge {
+            what: "nodes",
+            count: mesh.points.len() as u64,
+            limit: max_nodes,
+        });
     }
     if mesh.cells.is_empty() {
         return Err(ApiError::InvalidMesh("the mesh has no volume elements".into()));
@@ -209,7 +226,10 @@ fn load_image(path: &FsPath, dir: &FsPath, what: &str, limits: &Limits) -> ApiRe
         std::fs::create_dir_all(&out).map_err(|e| ApiError::Internal(e.to_string()))?;
         let mut series = ingest::dicom(path, &out, limits)?;
         if series.len() != 1 {
-            return Err(ApiError::InvalidDicom(format!("the {what} zip holds {} series; send exactly one", series.len())));
+            return Err(ApiError::InvalidDicom(format!(
+                "the {what} zip holds {} series; send exactly one",
+                series.len()
+            )));
         }
         let s = series.remove(0);
         Ok(read_nifti(&s.file).map_err(ApiError::nifti)?.into_volume())
@@ -250,7 +270,15 @@ impl Prepared {
         let kinds = mesh
             .count_by_kind()
             .into_iter()
-            .map(|(k, n)| (serde_json::to_value(k).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(), n))
+            .map(|(k, n)| {
+                (
+                    serde_json::to_value(k)
+                        .ok()
+                        .and_then(|v| v.as_str().map(String::from))
+                        .unwrap_or_default(),
+                    n,
+                )
+            })
             .collect();
         Ok(Self {
             image: image_path,
@@ -305,26 +333,31 @@ impl Prepared {
 }
 
 /// List atlases.
-#[utoipa::path(get, path = "/v1/atlases", tag = "atlases",
+#[utoipa::path(get, path = "/v1/atlases", operation_id = "list_atlases", tag = "atlases",
     responses(
         (status = 200, description = "The tenant's atlases and the built-in ones", body = AtlasList),
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn list(State(state): State<AppState>, tenant: Tenant) -> ApiResult<Json<AtlasList>> {
-    let mut atlases: Vec<AtlasInfo> = state.repo.atlases(&tenant.0).await?.into_iter().map(|a| a.info).collect();
+    let mut atlases: Vec<AtlasInfo> =
+        state.repo.atlases(&tenant.0).await?.into_iter().map(|a| a.info).collect();
     atlases.sort_by_key(|a| !a.builtin);
     Ok(Json(AtlasList { atlases }))
 }
 
 /// Describe an atlas.
-#[utoipa::path(get, path = "/v1/atlases/{id}", tag = "atlases",
+#[utoipa::path(get, path = "/v1/atlases/{id}", operation_id = "get_atlas", tag = "atlases",
     params(("id" = String, Path, description = "Atlas id (`demo-tongue` is built in)")),
     responses(
         (status = 200, description = "The atlas", body = AtlasInfo),
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such atlas for this tenant", body = Problem, content_type = "application/problem+json"),
     ))]
-pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<Json<AtlasInfo>> {
+pub async fn get(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+) -> ApiResult<Json<AtlasInfo>> {
     let a = state.repo.atlas(&tenant.0, &id).await?.ok_or(ApiError::NotFound { what: "atlas", id })?;
     Ok(Json(a.info))
 }

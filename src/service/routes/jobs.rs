@@ -16,7 +16,9 @@ use utoipa::{IntoParams, ToSchema};
 use crate::registration::params::{Preset, RegistrationParams};
 use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
-use crate::service::store::{now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress};
+use crate::service::store::{
+    now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress,
+};
 use crate::service::AppState;
 
 /// A job request.
@@ -208,7 +210,7 @@ pub struct JobQuery {
 ///
 /// The job is recorded before the answer, so it survives a crash from the moment the 202 is sent.
 /// With an `Idempotency-Key` header, a repeated request returns the job the first one made.
-#[utoipa::path(post, path = "/v1/jobs", tag = "jobs",
+#[utoipa::path(post, path = "/v1/jobs", operation_id = "create_job", tag = "jobs",
     request_body = CreateJob,
     params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries of this request safe")),
     responses(
@@ -227,12 +229,17 @@ pub async fn create(
     headers: HeaderMap,
     body: axum::body::Bytes,
 ) -> ApiResult<Response> {
-    let req: CreateJob = serde_json::from_slice(&body).map_err(|e| ApiError::InvalidRequest(format!("job request: {e}")))?;
+    let req: CreateJob =
+        serde_json::from_slice(&body).map_err(|e| ApiError::InvalidRequest(format!("job request: {e}")))?;
     let request_hash = hex(&Sha256::digest(&body));
     let key = headers.get("idempotency-key").map(|v| v.to_str().map(str::to_string));
     let key = match key {
         Some(Ok(k)) if !k.is_empty() && k.len() <= 200 => Some(k),
-        Some(_) => return Err(ApiError::InvalidRequest("Idempotency-Key must be 1–200 visible ASCII characters".into())),
+        Some(_) => {
+            return Err(ApiError::InvalidRequest(
+                "Idempotency-Key must be 1–200 visible ASCII characters".into(),
+            ))
+        }
         None => None,
     };
     let atlas = state
@@ -247,7 +254,10 @@ pub async fn create(
     }
     let preset = req.preset.unwrap_or(atlas.info.default_preset);
     let mut params = RegistrationParams::preset(preset);
-    for patch in [atlas.info.default_params.as_ref().filter(|_| req.params.is_none()), req.params.as_ref()].into_iter().flatten() {
+    for patch in [atlas.info.default_params.as_ref().filter(|_| req.params.is_none()), req.params.as_ref()]
+        .into_iter()
+        .flatten()
+    {
         params = crate::cli::register::apply_override(&params, patch).map_err(ApiError::InvalidParams)?;
     }
     params.validate().map_err(ApiError::InvalidParams)?;
@@ -314,7 +324,7 @@ pub async fn create(
 }
 
 /// List jobs.
-#[utoipa::path(get, path = "/v1/jobs", tag = "jobs", params(JobQuery),
+#[utoipa::path(get, path = "/v1/jobs", operation_id = "list_jobs", tag = "jobs", params(JobQuery),
     responses(
         (status = 200, description = "A page of the tenant's jobs, newest first", body = JobList),
         (status = 400, description = "Bad filter", body = Problem, content_type = "application/problem+json"),
@@ -338,14 +348,18 @@ pub async fn list(
 }
 
 /// Read a job.
-#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs",
+#[utoipa::path(get, path = "/v1/jobs/{id}", operation_id = "get_job", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
     responses(
         (status = 200, description = "The job", body = JobView),
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
     ))]
-pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
+pub async fn get(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+) -> ApiResult<Json<JobView>> {
     let j = state.repo.job(&tenant.0, &id).await?.ok_or(ApiError::NotFound { what: "job", id })?;
     Ok(Json(JobView::of(&j)))
 }
@@ -353,7 +367,7 @@ pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<S
 /// Cancel a job.
 ///
 /// A queued job is cancelled at once; a running one stops within one MRF cycle.
-#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs",
+#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", operation_id = "cancel_job", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
     responses(
         (status = 202, description = "Cancelled, or cancellation requested", body = JobView),
@@ -361,12 +375,24 @@ pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<S
         (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The job has already ended", body = Problem, content_type = "application/problem+json"),
     ))]
-pub async fn cancel(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<(StatusCode, Json<JobView>)> {
-    let j = state.repo.job(&tenant.0, &id).await?.ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
+pub async fn cancel(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+) -> ApiResult<(StatusCode, Json<JobView>)> {
+    let j = state
+        .repo
+        .job(&tenant.0, &id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
     if j.state.is_terminal() {
         return Err(ApiError::Conflict(format!("job '{id}' has already {}", j.state.as_str())));
     }
-    let j = state.repo.request_cancel(&tenant.0, &id, now_ms()).await?.ok_or(ApiError::NotFound { what: "job", id: id.clone() })?;
+    let j = state
+        .repo
+        .request_cancel(&tenant.0, &id, now_ms())
+        .await?
+        .ok_or(ApiError::NotFound { what: "job", id: id.clone() })?;
     if let Ok(m) = state.cancels.lock() {
         if let Some(flag) = m.get(&id) {
             flag.store(true, Ordering::Relaxed);
@@ -382,7 +408,7 @@ pub async fn cancel(State(state): State<AppState>, tenant: Tenant, Path(id): Pat
 ///
 /// An event `job` with the job's JSON each time its state or progress changes; the stream ends
 /// after the event of the final state.
-#[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs",
+#[utoipa::path(get, path = "/v1/jobs/{id}/events", operation_id = "job_events", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
     responses(
         (status = 200, description = "`text/event-stream` of `job` events", content_type = "text/event-stream", body = String),
@@ -394,30 +420,41 @@ pub async fn events(
     tenant: Tenant,
     Path(id): Path<String>,
 ) -> ApiResult<Sse<impl futures_util::Stream<Item = Result<Event, Infallible>>>> {
-    state.repo.job(&tenant.0, &id).await?.ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
+    state
+        .repo
+        .job(&tenant.0, &id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
     let stream = async_stream(state, tenant.0, id);
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
 }
 
-fn async_stream(state: AppState, tenant: String, id: String) -> impl futures_util::Stream<Item = Result<Event, Infallible>> {
+fn async_stream(
+    state: AppState,
+    tenant: String,
+    id: String,
+) -> impl futures_util::Stream<Item = Result<Event, Infallible>> {
     // Poll the store: works the same when the worker is another process.
-    futures_util::stream::unfold((state, tenant, id, String::new(), false), |(state, tenant, id, last, done)| async move {
-        if done {
-            return None;
-        }
-        loop {
-            let job = match state.repo.job(&tenant, &id).await {
-                Ok(Some(j)) => j,
-                _ => return None,
-            };
-            let view = JobView::of(&job);
-            let key = format!("{:?}{:?}{}", job.state, job.progress, job.attempts);
-            if key != last {
-                let data = serde_json::to_string(&view).unwrap_or_default();
-                let ev = Event::default().event("job").data(data);
-                return Some((Ok(ev), (state, tenant, id, key, job.state.is_terminal())));
+    futures_util::stream::unfold(
+        (state, tenant, id, String::new(), false),
+        |(state, tenant, id, last, done)| async move {
+            if done {
+                return None;
             }
-            tokio::time::sleep(Duration::from_millis(250)).await;
-        }
-    })
+            loop {
+                let job = match state.repo.job(&tenant, &id).await {
+                    Ok(Some(j)) => j,
+                    _ => return None,
+                };
+                let view = JobView::of(&job);
+                let key = format!("{:?}{:?}{}", job.state, job.progress, job.attempts);
+                if key != last {
+                    let data = serde_json::to_string(&view).unwrap_or_default();
+                    let ev = Event::default().event("job").data(data);
+                    return Some((Ok(ev), (state, tenant, id, key, job.state.is_terminal())));
+                }
+                tokio::time::sleep(Duration::from_millis(250)).await;
+            }
+        },
+    )
 }

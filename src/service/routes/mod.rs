@@ -44,7 +44,8 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(ops::readyz))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi));
-    let docs = utoipa_swagger_ui::SwaggerUi::new("/docs").url("/docs/openapi.json", super::openapi::document());
+    let docs =
+        utoipa_swagger_ui::SwaggerUi::new("/docs").url("/docs/openapi.json", super::openapi::document());
     Router::new()
         .merge(uploads)
         .merge(api)
@@ -66,7 +67,11 @@ pub fn router(state: AppState) -> Router {
 
 /// HTTP latency per route template and status.
 async fn record_latency(req: Request, next: Next) -> Response {
-    let route = req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".into());
     let method = req.method().to_string();
     let t = Instant::now();
     let resp = next.run(req).await;

@@ -22,7 +22,7 @@ pub struct Health {
 }
 
 /// Liveness: the process answers.
-#[utoipa::path(get, path = "/healthz", tag = "operations",
+#[utoipa::path(get, path = "/healthz", operation_id = "healthz", tag = "operations",
     responses((status = 200, description = "Alive", body = Health),
               (status = 500, description = "Never sent by a live process", body = Problem, content_type = "application/problem+json")))]
 pub async fn healthz() -> Json<Health> {
@@ -30,7 +30,7 @@ pub async fn healthz() -> Json<Health> {
 }
 
 /// Readiness: the job store answers and the built-in atlas is in place.
-#[utoipa::path(get, path = "/readyz", tag = "operations",
+#[utoipa::path(get, path = "/readyz", operation_id = "readyz", tag = "operations",
     responses((status = 200, description = "Ready", body = Health),
               (status = 503, description = "Not ready yet, or the store is unreachable", body = Problem, content_type = "application/problem+json")))]
 pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
@@ -42,7 +42,7 @@ pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
 }
 
 /// Prometheus metrics: queue depth, jobs by state, job and stage durations, HTTP latency.
-#[utoipa::path(get, path = "/metrics", tag = "operations",
+#[utoipa::path(get, path = "/metrics", operation_id = "metrics", tag = "operations",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String),
               (status = 503, description = "The job store is unreachable", body = Problem, content_type = "application/problem+json")))]
 pub async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
@@ -60,7 +60,7 @@ pub async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
 }
 
 /// This document.
-#[utoipa::path(get, path = "/openapi.json", tag = "operations",
+#[utoipa::path(get, path = "/openapi.json", operation_id = "openapi", tag = "operations",
     responses((status = 200, description = "OpenAPI 3.1 document", body = Object),
               (status = 500, description = "Never sent", body = Problem, content_type = "application/problem+json")))]
 pub async fn openapi() -> Response {

@@ -28,9 +28,17 @@ async fn succeeded(state: &AppState, tenant: &Tenant, id: &str) -> ApiResult<()>
     Ok(())
 }
 
-async fn send(state: &AppState, key: &str, content_type: &'static str, filename: Option<&str>) -> ApiResult<Response> {
+async fn send(
+    state: &AppState,
+    key: &str,
+    content_type: &'static str,
+    filename: Option<&str>,
+) -> ApiResult<Response> {
     let Some((len, reader)) = state.blobs.open(key).await? else {
-        return Err(ApiError::NoSuchResult(format!("this job has no {}", key.rsplit('/').next().unwrap_or(key))));
+        return Err(ApiError::NoSuchResult(format!(
+            "this job has no {}",
+            key.rsplit('/').next().unwrap_or(key)
+        )));
     };
     let body = Body::from_stream(tokio_util::io::ReaderStream::with_capacity(reader, 256 * 1024));
     let mut resp = body.into_response();
@@ -105,7 +113,7 @@ pub struct PreviewQuery {
 ///
 /// In the subject's LPS frame (mm), with the atlas' element sets, fibres, cell data and per-element
 /// quality arrays.
-#[utoipa::path(get, path = "/v1/jobs/{id}/mesh", tag = "results",
+#[utoipa::path(get, path = "/v1/jobs/{id}/mesh", operation_id = "get_mesh", tag = "results",
     params(("id" = String, Path, description = "Job id"), MeshQuery),
     responses(
         (status = 200, description = "The mesh file", content_type = "application/octet-stream", body = String),
@@ -136,7 +144,8 @@ pub async fn mesh(
         let out = scratch.0.join(format!("mesh.{}", format.ext()));
         let out2 = out.clone();
         blocking(move || {
-            let m = read_mesh(&src, &ReadOptions::default()).map_err(|e| ApiError::Internal(e.to_string()))?;
+            let m =
+                read_mesh(&src, &ReadOptions::default()).map_err(|e| ApiError::Internal(e.to_string()))?;
             write_mesh(&out2, &m).map_err(|e| ApiError::Internal(e.to_string()))
         })
         .await?;
@@ -147,9 +156,9 @@ pub async fn mesh(
 }
 
 macro_rules! result_route {
-    ($fn:ident, $path:literal, $file:literal, $ct:literal, $doc:literal, $what:literal) => {
+    ($fn:ident, $opid:literal, $path:literal, $file:literal, $ct:literal, $doc:literal, $what:literal) => {
         #[doc = $doc]
-        #[utoipa::path(get, path = $path, tag = "results",
+        #[utoipa::path(get, path = $path, operation_id = $opid, tag = "results",
             params(("id" = String, Path, description = "Job id")),
             responses(
                 (status = 200, description = $what, content_type = $ct, body = String),
@@ -163,19 +172,47 @@ macro_rules! result_route {
     };
 }
 
-result_route!(quality, "/v1/jobs/{id}/quality", "quality.json", "application/json",
-    "Quality of the morphed mesh (paper Tables 1–2; the JSON of `atlasmorph quality --json`).", "Quality summary");
-result_route!(registration, "/v1/jobs/{id}/registration", "registration.json", "application/json",
-    "The registration report: parameters, per-cycle MRF energies and bounds, Jacobian, timings.", "Registration report");
-result_route!(overlap, "/v1/jobs/{id}/overlap", "overlap.json", "application/json",
+result_route!(
+    quality,
+    "get_quality",
+    "/v1/jobs/{id}/quality",
+    "quality.json",
+    "application/json",
+    "Quality of the morphed mesh (paper Tables 1–2; the JSON of `atlasmorph quality --json`).",
+    "Quality summary"
+);
+result_route!(
+    registration,
+    "get_registration",
+    "/v1/jobs/{id}/registration",
+    "registration.json",
+    "application/json",
+    "The registration report: parameters, per-cycle MRF energies and bounds, Jacobian, timings.",
+    "Registration report"
+);
+result_route!(overlap, "get_overlap", "/v1/jobs/{id}/overlap", "overlap.json", "application/json",
     "Overlap of the warped atlas mask with the subject mask (Dice, Jaccard, Hausdorff, mean surface distance, mm).", "Overlap figures (only when both masks were given)");
-result_route!(displacement, "/v1/jobs/{id}/displacement", "displacement.nii.gz", "application/gzip",
-    "The dense displacement T(x) − x on the subject grid (NIfTI, intent 1007 vector, LPS mm).", "NIfTI displacement field");
-result_route!(warped_atlas, "/v1/jobs/{id}/warped-atlas", "warped_atlas.nii.gz", "application/gzip",
-    "The atlas image warped onto the subject grid (NIfTI float32).", "NIfTI image");
+result_route!(
+    displacement,
+    "get_displacement",
+    "/v1/jobs/{id}/displacement",
+    "displacement.nii.gz",
+    "application/gzip",
+    "The dense displacement T(x) − x on the subject grid (NIfTI, intent 1007 vector, LPS mm).",
+    "NIfTI displacement field"
+);
+result_route!(
+    warped_atlas,
+    "get_warped_atlas",
+    "/v1/jobs/{id}/warped-atlas",
+    "warped_atlas.nii.gz",
+    "application/gzip",
+    "The atlas image warped onto the subject grid (NIfTI float32).",
+    "NIfTI image"
+);
 
 /// A preview PNG: a subject slice with the morphed mesh's outline (like the paper's Fig. 7).
-#[utoipa::path(get, path = "/v1/jobs/{id}/preview.png", tag = "results",
+#[utoipa::path(get, path = "/v1/jobs/{id}/preview.png", operation_id = "get_preview", tag = "results",
     params(("id" = String, Path, description = "Job id"), PreviewQuery),
     responses(
         (status = 200, description = "PNG image", content_type = "image/png", body = String),
@@ -189,7 +226,8 @@ pub async fn preview(
     Path(id): Path<String>,
     query: Result<Query<PreviewQuery>, axum::extract::rejection::QueryRejection>,
 ) -> ApiResult<Response> {
-    let Query(q) = query.map_err(|_| ApiError::InvalidRequest("plane must be sagittal, coronal or axial".into()))?;
+    let Query(q) =
+        query.map_err(|_| ApiError::InvalidRequest("plane must be sagittal, coronal or axial".into()))?;
     succeeded(&state, &tenant, &id).await?;
     let plane = match q.plane.unwrap_or(Plane::Sagittal) {
         Plane::Sagittal => "sagittal",

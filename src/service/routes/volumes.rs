@@ -10,7 +10,9 @@ use crate::service::auth::Tenant;
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::ingest::{self, Ingested};
 use crate::service::store::{now_ms, rfc3339, VolumeInfo, VolumeRecord};
-use crate::service::upload::{check_content_length, media_type, spool, spool_body, Budget, ScratchDir, Spooled};
+use crate::service::upload::{
+    check_content_length, media_type, spool, spool_body, Budget, ScratchDir, Spooled,
+};
 use crate::service::AppState;
 use crate::volume::matrix4_rows;
 
@@ -30,7 +32,8 @@ pub struct VolumeForm {
     file: Vec<u8>,
 }
 
-const ACCEPTED: &str = "application/octet-stream or application/gzip (NIfTI), application/zip (DICOM files), \
+const ACCEPTED: &str =
+    "application/octet-stream or application/gzip (NIfTI), application/zip (DICOM files), \
      or multipart/form-data with 'file' parts";
 
 /// Upload a volume.
@@ -38,7 +41,7 @@ const ACCEPTED: &str = "application/octet-stream or application/gzip (NIfTI), ap
 /// The body is a NIfTI file (`.nii`, `.nii.gz`), a zip of DICOM files, or `multipart/form-data`
 /// with one or more `file` parts. The body is streamed to disk, then checked and decoded; one
 /// volume is stored per DICOM series found.
-#[utoipa::path(post, path = "/v1/volumes", tag = "volumes",
+#[utoipa::path(post, path = "/v1/volumes", operation_id = "upload_volume", tag = "volumes",
     request_body(content(
         ("application/octet-stream"), ("application/gzip"), ("application/zip"),
         (inline(VolumeForm) = "multipart/form-data"))),
@@ -70,11 +73,15 @@ pub async fn upload(
                 if ingest::sniff_nifti(&path) {
                     Ok(vec![ingest::nifti(&path, &limits)?])
                 } else if ingest::sniff_zip(&path) {
-                    Err(ApiError::UnsupportedMediaType { got: "a zip archive".into(), expected: "application/zip for a zip" })
+                    Err(ApiError::UnsupportedMediaType {
+                        got: "a zip archive".into(),
+                        expected: "application/zip for a zip",
+                    })
                 } else {
                     let dir = out.join("dicom");
                     std::fs::create_dir_all(&dir).map_err(|e| ApiError::Internal(e.to_string()))?;
-                    std::fs::rename(&path, dir.join("file.dcm")).map_err(|e| ApiError::Internal(e.to_string()))?;
+                    std::fs::rename(&path, dir.join("file.dcm"))
+                        .map_err(|e| ApiError::Internal(e.to_string()))?;
                     ingest::dicom(&dir, &out, &limits)
                 }
             })
@@ -186,7 +193,12 @@ pub async fn blocking<T: Send + 'static>(f: impl FnOnce() -> ApiResult<T> + Send
         .map_err(|_| ApiError::Internal("decoder panicked".into()))?
 }
 
-async fn store_volume(state: &AppState, tenant: &Tenant, item: Ingested, upload: &Spooled) -> ApiResult<VolumeInfo> {
+async fn store_volume(
+    state: &AppState,
+    tenant: &Tenant,
+    item: Ingested,
+    upload: &Spooled,
+) -> ApiResult<VolumeInfo> {
     let id = format!("vol_{}", uuid::Uuid::new_v4().simple());
     let key = format!("volumes/{id}/image.nii{}", if item.gzip { ".gz" } else { "" });
     state.blobs.put_file(&key, &item.file).await?;
@@ -203,19 +215,26 @@ async fn store_volume(state: &AppState, tenant: &Tenant, item: Ingested, upload:
         bytes: upload.bytes,
         created_at: rfc3339(now_ms()),
     };
-    state.repo.insert_volume(&VolumeRecord { info: info.clone(), tenant: tenant.0.clone(), blob_key: key }).await?;
+    state
+        .repo
+        .insert_volume(&VolumeRecord { info: info.clone(), tenant: tenant.0.clone(), blob_key: key })
+        .await?;
     Ok(info)
 }
 
 /// Describe a volume.
-#[utoipa::path(get, path = "/v1/volumes/{id}", tag = "volumes",
+#[utoipa::path(get, path = "/v1/volumes/{id}", operation_id = "get_volume", tag = "volumes",
     params(("id" = String, Path, description = "Volume id")),
     responses(
         (status = 200, description = "The volume", body = VolumeInfo),
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such volume for this tenant", body = Problem, content_type = "application/problem+json"),
     ))]
-pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<Json<VolumeInfo>> {
+pub async fn get(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+) -> ApiResult<Json<VolumeInfo>> {
     let v = state.repo.volume(&tenant.0, &id).await?.ok_or(ApiError::NotFound { what: "volume", id })?;
     Ok(Json(v.info))
 }
@@ -223,7 +242,7 @@ pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<S
 /// Delete a volume.
 ///
 /// Refused (409) while a queued or running job uses it.
-#[utoipa::path(delete, path = "/v1/volumes/{id}", tag = "volumes",
+#[utoipa::path(delete, path = "/v1/volumes/{id}", operation_id = "delete_volume", tag = "volumes",
     params(("id" = String, Path, description = "Volume id")),
     responses(
         (status = 204, description = "Deleted"),
@@ -231,8 +250,16 @@ pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<S
         (status = 404, description = "No such volume for this tenant", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "A job uses the volume", body = Problem, content_type = "application/problem+json"),
     ))]
-pub async fn delete(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<StatusCode> {
-    let v = state.repo.volume(&tenant.0, &id).await?.ok_or_else(|| ApiError::NotFound { what: "volume", id: id.clone() })?;
+pub async fn delete(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
+    let v = state
+        .repo
+        .volume(&tenant.0, &id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound { what: "volume", id: id.clone() })?;
     if state.repo.volume_in_use(&id).await? {
         return Err(ApiError::Conflict(format!("volume '{id}' is used by a queued or running job")));
     }

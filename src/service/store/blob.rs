@@ -19,7 +19,8 @@ impl LocalBlobs {
         let root = data_dir.join("blobs");
         let scratch = data_dir.join("tmp");
         for d in [&root, &scratch] {
-            std::fs::create_dir_all(d).map_err(|source| StoreError::Blob { key: d.display().to_string(), source })?;
+            std::fs::create_dir_all(d)
+                .map_err(|source| StoreError::Blob { key: d.display().to_string(), source })?;
         }
         Ok(Self { root, scratch })
     }
@@ -72,7 +73,8 @@ impl BlobStore for LocalBlobs {
         let p = self.path(key)?;
         match tokio::fs::File::open(&p).await {
             Ok(f) => {
-                let len = f.metadata().await.map_err(|source| StoreError::Blob { key: key.into(), source })?.len();
+                let len =
+                    f.metadata().await.map_err(|source| StoreError::Blob { key: key.into(), source })?.len();
                 Ok(Some((len, Box::pin(f))))
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),

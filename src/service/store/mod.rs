@@ -105,10 +105,20 @@ pub trait Repo: Send + Sync {
     /// A job by id alone (workers).
     async fn job_any_tenant(&self, id: &str) -> Result<Option<JobRecord>, StoreError>;
     /// A page of a tenant's jobs, newest first, optionally of one state, after a cursor.
-    async fn jobs(&self, tenant: &str, state: Option<JobState>, after: Option<&str>, limit: u32)
-        -> Result<Vec<JobRecord>, StoreError>;
+    async fn jobs(
+        &self,
+        tenant: &str,
+        state: Option<JobState>,
+        after: Option<&str>,
+        limit: u32,
+    ) -> Result<Vec<JobRecord>, StoreError>;
     /// Ask to cancel: a queued job is cancelled at once, a running one is flagged.
-    async fn request_cancel(&self, tenant: &str, id: &str, now_ms: i64) -> Result<Option<JobRecord>, StoreError>;
+    async fn request_cancel(
+        &self,
+        tenant: &str,
+        id: &str,
+        now_ms: i64,
+    ) -> Result<Option<JobRecord>, StoreError>;
     /// Take the next job: queued (interactive first, oldest first) or running with an expired lease
     /// and attempts left. Jobs whose lease expired with no attempts left are failed first.
     async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError>;

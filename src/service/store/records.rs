@@ -52,8 +52,13 @@ impl JobState {
         use JobState::*;
         matches!(
             (self, next),
-            (Queued, Running) | (Queued, Cancelled) | (Running, Succeeded) | (Running, Failed)
-                | (Running, Cancelled) | (Running, Queued) | (Running, Running)
+            (Queued, Running)
+                | (Queued, Cancelled)
+                | (Running, Succeeded)
+                | (Running, Failed)
+                | (Running, Cancelled)
+                | (Running, Queued)
+                | (Running, Running)
         )
     }
 }
@@ -298,12 +303,7 @@ pub fn rfc3339(ms: i64) -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
-    format!(
-        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{milli:03}Z",
-        tod / 3600,
-        (tod % 3600) / 60,
-        tod % 60
-    )
+    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{milli:03}Z", tod / 3600, (tod % 3600) / 60, tod % 60)
 }
 
 #[cfg(test)]

@@ -46,13 +46,15 @@ impl SqlRepo {
     fn job_from_row(row: &AnyRow) -> Result<JobRecord, StoreError> {
         let id: String = row.try_get("id")?;
         let corrupt = |what: &str| StoreError::Corrupt(format!("job {id}"), what.to_string());
-        let json = |col: &str| -> Result<Option<String>, StoreError> { Ok(row.try_get::<Option<String>, _>(col)?) };
+        let json =
+            |col: &str| -> Result<Option<String>, StoreError> { Ok(row.try_get::<Option<String>, _>(col)?) };
         let state: String = row.try_get("state")?;
         Ok(JobRecord {
             tenant: row.try_get("tenant")?,
             state: JobState::parse(&state).ok_or_else(|| corrupt("state"))?,
             priority: Priority::from_rank(row.try_get("priority")?),
-            spec: serde_json::from_str(&row.try_get::<String, _>("spec")?).map_err(|e| corrupt(&e.to_string()))?,
+            spec: serde_json::from_str(&row.try_get::<String, _>("spec")?)
+                .map_err(|e| corrupt(&e.to_string()))?,
             idempotency_key: row.try_get("idempotency_key")?,
             request_hash: row.try_get("request_hash")?,
             attempts: row.try_get::<i64, _>("attempts")? as u64,
@@ -84,7 +86,10 @@ impl Repo for SqlRepo {
     }
 
     async fn tenant_for_token(&self, hash: &str) -> Result<Option<String>, StoreError> {
-        let row = sqlx::query("SELECT tenant FROM tokens WHERE hash = $1").bind(hash).fetch_optional(&self.pool).await?;
+        let row = sqlx::query("SELECT tenant FROM tokens WHERE hash = $1")
+            .bind(hash)
+            .fetch_optional(&self.pool)
+            .await?;
         Ok(row.map(|r| r.try_get("tenant")).transpose()?)
     }
 
@@ -105,14 +110,16 @@ impl Repo for SqlRepo {
     }
 
     async fn insert_volume(&self, v: &VolumeRecord) -> Result<(), StoreError> {
-        sqlx::query("INSERT INTO volumes (id, tenant, info, blob_key, created_at) VALUES ($1, $2, $3, $4, $5)")
-            .bind(&v.info.id)
-            .bind(&v.tenant)
-            .bind(to_json(&v.info))
-            .bind(&v.blob_key)
-            .bind(now_ms())
-            .execute(&self.pool)
-            .await?;
+        sqlx::query(
+            "INSERT INTO volumes (id, tenant, info, blob_key, created_at) VALUES ($1, $2, $3, $4, $5)",
+        )
+        .bind(&v.info.id)
+        .bind(&v.tenant)
+        .bind(to_json(&v.info))
+        .bind(&v.blob_key)
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
         Ok(())
     }
 
@@ -172,11 +179,12 @@ impl Repo for SqlRepo {
     }
 
     async fn atlas(&self, tenant: &str, id: &str) -> Result<Option<AtlasRecord>, StoreError> {
-        let rows = sqlx::query("SELECT tenant, info FROM atlases WHERE id = $1 AND (tenant = $2 OR tenant = '*')")
-            .bind(id)
-            .bind(tenant)
-            .fetch_all(&self.pool)
-            .await?;
+        let rows =
+            sqlx::query("SELECT tenant, info FROM atlases WHERE id = $1 AND (tenant = $2 OR tenant = '*')")
+                .bind(id)
+                .bind(tenant)
+                .fetch_all(&self.pool)
+                .await?;
         rows.iter().map(atlas_from_row).next().transpose()
     }
 
@@ -196,7 +204,9 @@ impl Repo for SqlRepo {
                 return Ok(Inserted::Existing(existing));
             }
         }
-        let row = sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE state = 'queued'").fetch_one(&self.pool).await?;
+        let row = sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE state = 'queued'")
+            .fetch_one(&self.pool)
+            .await?;
         if row.try_get::<i64, _>("n")? as u64 >= max_queued {
             return Ok(Inserted::QueueFull);
         }
@@ -235,7 +245,8 @@ impl Repo for SqlRepo {
 
     async fn job(&self, tenant: &str, id: &str) -> Result<Option<JobRecord>, StoreError> {
         let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1 AND tenant = $2");
-        let row = sqlx::query(sqlx::AssertSqlSafe(q)).bind(id).bind(tenant).fetch_optional(&self.pool).await?;
+        let row =
+            sqlx::query(sqlx::AssertSqlSafe(q)).bind(id).bind(tenant).fetch_optional(&self.pool).await?;
         row.as_ref().map(Self::job_from_row).transpose()
     }
 
@@ -273,7 +284,12 @@ impl Repo for SqlRepo {
         rows.iter().map(Self::job_from_row).collect()
     }
 
-    async fn request_cancel(&self, tenant: &str, id: &str, now: i64) -> Result<Option<JobRecord>, StoreError> {
+    async fn request_cancel(
+        &self,
+        tenant: &str,
+        id: &str,
+        now: i64,
+    ) -> Result<Option<JobRecord>, StoreError> {
         sqlx::query(
             "UPDATE jobs SET state = 'cancelled', finished_at = $3, cancel_requested = 1 \
              WHERE id = $1 AND tenant = $2 AND state = 'queued'",
@@ -283,11 +299,13 @@ impl Repo for SqlRepo {
         .bind(now)
         .execute(&self.pool)
         .await?;
-        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND tenant = $2 AND state = 'running'")
-            .bind(id)
-            .bind(tenant)
-            .execute(&self.pool)
-            .await?;
+        sqlx::query(
+            "UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND tenant = $2 AND state = 'running'",
+        )
+        .bind(id)
+        .bind(tenant)
+        .execute(&self.pool)
+        .await?;
         self.job(tenant, id).await
     }
 
@@ -320,7 +338,12 @@ impl Repo for SqlRepo {
              attempts < max_attempts)) ORDER BY priority, created_at, id LIMIT 1 {lock}) \
              RETURNING {JOB_COLUMNS}"
         );
-        let row = sqlx::query(sqlx::AssertSqlSafe(q)).bind(worker).bind(now + lease_ms).bind(now).fetch_optional(&self.pool).await?;
+        let row = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(worker)
+            .bind(now + lease_ms)
+            .bind(now)
+            .fetch_optional(&self.pool)
+            .await?;
         row.as_ref().map(Self::job_from_row).transpose()
     }
 
@@ -355,7 +378,9 @@ impl Repo for SqlRepo {
             Finish::Succeeded(s) => ("succeeded", Some(to_json(s)), None, None),
             Finish::Failed(f) => ("failed", None, Some(to_json(f)), None),
             Finish::Cancelled => ("cancelled", None, None, None),
-            Finish::Retry { failure, not_before_ms } => ("queued", None, Some(to_json(failure)), Some(*not_before_ms)),
+            Finish::Retry { failure, not_before_ms } => {
+                ("queued", None, Some(to_json(failure)), Some(*not_before_ms))
+            }
         };
         let finished = if not_before.is_some() { None } else { Some(now) };
         let progress = if state == "succeeded" {
@@ -382,7 +407,8 @@ impl Repo for SqlRepo {
     }
 
     async fn job_counts(&self) -> Result<Vec<(JobState, u64)>, StoreError> {
-        let rows = sqlx::query("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state").fetch_all(&self.pool).await?;
+        let rows =
+            sqlx::query("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state").fetch_all(&self.pool).await?;
         let mut out: Vec<(JobState, u64)> = JobState::ALL.iter().map(|&s| (s, 0)).collect();
         for r in rows {
             let s: String = r.try_get("state")?;
@@ -399,7 +425,8 @@ impl Repo for SqlRepo {
 impl SqlRepo {
     async fn job_by_key(&self, tenant: &str, key: &str) -> Result<Option<JobRecord>, StoreError> {
         let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE tenant = $1 AND idempotency_key = $2");
-        let row = sqlx::query(sqlx::AssertSqlSafe(q)).bind(tenant).bind(key).fetch_optional(&self.pool).await?;
+        let row =
+            sqlx::query(sqlx::AssertSqlSafe(q)).bind(tenant).bind(key).fetch_optional(&self.pool).await?;
         row.as_ref().map(Self::job_from_row).transpose()
     }
 }
