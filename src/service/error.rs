@@ -126,7 +126,7 @@ impl ApiError {
             NiftiError::DecompressedTooLarge { limit } => ApiError::DecompressedTooLarge { limit },
             NiftiError::TooLarge { dim, limit } => ApiError::TooManyVoxels {
                 voxels: dim.iter().map(|&d| d.max(0) as u64).product(),
-                limit: limit as u64,
+                limit,
             },
             NiftiError::Io(e) => ApiError::Internal(e.to_string()),
             other => ApiError::InvalidNifti(other.to_string()),
