@@ -124,10 +124,9 @@ impl ApiError {
         match e {
             NiftiError::File { error, .. } => Self::nifti(*error),
             NiftiError::DecompressedTooLarge { limit } => ApiError::DecompressedTooLarge { limit },
-            NiftiError::TooLarge { dim, limit } => ApiError::TooManyVoxels {
-                voxels: dim.iter().map(|&d| d.max(0) as u64).product(),
-                limit,
-            },
+            NiftiError::TooLarge { dim, limit } => {
+                ApiError::TooManyVoxels { voxels: dim.iter().map(|&d| d.max(0) as u64).product(), limit }
+            }
             NiftiError::Io(e) => ApiError::Internal(e.to_string()),
             other => ApiError::InvalidNifti(other.to_string()),
         }

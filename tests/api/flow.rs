@@ -170,6 +170,7 @@ async fn upload_atlas_and_subject_run_a_job_and_download_every_result() {
     let metrics = app.get("/metrics").await.text().await.unwrap();
     assert!(metrics.contains("atlasmorph_jobs{state=\"succeeded\"} 1"), "{metrics}");
     assert!(metrics.contains("atlasmorph_http_request_duration_seconds"), "{metrics}");
+    assert!(metrics.contains("atlasmorph_stage_seconds_count{stage=\"affine\"} 1"), "{metrics}");
 }
 
 #[tokio::test]
@@ -191,4 +192,30 @@ async fn the_builtin_atlas_registers_the_demo_subject() {
     // No masks: no overlap.
     let (s, code) = problem(app.get(&format!("/v1/jobs/{id}/overlap")).await).await;
     assert_eq!((s, code.as_str()), (404, "no_such_result"));
+}
+
+#[tokio::test]
+async fn operations_routes_answer() {
+    let app = spawn_app().await;
+    let h: Value = app.get("/healthz").await.json().await.unwrap();
+    assert_eq!(h["status"], "ok");
+    let doc: Value = app.get("/openapi.json").await.json().await.unwrap();
+    assert_eq!(doc, serde_json::from_str::<Value>(&atlasmorph::service::openapi::document_json()).unwrap());
+    // The API page and its assets are served by the process itself (no CDN).
+    let page = app.get("/docs/").await;
+    assert_eq!(page.status(), 200);
+    let html = page.text().await.unwrap();
+    assert!(html.contains("swagger-ui"), "{html}");
+    for src in html.split("src=\"").skip(1).filter_map(|s| s.split('"').next()) {
+        assert!(!src.starts_with("http"), "the docs page loads {src} from elsewhere");
+        let url = if src.starts_with('/') {
+            src.to_string()
+        } else {
+            format!("/docs/{}", src.trim_start_matches("./"))
+        };
+        assert_eq!(app.get(&url).await.status(), 200, "{url}");
+    }
+    let m = app.get("/metrics").await;
+    assert!(m.headers()["content-type"].to_str().unwrap().starts_with("text/plain"));
+    assert!(m.text().await.unwrap().contains("atlasmorph_queue_depth 0"));
 }

@@ -145,6 +145,16 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
             metrics::counter!("atlasmorph_jobs_finished_total", "outcome" => name).increment(1);
             metrics::histogram!("atlasmorph_job_seconds", "outcome" => name)
                 .record(started.elapsed().as_secs_f64());
+            if let Finish::Succeeded(summary) = &finish {
+                for pair in summary.get("timings").and_then(|t| t.as_array()).into_iter().flatten() {
+                    if let (Some(stage), Some(secs)) =
+                        (pair.get(0).and_then(|v| v.as_str()), pair.get(1).and_then(|v| v.as_f64()))
+                    {
+                        metrics::histogram!("atlasmorph_stage_seconds", "stage" => stage.to_string())
+                            .record(secs);
+                    }
+                }
+            }
             if matches!(finish, Finish::Retry { .. }) {
                 state.job_notify.notify_one();
             } else {
