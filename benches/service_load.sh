@@ -3,12 +3,14 @@
 #  1. latency of GET /v1/jobs/{id} under 100 concurrent clients (wrk) while registrations keep
 #     every core busy;
 #  2. the server's resident-memory growth while it accepts a 500 MB NIfTI upload.
-# Needs wrk (apt-get install wrk), curl and python3. Usage: benches/service_load.sh
+# Needs wrk (apt-get install wrk), curl and python3. Usage: [PROFILE=release] benches/service_load.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v wrk >/dev/null || { echo "wrk is not installed (apt-get install wrk)" >&2; exit 1; }
-cargo build --release --bin atlasmorph >/dev/null
-BIN=$PWD/target/release/atlasmorph
+# The dev profile is optimised (opt-level 3) and shared with the tests; PROFILE=release for the shipped build.
+PROFILE=${PROFILE:-dev}
+cargo build --profile "$PROFILE" --bin atlasmorph >/dev/null
+BIN=$PWD/target/$([ "$PROFILE" = dev ] && echo debug || echo "$PROFILE")/atlasmorph
 DIR=$(mktemp -d)
 trap 'kill $PID 2>/dev/null || true; rm -rf "$DIR"' EXIT
 "$BIN" demo --inputs-only --out "$DIR/in" >/dev/null
@@ -20,11 +22,11 @@ until curl -sf "$BASE/readyz" >/dev/null; do sleep 0.2; done
 json() { python3 -c "import json,sys; print(json.load(sys.stdin)$1)"; }
 
 VOL=$(curl -sf -H 'content-type: application/octet-stream' --data-binary @"$DIR/in/subject.nii.gz" "$BASE/v1/volumes" | json '["volumes"][0]["id"]')
-for _ in $(seq 8); do
+for _ in $(seq 16); do
   JOB=$(curl -sf -H 'content-type: application/json' -d "{\"atlas_id\":\"demo-tongue\",\"subject_volume_id\":\"$VOL\"}" "$BASE/v1/jobs" | json '["id"]')
 done
 FIRST=$(curl -sf "$BASE/v1/jobs?limit=200" | json '["jobs"][-1]["id"]')
-until [ "$(curl -sf "$BASE/v1/jobs/$FIRST" | json '["state"]')" = running ]; do sleep 0.1; done
+until [ "$(curl -sf "$BASE/v1/jobs/$FIRST" | json "[\"state\"]")" != queued ]; do sleep 0.1; done
 echo "== GET /v1/jobs/{id}, 100 connections, 2 wrk threads, 15 s, registrations running (load: $(cut -d' ' -f1 /proc/loadavg))"
 wrk -t2 -c100 -d15s --latency "$BASE/v1/jobs/$JOB" | sed -n '/Latency Distribution/,/Requests\/sec/p'
 echo "jobs still running or queued after the run: $(curl -sf "$BASE/v1/jobs?state=running" | json '["jobs"].__len__()') running, $(curl -sf "$BASE/v1/jobs?state=queued" | json '["jobs"].__len__()') queued"

@@ -95,7 +95,7 @@ fn prepare(args: &ServiceArgs) -> Result<Option<Config>, CliError> {
         return Ok(None);
     }
     init_logging(config.log_json);
-    super::init_threads((config.threads > 0).then_some(config.threads))?;
+    crate::service::priority::init_compute_pool(config.threads, config.compute_nice).map_err(CliError::internal)?;
     Ok(Some(config))
 }
 

@@ -21,6 +21,11 @@ pub struct Config {
     pub workers: usize,
     /// Rayon threads for the numerical work (0: one per core).
     pub threads: usize,
+    /// Scheduling priority (`nice`, 0–19) of the compute threads, below the HTTP threads.
+    pub compute_nice: i32,
+    /// Milliseconds a job's JSON may be served from memory (local changes invalidate it at once;
+    /// changes by other processes show within this time). 0 disables the cache.
+    pub job_cache_ms: u64,
     /// Largest request body (bytes).
     pub max_body_bytes: u64,
     /// Largest decompressed size of one upload (gzip NIfTI, zip of DICOM) (bytes).
@@ -57,6 +62,8 @@ impl Default for Config {
             database_url: String::new(),
             workers: 1,
             threads: 0,
+            compute_nice: 10,
+            job_cache_ms: 250,
             max_body_bytes: 4 << 30,
             max_decompressed_bytes: 8 << 30,
             max_voxels: 1 << 28,
@@ -132,6 +139,9 @@ impl Config {
         let bad = |m: &str| Err(ConfigError::Invalid(m.to_string()));
         if self.workers > 64 {
             return bad("workers must be at most 64 (each job already uses every core)");
+        }
+        if !(0..=19).contains(&self.compute_nice) {
+            return bad("compute_nice must be 0 to 19");
         }
         if self.lease_seconds < 2 {
             return bad("lease_seconds must be at least 2");

@@ -8,11 +8,13 @@
 
 pub mod auth;
 pub mod builtin;
+pub mod cache;
 pub mod config;
 pub mod error;
 pub mod ingest;
 pub mod jobs;
 pub mod openapi;
+pub mod priority;
 pub mod routes;
 pub mod store;
 pub mod upload;
@@ -50,6 +52,8 @@ pub struct AppState {
     pub require_auth: bool,
     /// Client for callbacks.
     pub http: reqwest::Client,
+    /// Recent job JSON for polling clients.
+    pub job_cache: Arc<cache::JobCache>,
 }
 
 impl AppState {
@@ -106,6 +110,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     let repo = SqlRepo::connect(&config.database_url()).await?;
     let blobs = LocalBlobs::open(&config.data_dir)?;
     let require_auth = config.require_auth || !config.is_loopback();
+    let config_cache_ms = config.job_cache_ms;
     Ok(AppState {
         config: Arc::new(config),
         repo: Arc::new(repo),
@@ -116,6 +121,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         ready: Arc::new(AtomicBool::new(false)),
         require_auth,
         http: reqwest::Client::new(),
+        job_cache: Arc::new(cache::JobCache::new(config_cache_ms)),
     })
 }
 

@@ -124,12 +124,20 @@ pub async fn execute(
     let work = state.blobs.scratch().join(format!("job-{}-{}", job.id, job.attempts));
     let params = job.spec.params.clone();
     let (work2, cancel2) = (work.clone(), cancel.clone());
-    let computed = tokio::task::spawn_blocking(move || {
-        std::panic::catch_unwind(AssertUnwindSafe(|| {
+    // A dedicated thread at the compute priority (rayon's threads have it too), off the runtime.
+    let nice = state.config.compute_nice;
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let spawned = std::thread::Builder::new().name(format!("job-{}", job.id)).spawn(move || {
+        crate::service::priority::lower_current_thread(nice);
+        let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
             compute(&paths, &params, &work2, &cancel2, &progress, fp.as_deref())
-        }))
-    })
-    .await;
+        }));
+        let _ = tx.send(r);
+    });
+    if let Err(e) = spawned {
+        return transient(state, job, "no_thread", e);
+    }
+    let computed = rx.await;
     let finish = match computed {
         Ok(Ok(Ok(summary))) => store_results(state, job, &work, summary).await,
         Ok(Ok(Err(f))) => f,
@@ -145,7 +153,7 @@ pub async fn execute(
                 "the computation failed on an internal error (logged); the job was stopped",
             )
         }
-        Err(e) => permanent("internal_panic", format!("the computation task failed: {e}")),
+        Err(_) => permanent("internal_panic", "the computation thread ended without an answer"),
     };
     let _ = tokio::fs::remove_dir_all(&work).await;
     if cancel.load(Ordering::Relaxed) && !matches!(finish, Finish::Succeeded(_)) {

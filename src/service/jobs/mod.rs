@@ -104,12 +104,14 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
         tokio::sync::watch::channel(Progress { stage: "loading".into(), ..Progress::default() });
     let writer = {
         let (repo, id, worker) = (state.repo.clone(), id.clone(), worker.to_string());
+        let cache = state.job_cache.clone();
         tokio::spawn(async move {
             loop {
                 let p = rx.borrow_and_update().clone();
                 if let Err(e) = repo.set_progress(&id, &worker, &p).await {
                     tracing::warn!(job = %id, error = %e, "progress not recorded");
                 }
+                cache.invalidate(&id);
                 if rx.changed().await.is_err() {
                     break;
                 }
@@ -133,7 +135,9 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
         }),
         other => other,
     };
-    match state.repo.finish(&id, worker, &finish, now_ms()).await {
+    let ended = state.repo.finish(&id, worker, &finish, now_ms()).await;
+    state.job_cache.invalidate(&id);
+    match ended {
         Ok(true) => {
             let name = match &finish {
                 Finish::Succeeded(_) => "succeeded",

@@ -1,0 +1,68 @@
+//! A short-lived cache of job JSON for `GET /v1/jobs/{id}`, the endpoint clients poll. Changes
+//! made by this process (progress, end, cancel) remove the entry at once; changes made by other
+//! processes (separate workers) show within `job_cache_ms`.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use bytes::Bytes;
+
+/// Job id → (when stored, tenant, JSON).
+pub struct JobCache {
+    ttl: Duration,
+    map: Mutex<HashMap<String, (Instant, String, Bytes)>>,
+}
+
+impl JobCache {
+    /// A cache keeping entries for `ttl_ms` (0: never keeps anything).
+    pub fn new(ttl_ms: u64) -> Self {
+        Self { ttl: Duration::from_millis(ttl_ms), map: Mutex::new(HashMap::new()) }
+    }
+
+    /// The fresh JSON of a tenant's job.
+    pub fn get(&self, tenant: &str, id: &str) -> Option<Bytes> {
+        let map = self.map.lock().ok()?;
+        let (at, t, bytes) = map.get(id)?;
+        (t == tenant && at.elapsed() < self.ttl).then(|| bytes.clone())
+    }
+
+    /// Keep a job's JSON.
+    pub fn put(&self, tenant: &str, id: &str, json: Bytes) {
+        if self.ttl.is_zero() {
+            return;
+        }
+        if let Ok(mut map) = self.map.lock() {
+            if map.len() > 10_000 {
+                let ttl = self.ttl;
+                map.retain(|_, (at, _, _)| at.elapsed() < ttl);
+            }
+            map.insert(id.to_string(), (Instant::now(), tenant.to_string(), json));
+        }
+    }
+
+    /// Forget a job (it changed).
+    pub fn invalidate(&self, id: &str) {
+        if let Ok(mut map) = self.map.lock() {
+            map.remove(id);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn entries_are_per_tenant_expire_and_invalidate() {
+        let c = JobCache::new(60_000);
+        c.put("a", "j1", Bytes::from_static(b"{}"));
+        assert!(c.get("a", "j1").is_some());
+        assert!(c.get("b", "j1").is_none(), "another tenant read a cached job");
+        c.invalidate("j1");
+        assert!(c.get("a", "j1").is_none());
+        let off = JobCache::new(0);
+        off.put("a", "j1", Bytes::from_static(b"{}"));
+        assert!(off.get("a", "j1").is_none());
+    }
+}
