@@ -140,7 +140,7 @@ fn group(
     Ok(out)
 }
 
-/// Run a third-party pixel codec (the dicom-rs adapters over jpeg-decoder and openjp2) behind a panic
+/// Run a third-party pixel codec (the dicom-rs adapters over jpeg-decoder and OpenJPEG) behind a panic
 /// boundary. Last resort: the panics found by the malformed-input tests (dicom-rs's RLE adapter, and its
 /// JPEG 2000 adapter on a codestream larger than Rows × Columns) are prevented by our own RLE decoder
 /// and a SIZ check, but these codecs are not ours to audit, so a panic still left in them becomes

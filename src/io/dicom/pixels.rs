@@ -1,6 +1,6 @@
 //! Pixel decoding: the STORED sample values of one instance (no rescale, no LUT), for every transfer
 //! syntax the dicom-rs registry of this build can decode (native little/big endian, deflate, RLE,
-//! JPEG baseline/extended/lossless, JPEG 2000 via openjp2).
+//! JPEG baseline/extended/lossless, JPEG 2000 via OpenJPEG).
 //!
 //! Values come out as pydicom's `Dataset.pixel_array` gives them: C order `(frames, rows, columns,
 //! samples)` with the singleton frame and sample axes dropped; colour interleaved (planar
@@ -10,9 +10,13 @@
 //!
 //! Codecs: native and deflated data sets are dicom-rs's; RLE Lossless and 12-bit JPEG are ours
 //! ([`super::codecs`], [`super::jpeg12`]); 8-bit JPEG (baseline, lossless) goes through jpeg-decoder and
-//! JPEG 2000 through openjp2 (after a SIZ check against Rows/Columns). JPEG-LS (…4.80 / …4.81) would need
-//! dicom-rs's `charls` feature (CharLS, a C++ library built with cmake); it is not enabled, so those
-//! files give [`DicomError::UnsupportedTransferSyntax`] naming the UID and "JPEG-LS".
+//! JPEG 2000 through OpenJPEG (after a SIZ check against Rows/Columns). OpenJPEG is the reference C
+//! library from the `openjpeg-sys` crate, compiled from its bundled source (no system library); the
+//! `openjp2` Rust port is not used: its 0.6.1 trips a std UB check (null pointer to
+//! `NonNull::new_unchecked` in `opj_tcd_code_block_dec_deallocate`) on pydicom's `JPEG2000.dcm`.
+//! JPEG-LS (…4.80 / …4.81) would need dicom-rs's `charls` feature (CharLS, a C++ library built with
+//! cmake); it is not enabled, so those files give [`DicomError::UnsupportedTransferSyntax`] naming the
+//! UID and "JPEG-LS".
 
 use std::path::Path;
 use std::sync::Arc;
