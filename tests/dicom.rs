@@ -774,6 +774,29 @@ fn truncated_pixel_data_is_an_error() {
     assert!(err.to_string().contains("00-slice001.dcm"), "{err}");
 }
 
+/// A header claiming far more pixels than its Pixel Data holds (Rows × Columns edited to 16384 × 16384,
+/// 2^28 samples, under the 2^30 limit): an error naming the file, found by decoding the instance before
+/// the 1 GiB f32 volume is allocated.
+#[test]
+fn header_claiming_a_huge_image_is_an_error() {
+    let files = ct_files();
+    let bytes = edit(&files[0].1, |o| {
+        o.put(DataElement::new(tags::ROWS, VR::US, PrimitiveValue::from(16384u16)));
+        o.put(DataElement::new(tags::COLUMNS, VR::US, PrimitiveValue::from(16384u16)));
+    });
+    match load_mem(vec![("huge.dcm".into(), bytes.clone())]) {
+        Err(e @ DicomError::PixelDataSize { expected, got, .. }) => {
+            assert_eq!((expected, got), (16384 * 16384 * 2, 512 * 512 * 2));
+            assert!(e.to_string().starts_with("huge.dcm: "), "{e}");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(matches!(
+        stored_values_from_memory("huge.dcm", bytes),
+        Err(DicomError::PixelDataSize { expected: 536870912, .. })
+    ));
+}
+
 #[test]
 fn non_dicom_only_input_is_an_error_and_mixed_input_skips() {
     match read_series_from_memory(vec![("a.txt".into(), b"hello".to_vec())]) {

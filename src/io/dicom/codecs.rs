@@ -93,9 +93,21 @@ pub(crate) fn decode_rle(
     if nseg > 15 {
         return Err(format!("{nseg} RLE segments needed, at most 15 allowed"));
     }
+    let fragments = frame_fragments(obj, frames)?;
+    // PackBits expands 2 bytes to at most 128, and the segments of a frame do not overlap: a frame
+    // shorter than this cannot hold the image its header claims, so nothing is allocated for it.
+    let least = nseg * 2 * plane.div_ceil(128);
+    if let Some((f, data)) = fragments.iter().enumerate().find(|(_, d)| d.len() < least) {
+        return Err(format!(
+            "frame {}: {} bytes of RLE data cannot hold {nseg} segment(s) of {plane} bytes (at least {least} \
+             needed)",
+            f + 1,
+            data.len()
+        ));
+    }
     let mut out = vec![0u8; frames * plane * nseg];
     let mut seg_buf = vec![0u8; plane];
-    for (f, data) in frame_fragments(obj, frames)?.iter().enumerate() {
+    for (f, data) in fragments.iter().enumerate() {
         let word = |k: usize| -> Result<usize, String> {
             let b = data.get(4 * k..4 * k + 4).ok_or("RLE header truncated")?;
             Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
@@ -200,7 +212,48 @@ pub(crate) fn check_j2k_frame(data: &[u8], rows: usize, columns: usize, spp: usi
 
 #[cfg(test)]
 mod tests {
-    use super::packbits;
+    use dicom_core::value::{PixelFragmentSequence, Value};
+    use dicom_core::{DataElement, VR};
+    use dicom_dictionary_std::tags;
+    use dicom_object::{DefaultDicomObject, FileMetaTableBuilder, InMemDicomObject};
+
+    use super::{decode_rle, packbits, RLE_LOSSLESS};
+
+    /// An RLE Lossless object whose Pixel Data is one fragment.
+    fn rle_object(frame: Vec<u8>) -> DefaultDicomObject {
+        let fragments = PixelFragmentSequence::new(Vec::<u32>::new(), vec![frame]);
+        let px = DataElement::new(tags::PIXEL_DATA, VR::OB, Value::from(fragments));
+        let meta = FileMetaTableBuilder::new()
+            .transfer_syntax(RLE_LOSSLESS)
+            .media_storage_sop_class_uid("1.2.840.10008.5.1.4.1.1.7")
+            .media_storage_sop_instance_uid("1.2.3");
+        InMemDicomObject::from_element_iter([px]).with_meta(meta).unwrap()
+    }
+
+    /// One segment: the 64-byte RLE header (1 segment at offset 64), then the PackBits bytes.
+    fn rle_frame(segment: &[u8]) -> Vec<u8> {
+        let mut frame = vec![0u8; 64];
+        frame[0] = 1;
+        frame[4] = 64;
+        frame.extend_from_slice(segment);
+        frame
+    }
+
+    #[test]
+    fn rle_decodes_a_small_frame() {
+        // Replicate run of 4 × 7.
+        let obj = rle_object(rle_frame(&[0xFD, 7]));
+        assert_eq!(decode_rle(&obj, 1, 4, 1, 1).unwrap(), vec![7, 7, 7, 7]);
+    }
+
+    /// A header claiming 32768 × 32768 8-bit pixels over 2 bytes of PackBits is rejected from the frame
+    /// size, before the 1 GiB output would be allocated.
+    #[test]
+    fn rle_rejects_a_frame_too_short_for_the_claimed_image() {
+        let obj = rle_object(rle_frame(&[0x81, 7]));
+        let err = decode_rle(&obj, 1, 32768 * 32768, 1, 1).unwrap_err();
+        assert!(err.contains("66 bytes of RLE data cannot hold 1 segment(s) of 1073741824 bytes"), "{err}");
+    }
 
     /// The PackBits example of PS3.5 G.3.1 style: literal run, replicate run, no-op byte.
     #[test]

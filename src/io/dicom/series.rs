@@ -23,7 +23,7 @@ use std::path::PathBuf;
 use rayon::prelude::*;
 
 use super::header::{names, InstanceHeader, Rescale};
-use super::pixels::{decode_object, MAX_SAMPLES};
+use super::pixels::{decode_object, StoredPixels, MAX_SAMPLES};
 use super::scan::parse_source;
 use super::{DicomError, SeriesCandidate};
 use crate::io::{ImageSource, LoadedImage};
@@ -410,12 +410,18 @@ fn volume(uid: &str, geometry: Geometry, data: Vec<f32>) -> Result<Volume, Dicom
 
 /// Decode every instance once (in parallel) and write each slice's rescaled samples into its k plane.
 /// Layout of the result: `[k][sample][j][i]`, i fastest.
+///
+/// The volume is sized from the headers, which can claim any Rows × Columns; the first slice's instance
+/// is therefore decoded before the volume is allocated, so that a header whose pixel data does not hold
+/// the image it claims fails without allocating it (up to [`MAX_SAMPLES`] f32).
 fn decode_stack(
     instances: &[InstanceHeader],
     sorted: &[Slice],
     plane: usize,
     spp: usize,
 ) -> Result<Vec<f32>, DicomError> {
+    let Some(first) = sorted.first().map(|s| s.inst) else { return Ok(Vec::new()) };
+    let first_px = decode_instance(&instances[first], plane, spp)?;
     let mut data = vec![0f32; plane * spp * sorted.len()];
     // Group the k planes by instance so that a multi-frame file is decoded once.
     let mut groups: Vec<Vec<(usize, Rescale, &mut [f32])>> =
@@ -423,39 +429,57 @@ fn decode_stack(
     for (chunk, s) in data.chunks_mut(plane * spp).zip(sorted) {
         groups[s.inst].push((s.frame, s.rescale, chunk));
     }
+    fill(&first_px, &instances[first].label(), std::mem::take(&mut groups[first]), plane, spp)?;
+    drop(first_px);
     groups.into_par_iter().enumerate().filter(|(_, g)| !g.is_empty()).try_for_each(|(inst, group)| {
-        let h = &instances[inst];
-        let label = h.label();
-        let obj = parse_source(&h.file, &h.source, false)?.ok_or_else(|| DicomError::Parse {
-            file: h.file.clone(),
-            message: "DICM magic no longer present".into(),
-        })?;
-        let px = decode_object(&obj, &label)?;
-        if (px.rows, px.columns, px.samples_per_pixel) != (h.rows as usize, h.columns as usize, spp) {
-            return Err(DicomError::PixelDataSize {
-                file: label,
-                expected: (plane * spp) as u64,
-                got: px.frame_len() as u64,
-            });
-        }
-        let frame_len = plane * spp;
-        for (frame, rescale, chunk) in group {
-            if frame >= px.frames {
-                return Err(DicomError::PixelDataSize {
-                    file: label.clone(),
-                    expected: ((frame + 1) * frame_len) as u64,
-                    got: px.values.len() as u64,
-                });
-            }
-            let base = frame * frame_len;
-            for p in 0..plane {
-                for c in 0..spp {
-                    let v = px.values.get(base + p * spp + c).unwrap_or(0.0);
-                    chunk[c * plane + p] = (rescale.slope * v + rescale.intercept) as f32;
-                }
-            }
-        }
-        Ok(())
+        let px = decode_instance(&instances[inst], plane, spp)?;
+        fill(&px, &instances[inst].label(), group, plane, spp)
     })?;
     Ok(data)
+}
+
+/// Parse and decode one instance; its size and samples per pixel must be the series'.
+fn decode_instance(h: &InstanceHeader, plane: usize, spp: usize) -> Result<StoredPixels, DicomError> {
+    let label = h.label();
+    let obj = parse_source(&h.file, &h.source, false)?.ok_or_else(|| DicomError::Parse {
+        file: h.file.clone(),
+        message: "DICM magic no longer present".into(),
+    })?;
+    let px = decode_object(&obj, &label)?;
+    if (px.rows, px.columns, px.samples_per_pixel) != (h.rows as usize, h.columns as usize, spp) {
+        return Err(DicomError::PixelDataSize {
+            file: label,
+            expected: (plane * spp) as u64,
+            got: px.frame_len() as u64,
+        });
+    }
+    Ok(px)
+}
+
+/// Write the rescaled samples of the given frames of one decoded instance into their k planes.
+fn fill(
+    px: &StoredPixels,
+    label: &str,
+    group: Vec<(usize, Rescale, &mut [f32])>,
+    plane: usize,
+    spp: usize,
+) -> Result<(), DicomError> {
+    let frame_len = plane * spp;
+    for (frame, rescale, chunk) in group {
+        if frame >= px.frames {
+            return Err(DicomError::PixelDataSize {
+                file: label.to_string(),
+                expected: ((frame + 1) * frame_len) as u64,
+                got: px.values.len() as u64,
+            });
+        }
+        let base = frame * frame_len;
+        for p in 0..plane {
+            for c in 0..spp {
+                let v = px.values.get(base + p * spp + c).unwrap_or(0.0);
+                chunk[c * plane + p] = (rescale.slope * v + rescale.intercept) as f32;
+            }
+        }
+    }
+    Ok(())
 }
