@@ -95,7 +95,8 @@ fn prepare(args: &ServiceArgs) -> Result<Option<Config>, CliError> {
         return Ok(None);
     }
     init_logging(config.log_json);
-    crate::service::priority::init_compute_pool(config.threads, config.compute_nice).map_err(CliError::internal)?;
+    crate::service::priority::init_compute_pool(config.threads, config.compute_nice)
+        .map_err(CliError::internal)?;
     Ok(Some(config))
 }
 

@@ -12,12 +12,27 @@ use bytes::Bytes;
 pub struct JobCache {
     ttl: Duration,
     map: Mutex<HashMap<String, (Instant, String, Bytes)>>,
+    /// Single flight: one store read per job at a time refreshes an entry while the other
+    /// requests for it wait, instead of all of them reading the store at once.
+    stripes: Vec<tokio::sync::Mutex<()>>,
 }
 
 impl JobCache {
     /// A cache keeping entries for `ttl_ms` (0: never keeps anything).
     pub fn new(ttl_ms: u64) -> Self {
-        Self { ttl: Duration::from_millis(ttl_ms), map: Mutex::new(HashMap::new()) }
+        Self {
+            ttl: Duration::from_millis(ttl_ms),
+            map: Mutex::new(HashMap::new()),
+            stripes: (0..16).map(|_| tokio::sync::Mutex::new(())).collect(),
+        }
+    }
+
+    /// The lock to hold while refreshing a job's entry.
+    pub async fn refresh_lock(&self, id: &str) -> tokio::sync::MutexGuard<'_, ()> {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        id.hash(&mut h);
+        self.stripes[(h.finish() % self.stripes.len() as u64) as usize].lock().await
     }
 
     /// The fresh JSON of a tenant's job.

@@ -355,19 +355,33 @@ pub async fn list(
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
     ))]
-pub async fn get(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<Response> {
-    let json = match state.job_cache.get(&tenant.0, &id) {
-        Some(bytes) => bytes,
-        None => {
-            let j = state.repo.job(&tenant.0, &id).await?.ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
-            let bytes = bytes::Bytes::from(serde_json::to_vec(&JobView::of(&j)).map_err(|e| ApiError::Internal(e.to_string()))?);
-            state.job_cache.put(&tenant.0, &id, bytes.clone());
-            bytes
-        }
+pub async fn get(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
+    let respond = |bytes: bytes::Bytes| {
+        let mut resp = bytes.into_response();
+        resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/json"));
+        resp
     };
-    let mut resp = json.into_response();
-    resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/json"));
-    Ok(resp)
+    if let Some(bytes) = state.job_cache.get(&tenant.0, &id) {
+        return Ok(respond(bytes));
+    }
+    let _flight = state.job_cache.refresh_lock(&id).await;
+    if let Some(bytes) = state.job_cache.get(&tenant.0, &id) {
+        return Ok(respond(bytes));
+    }
+    let j = state
+        .repo
+        .job(&tenant.0, &id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
+    let bytes = bytes::Bytes::from(
+        serde_json::to_vec(&JobView::of(&j)).map_err(|e| ApiError::Internal(e.to_string()))?,
+    );
+    state.job_cache.put(&tenant.0, &id, bytes.clone());
+    Ok(respond(bytes))
 }
 
 /// Cancel a job.
