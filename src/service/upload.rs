@@ -69,6 +69,15 @@ where
         bytes += chunk.len() as u64;
         budget.used += chunk.len() as u64;
         if budget.used > budget.limit {
+            // Read (and drop) a little more of the body so that a client still sending it gets the
+            // 413 instead of a reset connection; a grossly oversized body is cut off.
+            let mut drained = 0u64;
+            while drained < DRAIN_BYTES {
+                match stream.next().await {
+                    Some(Ok(c)) => drained += c.len() as u64,
+                    _ => break,
+                }
+            }
             return Err(ApiError::BodyTooLarge { limit: budget.limit });
         }
         hasher.update(&chunk);
@@ -84,14 +93,18 @@ pub async fn spool_body(body: Body, path: &Path, limit: u64) -> ApiResult<Spoole
     spool(body.into_data_stream(), path, &mut budget).await
 }
 
-/// Reject early when `Content-Length` already exceeds the limit.
+/// Bytes of an over-limit body read and dropped before answering 413.
+pub const DRAIN_BYTES: u64 = 32 << 20;
+
+/// Reject early when `Content-Length` exceeds the limit by more than [`DRAIN_BYTES`] (smaller
+/// excesses are read, dropped and answered 413 once the client has sent them).
 pub fn check_content_length(headers: &axum::http::HeaderMap, limit: u64) -> ApiResult<()> {
     let len = headers
         .get(axum::http::header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok());
     match len {
-        Some(n) if n > limit => Err(ApiError::BodyTooLarge { limit }),
+        Some(n) if n > limit.saturating_add(DRAIN_BYTES) => Err(ApiError::BodyTooLarge { limit }),
         _ => Ok(()),
     }
 }

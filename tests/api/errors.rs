@@ -163,6 +163,9 @@ async fn unknown_ids_and_bad_job_requests() {
     assert_eq!((s, c.as_str()), (404, "not_found"));
     let (s, c) = problem(app.post_bytes("/v1/jobs", "application/json", b"{not json".to_vec()).await).await;
     assert_eq!((s, c.as_str()), (400, "invalid_request"));
+    let big = format!("{{\"atlas_id\": \"{}\"}}", "x".repeat(3 << 20));
+    let (s, c) = problem(app.post_bytes("/v1/jobs", "application/json", big.into_bytes()).await).await;
+    assert_eq!((s, c.as_str()), (413, "body_too_large"));
     let (s, c) = problem(app.post_json("/v1/jobs", &json!({"atlas_id": "demo-tongue"})).await).await;
     assert_eq!((s, c.as_str()), (400, "invalid_request"));
 

@@ -220,6 +220,7 @@ pub struct JobQuery {
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "Unknown atlas or volume", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "Idempotency key reused with another body", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Request body over 2 MiB", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid parameters or callback URL", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "Queue full; see Retry-After", body = Problem, content_type = "application/problem+json"),
     ))]
@@ -227,8 +228,12 @@ pub async fn create(
     State(state): State<AppState>,
     tenant: Tenant,
     headers: HeaderMap,
-    body: axum::body::Bytes,
+    body: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>,
 ) -> ApiResult<Response> {
+    let body = body.map_err(|e| match e.status() {
+        StatusCode::PAYLOAD_TOO_LARGE => ApiError::BodyTooLarge { limit: 2 << 20 },
+        _ => ApiError::InvalidRequest(e.body_text()),
+    })?;
     let req: CreateJob =
         serde_json::from_slice(&body).map_err(|e| ApiError::InvalidRequest(format!("job request: {e}")))?;
     let request_hash = hex(&Sha256::digest(&body));
