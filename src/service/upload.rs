@@ -121,3 +121,26 @@ pub fn media_type(headers: &axum::http::HeaderMap) -> String {
         .trim()
         .to_ascii_lowercase()
 }
+
+/// Read a small body (JSON) into memory under `limit` bytes; an over-limit body is drained like an
+/// upload so the client reads the 413.
+pub async fn read_small(body: Body, limit: u64) -> ApiResult<bytes::Bytes> {
+    let mut stream = body.into_data_stream();
+    let mut out = bytes::BytesMut::new();
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk
+            .map_err(|e| ApiError::InvalidRequest(format!("the request body could not be read: {e}")))?;
+        if out.len() as u64 + chunk.len() as u64 > limit {
+            let mut drained = 0u64;
+            while drained < DRAIN_BYTES {
+                match stream.next().await {
+                    Some(Ok(c)) => drained += c.len() as u64,
+                    _ => break,
+                }
+            }
+            return Err(ApiError::BodyTooLarge { limit });
+        }
+        out.extend_from_slice(&chunk);
+    }
+    Ok(out.freeze())
+}

@@ -21,6 +21,9 @@ use crate::service::store::{
 };
 use crate::service::AppState;
 
+/// Largest `POST /v1/jobs` body (bytes).
+pub const JSON_BODY_LIMIT: u64 = 2 << 20;
+
 /// A job request.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -228,12 +231,9 @@ pub async fn create(
     State(state): State<AppState>,
     tenant: Tenant,
     headers: HeaderMap,
-    body: Result<axum::body::Bytes, axum::extract::rejection::BytesRejection>,
+    body: axum::body::Body,
 ) -> ApiResult<Response> {
-    let body = body.map_err(|e| match e.status() {
-        StatusCode::PAYLOAD_TOO_LARGE => ApiError::BodyTooLarge { limit: 2 << 20 },
-        _ => ApiError::InvalidRequest(e.body_text()),
-    })?;
+    let body = crate::service::upload::read_small(body, JSON_BODY_LIMIT).await?;
     let req: CreateJob =
         serde_json::from_slice(&body).map_err(|e| ApiError::InvalidRequest(format!("job request: {e}")))?;
     let request_hash = hex(&Sha256::digest(&body));
