@@ -18,14 +18,15 @@
 //! - [`TreeDp`]: exact dynamic programming on a maximum spanning tree of the graph (deeds' approach),
 //!   scored on the full graph.
 //!
-//! TRW-S and tree DP polish their labelling with line sweeps ([`chains`]: exact DP along every grid
+//! TRW-S and tree DP can polish their labelling with line sweeps ([`chains`]: exact DP along every grid
 //! line given its surroundings; needs [`Problem::on_grid`]) and then ICM ([`icm`]), both monotone.
 //! Their inner loop is the min-sum message of the Euclidean pairwise term, an `O(L²)` AVX2 kernel.
 //!
 //! Which solver: on registration-like problems (`tests/mrf.rs`, `solver_table`) TRW-S reaches
 //! within ~0.05–0.1 % of its lower bound in 5 iterations, tree DP + one line round within ~0.4–0.6 %
 //! at a fifth of the time, and α-expansion within ~0.7–0.9 % and is the slowest on large grids.
-//! [`SolverKind::default`] is tree DP (the time budget of a registration cycle).
+//! [`SolverKind::default`] is tree DP without line sweeps (the time budget of a registration cycle;
+//! see [`TreeDpParams::default`] for why the sweeps are off).
 //!
 //! Every solver returns a labelling whose energy is at most that of the all-zero labelling (label 0
 //! everywhere, i.e. "do not move"): if it found nothing better it returns all-zero.

@@ -35,8 +35,13 @@ pub struct TreeDpParams {
 }
 
 impl Default for TreeDpParams {
+    /// Tree DP then 3 ICM sweeps, no line sweeps. Line sweeps lower the MRF energy by about 1 %,
+    /// but on the three known-answer cases (the demo, the synthetic tongue-sized pair, the lung pair)
+    /// they did not make the registration more accurate (demo node error 0.548 mm with one round,
+    /// 0.506 mm without; tongue-sized 1.105 vs 1.028 mm; lung Dice 0.9838 both), and they doubled the
+    /// solver time at the finest level (1.56 → 0.76 s on the tongue-sized case).
     fn default() -> Self {
-        Self { line_rounds: 1, icm_sweeps: 3, parallel: true }
+        Self { line_rounds: 0, icm_sweeps: 3, parallel: true }
     }
 }
 
