@@ -3,7 +3,7 @@
 //! point/cell data arrays, all carried through every operation (morphing, quality, I/O).
 //!
 //! Node order follows VTK 9 (its cell validator and Verdict agree): the right-hand normal of the base
-//! (nodes 0,1,2[,3]) points into the cell — towards node 3 (tetra), face 4-5-6-7 (hexahedron),
+//! (nodes 0, 1, 2 and, for a quad, 3) points into the cell — towards node 3 (tetra), face 4-5-6-7 (hexahedron),
 //! face 3-4-5 (wedge), the apex 4 (pyramid).
 
 pub mod edt;

@@ -1,14 +1,14 @@
 //! DICOM input: find instances, group them into series, assemble a series into an f32 volume in the
 //! LPS world frame (mm).
 //!
-//! - [`scan`]: a single file, a folder (recursive), a DICOMDIR (its referenced files), a `.zip` read in
+//! - `scan`: a single file, a folder (recursive), a DICOMDIR (its referenced files), a `.zip` read in
 //!   memory (with entry-count and decompressed-size limits), or uploaded bytes. Files that are not
 //!   DICOM are skipped and listed ([`SeriesCandidate::skipped`]), unless nothing is DICOM.
 //! - [`series`]: grouping by SeriesInstanceUID, sorting along the slice normal, spacing from
 //!   ImagePositionPatient, and the checks that reject a series which is not one even stack.
 //! - [`pixels`]: decoding the stored values of an instance (every transfer syntax this build of
 //!   dicom-rs decodes; JPEG-LS is not among them, see [`pixels`]).
-//! - [`enhanced`]: enhanced multi-frame instances, one frame per slice, from the functional groups.
+//! - `enhanced`: enhanced multi-frame instances, one frame per slice, from the functional groups.
 //!
 //! Listing is cheap: [`read_series`] parses headers only (up to the Pixel Data); pixels are decoded by
 //! [`SeriesCandidate::load`].

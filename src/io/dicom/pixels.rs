@@ -9,7 +9,7 @@
 //! Siemens mosaics are returned as stored (one 2-D frame of tiles); they are not de-mosaiced.
 //!
 //! Codecs: native and deflated data sets are dicom-rs's; RLE Lossless and 12-bit JPEG are ours
-//! ([`super::codecs`], [`super::jpeg12`]); 8-bit JPEG (baseline, lossless) goes through jpeg-decoder and
+//! (`codecs`, `jpeg12`); 8-bit JPEG (baseline, lossless) goes through jpeg-decoder and
 //! JPEG 2000 through OpenJPEG (after a SIZ check against Rows/Columns). OpenJPEG is the reference C
 //! library from the `openjpeg-sys` crate, compiled from its bundled source (no system library); the
 //! `openjp2` Rust port is not used: its 0.6.1 trips a std UB check (null pointer to
