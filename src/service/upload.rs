@@ -69,15 +69,7 @@ where
         bytes += chunk.len() as u64;
         budget.used += chunk.len() as u64;
         if budget.used > budget.limit {
-            // Read (and drop) a little more of the body so that a client still sending it gets the
-            // 413 instead of a reset connection; a grossly oversized body is cut off.
-            let mut drained = 0u64;
-            while drained < DRAIN_BYTES {
-                match stream.next().await {
-                    Some(Ok(c)) => drained += c.len() as u64,
-                    _ => break,
-                }
-            }
+            drain(&mut stream).await;
             return Err(ApiError::BodyTooLarge { limit: budget.limit });
         }
         hasher.update(&chunk);
@@ -122,6 +114,21 @@ pub fn media_type(headers: &axum::http::HeaderMap) -> String {
         .to_ascii_lowercase()
 }
 
+/// Read (and drop) up to [`DRAIN_BYTES`] more of an over-limit body, so that a client still
+/// sending it gets the 413 instead of a reset connection; a grossly oversized body is cut off.
+async fn drain<S, E>(stream: &mut S)
+where
+    S: futures_util::Stream<Item = Result<bytes::Bytes, E>> + Unpin,
+{
+    let mut drained = 0u64;
+    while drained < DRAIN_BYTES {
+        match stream.next().await {
+            Some(Ok(c)) => drained += c.len() as u64,
+            _ => break,
+        }
+    }
+}
+
 /// Read a small body (JSON) into memory under `limit` bytes; an over-limit body is drained like an
 /// upload so the client reads the 413.
 pub async fn read_small(body: Body, limit: u64) -> ApiResult<bytes::Bytes> {
@@ -131,13 +138,7 @@ pub async fn read_small(body: Body, limit: u64) -> ApiResult<bytes::Bytes> {
         let chunk = chunk
             .map_err(|e| ApiError::InvalidRequest(format!("the request body could not be read: {e}")))?;
         if out.len() as u64 + chunk.len() as u64 > limit {
-            let mut drained = 0u64;
-            while drained < DRAIN_BYTES {
-                match stream.next().await {
-                    Some(Ok(c)) => drained += c.len() as u64,
-                    _ => break,
-                }
-            }
+            drain(&mut stream).await;
             return Err(ApiError::BodyTooLarge { limit });
         }
         out.extend_from_slice(&chunk);
