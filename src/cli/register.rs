@@ -9,7 +9,7 @@ use clap::{Args, ValueEnum};
 use super::CliError;
 use crate::io::mesh_formats::{read_mesh, ReadOptions};
 use crate::io::open_image;
-use crate::mesh::Mesh;
+pub use crate::registration::params::apply_override;
 use crate::registration::params::{Preset, RegistrationParams};
 use crate::volume::Volume;
 use crate::workflow::{run_job, JobInputs, JobOptions};
@@ -74,7 +74,7 @@ pub fn run(args: RegisterArgs) -> Result<(), CliError> {
     let subject_mask = args.subject_mask.as_deref().map(image).transpose()?;
     let mut mesh = read_mesh(&args.atlas_mesh, &ReadOptions::default()).map_err(CliError::input)?;
     if args.mesh_frame == MeshFrame::Ras {
-        ras_to_lps(&mut mesh);
+        mesh.ras_to_lps();
     }
     let inputs = JobInputs {
         atlas_image: &atlas_image,
@@ -122,68 +122,6 @@ pub fn load_params(preset: Preset, file: Option<&Path>) -> Result<RegistrationPa
     }
     params.validate().map_err(CliError::input)?;
     Ok(params)
-}
-
-/// Merge a partial JSON object into parameters; unknown fields are errors.
-pub fn apply_override(
-    base: &RegistrationParams,
-    patch: &serde_json::Value,
-) -> Result<RegistrationParams, String> {
-    if !patch.is_object() {
-        return Err("parameters must be a JSON object".into());
-    }
-    let mut v = serde_json::to_value(base).map_err(|e| e.to_string())?;
-    merge(&mut v, patch);
-    serde_json::from_value(v).map_err(|e| e.to_string())
-}
-
-fn merge(dst: &mut serde_json::Value, patch: &serde_json::Value) {
-    use serde_json::Value;
-    match (dst, patch) {
-        (Value::Object(d), Value::Object(p)) => {
-            for (k, pv) in p {
-                match d.get_mut(k) {
-                    Some(dv) if dv.is_object() || dv.is_array() => merge(dv, pv),
-                    _ => {
-                        d.insert(k.clone(), pv.clone());
-                    }
-                }
-            }
-        }
-        (Value::Array(d), Value::Array(p)) => {
-            for (i, pv) in p.iter().enumerate() {
-                match d.get_mut(i) {
-                    Some(dv) if dv.is_object() => merge(dv, pv),
-                    Some(dv) => *dv = pv.clone(),
-                    None => d.push(pv.clone()),
-                }
-            }
-            d.truncate(p.len());
-        }
-        (d, p) => *d = p.clone(),
-    }
-}
-
-/// Negate x and y of every node and direction array (RAS ↔ LPS).
-pub fn ras_to_lps(mesh: &mut Mesh) {
-    for p in &mut mesh.points {
-        p[0] = -p[0];
-        p[1] = -p[1];
-    }
-    for a in mesh.point_data.iter_mut().chain(mesh.cell_data.iter_mut()) {
-        if a.is_direction && a.components == 3 {
-            for t in a.values.chunks_mut(3) {
-                t[0] = -t[0];
-                t[1] = -t[1];
-            }
-        }
-    }
-    if let Some(pl) = &mut mesh.polylines {
-        for p in &mut pl.points {
-            p[0] = -p[0];
-            p[1] = -p[1];
-        }
-    }
 }
 
 #[cfg(test)]

@@ -260,6 +260,28 @@ impl Mesh {
         out
     }
 
+    /// Negate x and y of every node, fibre point and direction array (RAS ↔ LPS, mm).
+    pub fn ras_to_lps(&mut self) {
+        for p in &mut self.points {
+            p[0] = -p[0];
+            p[1] = -p[1];
+        }
+        for a in self.point_data.iter_mut().chain(self.cell_data.iter_mut()) {
+            if a.is_direction && a.components == 3 {
+                for t in a.values.chunks_mut(3) {
+                    t[0] = -t[0];
+                    t[1] = -t[1];
+                }
+            }
+        }
+        if let Some(pl) = &mut self.polylines {
+            for p in &mut pl.points {
+                p[0] = -p[0];
+                p[1] = -p[1];
+            }
+        }
+    }
+
     /// Axis-aligned bounding box (min, max) of the nodes, LPS mm.
     pub fn bounds(&self) -> Option<([f64; 3], [f64; 3])> {
         let first = *self.points.first()?;

@@ -210,6 +210,46 @@ impl RegistrationParams {
     }
 }
 
+/// Merge a partial JSON object into parameters; unknown fields are errors.
+pub fn apply_override(
+    base: &RegistrationParams,
+    patch: &serde_json::Value,
+) -> Result<RegistrationParams, String> {
+    if !patch.is_object() {
+        return Err("parameters must be a JSON object".into());
+    }
+    let mut v = serde_json::to_value(base).map_err(|e| e.to_string())?;
+    merge(&mut v, patch);
+    serde_json::from_value(v).map_err(|e| e.to_string())
+}
+
+fn merge(dst: &mut serde_json::Value, patch: &serde_json::Value) {
+    use serde_json::Value;
+    match (dst, patch) {
+        (Value::Object(d), Value::Object(p)) => {
+            for (k, pv) in p {
+                match d.get_mut(k) {
+                    Some(dv) if dv.is_object() || dv.is_array() => merge(dv, pv),
+                    _ => {
+                        d.insert(k.clone(), pv.clone());
+                    }
+                }
+            }
+        }
+        (Value::Array(d), Value::Array(p)) => {
+            for (i, pv) in p.iter().enumerate() {
+                match d.get_mut(i) {
+                    Some(dv) if dv.is_object() => merge(dv, pv),
+                    Some(dv) => *dv = pv.clone(),
+                    None => d.push(pv.clone()),
+                }
+            }
+            d.truncate(p.len());
+        }
+        (d, p) => *d = p.clone(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

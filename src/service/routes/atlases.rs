@@ -136,7 +136,7 @@ pub async fn upload(
     let mesh = mesh.ok_or_else(|| ApiError::InvalidRequest("the 'mesh' part is missing".into()))?;
     let preset = meta.preset.unwrap_or(Preset::Tongue);
     if let Some(p) = &meta.params {
-        let resolved = crate::cli::register::apply_override(&RegistrationParams::preset(preset), p)
+        let resolved = crate::registration::params::apply_override(&RegistrationParams::preset(preset), p)
             .map_err(ApiError::InvalidParams)?;
         resolved.validate().map_err(ApiError::InvalidParams)?;
     }
@@ -153,7 +153,7 @@ pub async fn upload(
             .map_err(|e| ApiError::InvalidMesh(e.to_string()))?;
         check_mesh(&mesh, max_elements, max_nodes)?;
         if frame == MeshFrame::Ras {
-            crate::cli::register::ras_to_lps(&mut mesh);
+            mesh.ras_to_lps();
         }
         Prepared::write(&dir, image, mask, mesh)
     })

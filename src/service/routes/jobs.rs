@@ -263,7 +263,8 @@ pub async fn create(
         .into_iter()
         .flatten()
     {
-        params = crate::cli::register::apply_override(&params, patch).map_err(ApiError::InvalidParams)?;
+        params =
+            crate::registration::params::apply_override(&params, patch).map_err(ApiError::InvalidParams)?;
     }
     params.validate().map_err(ApiError::InvalidParams)?;
     if let Some(url) = &req.callback_url {
