@@ -89,8 +89,86 @@ pub fn tongue_mesh() -> Result<Mesh, DemoError> {
         .map_err(|e| DemoError::Mesh(e.to_string()))
 }
 
+/// The atlas' anatomy: what its image is synthesised from, so that other "scanners" can image the same
+/// anatomy with another contrast (the validation set's subjects do).
+#[derive(Debug, Clone)]
+pub struct AtlasAnatomy {
+    /// Tongue fraction (the rasterised mesh, Gaussian-smoothed by 1.2 mm) on the atlas grid.
+    pub soft: Volume,
+    /// The primary muscle label of each atlas voxel (0 outside the tongue).
+    pub muscle: Volume,
+    /// Centre of the mesh's bounding box (LPS mm): the analytic textures are centred on it.
+    pub centre: [f64; 3],
+}
+
+/// An MR contrast: how one scanner turns the anatomy's tissues into intensities. Each tissue has its
+/// own response `scale · ref · (v / ref)^gamma`, so two contrasts differ by more than one global
+/// intensity map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Contrast {
+    /// Intensity of air.
+    pub background: f64,
+    /// Soft tissue around the tongue: base level, and amplitudes of its two smooth textures.
+    pub tissue: [f64; 3],
+    /// Tongue: base level, fibre texture amplitude, step per muscle label, and the label modulus.
+    pub tongue: [f64; 4],
+    /// Response of soft tissue: `[scale, gamma]` about the tissue base level.
+    pub tissue_response: [f64; 2],
+    /// Response of the tongue: `[scale, gamma]` about the tongue base level.
+    pub tongue_response: [f64; 2],
+}
+
+impl Contrast {
+    /// The atlas' own contrast (linear responses).
+    pub const ATLAS: Contrast = Contrast {
+        background: 20.0,
+        tissue: [140.0, 25.0, 15.0],
+        tongue: [270.0, 60.0, 6.0, 7.0],
+        tissue_response: [1.0, 1.0],
+        tongue_response: [1.0, 1.0],
+    };
+
+    /// Intensity at offset `q` (mm) from the anatomy's centre, with tongue fraction `t` and muscle
+    /// label `m`.
+    pub fn value(&self, q: [f64; 3], t: f64, m: f64) -> f64 {
+        let fibres = (q[0] / 5.0 + q[2] / 9.0).sin() * (q[1] / 6.5).cos();
+        let [tb, ta, tc] = self.tissue;
+        let tissue = tb + ta * (q[1] / 11.0).sin() * (q[2] / 9.0).cos() + tc * (q[0] / 13.0).cos();
+        let head =
+            1.0 / (1.0 + ((q[0] / 60.0).powi(2) + (q[1] / 58.0).powi(2) + (q[2] / 55.0).powi(2) - 1.0).exp());
+        let [gb, gf, gs, gm] = self.tongue;
+        let tongue = gb + gf * fibres + gs * (m % gm);
+        let respond = |v: f64, base: f64, [scale, gamma]: [f64; 2]| {
+            if gamma == 1.0 {
+                scale * v
+            } else {
+                scale * base * (v.max(0.0) / base).powf(gamma)
+            }
+        };
+        let tissue = respond(tissue, tb, self.tissue_response);
+        let tongue = respond(tongue, gb, self.tongue_response);
+        self.background + head * ((1.0 - t) * tissue + t * tongue)
+    }
+}
+
+impl AtlasAnatomy {
+    /// The intensity a scanner with contrast `c` records at an atlas point `y` (mm): the tongue
+    /// fraction by trilinear and the muscle label by nearest-neighbour sampling (0 outside the atlas
+    /// grid, where only the analytic head remains).
+    pub fn intensity(&self, y: [f64; 3], c: &Contrast) -> f64 {
+        let t = self.soft.sample_linear_world(y).unwrap_or(0.0) as f64;
+        let m = self.muscle.sample_nearest_world(y).unwrap_or(0.0) as f64;
+        c.value([y[0] - self.centre[0], y[1] - self.centre[1], y[2] - self.centre[2]], t, m)
+    }
+}
+
 /// Build the demo atlas around the tongue mesh: a 1×1×2 mm grid covering the mesh with a 25 mm margin.
 pub fn demo_atlas() -> Result<DemoAtlas, DemoError> {
+    demo_atlas_with_anatomy().map(|(atlas, _)| atlas)
+}
+
+/// The demo atlas and the anatomy its image was synthesised from.
+pub fn demo_atlas_with_anatomy() -> Result<(DemoAtlas, AtlasAnatomy), DemoError> {
     let mesh = tongue_mesh()?;
     let (lo, hi) = mesh.bounds().ok_or_else(|| DemoError::Mesh("empty mesh".into()))?;
     let spacing = [1.0, 1.0, 2.0];
@@ -108,14 +186,9 @@ pub fn demo_atlas() -> Result<DemoAtlas, DemoError> {
         let q = [p[0] - centre[0], p[1] - centre[1], p[2] - centre[2]];
         let t = soft.data[[i, j, k]] as f64;
         let m = muscle.data[[i, j, k]] as f64;
-        let fibres = (q[0] / 5.0 + q[2] / 9.0).sin() * (q[1] / 6.5).cos();
-        let tissue = 140.0 + 25.0 * (q[1] / 11.0).sin() * (q[2] / 9.0).cos() + 15.0 * (q[0] / 13.0).cos();
-        let head =
-            1.0 / (1.0 + ((q[0] / 60.0).powi(2) + (q[1] / 58.0).powi(2) + (q[2] / 55.0).powi(2) - 1.0).exp());
-        let tongue = 270.0 + 60.0 * fibres + 6.0 * (m % 7.0);
-        (20.0 + head * ((1.0 - t) * tissue + t * tongue)) as f32
+        Contrast::ATLAS.value(q, t, m) as f32
     });
-    Ok(DemoAtlas { image, mask, mesh })
+    Ok((DemoAtlas { image, mask, mesh }, AtlasAnatomy { soft, muscle, centre }))
 }
 
 /// Each voxel of `g` inside the mesh labelled with the cell's `muscle_primary` (0 outside).

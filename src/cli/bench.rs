@@ -66,7 +66,7 @@ pub fn run(args: BenchArgs) -> Result<(), CliError> {
         err / n.max(1) as f64
     );
     let t = Instant::now();
-    let (dense, cache_err) = reg.dense_on(&pair.subject.geometry, 2000);
+    let (dense, check_err) = reg.dense_on(&pair.subject.geometry, 2000);
     let dense_s = t.elapsed().as_secs_f64();
     let j = dense.jacobian_stats();
     let te = Instant::now();
@@ -80,9 +80,9 @@ pub fn run(args: BenchArgs) -> Result<(), CliError> {
         .collect();
     let mean_diff = diffs.iter().sum::<f64>() / diffs.len().max(1) as f64;
     let over = diffs.iter().filter(|d| **d > 0.1).count();
-    println!("  exact dense T on the subject grid: {exact_s:.2} s; cache vs exact: mean {mean_diff:.4} mm, {over} voxels > 0.1 mm");
+    println!("  exact dense T on the subject grid: {exact_s:.2} s; dense vs exact: mean {mean_diff:.5} mm, {over} voxels > 0.1 mm");
     println!(
-        "  dense T on the subject grid {dense_s:.2} s (cache vs exact ≤ {cache_err:.2e} mm); det ∇T min {:.3}, max {:.3}, ≤0: {} of {} ({:.2} s)",
+        "  dense T on the subject grid {dense_s:.2} s (vs exact at checked voxels ≤ {check_err:.2e} mm); det ∇T min {:.3}, max {:.3}, ≤0: {} of {} ({:.2} s)",
         j.min,
         j.max,
         j.non_positive,
@@ -119,7 +119,7 @@ fn lung_pair(cycles: bool) -> Result<(), CliError> {
         .map_err(CliError::internal)?;
     let j = dense.jacobian_stats();
     println!(
-        "  lung Dice {:.4} (dense outputs {:.2} s, cache vs exact ≤ {err:.2} mm); det ∇T min {:.3}, ≤0: {}",
+        "  lung Dice {:.4} (dense outputs {:.2} s, dense vs exact ≤ {err:.4} mm); det ∇T min {:.3}, ≤0: {}",
         o.dice,
         t.elapsed().as_secs_f64(),
         j.min,

@@ -6,6 +6,7 @@ mod demo;
 mod inspect;
 mod overlap;
 mod quality;
+mod repair;
 pub(crate) mod register;
 mod serve;
 
@@ -27,6 +28,8 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Print the quality of a mesh (paper Tables 1–2).
     Quality(quality::QualityArgs),
+    /// Repair the irregular elements of a mesh (the post-morph repair step on its own).
+    Repair(repair::RepairArgs),
     /// Compare two masks on one grid: Dice, overlap, Hausdorff and mean surface distance (mm).
     Overlap(overlap::OverlapArgs),
     /// Convert a mesh between formats (chosen by file extension).
@@ -74,6 +77,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
         Command::Inspect(a) => inspect::run(a),
         Command::Quality(a) => quality::run(a),
+        Command::Repair(a) => repair::run(a),
         Command::Overlap(a) => overlap::run(a),
         Command::Convert(a) => convert::run(a),
         Command::Register(a) => register::run(a),

@@ -3,9 +3,11 @@
 //!
 //! The paper samples "the displacements along the coordinate axes … by a factor of n, from 0 to 0.4
 //! times the current control point spacing", giving `6n + 1` labels: the zero vector plus `n` steps
-//! along each of the six axis directions. The axes are the **world (LPS) axes** (x = towards the
-//! patient's left, y = posterior, z = superior), not the image grid axes: a label is a displacement
-//! in millimetres in the same frame as the B-spline control-point displacements.
+//! along each of the six axis directions. The axes are those of the **control grid**, which are the
+//! subject image's voxel axes ([`LabelSet::along_axes`]; the registration uses these, so that a label
+//! is a whole-axis offset on the working grid and its unary is a 1-D interpolation), or the world
+//! (LPS) axes ([`LabelSet::axis_aligned`], the same for an axis-aligned subject). Either way a label
+//! is a displacement in millimetres in the LPS frame of the B-spline control-point displacements.
 //!
 //! ```
 //! use atlasmorph::registration::labels::LabelSet;
@@ -70,6 +72,16 @@ impl LabelSet {
     /// The paper's `6n + 1` axis-aligned displacements: zero, and `n` equal steps up to `max_mm`
     /// (mm) along each of the six world (LPS) axis directions.
     pub fn axis_aligned(n: usize, max_mm: impl Into<MaxDisplacement>) -> Result<Self, LabelError> {
+        Self::along_axes(n, max_mm, [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    }
+
+    /// The `6n + 1` displacements along the columns of `axes` (row-major, unit columns: a grid's
+    /// direction matrix): zero, and `n` equal steps up to `max_mm[a]` along ± column `a`.
+    pub fn along_axes(
+        n: usize,
+        max_mm: impl Into<MaxDisplacement>,
+        axes: [[f64; 3]; 3],
+    ) -> Result<Self, LabelError> {
         let MaxDisplacement(max_mm) = max_mm.into();
         if n == 0 || n > (MAX_LABELS - 1) / 6 {
             return Err(LabelError::Steps { n });
@@ -84,9 +96,8 @@ impl LabelSet {
         for axis in 0..3 {
             for sign in [1.0, -1.0] {
                 for k in 1..=n {
-                    let mut d = [0.0; 3];
-                    d[axis] = sign * max_mm[axis] * k as f64 / n as f64;
-                    vectors.push(d);
+                    let m = sign * max_mm[axis] * k as f64 / n as f64;
+                    vectors.push([axes[0][axis] * m, axes[1][axis] * m, axes[2][axis] * m]);
                 }
             }
         }
@@ -108,7 +119,7 @@ impl LabelSet {
         self.steps
     }
 
-    /// Maximum displacement per world axis (mm).
+    /// Maximum displacement per label axis (mm).
     pub fn max_mm(&self) -> [f64; 3] {
         self.max_mm
     }
@@ -123,7 +134,7 @@ impl LabelSet {
         self.vectors.get(label).copied()
     }
 
-    /// The label of step `k` (1..=n) along world `axis` (0 = x, 1 = y, 2 = z), in the positive
+    /// The label of step `k` (1..=n) along label `axis` (0, 1, 2: x, y, z for world axes), in the positive
     /// direction when `positive`; `None` when `axis` or `k` is out of range.
     pub fn label_of(&self, axis: usize, positive: bool, k: usize) -> Option<u16> {
         if axis > 2 || k == 0 || k > self.steps {
@@ -188,6 +199,18 @@ mod tests {
             assert_eq!(nonzero.len(), 1);
             let c = nonzero[0];
             assert!(v[c].abs() <= max[c] + 1e-12);
+        }
+    }
+
+    #[test]
+    fn labels_along_grid_axes_follow_the_direction_columns() {
+        let (c, s) = (30f64.to_radians().cos(), 30f64.to_radians().sin());
+        let axes = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+        let l = LabelSet::along_axes(2, 4.0, axes).unwrap();
+        assert_eq!(l.len(), 13);
+        let v = l.vector(l.label_of(1, false, 2).unwrap() as usize).unwrap(); // −4 mm along column 1
+        for (got, want) in v.iter().zip([4.0 * s, -4.0 * c, 0.0]) {
+            assert!((got - want).abs() < 1e-12, "{v:?}");
         }
     }
 

@@ -5,12 +5,14 @@
 //! atlas point (LPS mm), so `J ∘ T` is the atlas resampled on the subject grid.
 
 pub mod affine;
+pub mod dense;
 pub mod ffd;
 pub mod labels;
 pub mod mrf;
 pub mod pairwise;
 pub mod params;
 pub mod pipeline;
+pub mod refine;
 mod solve;
 pub mod transform;
 pub mod unary;

@@ -7,7 +7,9 @@ use serde::{Deserialize, Serialize};
 
 use super::affine::AffineParams;
 use super::mrf::SolverKind;
+use super::refine::RefineParams;
 use super::unary::Similarity;
+use crate::volume::normalize::NormalizeParams;
 
 /// One non-rigid stage: a multi-level cubic B-spline FFD, each cycle an MRF labelling.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -36,6 +38,8 @@ pub struct FfdStageParams {
     pub image_spacing_fraction: f64,
     /// Upper bound of a level's working-grid spacing (mm), whatever δ.
     pub max_image_spacing_mm: f64,
+    /// Continuous refinement after each level's cycles (see [`super::refine`]).
+    pub refine: RefineParams,
 }
 
 impl Default for FfdStageParams {
@@ -51,6 +55,7 @@ impl Default for FfdStageParams {
             max_displacement_fraction: 0.4,
             image_spacing_fraction: 0.25,
             max_image_spacing_mm: 4.0,
+            refine: RefineParams::default(),
         }
     }
 }
@@ -67,28 +72,19 @@ impl FfdStageParams {
     }
 }
 
-/// Intensity normalisation before the similarity is computed (MR has no unit).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct NormalizationParams {
-    /// Lower percentile mapped to 0.
-    pub lower_percentile: f64,
-    /// Upper percentile mapped to 1.
-    pub upper_percentile: f64,
-}
-
-impl Default for NormalizationParams {
-    fn default() -> Self {
-        Self { lower_percentile: 1.0, upper_percentile: 99.0 }
-    }
+/// The non-rigid stages' intensity normalisation (MR has no unit): the robust percentiles p1 → 0 and
+/// p99 → 1 by one linear map, not clamped (λ is calibrated on this scale); the one definition of
+/// percentile normalisation is [`crate::volume::normalize`].
+pub fn ffd_normalization() -> NormalizeParams {
+    NormalizeParams { clamp: false, ..NormalizeParams::default() }
 }
 
 /// Everything a registration runs with.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RegistrationParams {
-    /// Intensity normalisation.
-    pub normalization: NormalizationParams,
+    /// Intensity normalisation of both images before the non-rigid stages.
+    pub normalization: NormalizeParams,
     /// The rigid-then-affine stage; `null` skips it (identity affine).
     pub affine: Option<AffineParams>,
     /// Non-rigid stages, run in order (the lung protocol has two).
@@ -118,7 +114,7 @@ impl RegistrationParams {
     /// The tongue preset.
     pub fn tongue() -> Self {
         Self {
-            normalization: NormalizationParams::default(),
+            normalization: ffd_normalization(),
             affine: Some(AffineParams::default()),
             stages: vec![FfdStageParams::default()],
             solver: SolverKind::default(),
@@ -128,7 +124,7 @@ impl RegistrationParams {
     /// The lung preset (two stages).
     pub fn lung() -> Self {
         Self {
-            normalization: NormalizationParams::default(),
+            normalization: ffd_normalization(),
             affine: Some(AffineParams::default()),
             stages: vec![
                 FfdStageParams {
@@ -164,11 +160,11 @@ impl RegistrationParams {
             a.validate().map_err(|e| format!("affine: {e}"))?;
         }
         let n = &self.normalization;
-        let ordered = (0.0..100.0).contains(&n.lower_percentile)
-            && n.lower_percentile < n.upper_percentile
-            && n.upper_percentile <= 100.0;
+        let ordered = (0.0..100.0).contains(&n.low_percentile)
+            && n.low_percentile < n.high_percentile
+            && n.high_percentile <= 100.0;
         if !ordered {
-            return Err("normalization percentiles must satisfy 0 <= lower < upper <= 100".into());
+            return Err("normalization percentiles must satisfy 0 <= low_percentile < high_percentile <= 100".into());
         }
         for (i, s) in self.stages.iter().enumerate() {
             let bad = |f: &str, why: &str| Err(format!("stages[{i}].{f} {why}"));
@@ -205,6 +201,7 @@ impl RegistrationParams {
             if !(s.image_spacing_fraction > 0.0 && s.image_spacing_fraction <= 1.0) {
                 return bad("image_spacing_fraction", "must be within (0, 1]");
             }
+            s.refine.validate().map_err(|e| format!("stages[{i}].{e}"))?;
         }
         Ok(())
     }

@@ -13,24 +13,77 @@ use serde::{Deserialize, Serialize};
 
 use super::affine::{register_affine, AffineError, AffineResult};
 use super::ffd::{BSplineFfd, ControlGrid};
+use super::labels::{LabelError, LabelSet};
+use crate::volume::normalize::{normalize_percentiles, NormalizeError, NormalizeParams};
 use super::params::{FfdStageParams, RegistrationParams};
 use super::transform::{DenseTransform, Transform};
-use super::unary::{unary_costs, Tents, UnaryInput};
+use super::refine::{refine_level, RefineCriterion, RefineInput};
+use super::unary::{unary_costs, Similarity, Tents, UnaryInput};
 use crate::volume::pyramid::downsample;
 use crate::volume::{Geometry, Volume};
+
+/// Which image of a run an error is about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImageRole {
+    /// The subject (fixed image).
+    Subject,
+    /// The atlas (moving image).
+    Atlas,
+}
+
+impl std::fmt::Display for ImageRole {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ImageRole::Subject => "subject",
+            ImageRole::Atlas => "atlas",
+        })
+    }
+}
 
 /// Errors of a registration run.
 #[derive(Debug, thiserror::Error)]
 pub enum RegistrationError {
-    /// The parameters are invalid.
+    /// The parameters are invalid (the message names the field).
     #[error("invalid registration parameters: {0}")]
     Params(String),
     /// The run was cancelled through its cancel flag.
     #[error("registration cancelled")]
     Cancelled,
-    /// An image cannot be registered (empty, constant, sheared grid…).
-    #[error("{0}")]
-    Image(String),
+    /// The subject grid's axes are not orthogonal.
+    #[error("the subject grid is sheared (non-orthogonal axes); resample it onto an orthogonal grid first")]
+    ShearedSubject,
+    /// An image has no intensity range to normalise.
+    #[error("the {0} image {1}")]
+    Intensities(ImageRole, Normalization),
+    /// The affine stage failed.
+    #[error("affine stage: {0}")]
+    Affine(#[source] AffineError),
+    /// A level's image pyramid could not be built.
+    #[error("image pyramid: {0}")]
+    Pyramid(#[from] crate::volume::pyramid::PyramidError),
+    /// A cycle's label set could not be built.
+    #[error(transparent)]
+    Labels(#[from] LabelError),
+    /// The control grid has more points than a labelling can index.
+    #[error("control grid of {0:?} points is too large")]
+    GridTooLarge([usize; 3]),
+    /// The regulariser could not be built.
+    #[error("MRF pairwise term: {0}")]
+    Pairwise(#[from] super::pairwise::PairwiseError),
+    /// The MRF problem or its solver rejected the cycle's costs.
+    #[error("MRF: {0}")]
+    Mrf(#[from] super::mrf::MrfError),
+}
+
+/// Why an image cannot be normalised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Normalization {
+    /// Every voxel is NaN or infinite.
+    #[error("has no finite voxel values")]
+    NoFiniteValues,
+    /// The robust percentiles coincide.
+    #[error("is constant between its robust percentiles")]
+    Constant,
 }
 
 /// Where a run is: reported to the progress sink.
@@ -95,64 +148,13 @@ pub struct Registration {
     pub timings: Vec<(String, f64)>,
     /// What the affine stage did, when it ran.
     pub affine: Option<AffineResult>,
-    /// The non-rigid displacement cache of the last level (a cache: the truth is `transform`).
-    pub cache: Option<DisplacementCache>,
-}
-
-/// A dense non-rigid displacement `N(x) − x` on a working grid (LPS mm), kept for fast dense outputs.
-#[derive(Debug, Clone)]
-pub struct DisplacementCache {
-    /// The working grid.
-    pub geometry: Geometry,
-    /// Displacement per voxel, i-fastest (mm).
-    pub displacement: Vec<[f32; 3]>,
 }
 
 impl Registration {
-    /// `T` on every voxel of `g`: from the cache (trilinear, then the exact affine) when there is one,
-    /// else exactly. Also returns the largest difference (mm) between this field and the exact `T`
-    /// at up to `checks` voxels spread over the grid.
+    /// `T` on every voxel of `g` from the exact transform (see [`super::dense`]), and the largest
+    /// difference (mm) from the exact `T` at up to `checks` voxels spread over the grid.
     pub fn dense_on(&self, g: &Geometry, checks: usize) -> (DenseTransform, f64) {
-        let Some(cache) = &self.cache else {
-            return (DenseTransform::new(&self.transform, g), 0.0);
-        };
-        let to_c = cache.geometry.world_to_index_map();
-        let [nx, ny, nz] = g.shape;
-        let mut displacement = vec![[0f32; 3]; nx * ny * nz];
-        displacement.par_chunks_mut(nx * ny).enumerate().for_each(|(k, s)| {
-            for j in 0..ny {
-                for i in 0..nx {
-                    let x = g.index_to_world([i as f64, j as f64, k as f64]);
-                    let q = to_c.apply(x);
-                    // Outside the cache's voxel centres: the exact transform (no extrapolation).
-                    let y = if inside(q, cache.geometry.shape) {
-                        let d = trilinear3(&cache.displacement, cache.geometry.shape, q);
-                        self.transform.apply_affine([
-                            x[0] + d[0] as f64,
-                            x[1] + d[1] as f64,
-                            x[2] + d[2] as f64,
-                        ])
-                    } else {
-                        self.transform.apply(x)
-                    };
-                    s[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
-                }
-            }
-        });
-        let n = g.len();
-        let stride = (n / checks.max(1)).max(1);
-        let worst = (0..n)
-            .into_par_iter()
-            .step_by(stride)
-            .map(|o| {
-                let (i, j, k) = (o % nx, (o / nx) % ny, o / (nx * ny));
-                let x = g.index_to_world([i as f64, j as f64, k as f64]);
-                let y = self.transform.apply(x);
-                let d = displacement[o];
-                (0..3).map(|r| ((y[r] - x[r]) - d[r] as f64).abs()).fold(0.0, f64::max)
-            })
-            .reduce(|| 0.0, f64::max);
-        (DenseTransform { geometry: g.clone(), displacement }, worst)
+        super::dense::dense_transform(&self.transform, g, checks)
     }
 }
 
@@ -180,16 +182,13 @@ pub fn register(
 ) -> Result<Registration, RegistrationError> {
     params.validate().map_err(RegistrationError::Params)?;
     if !subject.geometry.is_orthonormal() {
-        return Err(RegistrationError::Image(
-            "the subject grid is sheared (non-orthogonal axes); resample it onto an orthogonal grid first"
-                .into(),
-        ));
+        return Err(RegistrationError::ShearedSubject);
     }
     let mut timings = Vec::new();
     let t0 = Instant::now();
     progress(&ProgressStep { stage: "normalize", ffd_stage: 0, level: 0, cycle: 0, fraction: 0.0 });
-    let fixed = normalized(subject, &params.normalization)?;
-    let moving = normalized(atlas, &params.normalization)?;
+    let fixed = normalized(subject, &params.normalization, ImageRole::Subject)?;
+    let moving = normalized(atlas, &params.normalization, ImageRole::Atlas)?;
     timings.push(("normalize".to_string(), t0.elapsed().as_secs_f64()));
 
     let t1 = Instant::now();
@@ -209,7 +208,7 @@ pub fn register(
         };
         let r = register_affine(subject, atlas, ap, &report, cancel).map_err(|e| match e {
             AffineError::Cancelled => RegistrationError::Cancelled,
-            e => RegistrationError::Image(format!("affine stage: {e}")),
+            e => RegistrationError::Affine(e),
         })?;
         transform = Transform::from_affine(r.transform.matrix4());
         affine = Some(r);
@@ -220,7 +219,6 @@ pub fn register(
     let total_cycles: usize = params.stages.iter().map(|s| s.levels * s.cycles).sum();
     let mut done = 0usize;
     let mut cycles = Vec::new();
-    let mut cache = None;
     for (si, stage) in params.stages.iter().enumerate() {
         for level in 0..stage.levels {
             let delta = stage.spacing_at(level);
@@ -228,7 +226,7 @@ pub fn register(
             // already coarser are kept), so every sample is anti-aliased at the level's scale.
             let target = (delta * stage.image_spacing_fraction).min(stage.max_image_spacing_mm);
             let level_images =
-                |v: &Volume| downsample(v, [target; 3]).map_err(|e| RegistrationError::Image(e.to_string()));
+                |v: &Volume| downsample(v, [target; 3]);
             let (fixed_l, moving_l) = (level_images(&fixed)?, level_images(&moving)?);
             let work = fixed_l.geometry.clone();
             let grid = ControlGrid::covering(&fixed.geometry, delta);
@@ -236,7 +234,7 @@ pub fn register(
             let weight_sums = tents.weight_sums();
             // The 6-neighbour control grid in the solvers' canonical order (so they can sweep lines).
             let edges = super::mrf::grid_edges(grid.dims)
-                .ok_or_else(|| RegistrationError::Image("control grid too large".into()))?;
+                .ok_or(RegistrationError::GridTooLarge(grid.dims))?;
             let mut disp = exact_displacement(&transform, &work);
             for cycle in 0..stage.cycles {
                 if cancel.load(Ordering::Relaxed) {
@@ -251,7 +249,8 @@ pub fn register(
                 });
                 let tc = Instant::now();
                 let max_d = stage.max_displacement(delta, cycle);
-                let labels = axis_labels(&work, stage.steps, max_d);
+                let label_set = LabelSet::along_axes(stage.steps, max_d, work.direction)?;
+                let labels = label_set.vectors();
                 let warped = warp(&moving_l, &transform, &work, &disp);
                 let similarity_before = mean_cost(&fixed_l, &warped, stage);
                 let tu = Instant::now();
@@ -262,7 +261,7 @@ pub fn register(
                     grid: &grid,
                     tents: &tents,
                     weight_sums: &weight_sums,
-                    labels: &labels,
+                    labels,
                     similarity: stage.similarity,
                 });
                 let unary_seconds = tu.elapsed().as_secs_f64();
@@ -279,7 +278,7 @@ pub fn register(
                     &unary,
                     &edges,
                     &edge_offsets,
-                    &labels,
+                    labels,
                     stage.lambda,
                     grid.dims,
                     &params.solver,
@@ -310,7 +309,42 @@ pub fn register(
                 });
                 done += 1;
             }
-            cache = Some(DisplacementCache { geometry: work.clone(), displacement: disp });
+            if stage.refine.iterations > 0 {
+                let tc = Instant::now();
+                let warped = warp(&moving_l, &transform, &work, &disp);
+                let criterion = match stage.similarity {
+                    Similarity::Sad | Similarity::Ssd => RefineCriterion::Ssd,
+                    Similarity::Ncc | Similarity::Mi => RefineCriterion::Lncc,
+                };
+                let input = RefineInput {
+                    geometry: &work,
+                    fixed: fixed_l.as_slice(),
+                    warped: &warped,
+                    grid: &grid,
+                    criterion,
+                };
+                if let Some((ffd, rep)) = refine_level(&input, &stage.refine) {
+                    disp = compose_cache(&ffd, &work, &disp, &transform);
+                    transform.elementary.push(ffd);
+                    cycles.push(CycleReport {
+                        ffd_stage: si,
+                        level,
+                        cycle: stage.cycles,
+                        spacing_mm: delta,
+                        max_displacement_mm: rep.max_displacement_mm,
+                        control_points: grid.len(),
+                        working_shape: work.shape,
+                        energy_zero: rep.cost_before,
+                        energy: rep.cost_after,
+                        lower_bound: None,
+                        solver: format!("continuous refinement ({} steps)", rep.accepted),
+                        unary_seconds: 0.0,
+                        solver_seconds: tc.elapsed().as_secs_f64(),
+                        seconds: tc.elapsed().as_secs_f64(),
+                        similarity_before: mean_cost(&fixed_l, &warped, stage),
+                    });
+                }
+            }
         }
     }
     timings.push(("ffd".to_string(), t2.elapsed().as_secs_f64()));
@@ -321,41 +355,26 @@ pub fn register(
         cycle: 0,
         fraction: 1.0,
     });
-    Ok(Registration { transform, cycles, timings, cache, affine })
+    Ok(Registration { transform, cycles, timings, affine })
 }
 
-/// Map intensities so the given percentiles become 0 and 1 (not clamped).
-fn normalized(v: &Volume, p: &super::params::NormalizationParams) -> Result<Volume, RegistrationError> {
-    let s = v.as_slice();
-    let step = (s.len() / 200_000).max(1);
-    let mut sample: Vec<f32> = s.iter().step_by(step).copied().filter(|x| x.is_finite()).collect();
-    if sample.is_empty() {
-        return Err(RegistrationError::Image("the image has no finite voxel values".into()));
-    }
-    sample.sort_by(f32::total_cmp);
-    let at = |q: f64| sample[((q / 100.0) * (sample.len() - 1) as f64).round() as usize];
-    let (lo, hi) = (at(p.lower_percentile), at(p.upper_percentile));
-    if hi.partial_cmp(&lo) != Some(std::cmp::Ordering::Greater) {
-        return Err(RegistrationError::Image("the image is constant between its robust percentiles".into()));
-    }
-    let scale = 1.0 / (hi - lo);
-    let mut out = v.clone();
-    out.as_mut_slice().par_iter_mut().for_each(|x| *x = if x.is_finite() { (*x - lo) * scale } else { 0.0 });
-    Ok(out)
-}
-
-/// The 6n + 1 labels: zero, then n steps along ± each working-grid axis (LPS mm), up to `max_mm`.
-fn axis_labels(g: &Geometry, n: usize, max_mm: f64) -> Vec<[f64; 3]> {
-    let mut out = vec![[0.0; 3]];
-    for a in 0..3 {
-        for sign in [1.0, -1.0] {
-            for k in 1..=n {
-                let m = sign * max_mm * k as f64 / n as f64;
-                out.push([g.direction[0][a] * m, g.direction[1][a] * m, g.direction[2][a] * m]);
-            }
+/// Both images on the normalised intensity scale of the non-rigid stages (non-finite voxels → 0).
+fn normalized(v: &Volume, p: &NormalizeParams, role: ImageRole) -> Result<Volume, RegistrationError> {
+    let (mut out, _) = normalize_percentiles(v, None, p).map_err(|e| {
+        RegistrationError::Intensities(
+            role,
+            match e {
+                NormalizeError::Flat { .. } => Normalization::Constant,
+                _ => Normalization::NoFiniteValues,
+            },
+        )
+    })?;
+    out.as_mut_slice().par_iter_mut().for_each(|x| {
+        if !x.is_finite() {
+            *x = 0.0;
         }
-    }
-    out
+    });
+    Ok(out)
 }
 
 /// `N(x) − x` of the non-rigid part at every working voxel, exactly from the parts.
@@ -458,7 +477,6 @@ fn warp(moving: &Volume, t: &Transform, g: &Geometry, disp: &[[f32; 3]]) -> Vec<
 
 /// Mean per-voxel cost (SAD/SSD; NCC and MI report SAD) between the fixed and warped images.
 fn mean_cost(fixed: &Volume, warped: &[f32], stage: &FfdStageParams) -> f64 {
-    use super::unary::Similarity;
     let f = fixed.as_slice();
     let sum: f64 = f
         .par_iter()

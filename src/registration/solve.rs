@@ -17,12 +17,10 @@ pub fn label(
     solver: &SolverKind,
 ) -> Result<Labelling, RegistrationError> {
     let n_labels = labels.len();
-    let pairwise = DisplacementPairwise::new(lambda, labels, edge_offsets)
-        .map_err(|e| RegistrationError::Image(e.to_string()))?;
+    let pairwise = DisplacementPairwise::new(lambda, labels, edge_offsets)?;
     let problem = Problem::new(unary.len() / n_labels.max(1), n_labels, unary, edges, &pairwise)
-        .and_then(|p| p.on_grid(grid_shape))
-        .map_err(|e| RegistrationError::Image(format!("MRF problem: {e}")))?;
-    let s = solver.solve(&problem, None).map_err(|e| RegistrationError::Image(format!("MRF solver: {e}")))?;
+        .and_then(|p| p.on_grid(grid_shape))?;
+    let s = solver.solve(&problem, None)?;
     Ok(Labelling {
         labels: s.labels,
         energy_zero: s.initial_energy,

@@ -206,7 +206,7 @@ fn compute(
         .map_err(|e| match e {
             JobError::Registration(RegistrationError::Cancelled) => Finish::Cancelled,
             JobError::Registration(RegistrationError::Params(m)) => permanent("invalid_params", m),
-            JobError::Registration(RegistrationError::Image(m)) => permanent("registration_failed", m),
+            JobError::Registration(e) => permanent("registration_failed", e.to_string()),
             JobError::Quality(m) => permanent("mesh_quality_failed", m),
             other => {
                 Finish::Retry { failure: failure("write_failed", other), not_before_ms: now_ms() + 2000 }
