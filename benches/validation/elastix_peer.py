@@ -1,0 +1,259 @@
+#!/usr/bin/env python3
+"""elastix peer of `atlasmorph register` (validation harness, issue 9).
+
+    elastix_peer.py CASE_DIR ATLAS_DIR OUT_DIR
+
+CASE_DIR holds subject.nii.gz (+ subject_mask.nii.gz), ATLAS_DIR atlas_image.nii.gz, atlas_mesh.vtk
+(legacy VTK, LPS mm) and optionally atlas_mask.nii.gz. All world coordinates are LPS mm (ITK).
+
+What it does, with itk-elastix's Python API:
+  * fixed = subject, moving = atlas image; elastix's *default* parameter maps
+    GetDefaultParameterMap('affine') then GetDefaultParameterMap('bspline', 4, 20.0): Mattes mutual
+    information (+ the default map's bending-energy term), 4 resolutions, adaptive stochastic
+    gradient descent. The default B-spline map's final grid is 10 mm; the issue compares against a
+    20 mm final grid, so FinalGridSpacingInPhysicalUnits = 20 is set explicitly (env
+    ELASTIX_FINAL_GRID_MM overrides it). WriteResultImage = false in both maps, so that the timed
+    call is the registration alone (no result-image resampling); nothing else is changed. No masks.
+  * the registration call alone is timed (time.perf_counter) -> elastix.json "registration_s".
+  * T (subject -> atlas, elastix's combined transform, evaluated exactly with TransformPoint) is
+    inverted at every atlas mesh node y: x0 = affine^-1(y), then x <- x - A^-1 (T(x) - y) (A = the
+    affine's linear part); a point that has not converged after 60 steps switches to Newton with a
+    finite-difference Jacobian. Stops at |T(x) - y| < 1e-3 mm; the worst residual is reported.
+  * writes: mesh.vtk (same cells and data as atlas_mesh.vtk, new points), nodes.csv (x,y,z),
+    warped_atlas_mask.nii.gz (transformix, FinalBSplineInterpolationOrder 0 = nearest neighbour,
+    on the subject grid), displacement.nii.gz (transformix ComputeDeformationField: u with
+    T(x) = x + u(x), LPS components, float32 vector image as ITK writes it),
+    TransformParameters.{0,1}.txt, elastix.json (figures).
+  * optional CASE_DIR/fixed_points.csv (x,y,z LPS mm): T applied exactly -> fixed_points_T.csv
+    (used by the lung pair's landmark error).
+"""
+
+import contextlib
+import csv
+import io
+from importlib.metadata import version as pkg_version
+import json
+import os
+import sys
+import time
+
+
+def fail(msg, code=2):
+    print(f"elastix_peer: {msg}", file=sys.stderr)
+    sys.exit(code)
+
+
+def read_csv_points(path):
+    import numpy as np
+
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows or [c.strip().lower() for c in rows[0][:3]] != ["x", "y", "z"]:
+        fail(f"{path}: expected a header line 'x,y,z'")
+    try:
+        pts = np.array([[float(v) for v in r[:3]] for r in rows[1:] if r], dtype=float)
+    except ValueError as e:
+        fail(f"{path}: {e}")
+    return pts.reshape(-1, 3)
+
+
+def write_csv_points(path, pts):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["x", "y", "z"])
+        for p in pts:
+            w.writerow([f"{v:.6f}" for v in p])
+
+
+def affine_of(pmap):
+    """(A, c, t) of an elastix AffineTransform map: T_A(x) = A (x - c) + c + t."""
+    import numpy as np
+
+    p = [float(v) for v in pmap["TransformParameters"]]
+    c = np.array([float(v) for v in pmap["CenterOfRotationPoint"]])
+    return np.array(p[:9]).reshape(3, 3), c, np.array(p[9:12])
+
+
+def invert_points(T, A, c, t, ys, tol=1e-3, fixed_point_steps=60, newton_steps=30):
+    """x with T(x) = y for every row y of ys (T exact via TransformPoint). Returns
+    (xs, residuals, iterations used at most, number of points that needed Newton)."""
+    import numpy as np
+
+    Ainv = np.linalg.inv(A)
+    ev = lambda x: np.array(T.TransformPoint([float(x[0]), float(x[1]), float(x[2])]))
+    xs = np.empty_like(ys)
+    res = np.empty(len(ys))
+    max_it, n_newton = 0, 0
+    for n, y in enumerate(ys):
+        x = Ainv @ (y - c - t) + c  # inverse of the affine alone
+        r = ev(x) - y
+        it = 0
+        while np.linalg.norm(r) >= tol and it < fixed_point_steps:
+            x = x - Ainv @ r
+            r = ev(x) - y
+            it += 1
+        if np.linalg.norm(r) >= tol:
+            n_newton += 1
+            h = 1e-3
+            for _ in range(newton_steps):
+                if np.linalg.norm(r) < tol:
+                    break
+                J = np.column_stack([(ev(x + h * e) - ev(x - h * e)) / (2 * h) for e in np.eye(3)])
+                x = x - np.linalg.solve(J, r)
+                r = ev(x) - y
+                it += 1
+        xs[n] = x
+        res[n] = np.linalg.norm(r)
+        max_it = max(max_it, it)
+    return xs, res, max_it, n_newton
+
+
+def main(argv):
+    if len(argv) != 4 or argv[1] in ("-h", "--help"):
+        print(__doc__.split("\n\n")[1] if len(argv) > 1 and argv[1] in ("-h", "--help") else "", end="")
+        fail("usage: elastix_peer.py CASE_DIR ATLAS_DIR OUT_DIR")
+    case_dir, atlas_dir, out_dir = argv[1:4]
+    need = {
+        "subject": os.path.join(case_dir, "subject.nii.gz"),
+        "atlas image": os.path.join(atlas_dir, "atlas_image.nii.gz"),
+        "atlas mesh": os.path.join(atlas_dir, "atlas_mesh.vtk"),
+    }
+    for what, p in need.items():
+        if not os.path.isfile(p):
+            fail(f"{what} not found: {p}")
+    atlas_mask_path = os.path.join(atlas_dir, "atlas_mask.nii.gz")
+    os.makedirs(out_dir, exist_ok=True)
+
+    import numpy as np
+    import itk
+    import meshio
+
+    final_grid = float(os.environ.get("ELASTIX_FINAL_GRID_MM", "20"))
+    try:
+        fixed = itk.imread(need["subject"], itk.F)
+        moving = itk.imread(need["atlas image"], itk.F)
+    except Exception as e:  # noqa: BLE001 - one line for the user
+        fail(f"cannot read an image: {str(e).strip().splitlines()[-1] if str(e).strip() else e}")
+    try:
+        mesh = meshio.read(need["atlas mesh"])
+    except Exception as e:  # noqa: BLE001
+        fail(f"{need['atlas mesh']}: {e}")
+    nodes_csv = os.path.join(atlas_dir, "atlas_nodes.csv")
+    if os.path.isfile(nodes_csv):
+        csv_nodes = read_csv_points(nodes_csv)
+        if csv_nodes.shape != mesh.points.shape or np.abs(csv_nodes - mesh.points).max() > 1e-3:
+            fail(f"{nodes_csv} does not match the points of {need['atlas mesh']}")
+
+    po = itk.ParameterObject.New()
+    pm_affine = po.GetDefaultParameterMap("affine")
+    pm_bspline = po.GetDefaultParameterMap("bspline", 4, final_grid)
+    for pm in (pm_affine, pm_bspline):
+        pm["WriteResultImage"] = ["false"]
+    po.AddParameterMap(pm_affine)
+    po.AddParameterMap(pm_bspline)
+
+    reg = itk.ElastixRegistrationMethod.New(fixed, moving)
+    reg.SetParameterObject(po)
+    reg.SetLogToConsole(False)
+    reg.SetLogToFile(True)
+    reg.SetOutputDirectory(out_dir)
+    t0 = time.perf_counter()
+    try:
+        reg.UpdateLargestPossibleRegion()
+    except Exception as e:  # noqa: BLE001
+        fail(f"elastix failed (see {out_dir}/elastix.log): {str(e).strip().splitlines()[-1]}", 1)
+    registration_s = time.perf_counter() - t0
+
+    tpo = reg.GetTransformParameterObject()  # elastix wrote TransformParameters.{0,1}.txt into out_dir
+    T = reg.GetCombinationTransform()
+    A, c, t = affine_of(tpo.GetParameterMap(0))
+
+    # Mesh nodes through the exact inverse.
+    t1 = time.perf_counter()
+    ys = np.asarray(mesh.points, dtype=float)
+    xs, res, max_it, n_newton = invert_points(T, A, c, t, ys)
+    inverse_s = time.perf_counter() - t1
+    moved = meshio.Mesh(xs, mesh.cells, point_data=mesh.point_data, cell_data=mesh.cell_data)
+    mesh_out = os.path.join(out_dir, "mesh.vtk")
+    with contextlib.redirect_stderr(io.StringIO()):  # meshio: "VTK ASCII files are only meant for debugging"
+        try:
+            meshio.write(mesh_out, moved, file_format="vtk", binary=False)
+        except Exception:  # noqa: BLE001 - data arrays meshio cannot write: keep points + cells
+            meshio.write(mesh_out, meshio.Mesh(xs, mesh.cells), file_format="vtk", binary=False)
+    write_csv_points(os.path.join(out_dir, "nodes.csv"), xs)
+
+    # Dense outputs on the subject grid (transformix).
+    t2 = time.perf_counter()
+    tpo_nn = itk.ParameterObject.New()
+    for i in range(tpo.GetNumberOfParameterMaps()):
+        m = tpo.GetParameterMap(i)
+        m["FinalBSplineInterpolationOrder"] = ["0"]
+        m["DefaultPixelValue"] = ["0"]
+        tpo_nn.AddParameterMap(m)
+    if os.path.isfile(atlas_mask_path):
+        amask = itk.imread(atlas_mask_path, itk.F)
+    else:  # the deformation field alone still needs a moving image
+        amask = moving
+    tx = itk.TransformixFilter.New(amask)
+    tx.SetTransformParameterObject(tpo_nn)
+    tx.ComputeDeformationFieldOn()
+    tx.SetLogToConsole(False)
+    tx.Update()
+    field = tx.GetOutputDeformationField()
+    if os.path.isfile(atlas_mask_path):
+        wm = (itk.array_view_from_image(tx.GetOutput()) > 0.5).astype(np.uint8)
+        wimg = itk.image_from_array(wm)
+        wimg.CopyInformation(fixed)
+        itk.imwrite(wimg, os.path.join(out_dir, "warped_atlas_mask.nii.gz"), compression=True)
+    fa = itk.array_from_image(field).astype(np.float32)
+    fimg = itk.image_from_array(fa, is_vector=True)
+    fimg.CopyInformation(fixed)
+    itk.imwrite(fimg, os.path.join(out_dir, "displacement.nii.gz"), compression=True)
+    dense_s = time.perf_counter() - t2
+
+    # The written field against the exact transform at sampled voxels.
+    rng = np.random.default_rng(0)
+    shape = fa.shape[:3]  # (k, j, i)
+    worst_field = 0.0
+    for _ in range(2000):
+        k, j, i = (int(rng.integers(0, s)) for s in shape)
+        p = np.array(fixed.TransformIndexToPhysicalPoint([i, j, k]))
+        worst_field = max(worst_field, float(np.linalg.norm(np.array(T.TransformPoint(p.tolist())) - p - fa[k, j, i])))
+
+    fixed_pts = os.path.join(case_dir, "fixed_points.csv")
+    if os.path.isfile(fixed_pts):
+        pts = read_csv_points(fixed_pts)
+        write_csv_points(
+            os.path.join(out_dir, "fixed_points_T.csv"), [np.array(T.TransformPoint(p.tolist())) for p in pts]
+        )
+
+    summary = {
+        "tool": "elastix",
+        "itk_elastix_version": pkg_version("itk-elastix"),
+        "itk_version": pkg_version("itk"),
+        "parameter_maps": "GetDefaultParameterMap('affine'), GetDefaultParameterMap('bspline', 4, "
+        f"{final_grid:g}); WriteResultImage false",
+        "final_grid_spacing_mm": final_grid,
+        "registration_s": registration_s,
+        "inverse_s": inverse_s,
+        "dense_outputs_s": dense_s,
+        "nodes": int(len(ys)),
+        "worst_inversion_residual_mm": float(res.max()) if len(res) else 0.0,
+        "inversion_max_iterations": int(max_it),
+        "inversion_points_needing_newton": int(n_newton),
+        "dense_field_error_mm": worst_field,
+        "affine_matrix": A.tolist(),
+    }
+    with open(os.path.join(out_dir, "elastix.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    print(
+        f"elastix: registration {registration_s:.2f} s, {len(ys)} nodes inverted "
+        f"(worst |T(x)-y| {summary['worst_inversion_residual_mm']:.2e} mm, {n_newton} by Newton), "
+        f"field vs T {worst_field:.2e} mm -> {out_dir}"
+    )
+    if len(res) and res.max() >= 1e-3:
+        fail(f"inversion did not converge at {(res >= 1e-3).sum()} nodes (worst {res.max():.3g} mm)", 1)
+
+
+if __name__ == "__main__":
+    main(sys.argv)
