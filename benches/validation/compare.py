@@ -132,7 +132,8 @@ def det_nonpositive(disp):
     ur = (u @ D).astype(np.float64)  # rows D^T u
     rimg = sitk.GetImageFromArray(ur, isVector=True)
     rimg.SetSpacing(disp.GetSpacing())
-    jac = sitk.GetArrayViewFromImage(sitk.DisplacementFieldJacobianDeterminant(rimg))
+    jimg = sitk.DisplacementFieldJacobianDeterminant(rimg)
+    jac = sitk.GetArrayFromImage(jimg)  # a copy: a view would outlive the image
     n_filter = int((jac <= 0).sum())
     sp = disp.GetSpacing()
     # J[..., c, a] = ∂(D^T u)_c / ∂s_a, a = index axis i, j, k (numpy axes 2, 1, 0)
@@ -244,7 +245,8 @@ def inputs_stamp(case, extra=""):
 
 def run_elastix(case, stage_case, stage_atlas, out, skip):
     """elastix_peer.py in a fresh process (its own wall time is recorded too); cached per case."""
-    stamp = inputs_stamp(case, os.environ.get("ELASTIX_FINAL_GRID_MM", "20"))
+    stamp = inputs_stamp(case, os.environ.get("ELASTIX_FINAL_GRID_MM", "20") + "|"
+                         + os.environ.get("ELASTIX_NO_BENDING_ENERGY", ""))
     stamp_path = os.path.join(out, "inputs.sha256")
     cached = os.path.isfile(os.path.join(out, "elastix.json")) and os.path.isfile(stamp_path)
     if cached:
@@ -542,7 +544,7 @@ def tables(results):
                 out.append(
                     f"| {label} | {tool} | {f(t['node_rms_mm'])} / {f(t['node_max_mm'])} | {f(t.get('dice'), '{:.4f}')} "
                     f"| {f(t['irregular_before'], '{}')} / {f(t['irregular_after'], '{}')} | {det_str(t)} "
-                    f"| {f(t['dense_field_error_mm'], '{:.3f}')} | {f(t['wall_s'])} | {ratio} |"
+                    f"| {f(t['dense_field_error_mm'], '{:.2g}')} | {f(t['wall_s'])} | {ratio} |"
                 )
         out.append("")
     for r in results:
@@ -558,7 +560,7 @@ def tables(results):
                 ratio = f(r["time_ratio_elastix_over_atlasmorph"]) if tool == "atlasmorph" else ""
                 out.append(
                     f"| {tool} | {f(t['landmark_error_mm'])} | {f(t['landmark_error_inverse_mm'])} "
-                    f"| {f(t.get('dice'), '{:.4f}')} | {det_str(t)} | {f(t['dense_field_error_mm'], '{:.3f}')} "
+                    f"| {f(t.get('dice'), '{:.4f}')} | {det_str(t)} | {f(t['dense_field_error_mm'], '{:.2g}')} "
                     f"| {f(t['wall_s'])} | {ratio} |"
                 )
             ident = (r.get("atlasmorph") or r.get("elastix") or {}).get("landmark_error_identity_mm")
@@ -576,7 +578,7 @@ def tables(results):
                 ratio = f(r["time_ratio_elastix_over_atlasmorph"]) if tool == "atlasmorph" else ""
                 out.append(
                     f"| {tool} | {f(t['gm_dice'], '{:.3f}')} | {f(t['wm_dice'], '{:.3f}')} "
-                    f"| {f(t['mean_dice'], '{:.3f}')} | {det_str(t)} | {f(t['dense_field_error_mm'], '{:.3f}')} "
+                    f"| {f(t['mean_dice'], '{:.3f}')} | {det_str(t)} | {f(t['dense_field_error_mm'], '{:.2g}')} "
                     f"| {f(t['wall_s'])} | {ratio} |"
                 )
             out.append("")
@@ -655,7 +657,7 @@ def main():
     md = tables(results)
     v = versions(args.bin)
     load = os.getloadavg()
-    footer = (f"\natlasmorph {v['atlasmorph']}; itk-elastix {v['itk-elastix']} (ITK {v['itk']}), SimpleITK "
+    footer = (f"\n{v['atlasmorph']}; itk-elastix {v['itk-elastix']} (ITK {v['itk']}), SimpleITK "
               f"{v['SimpleITK']}, numpy {v['numpy']}, meshio {v['meshio']}, Python {v['python']}; {v['cpus']} CPUs, "
               f"load average at the end {load[0]:.2f}. Wall: atlasmorph = whole `register` process; elastix = "
               "the registration call alone (affine + B-spline).\n")

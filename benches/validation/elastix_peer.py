@@ -14,12 +14,14 @@ What it does, with itk-elastix's Python API:
     20 mm final grid, so FinalGridSpacingInPhysicalUnits = 20 is set explicitly (env
     ELASTIX_FINAL_GRID_MM overrides it). WriteResultImage = false in both maps, so that the timed
     call is the registration alone (no result-image resampling); nothing else is changed. No masks.
+    ELASTIX_NO_BENDING_ENERGY=1 drops the default B-spline map's bending-energy term (MI alone).
   * the registration call alone is timed (time.perf_counter) -> elastix.json "registration_s".
   * T (subject -> atlas, elastix's combined transform, evaluated exactly with TransformPoint) is
     inverted at every atlas mesh node y: x0 = affine^-1(y), then x <- x - A^-1 (T(x) - y) (A = the
     affine's linear part); a point that has not converged after 60 steps switches to Newton with a
-    finite-difference Jacobian. Stops at |T(x) - y| < 1e-3 mm; the worst residual is reported.
-  * writes: mesh.vtk (same cells and data as atlas_mesh.vtk, new points), nodes.csv (x,y,z),
+    finite-difference Jacobian. Stops at |T(x) - y| < 1e-4 mm (fails above 1e-3 mm); the worst
+    residual is reported.
+  * writes: mesh.vtk (atlas_mesh.vtk with its POINTS replaced: same cells and data, byte for byte), nodes.csv (x,y,z),
     warped_atlas_mask.nii.gz (transformix, FinalBSplineInterpolationOrder 0 = nearest neighbour,
     on the subject grid), displacement.nii.gz (transformix ComputeDeformationField: u with
     T(x) = x + u(x), LPS components, float32 vector image as ITK writes it),
@@ -34,7 +36,9 @@ import io
 from importlib.metadata import version as pkg_version
 import json
 import os
+import shutil
 import sys
+import tempfile
 import time
 
 
@@ -65,6 +69,32 @@ def write_csv_points(path, pts):
             w.writerow([f"{v:.6f}" for v in p])
 
 
+def replace_points_ascii_vtk(src, dst, pts):
+    """Copy an ASCII legacy VTK file with its POINTS section replaced by pts (everything else, cells
+    and data arrays, byte for byte). False if src is not ASCII legacy VTK with len(pts) points."""
+    with open(src, "rb") as f:
+        lines = f.read().split(b"\n")
+    if len(lines) < 4 or lines[2].strip().upper() != b"ASCII":
+        return False
+    for n, line in enumerate(lines):
+        tok = line.split()
+        if tok and tok[0].upper() == b"POINTS":
+            if int(tok[1]) != len(pts):
+                return False
+            need, end = 3 * len(pts), n + 1
+            while need > 0 and end < len(lines):
+                need -= len(lines[end].split())
+                end += 1
+            if need != 0:
+                return False
+            body = [f"POINTS {len(pts)} double".encode()]
+            body += [f"{p[0]:.9g} {p[1]:.9g} {p[2]:.9g}".encode() for p in pts]
+            with open(dst, "wb") as f:
+                f.write(b"\n".join(lines[:n] + body + lines[end:]))
+            return True
+    return False
+
+
 def affine_of(pmap):
     """(A, c, t) of an elastix AffineTransform map: T_A(x) = A (x - c) + c + t."""
     import numpy as np
@@ -74,7 +104,7 @@ def affine_of(pmap):
     return np.array(p[:9]).reshape(3, 3), c, np.array(p[9:12])
 
 
-def invert_points(T, A, c, t, ys, tol=1e-3, fixed_point_steps=60, newton_steps=30):
+def invert_points(T, A, c, t, ys, tol=1e-4, fixed_point_steps=60, newton_steps=30):
     """x with T(x) = y for every row y of ys (T exact via TransformPoint). Returns
     (xs, residuals, iterations used at most, number of points that needed Newton)."""
     import numpy as np
@@ -149,6 +179,12 @@ def main(argv):
     pm_bspline = po.GetDefaultParameterMap("bspline", 4, final_grid)
     for pm in (pm_affine, pm_bspline):
         pm["WriteResultImage"] = ["false"]
+    mi_only = os.environ.get("ELASTIX_NO_BENDING_ENERGY", "") not in ("", "0")
+    if mi_only:  # the default B-spline map without its TransformBendingEnergyPenalty (about 5x faster)
+        pm_bspline["Metric"] = ["AdvancedMattesMutualInformation"]
+        pm_bspline["Registration"] = ["MultiResolutionRegistration"]
+        for k in ("Metric0Weight", "Metric1Weight"):
+            pm_bspline.erase(k) if hasattr(pm_bspline, "erase") else pm_bspline.pop(k, None)
     po.AddParameterMap(pm_affine)
     po.AddParameterMap(pm_bspline)
 
@@ -173,13 +209,15 @@ def main(argv):
     ys = np.asarray(mesh.points, dtype=float)
     xs, res, max_it, n_newton = invert_points(T, A, c, t, ys)
     inverse_s = time.perf_counter() - t1
-    moved = meshio.Mesh(xs, mesh.cells, point_data=mesh.point_data, cell_data=mesh.cell_data)
     mesh_out = os.path.join(out_dir, "mesh.vtk")
-    with contextlib.redirect_stderr(io.StringIO()):  # meshio: "VTK ASCII files are only meant for debugging"
-        try:
-            meshio.write(mesh_out, moved, file_format="vtk", binary=False)
-        except Exception:  # noqa: BLE001 - data arrays meshio cannot write: keep points + cells
-            meshio.write(mesh_out, meshio.Mesh(xs, mesh.cells), file_format="vtk", binary=False)
+    if not replace_points_ascii_vtk(need["atlas mesh"], mesh_out, xs):
+        # not an ASCII legacy file: meshio writes it (its data arrays may use VTK 5.1 type names)
+        moved = meshio.Mesh(xs, mesh.cells, point_data=mesh.point_data, cell_data=mesh.cell_data)
+        with contextlib.redirect_stderr(io.StringIO()):  # "VTK ASCII files are only meant for debugging"
+            try:
+                meshio.write(mesh_out, moved, file_format="vtk", binary=False)
+            except Exception:  # noqa: BLE001 - data arrays meshio cannot write: keep points + cells
+                meshio.write(mesh_out, meshio.Mesh(xs, mesh.cells), file_format="vtk", binary=False)
     write_csv_points(os.path.join(out_dir, "nodes.csv"), xs)
 
     # Dense outputs on the subject grid (transformix).
@@ -198,17 +236,24 @@ def main(argv):
     tx.SetTransformParameterObject(tpo_nn)
     tx.ComputeDeformationFieldOn()
     tx.SetLogToConsole(False)
-    tx.Update()
+    # transformix also writes deformationField.nii (uncompressed) into its output directory, the
+    # current one by default: give it a scratch folder and delete that.
+    scratch = tempfile.mkdtemp(prefix="transformix-", dir=out_dir)
+    tx.SetOutputDirectory(scratch)
+    try:
+        tx.Update()
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     field = tx.GetOutputDeformationField()
     if os.path.isfile(atlas_mask_path):
         wm = (itk.array_view_from_image(tx.GetOutput()) > 0.5).astype(np.uint8)
         wimg = itk.image_from_array(wm)
         wimg.CopyInformation(fixed)
         itk.imwrite(wimg, os.path.join(out_dir, "warped_atlas_mask.nii.gz"), compression=True)
-    fa = itk.array_from_image(field).astype(np.float32)
-    fimg = itk.image_from_array(fa, is_vector=True)
-    fimg.CopyInformation(fixed)
-    itk.imwrite(fimg, os.path.join(out_dir, "displacement.nii.gz"), compression=True)
+    fa = itk.array_from_image(field)  # (k, j, i, 3)
+    if fa.ndim != 4 or fa.shape[3] != 3:
+        fail(f"transformix returned a deformation field of shape {fa.shape}", 1)
+    itk.imwrite(field, os.path.join(out_dir, "displacement.nii.gz"), compression=True)
     dense_s = time.perf_counter() - t2
 
     # The written field against the exact transform at sampled voxels.
@@ -232,7 +277,9 @@ def main(argv):
         "itk_elastix_version": pkg_version("itk-elastix"),
         "itk_version": pkg_version("itk"),
         "parameter_maps": "GetDefaultParameterMap('affine'), GetDefaultParameterMap('bspline', 4, "
-        f"{final_grid:g}); WriteResultImage false",
+        f"{final_grid:g}); WriteResultImage false"
+        + ("; B-spline metric: Mattes MI only (no bending energy)" if mi_only else ""),
+        "bending_energy_penalty": not mi_only,
         "final_grid_spacing_mm": final_grid,
         "registration_s": registration_s,
         "inverse_s": inverse_s,
