@@ -517,8 +517,9 @@ def case_label(c):
     bits = [c["name"]]
     if m.get("shape"):
         bits.append("×".join(str(v) for v in m["shape"]))
-    if m.get("spacing"):
-        bits.append("×".join(f"{v:g}" for v in m["spacing"]) + " mm")
+    sp = m.get("spacing_mm") or m.get("spacing")
+    if sp:
+        bits.append("×".join(f"{v:g}" for v in sp) + " mm")
     if m.get("orientation"):
         bits.append(str(m["orientation"]))
     if m.get("lesion"):
