@@ -209,7 +209,18 @@ def last_line(path):
         return ""
 
 
-def run_atlasmorph(binary, case, out, preset, extra=()):
+def run_atlasmorph(binary, case, out, preset, extra=(), reuse=False):
+    wall_path = os.path.join(out, "..", "atlasmorph.wall.json")
+    if reuse:
+        try:
+            with open(wall_path) as f:
+                wall = json.load(f)["wall_s"]
+            with open(os.path.join(out, "registration.json")) as f:
+                reg = json.load(f)
+            log(f"  atlasmorph: earlier result reused ({wall:.2f} s wall)")
+            return {"wall_s": wall, "registration": reg, "reused": True}
+        except (OSError, KeyError, ValueError):
+            log("  --reuse-atlasmorph: no earlier result: running it")
     if os.path.isdir(out):
         shutil.rmtree(out)
     os.makedirs(out)
@@ -227,6 +238,8 @@ def run_atlasmorph(binary, case, out, preset, extra=()):
     with open(os.path.join(out, "registration.json")) as f:
         reg = json.load(f)
     log(f"  atlasmorph: {wall:.2f} s wall")
+    with open(wall_path, "w") as f:
+        json.dump({"wall_s": wall, "binary": binary}, f)
     return {"wall_s": wall, "registration": reg}
 
 
@@ -618,6 +631,8 @@ def main():
     ap.add_argument("--cases", help="comma-separated subset of case names (tongue cases, lung, brain)")
     ap.add_argument("--skip-elastix", action="store_true", help="reuse cached elastix results")
     ap.add_argument("--no-real", action="store_true", help="skip the lung and brain pairs")
+    ap.add_argument("--reuse-atlasmorph", action="store_true",
+                    help="reuse the atlasmorph results already in OUT (for re-running elastix alone)")
     args = ap.parse_args()
 
     if not (os.path.isfile(args.bin) and os.access(args.bin, os.X_OK)):
@@ -651,7 +666,7 @@ def main():
         preset = "lung" if c["kind"] == "lung" else "tongue"
         # --no-repair on the real pairs: their "mesh" carries landmarks, whose exact inverse is the point.
         extra = ["--no-repair"] if c["kind"] in REAL else []
-        am = run_atlasmorph(args.bin, c, os.path.join(d, "atlasmorph"), preset, extra)
+        am = run_atlasmorph(args.bin, c, os.path.join(d, "atlasmorph"), preset, extra, args.reuse_atlasmorph)
         ex = run_elastix(c, c["stage_case"], c["stage_atlas"], os.path.join(d, "elastix"), args.skip_elastix)
         r = score_case(c, os.path.join(d, "atlasmorph"), os.path.join(d, "elastix"), am, ex, args.bin, repair_ok)
         results.append(r)

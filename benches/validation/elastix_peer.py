@@ -13,7 +13,9 @@ What it does, with itk-elastix's Python API:
     gradient descent. The default B-spline map's final grid is 10 mm; the issue compares against a
     20 mm final grid, so FinalGridSpacingInPhysicalUnits = 20 is set explicitly (env
     ELASTIX_FINAL_GRID_MM overrides it). WriteResultImage = false in both maps, so that the timed
-    call is the registration alone (no result-image resampling); nothing else is changed. No masks.
+    call is the registration alone (no result-image resampling); CheckNumberOfSamples = false (the
+    subjects' fields of view are far larger than the atlas: see below); nothing else is changed.
+    No masks.
     ELASTIX_NO_BENDING_ENERGY=1 drops the default B-spline map's bending-energy term (MI alone).
   * the registration call alone is timed (time.perf_counter) -> elastix.json "registration_s".
   * T (subject -> atlas, elastix's combined transform, evaluated exactly with TransformPoint) is
@@ -179,6 +181,11 @@ def main(argv):
     pm_bspline = po.GetDefaultParameterMap("bspline", 4, final_grid)
     for pm in (pm_affine, pm_bspline):
         pm["WriteResultImage"] = ["false"]
+        # The subjects' fields of view are much larger than the atlas (as real scans are): at the
+        # start only ~10 % of the fixed samples map into the atlas, and the default check (at
+        # least 25 %) aborts with "Too many samples map outside moving image buffer". The check
+        # changes nothing else: where the default map runs, it runs identically with it off.
+        pm["CheckNumberOfSamples"] = ["false"]
     mi_only = os.environ.get("ELASTIX_NO_BENDING_ENERGY", "") not in ("", "0")
     if mi_only:  # the default B-spline map without its TransformBendingEnergyPenalty (about 5x faster)
         pm_bspline["Metric"] = ["AdvancedMattesMutualInformation"]
@@ -277,7 +284,7 @@ def main(argv):
         "itk_elastix_version": pkg_version("itk-elastix"),
         "itk_version": pkg_version("itk"),
         "parameter_maps": "GetDefaultParameterMap('affine'), GetDefaultParameterMap('bspline', 4, "
-        f"{final_grid:g}); WriteResultImage false"
+        f"{final_grid:g}); WriteResultImage false, CheckNumberOfSamples false"
         + ("; B-spline metric: Mattes MI only (no bending energy)" if mi_only else ""),
         "bending_energy_penalty": not mi_only,
         "final_grid_spacing_mm": final_grid,
