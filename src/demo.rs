@@ -167,12 +167,20 @@ pub fn demo_atlas() -> Result<DemoAtlas, DemoError> {
     demo_atlas_with_anatomy().map(|(atlas, _)| atlas)
 }
 
+/// Margin (mm) of the demo atlas' image around the mesh.
+pub const DEMO_ATLAS_MARGIN_MM: f64 = 25.0;
+
 /// The demo atlas and the anatomy its image was synthesised from.
 pub fn demo_atlas_with_anatomy() -> Result<(DemoAtlas, AtlasAnatomy), DemoError> {
+    atlas_with_margin(DEMO_ATLAS_MARGIN_MM)
+}
+
+/// The demo atlas on a 1×1×2 mm grid covering the mesh with `margin` mm on every side (a wider one
+/// images more of the analytic head around the tongue), and its anatomy.
+pub fn atlas_with_margin(margin: f64) -> Result<(DemoAtlas, AtlasAnatomy), DemoError> {
     let mesh = tongue_mesh()?;
     let (lo, hi) = mesh.bounds().ok_or_else(|| DemoError::Mesh("empty mesh".into()))?;
     let spacing = [1.0, 1.0, 2.0];
-    let margin = 25.0;
     let origin = [0, 1, 2].map(|a| lo[a] - margin);
     let shape = [0, 1, 2].map(|a| ((hi[a] - lo[a] + 2.0 * margin) / spacing[a]).ceil() as usize + 1);
     let g = Geometry::new(shape, spacing, origin).map_err(|e| DemoError::Image(e.to_string()))?;

@@ -17,7 +17,7 @@ use crate::mesh::quality::{summarize, QualitySummary};
 use crate::mesh::repair::{repair, RepairParams, RepairReport};
 use crate::mesh::Mesh;
 use crate::registration::params::RegistrationParams;
-use crate::registration::pipeline::{register, ProgressStep, RegistrationError};
+use crate::registration::pipeline::{register_region, AtlasRegion, ProgressStep, RegistrationError};
 use crate::registration::transform::{InverseMap, Transform};
 use crate::volume::{Interpolation, Volume};
 
@@ -125,7 +125,8 @@ pub fn run_job(
         move |source| JobError::Io { path, source }
     };
     std::fs::create_dir_all(out).map_err(io(out))?;
-    let reg = register(inputs.subject_image, inputs.atlas_image, params, progress, cancel)?;
+    let region = inputs.atlas_mesh.bounds().map(|(lo, hi)| AtlasRegion { lo, hi });
+    let reg = register_region(inputs.subject_image, inputs.atlas_image, region, params, progress, cancel)?;
     let mut timings = reg.timings.clone();
 
     // Morph the atlas mesh through T⁻¹, then score and repair it.

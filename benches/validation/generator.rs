@@ -29,6 +29,10 @@ use atlasmorph::volume::{Geometry, Volume};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
+/// Margin (mm) of the validation atlas' image around the mesh: the atlas images the head around the
+/// tongue (as a real atlas does), so most of a subject's field of view has a counterpart in it.
+pub const ATLAS_MARGIN_MM: f64 = 60.0;
+
 /// How the slices are cut (the slice normal, before any oblique tilt).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Orientation {
@@ -128,11 +132,7 @@ impl CaseSpec {
         let fz = if f > 1 && self.shape[2] > 48 { 2 } else { 1 };
         CaseSpec {
             shape: [self.shape[0] / f, self.shape[1] / f, self.shape[2] / fz],
-            spacing: [
-                self.spacing[0] * f as f64,
-                self.spacing[1] * f as f64,
-                self.spacing[2] * fz as f64,
-            ],
+            spacing: [self.spacing[0] * f as f64, self.spacing[1] * f as f64, self.spacing[2] * fz as f64],
             ..self.clone()
         }
     }
@@ -355,7 +355,8 @@ pub struct Truth {
 impl Truth {
     /// The affine part `A(p)`.
     pub fn affine(&self, p: [f64; 3]) -> [f64; 3] {
-        let q = self.linear * Vector3::new(p[0] - self.centre[0], p[1] - self.centre[1], p[2] - self.centre[2]);
+        let q =
+            self.linear * Vector3::new(p[0] - self.centre[0], p[1] - self.centre[1], p[2] - self.centre[2]);
         [0, 1, 2].map(|a| self.centre[a] + q[a] + self.translation[a])
     }
 
@@ -463,16 +464,12 @@ pub struct CaseStats {
 
 /// A generated case.
 pub struct Case {
-    /// Its spec.
-    pub spec: CaseSpec,
     /// The subject image.
     pub subject: Volume,
     /// The subject's tongue mask (the atlas mask carried by the truth).
     pub mask: Volume,
     /// Where every atlas mesh node truly lies in the subject (LPS mm, mesh order).
     pub truth_nodes: Vec<[f64; 3]>,
-    /// The truth itself.
-    pub truth: Truth,
     /// Descriptive figures.
     pub stats: CaseStats,
 }
@@ -517,7 +514,7 @@ pub fn generate(spec: &CaseSpec, atlas: &DemoAtlas, anatomy: &AtlasAnatomy) -> C
         bias_amplitude: scanner.bias.0,
         lesion_radii_mm: lesion.as_ref().map(|l| l.radii),
     };
-    Case { spec: spec.clone(), subject, mask, truth_nodes, truth, stats }
+    Case { subject, mask, truth_nodes, stats }
 }
 
 fn norm(v: [f64; 3]) -> f64 {
@@ -554,7 +551,13 @@ pub fn min_det(field: &BumpField, lo: [f64; 3], hi: [f64; 3]) -> f64 {
 
 /// Draw the bumps and scale them: mean node |u| of 2–2.5 mm, fine detail raised until
 /// `min det(I + ∇u)` reaches 0.6 (or its largest share).
-fn nonrigid_part(spec: &CaseSpec, rng: &mut Rng, nodes: &[[f64; 3]], lo: [f64; 3], hi: [f64; 3]) -> BumpField {
+fn nonrigid_part(
+    spec: &CaseSpec,
+    rng: &mut Rng,
+    nodes: &[[f64; 3]],
+    lo: [f64; 3],
+    hi: [f64; 3],
+) -> BumpField {
     // Each bump is centred near a random mesh node, with an amplitude proportional to its σ (so every
     // bump strains the tissue alike: the largest strain of one bump is 0.61·|a|/σ).
     let mut draw = |count: usize, width: (f64, f64)| {

@@ -15,7 +15,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use atlasmorph::demo::{demo_atlas_with_anatomy, TONGUE_MUSCLES_JSON};
+use atlasmorph::demo::{atlas_with_margin, TONGUE_MUSCLES_JSON};
 use atlasmorph::io::nifti::{write_volume, NiftiDtype};
 
 fn main() {
@@ -48,7 +48,10 @@ fn run() -> Result<(), Error> {
                 match a.as_str() {
                     "--out" => out = Some(PathBuf::from(value()?)),
                     "--cases" => only = Some(value()?.split(',').map(str::to_string).collect()),
-                    "--small" => small = value()?.parse().map_err(|_| format!("--small takes a whole number; {usage}"))?,
+                    "--small" => {
+                        small =
+                            value()?.parse().map_err(|_| format!("--small takes a whole number; {usage}"))?
+                    }
                     other => return Err(format!("unknown argument {other}; {usage}").into()),
                 }
             }
@@ -98,7 +101,9 @@ fn diagnose(set: &Path, case: &str, params: Option<&Path>) -> Result<(), Error> 
     }
     let cancel = std::sync::atomic::AtomicBool::new(false);
     let t = Instant::now();
-    let reg = atlasmorph::registration::pipeline::register(&subject, &atlas, &p, &|_| {}, &cancel)?;
+    let region = mesh.bounds().map(|(lo, hi)| atlasmorph::registration::pipeline::AtlasRegion { lo, hi });
+    let reg =
+        atlasmorph::registration::pipeline::register_region(&subject, &atlas, region, &p, &|_| {}, &cancel)?;
     let secs = t.elapsed().as_secs_f64();
     let errors = |t: &Transform| {
         let d: Vec<f64> = mesh
@@ -145,7 +150,7 @@ fn generate(out: &Path, only: Option<&[String]>, small: usize) -> Result<(), Err
         }
     }
     let t = Instant::now();
-    let (atlas, anatomy) = demo_atlas_with_anatomy()?;
+    let (atlas, anatomy) = atlas_with_margin(generator::ATLAS_MARGIN_MM)?;
     let mut mesh = atlas.mesh.clone();
     let adir = out.join("atlas");
     std::fs::create_dir_all(&adir)?;

@@ -6,8 +6,8 @@ mod demo;
 mod inspect;
 mod overlap;
 mod quality;
-mod repair;
 pub(crate) mod register;
+mod repair;
 mod serve;
 
 use clap::{Parser, Subcommand};

@@ -21,6 +21,9 @@ pub struct FfdStageParams {
     /// where the unary energy is the similarity of intensities normalised to [0, 1] (p1 → 0, p99 → 1)
     /// averaged over each control point's support. Typical values are 1e-4 … 1e-2.
     pub lambda: f64,
+    /// λ at level `l` is `lambda · lambda_level_factor^l`. 1 keeps λ in energy per mm at every level;
+    /// 2 keeps it per unit strain (`|Δd| / δ`: the same smooth field costs the same at every level).
+    pub lambda_level_factor: f64,
     /// δ0, the control point spacing of the first level (mm). Halved at every further level.
     pub initial_spacing_mm: f64,
     /// Number of grid levels (δ0, δ0/2, …).
@@ -47,6 +50,7 @@ impl Default for FfdStageParams {
         Self {
             similarity: Similarity::Ncc,
             lambda: 3e-3,
+            lambda_level_factor: 2.0,
             initial_spacing_mm: 20.0,
             levels: 3,
             cycles: 5,
@@ -64,6 +68,11 @@ impl FfdStageParams {
     /// Control spacing δ (mm) of a level.
     pub fn spacing_at(&self, level: usize) -> f64 {
         self.initial_spacing_mm / 2f64.powi(level as i32)
+    }
+
+    /// λ of a level.
+    pub fn lambda_at(&self, level: usize) -> f64 {
+        self.lambda * self.lambda_level_factor.powi(level as i32)
     }
 
     /// Maximum control displacement (mm) of cycle `c` of a level with spacing δ: `f · δ · α^c`.
@@ -91,6 +100,12 @@ pub struct RegistrationParams {
     pub stages: Vec<FfdStageParams>,
     /// MRF solver (and its settings).
     pub solver: SolverKind,
+    /// Margin (mm) of the region of interest around the atlas mesh: when the atlas' region (its
+    /// mesh's bounding box) is known, the non-rigid stages run on the part of the subject that the
+    /// region, widened by this margin, covers after the affine stage. `null`: the whole subject.
+    /// The transform is still defined everywhere (beyond the region each control grid's displacement
+    /// is extended constantly); only the mesh's neighbourhood drives it.
+    pub roi_margin_mm: Option<f64>,
 }
 
 impl Default for RegistrationParams {
@@ -99,12 +114,17 @@ impl Default for RegistrationParams {
     }
 }
 
+/// The tongue preset's region-of-interest margin (mm): one first-level control spacing (δ0 = 20 mm)
+/// around the mesh, so the coarsest grid sees the tongue's surroundings.
+pub const DEFAULT_ROI_MARGIN_MM: f64 = 20.0;
+
 /// A named parameter set.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Preset {
     /// Tongue MR (paper): δ0 = 20 mm, 3 levels, O = 5, α = 0.67, n = 5; NCC (robust to another
-    /// scanner's scale and bias), λ = 3e-3.
+    /// scanner's scale and bias), λ = 3e-3 per unit strain (doubled per level in mm), the non-rigid
+    /// stages on the mesh's neighbourhood (20 mm margin).
     Tongue,
     /// Thoracic CT (paper's lung protocol): SAD + high λ from 60 mm, then SSD + lower λ from 25 mm.
     Lung,
@@ -118,6 +138,7 @@ impl RegistrationParams {
             affine: Some(AffineParams::default()),
             stages: vec![FfdStageParams::default()],
             solver: SolverKind::default(),
+            roi_margin_mm: Some(DEFAULT_ROI_MARGIN_MM),
         }
     }
 
@@ -130,6 +151,7 @@ impl RegistrationParams {
                 FfdStageParams {
                     similarity: Similarity::Sad,
                     lambda: 5e-4,
+                    lambda_level_factor: 1.0,
                     initial_spacing_mm: 60.0,
                     levels: 2,
                     ..FfdStageParams::default()
@@ -137,12 +159,14 @@ impl RegistrationParams {
                 FfdStageParams {
                     similarity: Similarity::Ssd,
                     lambda: 2e-4,
+                    lambda_level_factor: 1.0,
                     initial_spacing_mm: 25.0,
                     levels: 2,
                     ..FfdStageParams::default()
                 },
             ],
             solver: SolverKind::default(),
+            roi_margin_mm: None,
         }
     }
 
@@ -164,12 +188,22 @@ impl RegistrationParams {
             && n.low_percentile < n.high_percentile
             && n.high_percentile <= 100.0;
         if !ordered {
-            return Err("normalization percentiles must satisfy 0 <= low_percentile < high_percentile <= 100".into());
+            return Err(
+                "normalization percentiles must satisfy 0 <= low_percentile < high_percentile <= 100".into(),
+            );
+        }
+        if let Some(m) = self.roi_margin_mm {
+            if !(m.is_finite() && (0.0..=500.0).contains(&m)) {
+                return Err("roi_margin_mm must be within 0..=500 mm (or null)".into());
+            }
         }
         for (i, s) in self.stages.iter().enumerate() {
             let bad = |f: &str, why: &str| Err(format!("stages[{i}].{f} {why}"));
             if !(s.lambda.is_finite() && s.lambda >= 0.0) {
                 return bad("lambda", "must be finite and >= 0");
+            }
+            if !(s.lambda_level_factor.is_finite() && (0.25..=8.0).contains(&s.lambda_level_factor)) {
+                return bad("lambda_level_factor", "must be within 0.25..=8");
             }
             if !(s.initial_spacing_mm.is_finite()
                 && s.initial_spacing_mm >= 1.0

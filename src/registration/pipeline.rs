@@ -14,11 +14,11 @@ use serde::{Deserialize, Serialize};
 use super::affine::{register_affine, AffineError, AffineResult};
 use super::ffd::{BSplineFfd, ControlGrid};
 use super::labels::{LabelError, LabelSet};
-use crate::volume::normalize::{normalize_percentiles, NormalizeError, NormalizeParams};
 use super::params::{FfdStageParams, RegistrationParams};
-use super::transform::{DenseTransform, Transform};
 use super::refine::{refine_level, RefineCriterion, RefineInput};
+use super::transform::{DenseTransform, Transform};
 use super::unary::{unary_costs, Similarity, Tents, UnaryInput};
+use crate::volume::normalize::{normalize_percentiles, NormalizeError, NormalizeParams};
 use crate::volume::pyramid::downsample;
 use crate::volume::{Geometry, Volume};
 
@@ -180,6 +180,30 @@ pub fn register(
     progress: &(dyn Fn(&ProgressStep) + Sync),
     cancel: &AtomicBool,
 ) -> Result<Registration, RegistrationError> {
+    register_region(subject, atlas, None, params, progress, cancel)
+}
+
+/// An axis-aligned box in the atlas' world frame (LPS mm): the atlas' region of interest, e.g. its
+/// mesh's bounding box.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AtlasRegion {
+    /// Lower corner (mm).
+    pub lo: [f64; 3],
+    /// Upper corner (mm).
+    pub hi: [f64; 3],
+}
+
+/// [`register`] with the atlas' region of interest: with `params.roi_margin_mm` set, the non-rigid
+/// stages run on the part of the subject that `region`, widened by the margin, covers after the
+/// affine stage.
+pub fn register_region(
+    subject: &Volume,
+    atlas: &Volume,
+    region: Option<AtlasRegion>,
+    params: &RegistrationParams,
+    progress: &(dyn Fn(&ProgressStep) + Sync),
+    cancel: &AtomicBool,
+) -> Result<Registration, RegistrationError> {
     params.validate().map_err(RegistrationError::Params)?;
     if !subject.geometry.is_orthonormal() {
         return Err(RegistrationError::ShearedSubject);
@@ -214,6 +238,10 @@ pub fn register(
         affine = Some(r);
     }
     timings.push(("affine".to_string(), t1.elapsed().as_secs_f64()));
+    let fixed = match (region, params.roi_margin_mm) {
+        (Some(r), Some(m)) => crop_to_region(&fixed, &transform, r, m),
+        _ => fixed,
+    };
 
     let t2 = Instant::now();
     let total_cycles: usize = params.stages.iter().map(|s| s.levels * s.cycles).sum();
@@ -225,16 +253,15 @@ pub fn register(
             // Both images smoothed and resampled to the level's working spacing (mm, per axis; axes
             // already coarser are kept), so every sample is anti-aliased at the level's scale.
             let target = (delta * stage.image_spacing_fraction).min(stage.max_image_spacing_mm);
-            let level_images =
-                |v: &Volume| downsample(v, [target; 3]);
+            let level_images = |v: &Volume| downsample(v, [target; 3]);
             let (fixed_l, moving_l) = (level_images(&fixed)?, level_images(&moving)?);
             let work = fixed_l.geometry.clone();
             let grid = ControlGrid::covering(&fixed.geometry, delta);
             let tents = Tents::new(&work, &grid);
             let weight_sums = tents.weight_sums();
             // The 6-neighbour control grid in the solvers' canonical order (so they can sweep lines).
-            let edges = super::mrf::grid_edges(grid.dims)
-                .ok_or(RegistrationError::GridTooLarge(grid.dims))?;
+            let edges =
+                super::mrf::grid_edges(grid.dims).ok_or(RegistrationError::GridTooLarge(grid.dims))?;
             let mut disp = exact_displacement(&transform, &work);
             for cycle in 0..stage.cycles {
                 if cancel.load(Ordering::Relaxed) {
@@ -279,7 +306,7 @@ pub fn register(
                     &edges,
                     &edge_offsets,
                     labels,
-                    stage.lambda,
+                    stage.lambda_at(level),
                     grid.dims,
                     &params.solver,
                 )?;
@@ -356,6 +383,47 @@ pub fn register(
         fraction: 1.0,
     });
     Ok(Registration { transform, cycles, timings, affine })
+}
+
+/// The part of `fixed` whose voxels map (through the affine `t`) into `region` widened by `margin`
+/// mm: the subject-space bounding box of the widened region's corners, in whole voxels; the whole
+/// image when the box misses it.
+fn crop_to_region(fixed: &Volume, t: &Transform, region: AtlasRegion, margin: f64) -> Volume {
+    let Some(inv) = t.affine_matrix().try_inverse() else {
+        return fixed.clone();
+    };
+    let g = &fixed.geometry;
+    let to_idx = g.world_to_index_map();
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for c in 0..8 {
+        let y =
+            [0, 1, 2].map(|a| if c >> a & 1 == 0 { region.lo[a] - margin } else { region.hi[a] + margin });
+        let x = inv * nalgebra::Vector4::new(y[0], y[1], y[2], 1.0);
+        let q = to_idx.apply([x[0], x[1], x[2]]);
+        for a in 0..3 {
+            lo[a] = lo[a].min(q[a]);
+            hi[a] = hi[a].max(q[a]);
+        }
+    }
+    let mut start = [0usize; 3];
+    let mut shape = [0usize; 3];
+    for a in 0..3 {
+        let n = g.shape[a] as f64;
+        let (l, h) = (lo[a].floor().max(0.0), hi[a].ceil().min(n - 1.0));
+        if l.partial_cmp(&h).is_none_or(|o| o == std::cmp::Ordering::Greater) {
+            return fixed.clone();
+        }
+        start[a] = l as usize;
+        shape[a] = (h - l) as usize + 1;
+    }
+    if shape == g.shape {
+        return fixed.clone();
+    }
+    let origin = g.index_to_world([start[0] as f64, start[1] as f64, start[2] as f64]);
+    let Ok(cg) = Geometry::with_direction(shape, g.spacing, origin, g.direction) else {
+        return fixed.clone();
+    };
+    Volume::from_fn(cg, |i, j, k| fixed.data[[start[0] + i, start[1] + j, start[2] + k]])
 }
 
 /// Both images on the normalised intensity scale of the non-rigid stages (non-finite voxels → 0).

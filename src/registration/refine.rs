@@ -292,7 +292,8 @@ impl<'a> Criterion<'a> {
         let s1 = box_sum(&f, shape, r);
         let s2 = box_sum(&f.iter().map(|v| v * v).collect::<Vec<_>>(), shape, r);
         let fixed_mean: Vec<f64> = s1.iter().zip(&counts).map(|(s, n)| s / n).collect();
-        let fixed_var: Vec<f64> = s2.iter().zip(&s1).zip(&counts).map(|((s2, s1), n)| s2 - s1 * s1 / n).collect();
+        let fixed_var: Vec<f64> =
+            s2.iter().zip(&s1).zip(&counts).map(|((s2, s1), n)| s2 - s1 * s1 / n).collect();
         Self { input, r, counts, fixed_mean, fixed_var }
     }
 
@@ -475,7 +476,8 @@ pub fn refine_level(input: &RefineInput, params: &RefineParams) -> Option<(BSpli
         return None;
     }
     let ffd = BSplineFfd { grid: grid.clone(), coefficients: c };
-    let report = RefineReport { cost_before, cost_after: cost, accepted, max_displacement_mm: ffd.max_coefficient() };
+    let report =
+        RefineReport { cost_before, cost_after: cost, accepted, max_displacement_mm: ffd.max_coefficient() };
     Some((ffd, report))
 }
 
@@ -488,8 +490,10 @@ mod tests {
         let g = Geometry::new([13, 11, 7], [1.5, 1.5, 3.0], [-9.0, -8.0, -10.0]).unwrap();
         let grid = ControlGrid::covering(&g, 6.0);
         let s = Splines::new(&g, &grid);
-        let c: Vec<[f64; 3]> = (0..grid.len()).map(|p| [(p as f64 * 0.37).sin(), (p as f64).cos(), 0.1]).collect();
-        let f: Vec<[f64; 3]> = (0..g.len()).map(|o| [(o as f64 * 0.11).cos(), 0.3, (o as f64 * 0.7).sin()]).collect();
+        let c: Vec<[f64; 3]> =
+            (0..grid.len()).map(|p| [(p as f64 * 0.37).sin(), (p as f64).cos(), 0.1]).collect();
+        let f: Vec<[f64; 3]> =
+            (0..g.len()).map(|o| [(o as f64 * 0.11).cos(), 0.3, (o as f64 * 0.7).sin()]).collect();
         let u = s.evaluate(&c);
         let pf = s.project(&f);
         let lhs: f64 = u.iter().zip(&f).map(|(a, b)| a[0] * b[0] + a[1] * b[1] + a[2] * b[2]).sum();
@@ -523,7 +527,7 @@ mod tests {
         let grid = ControlGrid::covering(&g, 10.0);
         for criterion in [RefineCriterion::Lncc, RefineCriterion::Ssd] {
             let input = RefineInput { geometry: &g, fixed: &fixed, warped: &warped, grid: &grid, criterion };
-            let params = RefineParams { iterations: 60, smoothness: 0.0, ..RefineParams::default() };
+            let params = RefineParams { iterations: 200, smoothness: 0.0, ..RefineParams::default() };
             let (ffd, rep) = refine_level(&input, &params).expect("the cost can be lowered");
             assert!(rep.cost_after < rep.cost_before);
             // J∘E ≈ I needs E(x) = x + (1.2, 0, 0) near the centre.

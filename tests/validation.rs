@@ -1,0 +1,113 @@
+//! Known-answer tests on small versions of the validation set (`benches/validation/generator.rs`):
+//! the whole job (`workflow::run_job`: register, morph through `T⁻¹`, repair, dense outputs) on
+//! subjects made from the atlas by a known map and imaged by another scanner, checked against the
+//! truth. Bounds sit near the measured values (in comments); wall-clock is never asserted.
+
+#[path = "../benches/validation/generator.rs"]
+#[allow(dead_code)]
+mod generator;
+
+use std::sync::atomic::AtomicBool;
+
+use atlasmorph::demo::atlas_with_margin;
+use atlasmorph::registration::params::RegistrationParams;
+use atlasmorph::workflow::{run_job, JobInputs, JobOptions};
+
+struct Outcome {
+    rms: f64,
+    max: f64,
+    affine_rms: f64,
+    dense_error: f64,
+    non_positive: usize,
+    irregular_after: usize,
+    dice: f64,
+    written_error: f64,
+}
+
+fn run(name: &str, factor: usize) -> Outcome {
+    let (atlas, anatomy) = atlas_with_margin(generator::ATLAS_MARGIN_MM).unwrap();
+    let spec = generator::cases().into_iter().find(|c| c.name == name).unwrap().small(factor);
+    let case = generator::generate(&spec, &atlas, &anatomy);
+    let out = std::env::temp_dir().join(format!("atlasmorph-validation-{name}-{}", std::process::id()));
+    let inputs = JobInputs {
+        atlas_image: &atlas.image,
+        atlas_mesh: &atlas.mesh,
+        atlas_mask: Some(&atlas.mask),
+        subject_image: &case.subject,
+        subject_mask: Some(&case.mask),
+    };
+    let cancel = AtomicBool::new(false);
+    let params = RegistrationParams::tongue();
+    let (summary, mesh, transform) =
+        run_job(&inputs, &params, &JobOptions::default(), &out, &|_| {}, &cancel).unwrap();
+    let dist = |a: [f64; 3], b: [f64; 3]| {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    let d: Vec<f64> = mesh.points.iter().zip(&case.truth_nodes).map(|(p, t)| dist(*p, *t)).collect();
+    let rms = (d.iter().map(|v| v * v).sum::<f64>() / d.len() as f64).sqrt();
+    let affine_only =
+        atlasmorph::registration::transform::Transform { affine: transform.affine, elementary: vec![] };
+    let da: Vec<f64> = atlas
+        .mesh
+        .points
+        .iter()
+        .zip(&case.truth_nodes)
+        .map(|(y, t)| dist(affine_only.inverse(*y).unwrap().point, *t))
+        .collect();
+    // The written displacement against the exact transform at sampled voxels.
+    let (g, field) = atlasmorph::io::nifti::read_displacement(&out.join("displacement.nii.gz")).unwrap();
+    assert_eq!(g.shape, case.subject.geometry.shape);
+    let mut written_error = 0.0f64;
+    for o in (0..g.len()).step_by(997) {
+        let (i, j, k) = (o % g.shape[0], (o / g.shape[0]) % g.shape[1], o / (g.shape[0] * g.shape[1]));
+        let x = g.index_to_world([i as f64, j as f64, k as f64]);
+        let y = transform.apply(x);
+        let w = field[o];
+        for r in 0..3 {
+            written_error = written_error.max(((y[r] - x[r]) - w[r] as f64).abs());
+        }
+    }
+    std::fs::remove_dir_all(&out).ok();
+    Outcome {
+        rms,
+        max: d.iter().copied().fold(0.0, f64::max),
+        affine_rms: (da.iter().map(|v| v * v).sum::<f64>() / da.len() as f64).sqrt(),
+        dense_error: summary.dense_field_error_mm,
+        non_positive: summary.jacobian["non_positive_voxels"].as_u64().unwrap() as usize,
+        irregular_after: summary.quality.irregular,
+        dice: summary.overlap.map_or(0.0, |o| o.dice),
+        written_error,
+    }
+}
+
+fn check(name: &str, o: &Outcome, rms_bound: f64, dice_bound: f64) {
+    eprintln!(
+        "{name}: node RMS {:.3} max {:.3} (affine {:.3}) mm, Dice {:.4}, dense error {:.2e} (written {:.2e}) mm, det≤0 {}, irregular {}",
+        o.rms, o.max, o.affine_rms, o.dice, o.dense_error, o.written_error, o.non_positive, o.irregular_after
+    );
+    assert!(o.rms <= rms_bound, "{name}: node RMS {} mm > {rms_bound}", o.rms);
+    assert!(o.rms < 0.5 * o.affine_rms, "{name}: the non-rigid stages must halve the affine error");
+    assert!(o.dice >= dice_bound, "{name}: Dice {}", o.dice);
+    assert!(o.dense_error <= 0.01, "{name}: dense field error {} mm", o.dense_error);
+    assert!(o.written_error <= 0.01, "{name}: written displacement off by {} mm", o.written_error);
+    assert_eq!(o.non_positive, 0, "{name}: folded voxels in the dense field");
+    assert_eq!(o.irregular_after, 0, "{name}: irregular elements after repair");
+}
+
+#[test]
+fn coronal_thick_slices_from_another_scanner() {
+    let o = run("coronal-256x32-1x5", 2);
+    check("coronal-256x32-1x5 (small 2)", &o, RMS_CORONAL, 0.95);
+}
+
+#[test]
+fn oblique_with_a_lesion() {
+    let o = run("oblique-256x25-0.8x4-lesion", 2);
+    check("oblique-256x25-0.8x4-lesion (small 2)", &o, RMS_OBLIQUE, 0.95);
+}
+
+/// Node RMS bound (mm) of the small coronal case; measured 1.178 (affine alone 2.925; Dice 0.9714).
+const RMS_CORONAL: f64 = 1.35;
+/// Node RMS bound (mm) of the small oblique lesion case; measured 0.951 (affine alone 3.036; Dice
+/// 0.9792).
+const RMS_OBLIQUE: f64 = 1.10;
