@@ -666,6 +666,14 @@ def main():
         preset = "lung" if c["kind"] == "lung" else "tongue"
         # --no-repair on the real pairs: their "mesh" carries landmarks, whose exact inverse is the point.
         extra = ["--no-repair"] if c["kind"] in REAL else []
+        if c["kind"] == "brain":
+            # The brain pair has no FE mesh: its stand-in tetra would make the tongue preset's region of
+            # interest (the mesh's neighbourhood) a 40 mm box, so the whole image is registered.
+            whole = os.path.join(d, "whole_image_params.json")
+            os.makedirs(d, exist_ok=True)
+            with open(whole, "w") as f:
+                f.write('{"roi_margin_mm": null}\n')
+            extra += ["--params", whole]
         am = run_atlasmorph(args.bin, c, os.path.join(d, "atlasmorph"), preset, extra, args.reuse_atlasmorph)
         ex = run_elastix(c, c["stage_case"], c["stage_atlas"], os.path.join(d, "elastix"), args.skip_elastix)
         r = score_case(c, os.path.join(d, "atlasmorph"), os.path.join(d, "elastix"), am, ex, args.bin, repair_ok)

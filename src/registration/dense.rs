@@ -3,7 +3,7 @@
 //! Evaluating every elementary B-spline at every voxel costs `N_voxels × N_cycles × 64` taps — tens of
 //! seconds on a 512×512×72 subject. Instead the non-rigid part `N = E_1 ∘ … ∘ E_N` is evaluated
 //! **exactly** on a sub-lattice of the voxel grid (every `m`-th voxel along each axis, `m` voxels
-//! about a quarter of the finest control spacing, plus one lattice node before and two after the grid)
+//! about half the finest control spacing, plus one lattice node before and two after the grid)
 //! and interpolated to the voxels with separable Catmull–Rom cubic convolution (exact at lattice
 //! nodes, third-order accurate in between: the field is a composition of cubic B-splines, smooth on
 //! the scale of the finest δ). The affine is applied exactly per voxel.
@@ -22,12 +22,16 @@ use crate::volume::Geometry;
 /// voxels; beyond it the lattice is refined.
 pub const DENSE_TOLERANCE_MM: f64 = 0.005;
 
+/// Lattice spacing as a fraction of the finest control spacing: measured ~1e-6 mm at a quarter and
+/// ~1e-5 mm at a half on the validation set, both far below [`DENSE_TOLERANCE_MM`].
+const LATTICE_FRACTION: f64 = 0.5;
+
 /// `T` on every voxel of `g` and the largest difference (mm) from the exact `T` at up to `checks`
 /// voxels spread over the grid.
 pub fn dense_transform(t: &Transform, g: &Geometry, checks: usize) -> (DenseTransform, f64) {
     let finest = t.elementary.iter().map(|e| e.grid.spacing).fold(f64::INFINITY, f64::min);
     let mut stride = if finest.is_finite() {
-        [0, 1, 2].map(|a| ((0.25 * finest / g.spacing[a]).floor() as usize).max(1))
+        [0, 1, 2].map(|a| ((LATTICE_FRACTION * finest / g.spacing[a]).floor() as usize).max(1))
     } else {
         [1; 3]
     };

@@ -68,9 +68,9 @@ pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), NiftiError> {
     let result = (|| {
         let file = BufWriter::new(File::create(&tmp)?);
         if path.to_string_lossy().to_ascii_lowercase().ends_with(".gz") {
-            let mut enc = GzEncoder::new(file, Compression::new(GZIP_LEVEL));
-            enc.write_all(bytes)?;
-            enc.finish()?.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+            let mut file = file;
+            write_gzip_members(&mut file, bytes)?;
+            file.into_inner().map_err(|e| e.into_error())?.sync_all()?;
         } else {
             let mut file = file;
             file.write_all(bytes)?;
@@ -82,6 +82,36 @@ pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), NiftiError> {
         let _ = std::fs::remove_file(&tmp);
     }
     result.map_err(io)
+}
+
+/// Bytes per gzip member of [`write_gzip_members`].
+const GZIP_MEMBER_BYTES: usize = 4 << 20;
+
+/// `bytes` as a multi-member gzip stream (RFC 1952 §2.2: members concatenated), the members
+/// compressed in parallel, a batch of two per thread at a time (so at most that many compressed
+/// members are held). Every gzip reader (zlib's `gzread`, Python's `gzip`, nibabel, ITK) reads the
+/// concatenation as one stream, and so does ours (`MultiGzDecoder`).
+fn write_gzip_members(out: &mut impl Write, bytes: &[u8]) -> std::io::Result<()> {
+    use rayon::prelude::*;
+    let chunks: Vec<&[u8]> = bytes.chunks(GZIP_MEMBER_BYTES).collect();
+    let batch = 2 * rayon::current_num_threads().max(1);
+    for group in chunks.chunks(batch) {
+        let members: Vec<std::io::Result<Vec<u8>>> = group
+            .par_iter()
+            .map(|c| {
+                let mut enc = GzEncoder::new(Vec::with_capacity(c.len() / 2), Compression::new(GZIP_LEVEL));
+                enc.write_all(c)?;
+                enc.finish()
+            })
+            .collect();
+        for m in members {
+            out.write_all(&m?)?;
+        }
+    }
+    if bytes.is_empty() {
+        out.write_all(&GzEncoder::new(Vec::new(), Compression::new(GZIP_LEVEL)).finish()?)?;
+    }
+    Ok(())
 }
 
 fn temp_name(path: &Path) -> PathBuf {
@@ -225,6 +255,26 @@ pub(crate) fn rotation_to_quaternion(r: &Matrix3<f64>) -> [f64; 3] {
 mod tests {
     use super::super::header::quaternion_to_rotation;
     use super::*;
+
+    #[test]
+    fn parallel_gzip_members_read_back_as_one_stream() {
+        use std::io::Read;
+        // 2.5 members' worth of bytes with structure, and the empty input.
+        let bytes: Vec<u8> =
+            (0..GZIP_MEMBER_BYTES * 5 / 2).map(|i| (i % 251) as u8 ^ (i >> 13) as u8).collect();
+        for input in [&bytes[..], &[][..]] {
+            let mut gz = Vec::new();
+            write_gzip_members(&mut gz, input).unwrap();
+            let mut back = Vec::new();
+            flate2::read::MultiGzDecoder::new(&gz[..]).read_to_end(&mut back).unwrap();
+            assert_eq!(back, input);
+        }
+        let mut gz = Vec::new();
+        write_gzip_members(&mut gz, &bytes).unwrap();
+        // Three members: the gzip magic at the start of each.
+        let starts = gz.windows(3).filter(|w| w == &[0x1f, 0x8b, 0x08]).count();
+        assert!(starts >= 3, "{starts} members");
+    }
 
     #[test]
     fn quaternion_round_trips_through_rotation() {
