@@ -540,7 +540,7 @@ fn zip_of_ct_series_gives_same_volume() {
 fn zip_limits_are_enforced() {
     let bomb = zip_bytes(&[("zeros.dcm".into(), vec![0u8; 8 << 20])]);
     assert!(bomb.len() < 100_000, "deflate should shrink zeros");
-    let limits = ScanLimits { max_zip_entries: 100, max_zip_total_bytes: 1 << 20 };
+    let limits = ScanLimits { max_zip_entries: 100, max_zip_total_bytes: 1 << 20, ..Default::default() };
     match read_series_from_memory_with(vec![("bomb.zip".into(), bomb.clone())], &limits) {
         Err(DicomError::ZipTooLarge { entry, limit, .. }) => {
             assert_eq!(entry, "zeros.dcm");
@@ -559,7 +559,7 @@ fn zip_limits_are_enforced() {
     }
     // Within the limits the same budget reads a real file fine.
     let small = zip_bytes(&ct_files()[..1]);
-    let ok = ScanLimits { max_zip_entries: 100, max_zip_total_bytes: 1 << 20 };
+    let ok = ScanLimits { max_zip_entries: 100, max_zip_total_bytes: 1 << 20, ..Default::default() };
     assert_eq!(read_series_from_memory_with(vec![("one.zip".into(), small)], &ok).unwrap().len(), 1);
 }
 

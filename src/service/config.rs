@@ -32,12 +32,23 @@ pub struct Config {
     pub max_decompressed_bytes: u64,
     /// Most voxels of one image.
     pub max_voxels: u64,
+    /// Memory (bytes) that decoding uploads may hold at once, across all requests: each upload
+    /// reserves its estimate before decoding and waits (up to 60 s, then 503) while others hold it;
+    /// one that needs more than all of it is refused (413 `too_large_to_decode`).
+    pub max_ingest_memory_bytes: u64,
     /// Most elements of an atlas mesh.
     pub max_mesh_elements: u64,
     /// Most nodes of an atlas mesh.
     pub max_mesh_nodes: u64,
     /// Most entries of one zip upload.
     pub max_zip_entries: u64,
+    /// Most control points of any level's B-spline grid of a job (checked at `POST /v1/jobs`).
+    pub max_control_points: u64,
+    /// Most estimated peak memory of one job (bytes); beyond it `POST /v1/jobs` answers 422
+    /// `job_too_large` with the estimate.
+    pub max_job_memory_bytes: u64,
+    /// Seconds a job attempt may run before the worker stops it (`timed_out`, not retried).
+    pub job_timeout_seconds: u64,
     /// Most jobs waiting (queued) before `POST /v1/jobs` answers 429.
     pub max_queued_jobs: u64,
     /// Seconds a worker's lease on a job lasts without a heartbeat.
@@ -67,9 +78,13 @@ impl Default for Config {
             max_body_bytes: 4 << 30,
             max_decompressed_bytes: 8 << 30,
             max_voxels: 1 << 28,
+            max_ingest_memory_bytes: 4 << 30,
             max_mesh_elements: 5_000_000,
             max_mesh_nodes: 10_000_000,
             max_zip_entries: 100_000,
+            max_control_points: 1_000_000,
+            max_job_memory_bytes: 8 << 30,
+            job_timeout_seconds: 3600,
             max_queued_jobs: 1000,
             lease_seconds: 30,
             max_attempts: 3,
@@ -145,6 +160,12 @@ impl Config {
         }
         if self.lease_seconds < 2 {
             return bad("lease_seconds must be at least 2");
+        }
+        if self.max_ingest_memory_bytes < 256 << 20 {
+            return bad("max_ingest_memory_bytes must be at least 256 MiB (268435456)");
+        }
+        if self.job_timeout_seconds == 0 {
+            return bad("job_timeout_seconds must be at least 1");
         }
         if self.max_attempts == 0 {
             return bad("max_attempts must be at least 1");

@@ -44,6 +44,12 @@ pub enum ApiError {
     /// A compressed input inflates beyond the limit.
     #[error("the upload decompresses to more than the limit of {limit} bytes")]
     DecompressedTooLarge { limit: u64 },
+    /// Decoding the upload would need more memory than the whole ingest budget.
+    #[error(
+        "decoding this upload needs about {need} bytes of memory, more than the server's ingest budget \
+         of {limit} bytes"
+    )]
+    TooLargeToDecode { need: u64, limit: u64 },
     /// An image with more voxels than allowed.
     #[error("the image has {voxels} voxels, more than the limit of {limit}")]
     TooManyVoxels { voxels: u64, limit: u64 },
@@ -71,6 +77,9 @@ pub enum ApiError {
     /// Registration parameters that do not validate.
     #[error("invalid parameters: {0}")]
     InvalidParams(String),
+    /// A job whose estimated cost exceeds the per-job limits (the text holds the estimate).
+    #[error("{0}")]
+    JobTooLarge(String),
     /// A job's results asked for before it succeeded.
     #[error("job is {state}: results exist only once it has succeeded")]
     NotFinished { state: String },
@@ -101,6 +110,7 @@ impl ApiError {
             Unauthorized(_) => ("unauthorized", StatusCode::UNAUTHORIZED),
             BodyTooLarge { .. } => ("body_too_large", StatusCode::PAYLOAD_TOO_LARGE),
             DecompressedTooLarge { .. } => ("decompressed_too_large", StatusCode::PAYLOAD_TOO_LARGE),
+            TooLargeToDecode { .. } => ("too_large_to_decode", StatusCode::PAYLOAD_TOO_LARGE),
             TooManyVoxels { .. } => ("too_many_voxels", StatusCode::UNPROCESSABLE_ENTITY),
             MeshTooLarge { .. } => ("mesh_too_large", StatusCode::UNPROCESSABLE_ENTITY),
             UnsupportedMediaType { .. } => ("unsupported_media_type", StatusCode::UNSUPPORTED_MEDIA_TYPE),
@@ -110,6 +120,7 @@ impl ApiError {
             InvalidMesh(_) => ("invalid_mesh", StatusCode::UNPROCESSABLE_ENTITY),
             InvalidRequest(_) => ("invalid_request", StatusCode::BAD_REQUEST),
             InvalidParams(_) => ("invalid_params", StatusCode::UNPROCESSABLE_ENTITY),
+            JobTooLarge(_) => ("job_too_large", StatusCode::UNPROCESSABLE_ENTITY),
             NotFinished { .. } => ("job_not_finished", StatusCode::CONFLICT),
             NoSuchResult(_) => ("no_such_result", StatusCode::NOT_FOUND),
             Conflict(_) => ("conflict", StatusCode::CONFLICT),

@@ -1,12 +1,19 @@
 //! Turning a spooled upload into stored volumes (blocking work, run off the async runtime):
 //! a NIfTI is checked without decoding and kept as it came; DICOM (a zip, or files) is grouped into
 //! series, each decoded once and kept as a float32 NIfTI in the LPS frame.
+//!
+//! Memory: every DICOM instance is pre-checked before dicom-rs allocates anything from its lengths
+//! (`io::dicom`'s preflight), zip entries are spooled to the scratch folder one at a time, headers are
+//! parsed [`MAX_PARALLEL_PARSES`] at a time, and each step reserves its estimate from the
+//! [`MemoryBudget`] before it allocates: [`SCAN_RESERVE`] for the headers, then
+//! [`decode_estimate`] per series.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
+use super::budget::MemoryBudget;
 use super::error::{ApiError, ApiResult};
-use crate::io::dicom::{read_series_with, ScanLimits};
+use crate::io::dicom::{read_series_with, ScanLimits, SeriesCandidate, MAX_HEADER_BYTES};
 use crate::io::nifti::{check_nifti_file, write_volume, NiftiDtype};
 use crate::volume::Geometry;
 
@@ -114,14 +121,77 @@ pub fn check_zip(path: &Path, limits: &Limits) -> ApiResult<()> {
     Ok(())
 }
 
+/// DICOM instances whose headers are parsed at the same time.
+pub const MAX_PARALLEL_PARSES: usize = 4;
+
+/// Memory reserved while DICOM headers are parsed: each parse holds at most [`MAX_HEADER_BYTES`]
+/// of bytes and about as much again of dicom-rs's object.
+pub const SCAN_RESERVE: u64 = (MAX_PARALLEL_PARSES * 2 * MAX_HEADER_BYTES) as u64;
+
+/// An estimate of the peak memory of decoding one series (bytes): the f32 volume (and a second copy
+/// per component of colour images), plus, for each instance decoded at once (one per rayon thread),
+/// its file, dicom-rs's copy of its pixel data and the decoded stored values (at most 8 bytes each).
+pub fn decode_estimate(s: &SeriesCandidate) -> u64 {
+    let samples: u64 = s.instances.iter().map(pixel_samples).sum();
+    let spp = s.instances.first().map_or(1, |h| u64::from(h.samples_per_pixel.max(1)));
+    let volume = samples.saturating_mul(4).saturating_mul(if spp > 1 { 2 } else { 1 });
+    let per_instance = s
+        .files
+        .iter()
+        .zip(&s.instances)
+        .map(|(f, h)| {
+            let file = std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
+            file.saturating_add(h.pixel_data_bytes()).saturating_add(pixel_samples(h).saturating_mul(8))
+        })
+        .max()
+        .unwrap_or(0);
+    let at_once = rayon::current_num_threads().min(s.instances.len()).max(1) as u64;
+    volume.saturating_add(per_instance.saturating_mul(at_once))
+}
+
+fn pixel_samples(h: &crate::io::dicom::InstanceHeader) -> u64 {
+    u64::from(h.rows)
+        * u64::from(h.columns)
+        * u64::from(h.number_of_frames.max(1))
+        * u64::from(h.samples_per_pixel.max(1))
+}
+
+/// The error with the server's scratch folders taken out of its text (file labels become relative
+/// to them, e.g. `parts/part-000003`): no detail sent to a client names a server path.
+fn without_paths(e: ApiError, roots: &[&Path]) -> ApiError {
+    let strip = |mut text: String| {
+        for root in roots {
+            let root = root.display().to_string();
+            if root.is_empty() {
+                continue;
+            }
+            text = text.replace(&format!("{root}/"), "").replace(&root, "upload");
+        }
+        text
+    };
+    match e {
+        ApiError::InvalidDicom(text) => ApiError::InvalidDicom(strip(text)),
+        other => other,
+    }
+}
+
 /// Group DICOM input (a zip, a folder of files or one file) into series and decode each into a
-/// float32 NIfTI under `out`.
-pub fn dicom(input: &Path, out: &Path, limits: &Limits) -> ApiResult<Vec<Ingested>> {
+/// float32 NIfTI under `out` (zip entries are spooled to `out/entries`). Runs on the blocking pool:
+/// it waits there for its share of `budget`.
+pub fn dicom(input: &Path, out: &Path, limits: &Limits, budget: &MemoryBudget) -> ApiResult<Vec<Ingested>> {
+    let spool = out.join("entries");
+    std::fs::create_dir_all(&spool).map_err(|e| ApiError::Internal(format!("{}: {e}", spool.display())))?;
     let scan = ScanLimits {
         max_zip_entries: limits.max_zip_entries as usize,
         max_zip_total_bytes: limits.max_decompressed_bytes,
+        spool_dir: Some(spool),
+        max_parallel_parses: MAX_PARALLEL_PARSES,
     };
-    let series = read_series_with(input, &scan).map_err(ApiError::dicom)?;
+    let reserved = budget.reserve_blocking(SCAN_RESERVE)?;
+    // Labels of instances are scratch paths: the client sees them relative to the scratch folder.
+    let roots: Vec<&Path> = [Some(out), input.parent()].into_iter().flatten().collect();
+    let series = read_series_with(input, &scan).map_err(|e| without_paths(ApiError::dicom(e), &roots))?;
+    drop(reserved);
     let mut result = Vec::with_capacity(series.len());
     for (n, s) in series.into_iter().enumerate() {
         let uid = s.series_instance_uid.clone();
@@ -134,7 +204,12 @@ pub fn dicom(input: &Path, out: &Path, limits: &Limits) -> ApiResult<Vec<Ingeste
         if voxels > limits.max_voxels {
             return Err(ApiError::TooManyVoxels { voxels, limit: limits.max_voxels });
         }
-        let image = s.load().map_err(ApiError::dicom)?;
+        let pixel_bytes: u64 = s.instances.iter().map(|h| h.pixel_data_bytes()).sum();
+        if pixel_bytes > limits.max_decompressed_bytes {
+            return Err(ApiError::DecompressedTooLarge { limit: limits.max_decompressed_bytes });
+        }
+        let reserved = budget.reserve_blocking(decode_estimate(&s))?;
+        let image = s.load().map_err(|e| without_paths(ApiError::dicom(e), &roots))?;
         let file = out.join(format!("series-{n}.nii"));
         let shape = image.shape.clone();
         let volume = image.into_volume();
@@ -148,6 +223,7 @@ pub fn dicom(input: &Path, out: &Path, limits: &Limits) -> ApiResult<Vec<Ingeste
             modality: Some(modality),
             series_instance_uid: Some(uid),
         });
+        drop(reserved);
     }
     Ok(result)
 }

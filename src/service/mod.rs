@@ -7,11 +7,13 @@
 //! rayon pool through `spawn_blocking`, so HTTP stays responsive while every core computes.
 
 pub mod auth;
+pub mod budget;
 pub mod builtin;
 pub mod cache;
 pub mod config;
 pub mod error;
 pub mod ingest;
+pub mod job_limits;
 pub mod jobs;
 pub mod openapi;
 pub mod priority;
@@ -54,9 +56,19 @@ pub struct AppState {
     pub http: reqwest::Client,
     /// Recent job JSON for polling clients.
     pub job_cache: Arc<cache::JobCache>,
+    /// Memory that decoding uploads may hold at once (`max_ingest_memory_bytes`).
+    pub ingest_budget: budget::MemoryBudget,
 }
 
 impl AppState {
+    /// Per-job limits from the configuration.
+    pub fn job_limits(&self) -> job_limits::JobLimits {
+        job_limits::JobLimits {
+            max_control_points: self.config.max_control_points,
+            max_job_memory_bytes: self.config.max_job_memory_bytes,
+        }
+    }
+
     /// Upload limits from the configuration.
     pub fn limits(&self) -> ingest::Limits {
         ingest::Limits {
@@ -111,6 +123,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     let blobs = LocalBlobs::open(&config.data_dir)?;
     let require_auth = config.require_auth || !config.is_loopback();
     let config_cache_ms = config.job_cache_ms;
+    let ingest_budget = budget::MemoryBudget::new(config.max_ingest_memory_bytes);
     Ok(AppState {
         config: Arc::new(config),
         repo: Arc::new(repo),
@@ -122,6 +135,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         require_auth,
         http: reqwest::Client::new(),
         job_cache: Arc::new(cache::JobCache::new(config_cache_ms)),
+        ingest_budget,
     })
 }
 

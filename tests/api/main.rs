@@ -6,6 +6,8 @@ mod helpers;
 mod errors;
 mod flow;
 mod jobs;
+mod limits;
+mod memory;
 mod postgres;
 mod tenants;
 mod uploads;

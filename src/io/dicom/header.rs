@@ -262,6 +262,23 @@ impl InstanceHeader {
     pub(crate) fn label(&self) -> String {
         self.file.display().to_string()
     }
+
+    /// Bytes of native pixel data the header claims (Rows × Columns × frames × samples × bytes per
+    /// sample).
+    pub fn pixel_data_bytes(&self) -> u64 {
+        u64::from(self.rows)
+            * u64::from(self.columns)
+            * u64::from(self.number_of_frames.max(1))
+            * u64::from(self.samples_per_pixel.max(1))
+            * u64::from(self.bits_allocated.max(8)).div_ceil(8)
+    }
+
+    /// Most bytes a deflated data set of this instance may inflate to when it is decoded: its pixel
+    /// data and [`MAX_HEADER_BYTES`](super::preflight::MAX_HEADER_BYTES) of other elements. A deflate
+    /// bomb stops there instead of at the generic 4 GiB.
+    pub(crate) fn max_inflated_bytes(&self) -> u64 {
+        self.pixel_data_bytes().saturating_add(super::preflight::MAX_HEADER_BYTES as u64 * 2)
+    }
 }
 
 /// numpy spelling of a stored sample type.

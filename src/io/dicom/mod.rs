@@ -1,8 +1,10 @@
 //! DICOM input: find instances, group them into series, assemble a series into an f32 volume in the
 //! LPS world frame (mm).
 //!
-//! - `scan`: a single file, a folder (recursive), a DICOMDIR (its referenced files), a `.zip` read in
-//!   memory (with entry-count and decompressed-size limits), or uploaded bytes. Files that are not
+//! - `scan`: a single file, a folder (recursive), a DICOMDIR (its referenced files), a `.zip` (entries
+//!   read in memory or spooled to a folder, with entry-count and decompressed-size limits), or uploaded
+//!   bytes. Every instance is pre-checked (`preflight`) before dicom-rs reads it, so a length field
+//!   claiming gigabytes fails without allocating them. Files that are not
 //!   DICOM are skipped and listed ([`SeriesCandidate::skipped`]), unless nothing is DICOM.
 //! - [`series`]: grouping by SeriesInstanceUID, sorting along the slice normal, spacing from
 //!   ImagePositionPatient, and the checks that reject a series which is not one even stack.
@@ -33,7 +35,7 @@ mod error;
 mod header;
 mod jpeg12;
 pub mod pixels;
-mod preflight;
+pub(crate) mod preflight;
 mod scan;
 pub mod series;
 
@@ -43,6 +45,7 @@ use std::sync::Arc;
 pub use error::DicomError;
 pub use header::{FrameGeometry, InstanceHeader, Rescale};
 pub use pixels::{read_stored_values, stored_values_from_memory, StoredPixels, StoredValues};
+pub use preflight::{MAX_HEADER_BYTES, MAX_INFLATED};
 pub use scan::{ScanLimits, SkippedFile};
 
 use super::LoadedImage;
@@ -84,7 +87,7 @@ pub fn read_series(path: &Path) -> Result<Vec<SeriesCandidate>, DicomError> {
 /// [`read_series`] with explicit zip limits.
 pub fn read_series_with(path: &Path, limits: &ScanLimits) -> Result<Vec<SeriesCandidate>, DicomError> {
     let (inputs, skipped) = scan::collect_path(path, limits)?;
-    let (headers, skipped) = scan::parse_all(inputs, skipped)?;
+    let (headers, skipped) = scan::parse_all(inputs, skipped, limits.max_parallel_parses)?;
     group(path, headers, skipped)
 }
 
@@ -101,7 +104,7 @@ pub fn read_series_from_memory_with(
     limits: &ScanLimits,
 ) -> Result<Vec<SeriesCandidate>, DicomError> {
     let (inputs, skipped) = scan::collect_memory(files, limits)?;
-    let (headers, skipped) = scan::parse_all(inputs, skipped)?;
+    let (headers, skipped) = scan::parse_all(inputs, skipped, limits.max_parallel_parses)?;
     group(Path::new("upload"), headers, skipped)
 }
 

@@ -28,6 +28,7 @@ use dicom_transfer_syntax_registry::TransferSyntaxIndex;
 use dicom_transfer_syntax_registry::TransferSyntaxRegistry;
 
 use super::header::{dtype_name, int, names, Source};
+use super::preflight::MAX_INFLATED;
 use super::scan::{error_chain, parse_source};
 use super::{codecs, jpeg12};
 use super::{guard, DicomError};
@@ -144,7 +145,7 @@ impl StoredPixels {
 /// Decode the stored values of one DICOM file on disk.
 pub fn read_stored_values(path: &Path) -> Result<StoredPixels, DicomError> {
     let source = Source::File(path.to_path_buf());
-    let obj = parse_source(path, &source, false)?.ok_or_else(|| DicomError::NotDicom {
+    let obj = parse_source(path, &source, false, MAX_INFLATED)?.ok_or_else(|| DicomError::NotDicom {
         path: path.to_path_buf(),
         reason: "no DICM magic at offset 128 or 0".into(),
     })?;
@@ -154,9 +155,13 @@ pub fn read_stored_values(path: &Path) -> Result<StoredPixels, DicomError> {
 /// Decode the stored values of one DICOM file held in memory (`name` labels errors).
 pub fn stored_values_from_memory(name: &str, bytes: Vec<u8>) -> Result<StoredPixels, DicomError> {
     let label = Path::new(name);
-    let obj = parse_source(label, &Source::Memory(Arc::from(bytes)), false)?.ok_or_else(|| {
-        DicomError::NotDicom { path: label.to_path_buf(), reason: "no DICM magic at offset 128 or 0".into() }
-    })?;
+    let obj =
+        parse_source(label, &Source::Memory(Arc::from(bytes)), false, MAX_INFLATED)?.ok_or_else(|| {
+            DicomError::NotDicom {
+                path: label.to_path_buf(),
+                reason: "no DICM magic at offset 128 or 0".into(),
+            }
+        })?;
     decode_object(&obj, name)
 }
 

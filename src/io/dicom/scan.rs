@@ -1,5 +1,6 @@
 //! Finding DICOM instances: a single file, a folder (recursive), a DICOMDIR (its referenced files), a
-//! `.zip` archive (read in memory, never extracted to disk), or uploaded bytes.
+//! `.zip` archive (its entries read in memory, or spooled one by one to [`ScanLimits::spool_dir`]), or
+//! uploaded bytes.
 //!
 //! Each input is sniffed for the Part 10 `DICM` magic (at offset 128 after the preamble, or at 0); what
 //! is not DICOM is skipped and listed, not an error. A file that has the magic but cannot be parsed is
@@ -18,18 +19,31 @@ use super::header::{self, InstanceHeader, Source};
 use super::{preflight, DicomError};
 
 /// Limits on what a scan will read into memory (zip-bomb guards).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ScanLimits {
     /// Most entries a zip archive may list in its central directory.
     pub max_zip_entries: usize,
     /// Most bytes all zip entries of one scan may decompress to, in total.
     pub max_zip_total_bytes: u64,
+    /// Where zip entries are written (one file each, named `entry-NNNNNN`) instead of being held in
+    /// memory; the folder must exist and outlive the candidates of the scan (they are decoded from
+    /// there). None: entries are held in memory.
+    pub spool_dir: Option<PathBuf>,
+    /// Most instances whose headers are parsed at the same time (each may hold up to
+    /// [`MAX_HEADER_BYTES`](super::preflight::MAX_HEADER_BYTES) twice: the bytes and dicom-rs's
+    /// object of them).
+    pub max_parallel_parses: usize,
 }
 
 impl Default for ScanLimits {
-    /// 100 000 entries, 2 GiB decompressed.
+    /// 100 000 entries, 2 GiB decompressed, entries in memory, 4 parses at a time.
     fn default() -> Self {
-        Self { max_zip_entries: 100_000, max_zip_total_bytes: 2 << 30 }
+        Self {
+            max_zip_entries: 100_000,
+            max_zip_total_bytes: 2 << 30,
+            spool_dir: None,
+            max_parallel_parses: 4,
+        }
     }
 }
 
@@ -78,10 +92,15 @@ fn read_head(path: &Path, n: u64) -> Result<Vec<u8>, DicomError> {
 
 /// Parse a source as a Part 10 object. `until_pixels` stops before the Pixel Data (headers only).
 /// Returns None when the bytes have no `DICM` magic.
+///
+/// Every parse is pre-checked by [`preflight`] before dicom-rs sees the bytes; a deflated data set may
+/// inflate to at most `max_inflated` bytes (a header-only parse: at most
+/// [`MAX_HEADER_BYTES`](preflight::MAX_HEADER_BYTES) before the Pixel Data).
 pub(crate) fn parse_source(
     label: &Path,
     source: &Source,
     until_pixels: bool,
+    max_inflated: u64,
 ) -> Result<Option<DefaultDicomObject>, DicomError> {
     let parse_err = |e: dicom_object::ReadError| DicomError::Parse {
         file: label.to_path_buf(),
@@ -92,9 +111,16 @@ pub(crate) fn parse_source(
         options = options.read_until(tags::PIXEL_DATA);
     }
     match source {
-        // Headers of files on disk are streamed (only the bytes before the Pixel Data are read).
+        // Headers of files on disk are streamed (only the bytes before the Pixel Data are read),
+        // after a pre-check that reads the same prefix.
         Source::File(path) if until_pixels => {
             let Some(offset) = dicm_offset(&read_head(path, 132)?) else { return Ok(None) };
+            preflight::check_file(path, offset, true, max_inflated).map_err(|e| match e {
+                preflight::CheckFileError::Bad(message) => {
+                    DicomError::Parse { file: label.to_path_buf(), message }
+                }
+                preflight::CheckFileError::Io(source) => DicomError::Io { path: path.to_path_buf(), source },
+            })?;
             let preamble = if offset == 128 { ReadPreamble::Always } else { ReadPreamble::Never };
             let options = options.read_preamble(preamble);
             options.open_file(path).map_err(parse_err).map(Some)
@@ -102,9 +128,9 @@ pub(crate) fn parse_source(
         // A full parse reads every byte anyway: read them first so the structure can be pre-checked.
         Source::File(path) => {
             let bytes = std::fs::read(path).map_err(io_err(path))?;
-            parse_bytes(label, &bytes, options, false)
+            parse_bytes(label, &bytes, options, false, max_inflated)
         }
-        Source::Memory(bytes) => parse_bytes(label, bytes, options, until_pixels),
+        Source::Memory(bytes) => parse_bytes(label, bytes, options, until_pixels, max_inflated),
     }
 }
 
@@ -114,10 +140,11 @@ fn parse_bytes(
     bytes: &[u8],
     options: OpenFileOptions,
     until_pixels: bool,
+    max_inflated: u64,
 ) -> Result<Option<DefaultDicomObject>, DicomError> {
     let Some(offset) = dicm_offset(bytes) else { return Ok(None) };
     let body = bytes.get(offset..).unwrap_or_default();
-    preflight::check(body, until_pixels)
+    preflight::check(body, until_pixels, max_inflated)
         .map_err(|message| DicomError::Parse { file: label.to_path_buf(), message })?;
     let options = options.read_preamble(ReadPreamble::Never);
     let parse_err = |e: dicom_object::ReadError| DicomError::Parse {
@@ -150,7 +177,8 @@ enum Parsed {
 
 fn parse_input(input: Input) -> Result<Parsed, DicomError> {
     let skip = |label: PathBuf, reason: String| Ok(Parsed::Skipped(SkippedFile { file: label, reason }));
-    let Some(obj) = parse_source(&input.label, &input.source, true)? else {
+    let Some(obj) = parse_source(&input.label, &input.source, true, preflight::MAX_HEADER_BYTES as u64)?
+    else {
         return skip(input.label, "not DICOM (no DICM magic)".into());
     };
     match header::extract(&obj, input.label.clone(), input.source) {
@@ -159,17 +187,23 @@ fn parse_input(input: Input) -> Result<Parsed, DicomError> {
     }
 }
 
-/// Parse the headers of all inputs (in parallel); the first error in input order wins.
+/// Parse the headers of all inputs, at most `max_parallel` at a time (each parse may hold a header of
+/// up to [`MAX_HEADER_BYTES`](preflight::MAX_HEADER_BYTES)); the first error in input order wins.
 pub(crate) fn parse_all(
     inputs: Vec<Input>,
     mut skipped: Vec<SkippedFile>,
+    max_parallel: usize,
 ) -> Result<(Vec<InstanceHeader>, Vec<SkippedFile>), DicomError> {
-    let parsed: Vec<Result<Parsed, DicomError>> = inputs.into_par_iter().map(parse_input).collect();
     let mut headers = Vec::new();
-    for p in parsed {
-        match p? {
-            Parsed::Instance(h) => headers.push(*h),
-            Parsed::Skipped(s) => skipped.push(s),
+    let mut inputs = inputs.into_iter().peekable();
+    while inputs.peek().is_some() {
+        let batch: Vec<Input> = inputs.by_ref().take(max_parallel.max(1)).collect();
+        let parsed: Vec<Result<Parsed, DicomError>> = batch.into_par_iter().map(parse_input).collect();
+        for p in parsed {
+            match p? {
+                Parsed::Instance(h) => headers.push(*h),
+                Parsed::Skipped(s) => skipped.push(s),
+            }
         }
     }
     Ok((headers, skipped))
@@ -197,7 +231,7 @@ pub(crate) fn collect_path(
         });
     }
     let source = Source::File(path.to_path_buf());
-    let obj = parse_source(path, &source, true)?;
+    let obj = parse_source(path, &source, true, preflight::MAX_HEADER_BYTES as u64)?;
     if let Some(obj) = obj.filter(is_dicomdir) {
         return dicomdir_inputs(path, &obj);
     }
@@ -312,8 +346,8 @@ fn entry_label(archive: &Path, name: &str) -> PathBuf {
     p
 }
 
-/// The entries of a zip archive as in-memory inputs. `budget` is the number of decompressed bytes
-/// still allowed for this scan; it is decreased by what is read.
+/// The entries of a zip archive as inputs: in memory, or files in [`ScanLimits::spool_dir`]. `budget`
+/// is the number of decompressed bytes still allowed for this scan; it is decreased by what is read.
 pub(crate) fn zip_entries<R: Read + Seek>(
     label: &Path,
     reader: R,
@@ -369,6 +403,25 @@ pub(crate) fn zip_entries<R: Read + Seek>(
             skipped.push(SkippedFile { file, reason: "nested zip archive (not expanded)".into() });
         } else if dicm_offset(&bytes).is_none() {
             skipped.push(SkippedFile { file, reason: "not DICOM (no DICM magic)".into() });
+        } else if let Some(dir) = &limits.spool_dir {
+            // Never trust the declared size: write at most the remaining budget + 1 byte.
+            let path = dir.join(format!("entry-{i:06}"));
+            let entry_err = |e: std::io::Error| DicomError::Zip {
+                path: label.to_path_buf(),
+                message: format!("entry {name}: {e}"),
+            };
+            let mut out = std::fs::File::create(&path).map_err(io_err(&path))?;
+            std::io::Write::write_all(&mut out, &bytes).map_err(io_err(&path))?;
+            let remaining = budget.saturating_sub(bytes.len() as u64);
+            let copied = std::io::copy(&mut (&mut entry).take(remaining.saturating_add(1)), &mut out)
+                .map_err(entry_err)?;
+            let written = bytes.len() as u64 + copied;
+            if written > *budget {
+                return Err(too_large());
+            }
+            *budget -= written;
+            inputs.push(Input { label: file, source: Source::File(path) });
+            continue;
         } else {
             // Never trust the declared size: read at most the remaining budget + 1 byte.
             let remaining = budget.saturating_sub(bytes.len() as u64);

@@ -441,9 +441,8 @@ fn decode_stack(
 /// Parse and decode one instance; its size and samples per pixel must be the series'.
 fn decode_instance(h: &InstanceHeader, plane: usize, spp: usize) -> Result<StoredPixels, DicomError> {
     let label = h.label();
-    let obj = parse_source(&h.file, &h.source, false)?.ok_or_else(|| DicomError::Parse {
-        file: h.file.clone(),
-        message: "DICM magic no longer present".into(),
+    let obj = parse_source(&h.file, &h.source, false, h.max_inflated_bytes())?.ok_or_else(|| {
+        DicomError::Parse { file: h.file.clone(), message: "DICM magic no longer present".into() }
     })?;
     let px = decode_object(&obj, &label)?;
     if (px.rows, px.columns, px.samples_per_pixel) != (h.rows as usize, h.columns as usize, spp) {

@@ -8,11 +8,12 @@ use std::sync::Arc;
 
 use tokio::sync::watch;
 
+use super::failure::JobFailureCode;
 use crate::io::mesh_formats::{read_mesh, ReadOptions};
 use crate::io::open_image;
 use crate::preview::{preview_png, Plane};
 use crate::registration::pipeline::{ProgressStep, RegistrationError};
-use crate::service::store::{now_ms, Finish, JobFailure, JobRecord, Progress};
+use crate::service::store::{Finish, JobRecord, Progress};
 use crate::service::AppState;
 use crate::workflow::{run_job, JobError, JobInputs, JobOptions};
 
@@ -31,19 +32,9 @@ pub const RESULT_FILES: [&str; 11] = [
     "preview_axial.png",
 ];
 
-fn failure(code: &str, message: impl std::fmt::Display) -> JobFailure {
-    JobFailure { code: code.into(), message: message.to_string() }
-}
-
-fn permanent(code: &str, message: impl std::fmt::Display) -> Finish {
-    Finish::Failed(failure(code, message))
-}
-
-fn transient(state: &AppState, job: &JobRecord, code: &str, message: impl std::fmt::Display) -> Finish {
-    // 2 s, 4 s, 8 s … between attempts.
-    let backoff = 1000i64 << job.attempts.min(10);
-    let _ = state;
-    Finish::Retry { failure: failure(code, message), not_before_ms: now_ms() + backoff }
+/// How this attempt of `job` ends with `code` (retried or not, as the table says).
+fn fail(job: &JobRecord, code: JobFailureCode, message: impl std::fmt::Display) -> Finish {
+    code.finish(job.attempts, message)
 }
 
 /// The inputs as local files.
@@ -57,18 +48,14 @@ struct Paths {
 
 async fn locate(state: &AppState, job: &JobRecord) -> Result<Paths, Finish> {
     let spec = &job.spec;
-    let store = |e: crate::service::store::StoreError| transient(state, job, "store_unavailable", e);
-    let atlas =
-        state.repo.atlas(&job.tenant, &spec.atlas_id).await.map_err(store)?.ok_or_else(|| {
-            permanent("input_missing", format!("atlas '{}' no longer exists", spec.atlas_id))
-        })?;
+    let store = |e: crate::service::store::StoreError| fail(job, JobFailureCode::StoreUnavailable, e);
+    let atlas = state.repo.atlas(&job.tenant, &spec.atlas_id).await.map_err(store)?.ok_or_else(|| {
+        fail(job, JobFailureCode::InputMissing, format!("atlas '{}' no longer exists", spec.atlas_id))
+    })?;
     let volume = |id: String| async move {
-        let v = state
-            .repo
-            .volume(&job.tenant, &id)
-            .await
-            .map_err(store)?
-            .ok_or_else(|| permanent("input_missing", format!("volume '{id}' no longer exists")))?;
+        let v = state.repo.volume(&job.tenant, &id).await.map_err(store)?.ok_or_else(|| {
+            fail(job, JobFailureCode::InputMissing, format!("volume '{id}' no longer exists"))
+        })?;
         blob(state, job, &v.blob_key).await
     };
     let subject = volume(spec.subject_volume_id.clone()).await?;
@@ -90,8 +77,8 @@ async fn locate(state: &AppState, job: &JobRecord) -> Result<Paths, Finish> {
 async fn blob(state: &AppState, job: &JobRecord, key: &str) -> Result<PathBuf, Finish> {
     match state.blobs.local_path(key).await {
         Ok(Some(p)) => Ok(p),
-        Ok(None) => Err(permanent("input_missing", format!("stored input {key} is missing"))),
-        Err(e) => Err(transient(state, job, "store_unavailable", e)),
+        Ok(None) => Err(fail(job, JobFailureCode::InputMissing, format!("stored input {key} is missing"))),
+        Err(e) => Err(fail(job, JobFailureCode::StoreUnavailable, e)),
     }
 }
 
@@ -119,25 +106,41 @@ pub async fn execute(
     };
     let fp = failpoint();
     if fp.as_deref() == Some("transient_once") && job.attempts == 1 {
-        return transient(state, job, "injected", "injected transient failure");
+        return fail(job, JobFailureCode::Injected, "injected transient failure");
     }
     let work = state.blobs.scratch().join(format!("job-{}-{}", job.id, job.attempts));
     let params = job.spec.params.clone();
-    let (work2, cancel2) = (work.clone(), cancel.clone());
+    let (work2, cancel2, attempt) = (work.clone(), cancel.clone(), job.attempts);
     // A dedicated thread at the compute priority (rayon's threads have it too), off the runtime.
     let nice = state.config.compute_nice;
     let (tx, rx) = tokio::sync::oneshot::channel();
     let spawned = std::thread::Builder::new().name(format!("job-{}", job.id)).spawn(move || {
         crate::service::priority::lower_current_thread(nice);
         let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            compute(&paths, &params, &work2, &cancel2, &progress, fp.as_deref())
+            compute(&paths, &params, &work2, &cancel2, &progress, fp.as_deref(), attempt)
         }));
         let _ = tx.send(r);
     });
     if let Err(e) = spawned {
-        return transient(state, job, "no_thread", e);
+        return fail(job, JobFailureCode::NoThread, e);
     }
-    let computed = rx.await;
+    // The time limit: past it the cancel flag stops the computation (within one MRF cycle).
+    let limit = std::time::Duration::from_secs(state.config.job_timeout_seconds);
+    let mut rx = rx;
+    let computed = match tokio::time::timeout(limit, &mut rx).await {
+        Ok(r) => r,
+        Err(_) => {
+            cancel.store(true, Ordering::Relaxed);
+            let _ = rx.await;
+            let _ = tokio::fs::remove_dir_all(&work).await;
+            tracing::warn!(job = %job.id, seconds = limit.as_secs(), "job stopped at its time limit");
+            return fail(
+                job,
+                JobFailureCode::TimedOut,
+                format!("the job ran longer than the limit of {} s and was stopped", limit.as_secs()),
+            );
+        }
+    };
     let finish = match computed {
         Ok(Ok(Ok(summary))) => store_results(state, job, &work, summary).await,
         Ok(Ok(Err(f))) => f,
@@ -148,12 +151,13 @@ pub async fn execute(
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown".into());
             tracing::error!(job = %job.id, panic = %what, "job panicked");
-            permanent(
-                "internal_panic",
+            fail(
+                job,
+                JobFailureCode::InternalPanic,
                 "the computation failed on an internal error (logged); the job was stopped",
             )
         }
-        Err(_) => permanent("internal_panic", "the computation thread ended without an answer"),
+        Err(_) => fail(job, JobFailureCode::InternalPanic, "the computation thread ended without an answer"),
     };
     let _ = tokio::fs::remove_dir_all(&work).await;
     if cancel.load(Ordering::Relaxed) && !matches!(finish, Finish::Succeeded(_)) {
@@ -169,8 +173,11 @@ fn compute(
     cancel: &AtomicBool,
     progress: &watch::Sender<Progress>,
     fp: Option<&str>,
+    attempt: u64,
 ) -> Result<serde_json::Value, Finish> {
-    let input = |what: &str, e: &dyn std::fmt::Display| permanent("invalid_input", format!("{what}: {e}"));
+    let fail = |code: JobFailureCode, message: &dyn std::fmt::Display| code.finish(attempt, message);
+    let input =
+        |what: &str, e: &dyn std::fmt::Display| fail(JobFailureCode::InvalidInput, &format!("{what}: {e}"));
     if let Some(ms) = fp.and_then(|f| f.strip_prefix("delay_ms:")).and_then(|v| v.parse::<u64>().ok()) {
         let until = std::time::Instant::now() + std::time::Duration::from_millis(ms);
         while std::time::Instant::now() < until && !cancel.load(Ordering::Relaxed) {
@@ -205,12 +212,12 @@ fn compute(
     let (summary, morphed, _) = run_job(&inputs, params, &JobOptions::default(), work, &report, cancel)
         .map_err(|e| match e {
             JobError::Registration(RegistrationError::Cancelled) => Finish::Cancelled,
-            JobError::Registration(RegistrationError::Params(m)) => permanent("invalid_params", m),
-            JobError::Registration(RegistrationError::Image(m)) => permanent("registration_failed", m),
-            JobError::Quality(m) => permanent("mesh_quality_failed", m),
-            other => {
-                Finish::Retry { failure: failure("write_failed", other), not_before_ms: now_ms() + 2000 }
+            JobError::Registration(RegistrationError::Params(m)) => fail(JobFailureCode::InvalidParams, &m),
+            JobError::Registration(RegistrationError::Image(m)) => {
+                fail(JobFailureCode::RegistrationFailed, &m)
             }
+            JobError::Quality(m) => fail(JobFailureCode::MeshQualityFailed, &m),
+            other => fail(JobFailureCode::WriteFailed, &other),
         })?;
     progress.send_replace(Progress { stage: "storing".into(), level: 0, cycle: 0, fraction: 0.95 });
     for plane in [Plane::Sagittal, Plane::Coronal, Plane::Axial] {
@@ -219,10 +226,7 @@ fn compute(
             serde_json::to_value(plane).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
         );
         if let Ok(png) = preview_png(&subject, &morphed, plane) {
-            std::fs::write(work.join(name), png).map_err(|e| Finish::Retry {
-                failure: failure("write_failed", e),
-                not_before_ms: now_ms() + 2000,
-            })?;
+            std::fs::write(work.join(name), png).map_err(|e| fail(JobFailureCode::WriteFailed, &e))?;
         }
     }
     let mut v = serde_json::to_value(&summary).unwrap_or_default();
@@ -237,7 +241,7 @@ fn compute(
 async fn store_results(state: &AppState, job: &JobRecord, work: &Path, summary: serde_json::Value) -> Finish {
     let prefix = format!("results/{}", job.id);
     if let Err(e) = state.blobs.delete_prefix(&prefix).await {
-        return transient(state, job, "store_unavailable", e);
+        return fail(job, JobFailureCode::StoreUnavailable, e);
     }
     for name in RESULT_FILES {
         let p = work.join(name);
@@ -245,7 +249,7 @@ async fn store_results(state: &AppState, job: &JobRecord, work: &Path, summary: 
             continue;
         }
         if let Err(e) = state.blobs.put_file(&format!("{prefix}/{name}"), &p).await {
-            return transient(state, job, "store_unavailable", e);
+            return fail(job, JobFailureCode::StoreUnavailable, e);
         }
     }
     Finish::Succeeded(summary)

@@ -8,6 +8,7 @@
 
 pub mod callback;
 mod execute;
+pub mod failure;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;

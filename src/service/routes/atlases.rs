@@ -15,6 +15,7 @@ use crate::io::nifti::{read_nifti, write_volume, NiftiDtype};
 use crate::mesh::Mesh;
 use crate::registration::params::{Preset, RegistrationParams};
 use crate::service::auth::Tenant;
+use crate::service::budget::{MemoryBudget, Reservation};
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::ingest::{self, Limits};
 use crate::service::store::{now_ms, rfc3339, AtlasInfo, AtlasRecord};
@@ -145,9 +146,11 @@ pub async fn upload(
     let (max_elements, max_nodes) = (state.config.max_mesh_elements, state.config.max_mesh_nodes);
     let frame = meta.mesh_frame.unwrap_or(MeshFrame::Lps);
     let dir = scratch.0.clone();
+    let memory = state.ingest_budget.clone();
     let prepared = blocking(move || {
-        let image = load_image(&image, &dir, "image", &limits)?;
-        let mask = mask.map(|m| load_image(&m, &dir, "mask", &limits)).transpose()?;
+        let (image, _image_memory) = load_image(&image, &dir, "image", &limits, &memory)?;
+        let mask = mask.map(|m| load_image(&m, &dir, "mask", &limits, &memory)).transpose()?;
+        let (mask, _mask_memory) = mask.map_or((None, None), |(m, r)| (Some(m), Some(r)));
         let bytes = std::fs::read(&mesh).map_err(|e| ApiError::Internal(e.to_string()))?;
         let mut mesh = read_mesh_bytes(&bytes, format, &ReadOptions::default())
             .map_err(|e| ApiError::InvalidMesh(e.to_string()))?;
@@ -215,27 +218,40 @@ fn check_mesh(mesh: &Mesh, max_elements: u64, max_nodes: u64) -> ApiResult<()> {
 }
 
 /// An uploaded image part decoded into a volume (NIfTI, or a zip of one DICOM series).
-fn load_image(path: &FsPath, dir: &FsPath, what: &str, limits: &Limits) -> ApiResult<Volume> {
-    if ingest::sniff_nifti(path) {
-        ingest::nifti(path, limits)?;
-        let img = read_nifti(path).map_err(ApiError::nifti)?;
-        Ok(img.into_volume())
+/// Read an atlas image part (NIfTI, or a zip of one DICOM series) into a volume, with the memory it
+/// holds reserved from the ingest budget until the reservation is dropped.
+fn load_image(
+    path: &FsPath,
+    dir: &FsPath,
+    what: &str,
+    limits: &Limits,
+    budget: &MemoryBudget,
+) -> ApiResult<(Volume, Reservation)> {
+    let nifti = if ingest::sniff_nifti(path) {
+        path.to_path_buf()
     } else if ingest::sniff_zip(path) {
         ingest::check_zip(path, limits)?;
         let out = dir.join(format!("{what}-dicom"));
         std::fs::create_dir_all(&out).map_err(|e| ApiError::Internal(e.to_string()))?;
-        let mut series = ingest::dicom(path, &out, limits)?;
+        let mut series = ingest::dicom(path, &out, limits, budget)?;
         if series.len() != 1 {
             return Err(ApiError::InvalidDicom(format!(
                 "the {what} zip holds {} series; send exactly one",
                 series.len()
             )));
         }
-        let s = series.remove(0);
-        Ok(read_nifti(&s.file).map_err(ApiError::nifti)?.into_volume())
+        series.remove(0).file
     } else {
-        Err(ApiError::InvalidRequest(format!("the '{what}' part is neither NIfTI nor a zip of DICOM files")))
-    }
+        return Err(ApiError::InvalidRequest(format!(
+            "the '{what}' part is neither NIfTI nor a zip of DICOM files"
+        )));
+    };
+    let checked = ingest::nifti(&nifti, limits)?;
+    // read_nifti holds the stored samples and the f32 volume (at most 8 + 4 bytes a voxel).
+    let voxels: u64 = checked.shape.iter().map(|&d| d as u64).product();
+    let reserved = budget.reserve_blocking(voxels.saturating_mul(12))?;
+    let img = read_nifti(&nifti).map_err(ApiError::nifti)?;
+    Ok((img.into_volume(), reserved))
 }
 
 /// An atlas written to local files, ready to store.

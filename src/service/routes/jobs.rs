@@ -16,6 +16,7 @@ use utoipa::{IntoParams, ToSchema};
 use crate::registration::params::{Preset, RegistrationParams};
 use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
+use crate::service::job_limits::JobLimitError;
 use crate::service::store::{
     now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress,
 };
@@ -224,7 +225,7 @@ pub struct JobQuery {
         (status = 404, description = "Unknown atlas or volume", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "Idempotency key reused with another body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Request body over 2 MiB", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid parameters or callback URL", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid parameters or callback URL (`invalid_params`: limits are stages ≤ 4, levels ≤ 6, cycles ≤ 20, finest control-point spacing ≥ 2 mm and ≥ the subject's largest voxel edge, control points ≤ `max_control_points`, solver sweeps ≤ 100), or a job whose estimated peak memory exceeds `max_job_memory_bytes` (`job_too_large`, with the estimate)", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "Queue full; see Retry-After", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn create(
@@ -252,11 +253,16 @@ pub async fn create(
         .atlas(&tenant.0, &req.atlas_id)
         .await?
         .ok_or_else(|| ApiError::NotFound { what: "atlas", id: req.atlas_id.clone() })?;
+    let mut subject = None;
     for id in std::iter::once(&req.subject_volume_id).chain(req.subject_mask_volume_id.iter()) {
-        if state.repo.volume(&tenant.0, id).await?.is_none() {
-            return Err(ApiError::NotFound { what: "volume", id: id.clone() });
+        match state.repo.volume(&tenant.0, id).await? {
+            Some(v) => {
+                subject.get_or_insert(v);
+            }
+            None => return Err(ApiError::NotFound { what: "volume", id: id.clone() }),
         }
     }
+    let subject = subject.ok_or_else(|| ApiError::Internal("no subject volume record".into()))?;
     let preset = req.preset.unwrap_or(atlas.info.default_preset);
     let mut params = RegistrationParams::preset(preset);
     for patch in [atlas.info.default_params.as_ref().filter(|_| req.params.is_none()), req.params.as_ref()]
@@ -267,6 +273,13 @@ pub async fn create(
             crate::registration::params::apply_override(&params, patch).map_err(ApiError::InvalidParams)?;
     }
     params.validate().map_err(ApiError::InvalidParams)?;
+    let shape = &subject.info.shape;
+    let shape3 = [0, 1, 2].map(|a| shape.get(a).copied().unwrap_or(1).max(1));
+    let atlas_voxels: u64 = atlas.info.image_shape.iter().map(|&d| d as u64).product();
+    state.job_limits().check(&params, shape3, subject.info.spacing, atlas_voxels).map_err(|e| match e {
+        JobLimitError::Param(m) => ApiError::InvalidParams(m),
+        too_large => ApiError::JobTooLarge(too_large.to_string()),
+    })?;
     if let Some(url) = &req.callback_url {
         if !url.starts_with("http://") || url.len() > 2000 || reqwest::Url::parse(url).is_err() {
             return Err(ApiError::InvalidParams(format!(

@@ -64,6 +64,7 @@ pub async fn upload(
     let scratch = ScratchDir::new(&state.blobs.scratch())?;
     let mt = media_type(&headers);
     let limits = state.limits();
+    let budget = state.ingest_budget.clone();
     let (ingested, upload) = match mt.as_str() {
         "application/octet-stream" | "application/gzip" | "application/x-gzip" | "application/dicom" => {
             let up = spool_body(request.into_body(), &scratch.0.join("upload"), limit).await?;
@@ -82,7 +83,7 @@ pub async fn upload(
                     std::fs::create_dir_all(&dir).map_err(|e| ApiError::Internal(e.to_string()))?;
                     std::fs::rename(&path, dir.join("file.dcm"))
                         .map_err(|e| ApiError::Internal(e.to_string()))?;
-                    ingest::dicom(&dir, &out, &limits)
+                    ingest::dicom(&dir, &out, &limits, &budget)
                 }
             })
             .await?;
@@ -93,14 +94,14 @@ pub async fn upload(
             let (path, out) = (up.path.clone(), scratch.0.clone());
             let items = blocking(move || {
                 ingest::check_zip(&path, &limits)?;
-                ingest::dicom(&path, &out, &limits)
+                ingest::dicom(&path, &out, &limits, &budget)
             })
             .await?;
             (items, up)
         }
         "multipart/form-data" => {
             let mp = multipart(request).await?;
-            multipart_upload(mp, &scratch, limit, limits).await?
+            multipart_upload(mp, &scratch, limit, limits, budget).await?
         }
         other => {
             return Err(ApiError::UnsupportedMediaType {
@@ -128,6 +129,7 @@ async fn multipart_upload(
     scratch: &ScratchDir,
     limit: u64,
     limits: ingest::Limits,
+    memory: crate::service::budget::MemoryBudget,
 ) -> ApiResult<(Vec<Ingested>, Spooled)> {
     let dir = scratch.0.join("parts");
     tokio::fs::create_dir_all(&dir).await.map_err(|e| ApiError::Internal(e.to_string()))?;
@@ -165,9 +167,9 @@ async fn multipart_upload(
             Ok(vec![ingest::nifti(&first, &limits)?])
         } else if single && ingest::sniff_zip(&first) {
             ingest::check_zip(&first, &limits)?;
-            ingest::dicom(&first, &out, &limits)
+            ingest::dicom(&first, &out, &limits, &memory)
         } else {
-            ingest::dicom(&dir, &out, &limits)
+            ingest::dicom(&dir, &out, &limits, &memory)
         }
     })
     .await?;

@@ -7,6 +7,7 @@ use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::{AnyPool, Executor, Row};
 
 use super::*;
+use crate::service::jobs::failure::JobFailureCode;
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -318,10 +319,8 @@ impl Repo for SqlRepo {
         .bind(now)
         .execute(&self.pool)
         .await?;
-        let abandoned = JobFailure {
-            code: "lease_expired".into(),
-            message: "the worker running this job stopped answering and no attempts are left".into(),
-        };
+        let abandoned = JobFailureCode::LeaseExpired
+            .failure("the worker running this job stopped answering and no attempts are left");
         sqlx::query(
             "UPDATE jobs SET state = 'failed', finished_at = $1, lease_owner = NULL, error = $2 \
              WHERE state = 'running' AND lease_until < $1 AND attempts >= max_attempts",
