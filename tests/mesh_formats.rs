@@ -1306,3 +1306,49 @@ fn undefined_cell_values_survive_every_format() {
         }
     }
 }
+
+/// Declared counts over `ReadOptions::max_nodes` / `max_cells` are refused before anything is read
+/// for them: these files declare more than they hold, and the error is the limit, not the truncation.
+#[test]
+fn declared_counts_over_the_limits_are_refused_before_reading() {
+    use atlasmorph::io::mesh_formats::{read_mesh_bytes, MeshFormat, MeshFormatError, ReadOptions};
+    let opts = ReadOptions { max_nodes: 10, max_cells: 5, ..ReadOptions::default() };
+    let vtk_points =
+        b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET UNSTRUCTURED_GRID\nPOINTS 11 float\n0 0 0\n";
+    let vtk_cells =
+        b"# vtk DataFile Version 3.0\nx\nASCII\nDATASET UNSTRUCTURED_GRID\nPOINTS 1 float\n0 0 0\n\
+                      CELLS 6 12\n4 0 0 0 0\n";
+    let vtu = br#"<VTKFile type="UnstructuredGrid"><UnstructuredGrid><Piece NumberOfPoints="4" NumberOfCells="6"><Points><DataArray NumberOfComponents="3" format="ascii">0 0 0</DataArray></Points></Piece></UnstructuredGrid></VTKFile>"#;
+    let gmsh2 = b"$MeshFormat\n2.2 0 8\n$EndMeshFormat\n$Nodes\n11\n1 0 0 0\n$EndNodes\n";
+    let gmsh4 = b"$MeshFormat\n4.1 0 8\n$EndMeshFormat\n$Nodes\n1 11 1 11\n3 1 0 11\n1\n";
+    let mut abaqus = String::from("*NODE\n");
+    for i in 1..=11 {
+        abaqus.push_str(&format!("{i}, 0, 0, 0\n"));
+    }
+    // (case, file, format, what, declared count, limit)
+    type Case<'a> = (&'a str, &'a [u8], MeshFormat, &'a str, u64, u64);
+    let cases: [Case; 6] = [
+        ("vtk points", vtk_points, MeshFormat::Vtk, "nodes", 11, 10),
+        ("vtk cells", vtk_cells, MeshFormat::Vtk, "cells", 6, 5),
+        ("vtu", vtu, MeshFormat::Vtu, "cells", 6, 5),
+        ("gmsh 2", gmsh2, MeshFormat::Gmsh, "nodes", 11, 10),
+        ("gmsh 4", gmsh4, MeshFormat::Gmsh, "nodes", 11, 10),
+        ("abaqus", abaqus.as_bytes(), MeshFormat::Abaqus, "nodes", 11, 10),
+    ];
+    for (what, bytes, format, kind, count, limit) in cases {
+        match read_mesh_bytes(bytes, format, &opts) {
+            Err(MeshFormatError::TooLarge { what: w, count: c, limit: l, .. }) => {
+                assert_eq!((w, c, l), (kind, count, limit), "{what}")
+            }
+            other => panic!("{what}: {other:?}"),
+        }
+        // Without limits the same files fail on what they really hold (or parse).
+        assert!(
+            !matches!(
+                read_mesh_bytes(bytes, format, &ReadOptions::default()),
+                Err(MeshFormatError::TooLarge { .. })
+            ),
+            "{what}"
+        );
+    }
+}

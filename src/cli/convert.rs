@@ -38,8 +38,11 @@ pub fn run(args: ConvertArgs) -> Result<(), CliError> {
     if !(args.ansys_scale.is_finite() && args.ansys_scale > 0.0) {
         return Err(CliError::input(format!("--ansys-scale {} must be a positive number", args.ansys_scale)));
     }
-    let opts =
-        ReadOptions { ansys_scale: args.ansys_scale, skip_unsupported_cells: args.skip_unsupported_cells };
+    let opts = ReadOptions {
+        ansys_scale: args.ansys_scale,
+        skip_unsupported_cells: args.skip_unsupported_cells,
+        ..ReadOptions::default()
+    };
     let out_format = MeshFormat::from_path(&args.output).map_err(CliError::input)?;
     let mut mesh = read_mesh(&args.input, &opts).map_err(CliError::input)?;
     if let Some(m) = &args.muscles {

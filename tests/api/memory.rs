@@ -149,3 +149,23 @@ async fn an_upload_needing_more_than_the_ingest_budget_is_refused_before_decodin
     let detail = body["detail"].as_str().unwrap();
     assert!(detail.contains("ingest budget of 268435456 bytes"), "{detail}");
 }
+
+#[tokio::test]
+async fn an_atlas_mesh_over_the_node_limit_is_refused() {
+    let dir = fresh_dir("mesh-limit");
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_MAX_MESH_NODES", "100")]).await;
+    let inputs = demo_inputs();
+    // The demo mesh's POINTS line declares 946 nodes: the reader stops there.
+    let mesh = std::fs::read(inputs.join("atlas_mesh.vtk")).unwrap();
+    let form = Form::new()
+        .part("image", part(std::fs::read(inputs.join("atlas_image.nii.gz")).unwrap(), "a.nii.gz"))
+        .part("mesh", part(mesh, "m.vtk"));
+    let r = app.post_form("/v1/atlases", form).await;
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(
+        (body["status"].as_u64(), body["code"].as_str()),
+        (Some(422), Some("mesh_too_large")),
+        "{body}"
+    );
+    assert!(body["detail"].as_str().unwrap().contains("946 nodes, more than the limit of 100"), "{body}");
+}

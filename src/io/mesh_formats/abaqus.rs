@@ -193,6 +193,7 @@ pub fn read_abaqus_bytes(bytes: &[u8], name: &str, opts: &ReadOptions) -> Result
                         .filter(|v| v.is_finite())
                         .ok_or_else(|| err(ln, format!("coordinate '{}' is not a finite number", clip(t))))?;
                 }
+                opts.check_nodes(name, mesh.points.len() + 1)?;
                 if node_ix.insert(label, mesh.points.len() as u32).is_some() {
                     return Err(err(ln, format!("node {label} is defined twice")));
                 }
@@ -240,6 +241,7 @@ pub fn read_abaqus_bytes(bytes: &[u8], name: &str, opts: &ReadOptions) -> Result
                             .ok_or_else(|| err(l, format!("element {label} refers to undefined node {n}")))?,
                     );
                 }
+                opts.check_cells(name, mesh.cells.len() + 1)?;
                 if elem_ix.insert(label, mesh.cells.len() as u32).is_some() {
                     return Err(err(ln, format!("element {label} is defined twice")));
                 }

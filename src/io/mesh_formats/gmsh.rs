@@ -149,8 +149,8 @@ pub fn read_gmsh_bytes(bytes: &[u8], name: &str, opts: &ReadOptions) -> Result<M
                 }
             }
             "Entities" if !raw.v2 => read_entities(&mut cur, &mut raw)?,
-            "Nodes" => read_nodes(&mut cur, &mut raw)?,
-            "Elements" => read_elements(&mut cur, &mut raw)?,
+            "Nodes" => read_nodes(&mut cur, &mut raw, opts)?,
+            "Elements" => read_elements(&mut cur, &mut raw, opts)?,
             "NodeData" | "ElementData" => {
                 let view = read_view(&mut cur)?;
                 if sec == "NodeData" {
@@ -212,10 +212,11 @@ fn read_entities(cur: &mut Cursor, raw: &mut Raw) -> Result<(), MeshFormatError>
     Ok(())
 }
 
-fn read_nodes(cur: &mut Cursor, raw: &mut Raw) -> Result<(), MeshFormatError> {
+fn read_nodes(cur: &mut Cursor, raw: &mut Raw, opts: &ReadOptions) -> Result<(), MeshFormatError> {
     let max = cur.remaining();
     if raw.v2 {
         let n = cur.count("number of nodes", max)?;
+        opts.check_nodes(cur.file, raw.nodes.len().saturating_add(n))?;
         for _ in 0..n {
             let (tag, p) = cur.int("node tag")?;
             let xyz = [cur.real("x")?.0, cur.real("y")?.0, cur.real("z")?.0];
@@ -224,7 +225,8 @@ fn read_nodes(cur: &mut Cursor, raw: &mut Raw) -> Result<(), MeshFormatError> {
         return Ok(());
     }
     let blocks = cur.count("number of node blocks", max)?;
-    cur.count("number of nodes", max)?;
+    let total = cur.count("number of nodes", max)?;
+    opts.check_nodes(cur.file, raw.nodes.len().saturating_add(total))?;
     cur.int("min node tag")?;
     cur.int("max node tag")?;
     for _ in 0..blocks {
@@ -232,6 +234,8 @@ fn read_nodes(cur: &mut Cursor, raw: &mut Raw) -> Result<(), MeshFormatError> {
         cur.int("entity tag")?;
         let (param, _) = cur.int("parametric flag")?;
         let n = cur.count("nodes in block", max)?;
+        // Blocks may hold more than the header's total says: count what is really there.
+        opts.check_nodes(cur.file, raw.nodes.len().saturating_add(n))?;
         let mut tags = Vec::with_capacity(n.min(max / 2 + 1));
         for _ in 0..n {
             tags.push(cur.int("node tag")?);
@@ -248,7 +252,7 @@ fn read_nodes(cur: &mut Cursor, raw: &mut Raw) -> Result<(), MeshFormatError> {
     Ok(())
 }
 
-fn read_elements(cur: &mut Cursor, raw: &mut Raw) -> Result<(), MeshFormatError> {
+fn read_elements(cur: &mut Cursor, raw: &mut Raw, opts: &ReadOptions) -> Result<(), MeshFormatError> {
     let max = cur.remaining();
     let read_one =
         |cur: &mut Cursor, gtype: i64, tag: i64, p: Pos, phys: Vec<i64>| -> Result<Elem, MeshFormatError> {
@@ -262,6 +266,7 @@ fn read_elements(cur: &mut Cursor, raw: &mut Raw) -> Result<(), MeshFormatError>
         };
     if raw.v2 {
         let n = cur.count("number of elements", max)?;
+        opts.check_cells(cur.file, raw.elems.len().saturating_add(n))?;
         for _ in 0..n {
             let (tag, p) = cur.int("element tag")?;
             let (gtype, _) = cur.int("element type")?;
@@ -277,7 +282,8 @@ fn read_elements(cur: &mut Cursor, raw: &mut Raw) -> Result<(), MeshFormatError>
         return Ok(());
     }
     let blocks = cur.count("number of element blocks", max)?;
-    cur.count("number of elements", max)?;
+    let total = cur.count("number of elements", max)?;
+    opts.check_cells(cur.file, raw.elems.len().saturating_add(total))?;
     cur.int("min element tag")?;
     cur.int("max element tag")?;
     for _ in 0..blocks {
@@ -285,6 +291,7 @@ fn read_elements(cur: &mut Cursor, raw: &mut Raw) -> Result<(), MeshFormatError>
         let (etag, _) = cur.int("entity tag")?;
         let (gtype, tp) = cur.int("element type")?;
         let n = cur.count("elements in block", max)?;
+        opts.check_cells(cur.file, raw.elems.len().saturating_add(n))?;
         match type_info(gtype) {
             Some((_, d)) if i64::from(d) == dim => {}
             Some((_, d)) => {

@@ -91,6 +91,18 @@ pub enum MeshFormatError {
         /// What is not supported.
         msg: String,
     },
+    /// The file declares more nodes or cells than [`ReadOptions`] allow.
+    #[error("{file}: the file declares {count} {what}, more than the limit of {limit}")]
+    TooLarge {
+        /// File name.
+        file: String,
+        /// `nodes` or `cells`.
+        what: &'static str,
+        /// The declared count.
+        count: u64,
+        /// The limit.
+        limit: u64,
+    },
     /// The extension names no known mesh format (or one that cannot be read/written).
     #[error("{file}: {msg}")]
     Format {
@@ -138,12 +150,42 @@ pub struct ReadOptions {
     /// hexahedron; VTK voxels are converted to hexahedra) with a warning in the log, dropping their
     /// cell data, instead of failing. Default `false`: such a cell is an [`MeshFormatError::Unsupported`].
     pub skip_unsupported_cells: bool,
+    /// Most nodes a file may declare (VTK `POINTS`, VTU `NumberOfPoints`, Gmsh `$Nodes`, Abaqus
+    /// `*NODE` lines): checked before anything is allocated for them. Default: no limit.
+    pub max_nodes: usize,
+    /// Most cells a file may declare (VTK `CELLS`, VTU `NumberOfCells`, Gmsh `$Elements` of any
+    /// dimension, Abaqus `*ELEMENT` lines). Default: no limit.
+    pub max_cells: usize,
 }
 
 impl Default for ReadOptions {
     fn default() -> Self {
-        Self { ansys_scale: 1.0, skip_unsupported_cells: false }
+        Self { ansys_scale: 1.0, skip_unsupported_cells: false, max_nodes: usize::MAX, max_cells: usize::MAX }
     }
+}
+
+impl ReadOptions {
+    /// [`MeshFormatError::TooLarge`] when `count` nodes are more than [`ReadOptions::max_nodes`].
+    pub(crate) fn check_nodes(&self, file: &str, count: usize) -> Result<(), MeshFormatError> {
+        check_count(file, "nodes", count, self.max_nodes)
+    }
+
+    /// [`MeshFormatError::TooLarge`] when `count` cells are more than [`ReadOptions::max_cells`].
+    pub(crate) fn check_cells(&self, file: &str, count: usize) -> Result<(), MeshFormatError> {
+        check_count(file, "cells", count, self.max_cells)
+    }
+}
+
+fn check_count(file: &str, what: &'static str, count: usize, limit: usize) -> Result<(), MeshFormatError> {
+    if count > limit {
+        return Err(MeshFormatError::TooLarge {
+            file: file.to_string(),
+            what,
+            count: count as u64,
+            limit: limit as u64,
+        });
+    }
+    Ok(())
 }
 
 /// The mesh file formats, chosen by extension in [`read_mesh`] and [`write_mesh`].

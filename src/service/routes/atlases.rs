@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::volumes::{blocking, multipart};
-use crate::io::mesh_formats::{read_mesh_bytes, write_mesh, MeshFormat, ReadOptions};
+use crate::io::mesh_formats::{read_mesh_bytes, write_mesh, MeshFormat, MeshFormatError, ReadOptions};
 use crate::io::nifti::{read_nifti, write_volume, NiftiDtype};
 use crate::mesh::Mesh;
 use crate::registration::params::{Preset, RegistrationParams};
@@ -151,9 +151,24 @@ pub async fn upload(
         let (image, _image_memory) = load_image(&image, &dir, "image", &limits, &memory)?;
         let mask = mask.map(|m| load_image(&m, &dir, "mask", &limits, &memory)).transpose()?;
         let (mask, _mask_memory) = mask.map_or((None, None), |(m, r)| (Some(m), Some(r)));
+        // The file's bytes, the parsed mesh and its arrays: reserve 4 × the file.
+        let mesh_len = std::fs::metadata(&mesh).map(|m| m.len()).unwrap_or(0);
+        let _mesh_memory = memory.reserve_blocking(mesh_len.saturating_mul(4))?;
         let bytes = std::fs::read(&mesh).map_err(|e| ApiError::Internal(e.to_string()))?;
-        let mut mesh = read_mesh_bytes(&bytes, format, &ReadOptions::default())
-            .map_err(|e| ApiError::InvalidMesh(e.to_string()))?;
+        // The readers refuse a declared count over the limits before allocating for it.
+        let opts = ReadOptions {
+            max_nodes: usize::try_from(max_nodes).unwrap_or(usize::MAX),
+            max_cells: usize::try_from(max_elements).unwrap_or(usize::MAX),
+            ..ReadOptions::default()
+        };
+        let mut mesh = read_mesh_bytes(&bytes, format, &opts).map_err(|e| match e {
+            MeshFormatError::TooLarge { what, count, limit, .. } => ApiError::MeshTooLarge {
+                what: if what == "nodes" { "nodes" } else { "elements" },
+                count,
+                limit,
+            },
+            other => ApiError::InvalidMesh(other.to_string()),
+        })?;
         check_mesh(&mesh, max_elements, max_nodes)?;
         if frame == MeshFrame::Ras {
             mesh.ras_to_lps();

@@ -53,7 +53,7 @@ pub fn read_vtk(path: &Path, opts: &ReadOptions) -> Result<Mesh, MeshFormatError
 /// Read a VTK legacy `UNSTRUCTURED_GRID` from memory; `name` labels errors.
 pub fn read_vtk_bytes(bytes: &[u8], name: &str, opts: &ReadOptions) -> Result<Mesh, MeshFormatError> {
     let mut cur = Cursor::new(name, bytes);
-    let parsed = read::parse(&mut cur)?;
+    let parsed = read::parse(&mut cur, opts)?;
     if parsed.dataset != "UNSTRUCTURED_GRID" {
         let hint =
             if parsed.dataset == "POLYDATA" { " (read polylines with vtk::read_polylines)" } else { "" };
@@ -75,7 +75,7 @@ pub fn read_polylines(path: &Path) -> Result<Polylines, MeshFormatError> {
 /// [`read_polylines`] from memory; `name` labels errors.
 pub fn read_polylines_bytes(bytes: &[u8], name: &str) -> Result<Polylines, MeshFormatError> {
     let mut cur = Cursor::new(name, bytes);
-    let p = read::parse(&mut cur)?;
+    let p = read::parse(&mut cur, &ReadOptions::default())?;
     read::polydata_to_polylines(&cur, p)
 }
 

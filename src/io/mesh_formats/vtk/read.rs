@@ -47,7 +47,7 @@ enum Target {
     Point(usize),
 }
 
-pub(super) fn parse(cur: &mut Cursor) -> Result<Parsed, MeshFormatError> {
+pub(super) fn parse(cur: &mut Cursor, opts: &ReadOptions) -> Result<Parsed, MeshFormatError> {
     let first = cur.line_rest();
     let first = String::from_utf8_lossy(first);
     if !first.trim_start().to_ascii_lowercase().starts_with("# vtk datafile") {
@@ -85,6 +85,7 @@ pub(super) fn parse(cur: &mut Cursor) -> Result<Parsed, MeshFormatError> {
                     return Err(cur.err_at(p, "second POINTS section"));
                 }
                 let n = cur.count("number of points", cur.remaining())?;
+                opts.check_nodes(cur.file, n)?;
                 let ty = read_type(cur, "POINTS")?;
                 cur.line_rest();
                 let v = read_values(cur, binary, n * 3, ty, "POINTS", |_, v| {
@@ -99,7 +100,7 @@ pub(super) fn parse(cur: &mut Cursor) -> Result<Parsed, MeshFormatError> {
             }
             "CELLS" | "VERTICES" | "LINES" | "POLYGONS" | "TRIANGLE_STRIPS" => {
                 let n_points = out.points.as_ref().map(|(v, _)| v.len());
-                let list = read_cell_list(cur, binary, &kw_up, p, n_points)?;
+                let list = read_cell_list(cur, binary, &kw_up, p, n_points, opts)?;
                 let slot = match kw_up.as_str() {
                     "CELLS" => &mut out.cells,
                     "VERTICES" => &mut out.poly[0],
@@ -281,10 +282,14 @@ fn read_cell_list(
     kw: &str,
     p: Pos,
     n_points: Option<usize>,
+    opts: &ReadOptions,
 ) -> Result<CellList, MeshFormatError> {
     let a = cur.count(&format!("{kw} count"), cur.remaining())?;
     let b = cur.count(&format!("{kw} size"), cur.remaining())?;
     cur.line_rest();
+    let offsets_layout = cur.peek_token().is_some_and(|t| t.eq_ignore_ascii_case("OFFSETS"));
+    // VTK 5.1 counts offsets (cells + 1); the classic layout counts cells.
+    opts.check_cells(cur.file, if offsets_layout { a.saturating_sub(1) } else { a })?;
     let node_ok = |v: f64| match n_points {
         Some(n) if v >= n as f64 => Err(format!("node index {v} out of range (the file has {n} points)")),
         _ if v < 0.0 => Err(format!("node index {v} is negative")),

@@ -131,6 +131,8 @@ pub(super) fn read(bytes: &[u8], file: &str, opts: &ReadOptions) -> Result<Mesh,
     };
     let n_points = count("NumberOfPoints")?;
     let n_cells = count("NumberOfCells")?;
+    opts.check_nodes(file, n_points)?;
+    opts.check_cells(file, n_cells)?;
 
     let pts_node = piece.child("Points").ok_or_else(|| bad(piece.pos, "Piece has no <Points>".into()))?;
     let pts_arr =
