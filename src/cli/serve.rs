@@ -91,7 +91,11 @@ fn runtime() -> Result<tokio::runtime::Runtime, CliError> {
 fn prepare(args: &ServiceArgs) -> Result<Option<Config>, CliError> {
     let config = args.resolve()?;
     if args.print_config {
-        print!("{}", toml::to_string(&config).map_err(CliError::internal)?);
+        let mut shown = config.clone();
+        if !shown.callback_secret.is_empty() {
+            shown.callback_secret = "(set)".into();
+        }
+        print!("{}", toml::to_string(&shown).map_err(CliError::internal)?);
         return Ok(None);
     }
     init_logging(config.log_json);

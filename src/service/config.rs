@@ -61,6 +61,14 @@ pub struct Config {
     pub callback_attempts: u64,
     /// Seconds before the first callback retry (doubles each time).
     pub callback_backoff_seconds: f64,
+    /// Hosts a job's `callback_url` may name: names, `*.suffix` patterns or IP literals (in the
+    /// environment: comma-separated). Empty: jobs with a `callback_url` are refused (422).
+    pub callback_allowed_hosts: Vec<String>,
+    /// Let callbacks reach loopback, link-local, private and shared addresses (a receiver on this
+    /// machine or network); otherwise every resolved address is checked before each delivery.
+    pub callback_allow_private_addresses: bool,
+    /// Key of the `X-Atlasmorph-Signature` HMAC-SHA256 header on callbacks (empty: unsigned).
+    pub callback_secret: String,
     /// Log as JSON lines instead of text.
     pub log_json: bool,
 }
@@ -91,6 +99,9 @@ impl Default for Config {
             require_auth: false,
             callback_attempts: 5,
             callback_backoff_seconds: 1.0,
+            callback_allowed_hosts: Vec::new(),
+            callback_allow_private_addresses: false,
+            callback_secret: String::new(),
             log_json: false,
         }
     }
@@ -202,6 +213,14 @@ fn parse_value(like: &toml::Value, text: &str) -> Result<toml::Value, String> {
         Value::Float(_) => {
             Value::Float(text.trim().parse().map_err(|_| format!("'{text}' is not a number"))?)
         }
+        // A list: comma-separated strings.
+        Value::Array(_) => Value::Array(
+            text.split(',')
+                .map(str::trim)
+                .filter(|s| !s.is_empty())
+                .map(|s| Value::String(s.into()))
+                .collect(),
+        ),
         Value::Boolean(_) => Value::Boolean(match text.trim() {
             "1" | "true" | "yes" => true,
             "0" | "false" | "no" => false,

@@ -52,8 +52,6 @@ pub struct AppState {
     pub ready: Arc<AtomicBool>,
     /// Requests need a token.
     pub require_auth: bool,
-    /// Client for callbacks.
-    pub http: reqwest::Client,
     /// Recent job JSON for polling clients.
     pub job_cache: Arc<cache::JobCache>,
     /// Memory that decoding uploads may hold at once (`max_ingest_memory_bytes`).
@@ -61,6 +59,19 @@ pub struct AppState {
 }
 
 impl AppState {
+    /// Where callbacks may go, from the configuration.
+    pub fn callback_policy(&self) -> jobs::callback_url::CallbackPolicy {
+        jobs::callback_url::CallbackPolicy {
+            allowed_hosts: self
+                .config
+                .callback_allowed_hosts
+                .iter()
+                .map(|h| h.trim().to_ascii_lowercase())
+                .collect(),
+            allow_private_addresses: self.config.callback_allow_private_addresses,
+        }
+    }
+
     /// Per-job limits from the configuration.
     pub fn job_limits(&self) -> job_limits::JobLimits {
         job_limits::JobLimits {
@@ -133,7 +144,6 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         metrics: prometheus(),
         ready: Arc::new(AtomicBool::new(false)),
         require_auth,
-        http: reqwest::Client::new(),
         job_cache: Arc::new(cache::JobCache::new(config_cache_ms)),
         ingest_budget,
     })

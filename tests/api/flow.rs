@@ -31,7 +31,15 @@ async fn callback_receiver() -> (String, tokio::sync::mpsc::UnboundedReceiver<Va
 #[tokio::test]
 async fn upload_atlas_and_subject_run_a_job_and_download_every_result() {
     let inputs = demo_inputs();
-    let app = spawn_app().await;
+    // The callback receiver is on loopback: allowed explicitly.
+    let app = spawn_app_with(
+        &fresh_dir("flow"),
+        &[
+            ("ATLASMORPH_CALLBACK_ALLOWED_HOSTS", "127.0.0.1"),
+            ("ATLASMORPH_CALLBACK_ALLOW_PRIVATE_ADDRESSES", "true"),
+        ],
+    )
+    .await;
     let read = |n: &str| std::fs::read(inputs.join(n)).unwrap();
 
     // The atlas: image, mesh, mask and metadata.

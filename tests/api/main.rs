@@ -3,6 +3,7 @@
 
 mod helpers;
 
+mod callbacks;
 mod errors;
 mod flow;
 mod jobs;

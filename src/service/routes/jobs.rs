@@ -17,6 +17,7 @@ use crate::registration::params::{Preset, RegistrationParams};
 use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::job_limits::JobLimitError;
+use crate::service::jobs::callback_url::CallbackUrl;
 use crate::service::store::{
     now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress,
 };
@@ -43,7 +44,11 @@ pub struct CreateJob {
     pub params: Option<serde_json::Value>,
     /// `interactive` (default) runs before every `batch` job.
     pub priority: Option<Priority>,
-    /// An `http://` URL that receives the job (POST, JSON) when it ends.
+    /// An `http://` URL that receives the job (POST, JSON) when it ends. Its host must be in the
+    /// server's `callback_allowed_hosts` (empty: callbacks are refused with 422) and must not
+    /// resolve to a loopback, link-local or private address unless the server allows it; redirects
+    /// are not followed; with `callback_secret` set the request carries `X-Atlasmorph-Signature:
+    /// t=<unix seconds>,v1=<hex HMAC-SHA256(secret, "<t>.<body>")>`.
     pub callback_url: Option<String>,
     /// A free label (at most 200 characters).
     pub label: Option<String>,
@@ -280,14 +285,15 @@ pub async fn create(
         JobLimitError::Param(m) => ApiError::InvalidParams(m),
         too_large => ApiError::JobTooLarge(too_large.to_string()),
     })?;
-    if let Some(url) = &req.callback_url {
-        if !url.starts_with("http://") || url.len() > 2000 || reqwest::Url::parse(url).is_err() {
-            return Err(ApiError::InvalidParams(format!(
-                "callback_url '{}' must be an http:// URL (https is not built into this server; put a TLS proxy in front)",
-                url.chars().take(100).collect::<String>()
-            )));
-        }
-    }
+    let callback_url = match &req.callback_url {
+        Some(url) => Some(
+            CallbackUrl::parse(url, &state.callback_policy())
+                .map_err(|e| ApiError::InvalidParams(e.to_string()))?
+                .as_str()
+                .to_string(),
+        ),
+        None => None,
+    };
     if req.label.as_ref().is_some_and(|l| l.chars().count() > 200) {
         return Err(ApiError::InvalidParams("label must be at most 200 characters".into()));
     }
@@ -302,7 +308,7 @@ pub async fn create(
             subject_mask_volume_id: req.subject_mask_volume_id,
             preset,
             params,
-            callback_url: req.callback_url,
+            callback_url,
             label: req.label,
         },
         idempotency_key: key,
