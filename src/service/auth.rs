@@ -39,10 +39,16 @@ impl FromRequestParts<AppState> for Tenant {
         let header = parts.headers.get(axum::http::header::AUTHORIZATION);
         match header {
             Some(v) => {
-                let text = v.to_str().unwrap_or("");
-                let token = text.strip_prefix("Bearer ").ok_or_else(|| {
-                    ApiError::Unauthorized("the Authorization header must be 'Bearer <token>'".into())
-                })?;
+                let text = v.to_str().unwrap_or("").trim();
+                // The scheme is case-insensitive (RFC 9110 §11.1).
+                let token = match text.split_once(' ') {
+                    Some((scheme, token)) if scheme.eq_ignore_ascii_case("bearer") => token,
+                    _ => {
+                        return Err(ApiError::Unauthorized(
+                            "the Authorization header must be 'Bearer <token>'".into(),
+                        ))
+                    }
+                };
                 match state.repo.tenant_for_token(&token_hash(token.trim())).await? {
                     Some(t) => Ok(Tenant(t)),
                     None => Err(ApiError::Unauthorized("unknown API token".into())),

@@ -55,8 +55,11 @@ pub struct Config {
     pub lease_seconds: u64,
     /// Most times a job is started (crashes and transient failures count).
     pub max_attempts: u64,
-    /// Require an API token even on a loopback address.
+    /// Require an API token even on a loopback address (then `/metrics` needs one too).
     pub require_auth: bool,
+    /// Host names a loopback listen answers for besides `localhost`, `127.0.0.1` and `[::1]`
+    /// (others get 421: a page on a rebound DNS name cannot reach the API).
+    pub allowed_hosts: Vec<String>,
     /// Attempts to deliver a job's callback.
     pub callback_attempts: u64,
     /// Seconds before the first callback retry (doubles each time).
@@ -97,6 +100,7 @@ impl Default for Config {
             lease_seconds: 30,
             max_attempts: 3,
             require_auth: false,
+            allowed_hosts: Vec::new(),
             callback_attempts: 5,
             callback_backoff_seconds: 1.0,
             callback_allowed_hosts: Vec::new(),

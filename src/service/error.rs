@@ -92,6 +92,12 @@ pub enum ApiError {
     /// The queue is full.
     #[error("the job queue is full ({limit} jobs waiting); retry later")]
     QueueFull { limit: u64, retry_after_s: u64 },
+    /// A `Host` this loopback server does not answer for (DNS rebinding).
+    #[error("this server does not answer for host '{0}'; use localhost or 127.0.0.1, or add the name to allowed_hosts")]
+    UnknownHost(String),
+    /// A browser request from another origin that would change something.
+    #[error("requests from origin '{0}' are refused: only same-origin browser requests may change anything")]
+    CrossOrigin(String),
     /// Not ready (starting up, store unreachable).
     #[error("{0}")]
     Unavailable(String),
@@ -125,6 +131,8 @@ impl ApiError {
             NoSuchResult(_) => ("no_such_result", StatusCode::NOT_FOUND),
             Conflict(_) => ("conflict", StatusCode::CONFLICT),
             QueueFull { .. } => ("queue_full", StatusCode::TOO_MANY_REQUESTS),
+            UnknownHost(_) => ("unknown_host", StatusCode::MISDIRECTED_REQUEST),
+            CrossOrigin(_) => ("cross_origin", StatusCode::FORBIDDEN),
             Unavailable(_) => ("unavailable", StatusCode::SERVICE_UNAVAILABLE),
             Internal(_) => ("internal", StatusCode::INTERNAL_SERVER_ERROR),
         }

@@ -230,6 +230,7 @@ pub struct JobQuery {
         (status = 404, description = "Unknown atlas or volume", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "Idempotency key reused with another body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Request body over 2 MiB", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "The body is not `application/json`", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid parameters or callback URL (`invalid_params`: limits are stages ≤ 4, levels ≤ 6, cycles ≤ 20, finest control-point spacing ≥ 2 mm and ≥ the subject's largest voxel edge, control points ≤ `max_control_points`, solver sweeps ≤ 100), or a job whose estimated peak memory exceeds `max_job_memory_bytes` (`job_too_large`, with the estimate)", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "Queue full; see Retry-After", body = Problem, content_type = "application/problem+json"),
     ))]
@@ -239,6 +240,14 @@ pub async fn create(
     headers: HeaderMap,
     body: axum::body::Body,
 ) -> ApiResult<Response> {
+    // A JSON body only: a browser cannot send application/json cross-origin without a preflight.
+    let mt = crate::service::upload::media_type(&headers);
+    if mt != "application/json" {
+        return Err(ApiError::UnsupportedMediaType {
+            got: if mt.is_empty() { "(none)".into() } else { mt },
+            expected: "application/json",
+        });
+    }
     let body = crate::service::upload::read_small(body, JSON_BODY_LIMIT).await?;
     let req: CreateJob =
         serde_json::from_slice(&body).map_err(|e| ApiError::InvalidRequest(format!("job request: {e}")))?;
@@ -419,12 +428,19 @@ pub async fn get(
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The job has already ended", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "A body that is not `application/json`", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn cancel(
     State(state): State<AppState>,
     tenant: Tenant,
     Path(id): Path<String>,
+    headers: HeaderMap,
 ) -> ApiResult<(StatusCode, Json<JobView>)> {
+    // No body, or JSON (ignored): a form or text/plain post is refused.
+    let mt = crate::service::upload::media_type(&headers);
+    if !mt.is_empty() && mt != "application/json" {
+        return Err(ApiError::UnsupportedMediaType { got: mt, expected: "no body, or application/json" });
+    }
     let j = state
         .repo
         .job(&tenant.0, &id)

@@ -1,6 +1,7 @@
 //! The HTTP routes, one file per resource, and the router that wires them with their layers.
 
 pub mod atlases;
+pub mod edge;
 pub mod jobs;
 pub mod ops;
 pub mod results;
@@ -51,6 +52,7 @@ pub fn router(state: AppState) -> Router {
         .merge(api)
         .merge(docs)
         .fallback(|| async { ApiError::NoRoute })
+        .layer(axum::middleware::from_fn_with_state(state.clone(), edge::guard))
         .with_state(state)
         .layer(axum::middleware::from_fn(record_latency))
         .layer(CatchPanicLayer::custom(|_| {

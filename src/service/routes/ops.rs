@@ -9,6 +9,7 @@ use axum::Json;
 use serde::Serialize;
 use utoipa::ToSchema;
 
+use crate::service::auth::Tenant;
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::AppState;
 
@@ -34,7 +35,11 @@ pub async fn healthz() -> Json<Health> {
     responses((status = 200, description = "Ready", body = Health),
               (status = 503, description = "Not ready yet, or the store is unreachable", body = Problem, content_type = "application/problem+json")))]
 pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
-    state.repo.ping().await.map_err(|e| ApiError::Unavailable(format!("job store unreachable: {e}")))?;
+    if let Err(e) = state.repo.ping().await {
+        // The cause (addresses, driver text) goes to the log only.
+        tracing::warn!(error = %e, "readiness: job store unreachable");
+        return Err(ApiError::Unavailable("the job store is unreachable".into()));
+    }
     if !state.ready.load(Ordering::Relaxed) {
         return Err(ApiError::Unavailable("the built-in atlas is still being prepared".into()));
     }
@@ -44,9 +49,13 @@ pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
 /// Prometheus metrics: queue depth, jobs by state, job and stage durations, HTTP latency.
 #[utoipa::path(get, path = "/metrics", operation_id = "metrics", tag = "operations",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String),
+              (status = 401, description = "With `require_auth` (or a non-loopback listen): missing or unknown token", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "The job store is unreachable", body = Problem, content_type = "application/problem+json")))]
-pub async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
-    let counts = state.repo.job_counts().await.map_err(|e| ApiError::Unavailable(e.to_string()))?;
+pub async fn metrics(State(state): State<AppState>, _tenant: Tenant) -> ApiResult<Response> {
+    let counts = state.repo.job_counts().await.map_err(|e| {
+        tracing::warn!(error = %e, "metrics: job store unreachable");
+        ApiError::Unavailable("the job store is unreachable".into())
+    })?;
     for (s, n) in counts {
         metrics::gauge!("atlasmorph_jobs", "state" => s.as_str()).set(n as f64);
         if s == crate::service::store::JobState::Queued {

@@ -1,0 +1,91 @@
+//! Browser and network edges (issue 10, item 4): content types, DNS rebinding, cross-origin
+//! posts, `/metrics` behind the token, `Bearer` in any case.
+
+use reqwest::multipart::Form;
+use serde_json::json;
+
+use crate::helpers::*;
+
+#[tokio::test]
+async fn a_foreign_page_cannot_create_jobs_or_upload() {
+    let app = spawn_app().await;
+    let v = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
+    let body = serde_json::to_vec(&json!({"atlas_id": "demo-tongue", "subject_volume_id": v["id"]})).unwrap();
+    let post = |ct: &str, host: Option<&str>, origin: Option<&str>| {
+        let mut r = app.client.post(app.url("/v1/jobs")).header("content-type", ct).body(body.clone());
+        if let Some(h) = host {
+            r = r.header("host", h);
+        }
+        if let Some(o) = origin {
+            r = r.header("origin", o);
+        }
+        r.send()
+    };
+    // The issue's attack: text/plain with a foreign Origin and Host (a rebound DNS name).
+    let r = post("text/plain", Some("evil.example:8080"), Some("http://evil.example:8080")).await.unwrap();
+    assert_eq!(problem(r).await, (421, "unknown_host".into()));
+    // The right Host but a foreign Origin (a page posting to http://127.0.0.1:PORT).
+    let host = app.base.strip_prefix("http://").unwrap().to_string();
+    let r = post("application/json", None, Some("http://evil.example")).await.unwrap();
+    assert_eq!(problem(r).await, (403, "cross_origin".into()));
+    let form = Form::new().part("file", part(b"x".to_vec(), "x.dcm"));
+    let r = app
+        .client
+        .post(app.url("/v1/volumes"))
+        .header("origin", "null")
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(problem(r).await, (403, "cross_origin".into()));
+    // No Origin (not a browser) but not JSON.
+    let r = post("text/plain", None, None).await.unwrap();
+    assert_eq!(problem(r).await, (415, "unsupported_media_type".into()));
+    let list: serde_json::Value = app.get("/v1/jobs").await.json().await.unwrap();
+    assert!(list["jobs"].as_array().unwrap().is_empty(), "{list}");
+    // Same origin, JSON: accepted.
+    let r = post("application/json", None, Some(&format!("http://{host}"))).await.unwrap();
+    assert_eq!(r.status(), 202);
+    let job: serde_json::Value = r.json().await.unwrap();
+    // Cancel takes no body or JSON; text/plain is refused.
+    let url = app.url(&format!("/v1/jobs/{}/cancel", job["id"].as_str().unwrap()));
+    let r = app.client.post(&url).header("content-type", "text/plain").body("x").send().await.unwrap();
+    assert_eq!(problem(r).await, (415, "unsupported_media_type".into()));
+    let r = app.client.post(&url).send().await.unwrap();
+    assert_eq!(r.status(), 202);
+    // GETs from anywhere on this machine still work (the docs page, probes).
+    assert_eq!(
+        app.client.get(app.url("/healthz")).header("host", "localhost").send().await.unwrap().status(),
+        200
+    );
+}
+
+#[tokio::test]
+async fn metrics_need_the_token_with_require_auth_and_bearer_is_case_insensitive() {
+    let dir = fresh_dir("edges-auth");
+    let token = create_token(&dir, "clinic");
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_REQUIRE_AUTH", "true")]).await;
+    let (s, code) = problem(app.get("/metrics").await).await;
+    assert_eq!((s, code.as_str()), (401, "unauthorized"));
+    for scheme in ["Bearer", "bearer", "BEARER"] {
+        let r = app
+            .client
+            .get(app.url("/metrics"))
+            .header("authorization", format!("{scheme} {token}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200, "{scheme}");
+    }
+    let r = app
+        .client
+        .get(app.url("/v1/jobs"))
+        .header("authorization", format!("bearer {token}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    // Probes stay open.
+    assert_eq!(app.get("/readyz").await.status(), 200);
+    assert_eq!(app.get("/healthz").await.status(), 200);
+}
