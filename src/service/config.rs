@@ -32,24 +32,46 @@ pub struct Config {
     pub max_decompressed_bytes: u64,
     /// Most voxels of one image.
     pub max_voxels: u64,
+    /// Memory (bytes) that decoding uploads may hold at once, across all requests: each upload
+    /// reserves its estimate before decoding and waits (up to 60 s, then 503) while others hold it;
+    /// one that needs more than all of it is refused (413 `too_large_to_decode`).
+    pub max_ingest_memory_bytes: u64,
     /// Most elements of an atlas mesh.
     pub max_mesh_elements: u64,
     /// Most nodes of an atlas mesh.
     pub max_mesh_nodes: u64,
     /// Most entries of one zip upload.
     pub max_zip_entries: u64,
+    /// Most control points of any level's B-spline grid of a job (checked at `POST /v1/jobs`).
+    pub max_control_points: u64,
+    /// Most estimated peak memory of one job (bytes); beyond it `POST /v1/jobs` answers 422
+    /// `job_too_large` with the estimate.
+    pub max_job_memory_bytes: u64,
+    /// Seconds a job attempt may run before the worker stops it (`timed_out`, not retried).
+    pub job_timeout_seconds: u64,
     /// Most jobs waiting (queued) before `POST /v1/jobs` answers 429.
     pub max_queued_jobs: u64,
     /// Seconds a worker's lease on a job lasts without a heartbeat.
     pub lease_seconds: u64,
     /// Most times a job is started (crashes and transient failures count).
     pub max_attempts: u64,
-    /// Require an API token even on a loopback address.
+    /// Require an API token even on a loopback address (then `/metrics` needs one too).
     pub require_auth: bool,
+    /// Host names a loopback listen answers for besides `localhost`, `127.0.0.1` and `[::1]`
+    /// (others get 421: a page on a rebound DNS name cannot reach the API).
+    pub allowed_hosts: Vec<String>,
     /// Attempts to deliver a job's callback.
     pub callback_attempts: u64,
     /// Seconds before the first callback retry (doubles each time).
     pub callback_backoff_seconds: f64,
+    /// Hosts a job's `callback_url` may name: names, `*.suffix` patterns or IP literals (in the
+    /// environment: comma-separated). Empty: jobs with a `callback_url` are refused (422).
+    pub callback_allowed_hosts: Vec<String>,
+    /// Let callbacks reach loopback, link-local, private and shared addresses (a receiver on this
+    /// machine or network); otherwise every resolved address is checked before each delivery.
+    pub callback_allow_private_addresses: bool,
+    /// Key of the `X-Atlasmorph-Signature` HMAC-SHA256 header on callbacks (empty: unsigned).
+    pub callback_secret: String,
     /// Log as JSON lines instead of text.
     pub log_json: bool,
 }
@@ -67,15 +89,23 @@ impl Default for Config {
             max_body_bytes: 4 << 30,
             max_decompressed_bytes: 8 << 30,
             max_voxels: 1 << 28,
+            max_ingest_memory_bytes: 4 << 30,
             max_mesh_elements: 5_000_000,
             max_mesh_nodes: 10_000_000,
             max_zip_entries: 100_000,
+            max_control_points: 1_000_000,
+            max_job_memory_bytes: 8 << 30,
+            job_timeout_seconds: 3600,
             max_queued_jobs: 1000,
             lease_seconds: 30,
             max_attempts: 3,
             require_auth: false,
+            allowed_hosts: Vec::new(),
             callback_attempts: 5,
             callback_backoff_seconds: 1.0,
+            callback_allowed_hosts: Vec::new(),
+            callback_allow_private_addresses: false,
+            callback_secret: String::new(),
             log_json: false,
         }
     }
@@ -146,6 +176,12 @@ impl Config {
         if self.lease_seconds < 2 {
             return bad("lease_seconds must be at least 2");
         }
+        if self.max_ingest_memory_bytes < 256 << 20 {
+            return bad("max_ingest_memory_bytes must be at least 256 MiB (268435456)");
+        }
+        if self.job_timeout_seconds == 0 {
+            return bad("job_timeout_seconds must be at least 1");
+        }
         if self.max_attempts == 0 {
             return bad("max_attempts must be at least 1");
         }
@@ -181,6 +217,14 @@ fn parse_value(like: &toml::Value, text: &str) -> Result<toml::Value, String> {
         Value::Float(_) => {
             Value::Float(text.trim().parse().map_err(|_| format!("'{text}' is not a number"))?)
         }
+        // A list: comma-separated strings.
+        Value::Array(_) => Value::Array(
+            text.split(',')
+                .map(str::trim)
+                .filter(|s| !s.is_empty())
+                .map(|s| Value::String(s.into()))
+                .collect(),
+        ),
         Value::Boolean(_) => Value::Boolean(match text.trim() {
             "1" | "true" | "yes" => true,
             "0" | "false" | "no" => false,

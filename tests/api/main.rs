@@ -3,9 +3,13 @@
 
 mod helpers;
 
+mod callbacks;
+mod edges;
 mod errors;
 mod flow;
 mod jobs;
+mod limits;
+mod memory;
 mod postgres;
 mod tenants;
 mod uploads;

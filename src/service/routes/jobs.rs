@@ -16,6 +16,8 @@ use utoipa::{IntoParams, ToSchema};
 use crate::registration::params::{Preset, RegistrationParams};
 use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
+use crate::service::job_limits::JobLimitError;
+use crate::service::jobs::callback_url::CallbackUrl;
 use crate::service::store::{
     now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress,
 };
@@ -42,7 +44,11 @@ pub struct CreateJob {
     pub params: Option<serde_json::Value>,
     /// `interactive` (default) runs before every `batch` job.
     pub priority: Option<Priority>,
-    /// An `http://` URL that receives the job (POST, JSON) when it ends.
+    /// An `http://` URL that receives the job (POST, JSON) when it ends. Its host must be in the
+    /// server's `callback_allowed_hosts` (empty: callbacks are refused with 422) and must not
+    /// resolve to a loopback, link-local or private address unless the server allows it; redirects
+    /// are not followed; with `callback_secret` set the request carries `X-Atlasmorph-Signature:
+    /// t=<unix seconds>,v1=<hex HMAC-SHA256(secret, "<t>.<body>")>`.
     pub callback_url: Option<String>,
     /// A free label (at most 200 characters).
     pub label: Option<String>,
@@ -224,7 +230,8 @@ pub struct JobQuery {
         (status = 404, description = "Unknown atlas or volume", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "Idempotency key reused with another body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Request body over 2 MiB", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid parameters or callback URL", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "The body is not `application/json`", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid parameters or callback URL (`invalid_params`: limits are stages ≤ 4, levels ≤ 6, cycles ≤ 20, finest control-point spacing ≥ 2 mm and ≥ the subject's largest voxel edge, control points ≤ `max_control_points`, solver sweeps ≤ 100), or a job whose estimated peak memory exceeds `max_job_memory_bytes` (`job_too_large`, with the estimate)", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "Queue full; see Retry-After", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn create(
@@ -233,6 +240,14 @@ pub async fn create(
     headers: HeaderMap,
     body: axum::body::Body,
 ) -> ApiResult<Response> {
+    // A JSON body only: a browser cannot send application/json cross-origin without a preflight.
+    let mt = crate::service::upload::media_type(&headers);
+    if mt != "application/json" {
+        return Err(ApiError::UnsupportedMediaType {
+            got: if mt.is_empty() { "(none)".into() } else { mt },
+            expected: "application/json",
+        });
+    }
     let body = crate::service::upload::read_small(body, JSON_BODY_LIMIT).await?;
     let req: CreateJob =
         serde_json::from_slice(&body).map_err(|e| ApiError::InvalidRequest(format!("job request: {e}")))?;
@@ -252,11 +267,16 @@ pub async fn create(
         .atlas(&tenant.0, &req.atlas_id)
         .await?
         .ok_or_else(|| ApiError::NotFound { what: "atlas", id: req.atlas_id.clone() })?;
+    let mut subject = None;
     for id in std::iter::once(&req.subject_volume_id).chain(req.subject_mask_volume_id.iter()) {
-        if state.repo.volume(&tenant.0, id).await?.is_none() {
-            return Err(ApiError::NotFound { what: "volume", id: id.clone() });
+        match state.repo.volume(&tenant.0, id).await? {
+            Some(v) => {
+                subject.get_or_insert(v);
+            }
+            None => return Err(ApiError::NotFound { what: "volume", id: id.clone() }),
         }
     }
+    let subject = subject.ok_or_else(|| ApiError::Internal("no subject volume record".into()))?;
     let preset = req.preset.unwrap_or(atlas.info.default_preset);
     let mut params = RegistrationParams::preset(preset);
     for patch in [atlas.info.default_params.as_ref().filter(|_| req.params.is_none()), req.params.as_ref()]
@@ -267,14 +287,22 @@ pub async fn create(
             crate::registration::params::apply_override(&params, patch).map_err(ApiError::InvalidParams)?;
     }
     params.validate().map_err(ApiError::InvalidParams)?;
-    if let Some(url) = &req.callback_url {
-        if !url.starts_with("http://") || url.len() > 2000 || reqwest::Url::parse(url).is_err() {
-            return Err(ApiError::InvalidParams(format!(
-                "callback_url '{}' must be an http:// URL (https is not built into this server; put a TLS proxy in front)",
-                url.chars().take(100).collect::<String>()
-            )));
-        }
-    }
+    let shape = &subject.info.shape;
+    let shape3 = [0, 1, 2].map(|a| shape.get(a).copied().unwrap_or(1).max(1));
+    let atlas_voxels: u64 = atlas.info.image_shape.iter().map(|&d| d as u64).product();
+    state.job_limits().check(&params, shape3, subject.info.spacing, atlas_voxels).map_err(|e| match e {
+        JobLimitError::Param(m) => ApiError::InvalidParams(m),
+        too_large => ApiError::JobTooLarge(too_large.to_string()),
+    })?;
+    let callback_url = match &req.callback_url {
+        Some(url) => Some(
+            CallbackUrl::parse(url, &state.callback_policy())
+                .map_err(|e| ApiError::InvalidParams(e.to_string()))?
+                .as_str()
+                .to_string(),
+        ),
+        None => None,
+    };
     if req.label.as_ref().is_some_and(|l| l.chars().count() > 200) {
         return Err(ApiError::InvalidParams("label must be at most 200 characters".into()));
     }
@@ -289,7 +317,7 @@ pub async fn create(
             subject_mask_volume_id: req.subject_mask_volume_id,
             preset,
             params,
-            callback_url: req.callback_url,
+            callback_url,
             label: req.label,
         },
         idempotency_key: key,
@@ -400,12 +428,19 @@ pub async fn get(
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The job has already ended", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "A body that is not `application/json`", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn cancel(
     State(state): State<AppState>,
     tenant: Tenant,
     Path(id): Path<String>,
+    headers: HeaderMap,
 ) -> ApiResult<(StatusCode, Json<JobView>)> {
+    // No body, or JSON (ignored): a form or text/plain post is refused.
+    let mt = crate::service::upload::media_type(&headers);
+    if !mt.is_empty() && mt != "application/json" {
+        return Err(ApiError::UnsupportedMediaType { got: mt, expected: "no body, or application/json" });
+    }
     let j = state
         .repo
         .job(&tenant.0, &id)
