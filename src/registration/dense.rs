@@ -22,8 +22,10 @@ use crate::volume::Geometry;
 /// voxels; beyond it the lattice is refined.
 pub const DENSE_TOLERANCE_MM: f64 = 0.005;
 
-/// Lattice spacing as a fraction of the finest control spacing: measured ~1e-6 mm at a quarter and
-/// ~1e-5 mm at a half on the validation set, both far below [`DENSE_TOLERANCE_MM`].
+/// Lattice spacing as a fraction of the finest control spacing. Where a control grid's displacement
+/// is extended constantly beyond its support (a region-of-interest registration) the field has a
+/// kink that the cubic interpolation does not follow within [`DENSE_TOLERANCE_MM`], and the check
+/// refines the lattice down to every voxel (measured on the 512² validation cases).
 const LATTICE_FRACTION: f64 = 0.5;
 
 /// `T` on every voxel of `g` and the largest difference (mm) from the exact `T` at up to `checks`
