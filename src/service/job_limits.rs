@@ -87,7 +87,9 @@ impl JobLimits {
         check_solver(&params.solver)?;
         let geometry = Geometry::new(shape, spacing, [0.0; 3])
             .map_err(|e| JobLimitError::Param(format!("the subject's grid: {e}")))?;
-        let voxel = spacing.iter().copied().fold(0.0, f64::max);
+        // The in-plane (smallest) voxel edge: thick slices (5–6 mm MR) are normal input, and the
+        // tongue preset's finest grid (5 mm) must stay allowed on them.
+        let voxel = spacing.iter().copied().fold(f64::INFINITY, f64::min);
         let min_finest = MIN_FINEST_SPACING_MM.max(voxel);
         let subject_voxels: u64 = shape.iter().map(|&d| d as u64).product();
         let mut peak_level = 0u64;
@@ -105,7 +107,7 @@ impl JobLimits {
                 return bad(format!(
                     "stages[{i}]: the finest control-point spacing is {finest} mm \
                      (initial_spacing_mm / 2^(levels - 1)); it must be at least {min_finest} mm \
-                     (the larger of {MIN_FINEST_SPACING_MM} mm and the subject's largest voxel edge)"
+                     (the larger of {MIN_FINEST_SPACING_MM} mm and the subject's smallest voxel edge)"
                 ));
             }
             let labels = 6 * s.steps as u64 + 1;
@@ -211,9 +213,11 @@ mod tests {
             ..Default::default()
         });
         assert!(err(p).contains("solver.icm_sweeps: at most 100 (got 1000000000)"));
-        // Thick slices: the finest spacing must also reach the largest voxel edge (5 mm here).
-        let e = LIMITS.check(&with(vec![stage(16.0, 3, 2)]), [200, 200, 30], [1.0, 1.0, 5.0], 0);
-        assert!(e.unwrap_err().to_string().contains("at least 5 mm"));
+        // The finest spacing must reach the smallest voxel edge (3 mm here): a 2 mm grid is refused.
+        let e = LIMITS.check(&with(vec![stage(8.0, 3, 2)]), [100, 100, 30], [3.0, 3.0, 5.0], 0);
+        assert!(e.unwrap_err().to_string().contains("at least 3 mm"));
+        // Thick slices do not refuse the tongue preset (finest 5 mm on 1×1×6 mm voxels).
+        assert!(LIMITS.check(&RegistrationParams::tongue(), [256, 256, 24], [1.0, 1.0, 6.0], 0).is_ok());
     }
 
     #[test]

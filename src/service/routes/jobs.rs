@@ -231,7 +231,7 @@ pub struct JobQuery {
         (status = 409, description = "Idempotency key reused with another body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Request body over 2 MiB", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not `application/json`", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid parameters or callback URL (`invalid_params`: limits are stages ≤ 4, levels ≤ 6, cycles ≤ 20, finest control-point spacing ≥ 2 mm and ≥ the subject's largest voxel edge, control points ≤ `max_control_points`, solver sweeps ≤ 100), or a job whose estimated peak memory exceeds `max_job_memory_bytes` (`job_too_large`, with the estimate)", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid parameters or callback URL (`invalid_params`: limits are stages ≤ 4, levels ≤ 6, cycles ≤ 20, finest control-point spacing ≥ 2 mm and ≥ the subject's smallest voxel edge, control points ≤ `max_control_points`, solver sweeps ≤ 100), or a job whose estimated peak memory exceeds `max_job_memory_bytes` (`job_too_large`, with the estimate)", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "Queue full; see Retry-After", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn create(
