@@ -6,7 +6,7 @@
 #
 # VALDIR: the generator's output (atlas/ + cases/); default $VALDIR, else target/validation (if it
 # exists), else only the real pairs. ATLASMORPH_BIN: the binary (default target/release/atlasmorph,
-# built with `cargo build --release` under flock /work/cargo.lock when missing).
+# built with `cargo build --release` when missing; with CARGO_BUILD_LOCK=FILE, under `flock FILE`).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
@@ -24,7 +24,7 @@ bin="${ATLASMORPH_BIN:-$root/target/release/atlasmorph}"
 if [[ ! -x "$bin" ]]; then
     if [[ -n "${ATLASMORPH_BIN:-}" ]]; then echo "compare.sh: ATLASMORPH_BIN=$bin is not an executable" >&2; exit 2; fi
     echo "compare.sh: building $bin (cargo build --release)" >&2
-    lock=(); [[ -d /work ]] && command -v flock >/dev/null && lock=(flock /work/cargo.lock)
+    lock=(); [[ -n "${CARGO_BUILD_LOCK:-}" ]] && command -v flock >/dev/null && lock=(flock "$CARGO_BUILD_LOCK")
     (cd "$root" && "${lock[@]}" cargo build --release --bin atlasmorph) >&2
 fi
 
