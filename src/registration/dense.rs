@@ -167,24 +167,10 @@ fn worst_difference(t: &Transform, dense: &DenseTransform, checks: usize) -> f64
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::registration::ffd::{BSplineFfd, ControlGrid};
+    use crate::registration::ffd::BSplineFfd;
 
     fn wavy(g: &Geometry, delta: f64, amp: f64, phase: f64) -> BSplineFfd {
-        let grid = ControlGrid::covering(g, delta);
-        let mut coefficients = Vec::with_capacity(grid.len());
-        for k in 0..grid.dims[2] {
-            for j in 0..grid.dims[1] {
-                for i in 0..grid.dims[0] {
-                    let p = grid.position(i, j, k);
-                    coefficients.push([
-                        amp * (p[1] * 0.31 + phase).sin(),
-                        amp * (p[2] * 0.27 + p[0] * 0.15).cos(),
-                        amp * (p[0] * 0.29 - phase).sin(),
-                    ]);
-                }
-            }
-        }
-        BSplineFfd { grid, coefficients }
+        crate::registration::transform::tests::wavy_with(g, delta, amp, phase, [0.31, 0.27, 0.15, 0.29])
     }
 
     #[test]

@@ -180,21 +180,27 @@ impl JacobianStats {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::registration::ffd::ControlGrid;
 
     fn wavy(g: &Geometry, delta: f64, amp: f64, phase: f64) -> BSplineFfd {
+        wavy_with(g, delta, amp, phase, [0.11, 0.07, 0.05, 0.09])
+    }
+
+    /// A smooth test deformation on the grid of spacing `delta` covering `g`: control displacements
+    /// `amp·(sin(k0·y + φ), cos(k1·z + k2·x), sin(k3·x − φ))` (wavenumbers `k` in rad/mm).
+    pub(crate) fn wavy_with(g: &Geometry, delta: f64, amp: f64, phase: f64, k: [f64; 4]) -> BSplineFfd {
         let grid = ControlGrid::covering(g, delta);
         let mut c = Vec::with_capacity(grid.len());
-        for k in 0..grid.dims[2] {
+        for kk in 0..grid.dims[2] {
             for j in 0..grid.dims[1] {
                 for i in 0..grid.dims[0] {
-                    let p = grid.position(i, j, k);
+                    let p = grid.position(i, j, kk);
                     c.push([
-                        amp * (p[1] * 0.11 + phase).sin(),
-                        amp * (p[2] * 0.07 + p[0] * 0.05).cos(),
-                        amp * (p[0] * 0.09 - phase).sin(),
+                        amp * (p[1] * k[0] + phase).sin(),
+                        amp * (p[2] * k[1] + p[0] * k[2]).cos(),
+                        amp * (p[0] * k[3] - phase).sin(),
                     ]);
                 }
             }
