@@ -8,9 +8,9 @@
 //! nodes, third-order accurate in between: the field is a composition of cubic B-splines, smooth on
 //! the scale of the finest δ). The affine is applied exactly per voxel.
 //!
-//! The result is checked against the exact `T` at up to `checks` voxels spread over the grid; while the
-//! largest difference exceeds [`DENSE_TOLERANCE_MM`] the lattice is refined (halving `m`) down to
-//! `m = 1`, which is exact evaluation at every voxel. So the written displacement is within the
+//! The result is checked against the exact `T` at up to `checks` voxels spread over the grid; when the
+//! largest difference exceeds [`DENSE_TOLERANCE_MM`] the field is evaluated exactly at every voxel
+//! instead. So the written displacement is within the
 //! tolerance of the transform at every checked voxel, and the figure reported is the measured one.
 
 use rayon::prelude::*;
@@ -19,32 +19,35 @@ use super::transform::{DenseTransform, Transform};
 use crate::volume::Geometry;
 
 /// Largest accepted difference (mm) between the dense field and the exact transform at the checked
-/// voxels; beyond it the lattice is refined.
+/// voxels; beyond it every voxel is evaluated exactly.
 pub const DENSE_TOLERANCE_MM: f64 = 0.005;
 
 /// Lattice spacing as a fraction of the finest control spacing. Where a control grid's displacement
 /// is extended constantly beyond its support (a region-of-interest registration) the field has a
 /// kink that the cubic interpolation does not follow within [`DENSE_TOLERANCE_MM`], and the check
-/// refines the lattice down to every voxel (measured on the 512² validation cases).
+/// falls back to exact evaluation at every voxel (measured on the 512² validation cases).
 const LATTICE_FRACTION: f64 = 0.5;
 
 /// `T` on every voxel of `g` and the largest difference (mm) from the exact `T` at up to `checks`
 /// voxels spread over the grid.
 pub fn dense_transform(t: &Transform, g: &Geometry, checks: usize) -> (DenseTransform, f64) {
     let finest = t.elementary.iter().map(|e| e.grid.spacing).fold(f64::INFINITY, f64::min);
-    let mut stride = if finest.is_finite() {
+    let stride = if finest.is_finite() {
         [0, 1, 2].map(|a| ((LATTICE_FRACTION * finest / g.spacing[a]).floor() as usize).max(1))
     } else {
         [1; 3]
     };
-    loop {
-        let dense = interpolated(t, g, stride);
-        let err = worst_difference(t, &dense, checks);
-        if err <= DENSE_TOLERANCE_MM || stride == [1; 3] {
-            return (dense, err);
-        }
-        stride = stride.map(|m| (m / 2).max(1));
+    let dense = interpolated(t, g, stride);
+    let err = worst_difference(t, &dense, checks);
+    if err <= DENSE_TOLERANCE_MM || stride == [1; 3] {
+        return (dense, err);
     }
+    // A kink the cubic cannot follow (a constantly extended grid): finer lattices fail alike (as
+    // measured), so go straight to exact evaluation at every voxel (the rejected field freed first).
+    drop(dense);
+    let exact = DenseTransform::new(t, g);
+    let err = worst_difference(t, &exact, checks);
+    (exact, err)
 }
 
 /// Catmull–Rom weights of the taps at −1, 0, 1, 2 for a local coordinate `t ∈ [0, 1)`.
