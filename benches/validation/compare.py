@@ -630,6 +630,7 @@ def main():
     ap.add_argument("--out", default=os.path.join(ROOT, "target", "validation-out"))
     ap.add_argument("--cases", help="comma-separated subset of case names (tongue cases, lung, brain)")
     ap.add_argument("--skip-elastix", action="store_true", help="reuse cached elastix results")
+    ap.add_argument("--params", help="atlasmorph parameter patch (JSON object) for every case, over its preset")
     ap.add_argument("--no-real", action="store_true", help="skip the lung and brain pairs")
     ap.add_argument("--reuse-atlasmorph", action="store_true",
                     help="reuse the atlasmorph results already in OUT (for re-running elastix alone)")
@@ -666,14 +667,19 @@ def main():
         preset = "lung" if c["kind"] == "lung" else "tongue"
         # --no-repair on the real pairs: their "mesh" carries landmarks, whose exact inverse is the point.
         extra = ["--no-repair"] if c["kind"] in REAL else []
+        patch = {}
+        if args.params:
+            with open(args.params) as f:
+                patch = json.load(f)
         if c["kind"] == "brain":
             # The brain pair has no FE mesh: its stand-in tetra would make the tongue preset's region of
             # interest (the mesh's neighbourhood) a 40 mm box, so the whole image is registered.
-            whole = os.path.join(d, "whole_image_params.json")
-            os.makedirs(d, exist_ok=True)
-            with open(whole, "w") as f:
-                f.write('{"roi_margin_mm": null}\n')
-            extra += ["--params", whole]
+            patch = {**patch, "roi_margin_mm": None}
+        if patch:
+            path = os.path.join(d, "atlasmorph_params.json")
+            with open(path, "w") as f:
+                json.dump(patch, f)
+            extra += ["--params", path]
         am = run_atlasmorph(args.bin, c, os.path.join(d, "atlasmorph"), preset, extra, args.reuse_atlasmorph)
         ex = run_elastix(c, c["stage_case"], c["stage_atlas"], os.path.join(d, "elastix"), args.skip_elastix)
         r = score_case(c, os.path.join(d, "atlasmorph"), os.path.join(d, "elastix"), am, ex, args.bin, repair_ok)

@@ -22,10 +22,10 @@ use crate::volume::Geometry;
 /// voxels; beyond it every voxel is evaluated exactly.
 pub const DENSE_TOLERANCE_MM: f64 = 0.005;
 
-/// Lattice spacing as a fraction of the finest control spacing. Where a control grid's displacement
-/// is extended constantly beyond its support (a region-of-interest registration) the field has a
-/// kink that the cubic interpolation does not follow within [`DENSE_TOLERANCE_MM`], and the check
-/// falls back to exact evaluation at every voxel (measured on the 512² validation cases).
+/// Lattice spacing as a fraction of the finest control spacing. A whole-subject grid's kink (its
+/// constant extension) lies on the subject's border, and a region-of-interest grid decays smoothly
+/// beyond its support ([`super::ffd::Beyond`]), so the field is smooth inside the voxel grid;
+/// where the check still fails, every voxel is evaluated exactly.
 const LATTICE_FRACTION: f64 = 0.5;
 
 /// `T` on every voxel of `g` and the largest difference (mm) from the exact `T` at up to `checks`
@@ -42,8 +42,8 @@ pub fn dense_transform(t: &Transform, g: &Geometry, checks: usize) -> (DenseTran
     if err <= DENSE_TOLERANCE_MM || stride == [1; 3] {
         return (dense, err);
     }
-    // A kink the cubic cannot follow (a constantly extended grid): finer lattices fail alike (as
-    // measured), so go straight to exact evaluation at every voxel (the rejected field freed first).
+    // Detail the cubic cannot follow: finer lattices fail alike (as measured on kinked fields), so
+    // go straight to exact evaluation at every voxel (the rejected field freed first).
     drop(dense);
     let exact = DenseTransform::new(t, g);
     let err = worst_difference(t, &exact, checks);

@@ -6,8 +6,10 @@
 //! displacement per control point; `D(x) = Σ B_l(u) B_m(v) B_n(w) d_{i+l-1, j+m-1, k+n-1}` and the
 //! elementary transform is `E(x) = x + D(x)`.
 //!
-//! Outside the grid's support the coordinates are clamped to it (the displacement is extended
-//! constantly along each axis), so `E` is defined everywhere; inside the subject image it is the
+//! Beyond the grid's support `E` is still defined, by the grid's [`Beyond`] rule: the coordinates
+//! clamped to the support (the displacement extended constantly along each axis, with a kink at the
+//! support's faces), or the control points beyond the grid taken as zero (the displacement decays
+//! to zero within three control spacings and is C² everywhere). Inside the support both are the
 //! exact cubic B-spline.
 
 use serde::{Deserialize, Serialize};
@@ -35,6 +37,39 @@ pub fn bspline_derivatives(t: f64) -> [f64; 4] {
     [-0.5 * s * s, 1.5 * t * t - 2.0 * t, -1.5 * t * t + t + 0.5, 0.5 * t * t]
 }
 
+/// How a control grid's displacement continues beyond its support.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Beyond {
+    /// The coordinates clamped to the support: constant along each axis beyond it (a whole-image
+    /// grid: points outside the subject move as its border does).
+    #[default]
+    Clamp,
+    /// The control points beyond the grid are zero: the displacement decays smoothly to zero (a
+    /// region-of-interest grid: no kink inside the subject, so dense outputs stay smooth).
+    Decay,
+}
+
+/// A shift of 4 or more moves every weight out of the window: the point is beyond all support.
+const NO_SUPPORT: isize = 4;
+
+/// Weights of the taps `first + q` when the 4 taps really start at `first − shift` (taps outside the
+/// grid carry zero coefficients, so their weights are dropped).
+#[inline]
+fn shifted(w: [f64; 4], shift: isize) -> [f64; 4] {
+    if shift == 0 {
+        return w;
+    }
+    let mut out = [0.0; 4];
+    for (q, wq) in w.iter().enumerate() {
+        let slot = q as isize + shift;
+        if (0..4).contains(&slot) {
+            out[slot as usize] = *wq;
+        }
+    }
+    out
+}
+
 /// A regular grid of control points (LPS mm), aligned with the fixed image's axes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ControlGrid {
@@ -46,6 +81,9 @@ pub struct ControlGrid {
     pub origin: [f64; 3],
     /// Axis directions (unit columns, row-major), the fixed image's.
     pub direction: [[f64; 3]; 3],
+    /// The displacement beyond the support (files written before this field clamp).
+    #[serde(default)]
+    pub beyond: Beyond,
 }
 
 impl ControlGrid {
@@ -63,7 +101,7 @@ impl ControlGrid {
         for (r, o) in origin.iter_mut().enumerate() {
             *o -= delta * (dir[r][0] + dir[r][1] + dir[r][2]);
         }
-        Self { dims, spacing: delta, origin, direction: dir }
+        Self { dims, spacing: delta, origin, direction: dir, beyond: Beyond::Clamp }
     }
 
     /// Number of control points.
@@ -131,15 +169,51 @@ impl ControlGrid {
         e
     }
 
-    /// Tile index (the first of the 4 supporting control points) and local coordinate along one axis,
-    /// clamped to the grid's support.
+    /// This grid with another rule beyond its support.
+    pub fn with_beyond(self, beyond: Beyond) -> Self {
+        Self { beyond, ..self }
+    }
+
+    /// Along one axis at grid coordinate `u`: the first of 4 consecutive control points, the local
+    /// coordinate `t ∈ [0, 1]`, and the shift of the true taps (nonzero only beyond the support
+    /// under [`Beyond::Decay`]; see [`shifted`]).
     #[inline]
-    pub(crate) fn support(&self, u: f64, axis: usize) -> (usize, f64) {
+    fn locate(&self, u: f64, axis: usize) -> (usize, f64, isize) {
         // Image points have u in [1, tiles + 1]; tile starts are 1..=tiles, tiles = dims - 3.
         let tiles = (self.dims[axis] - 3) as f64;
-        let u = if u.is_finite() { u.clamp(1.0, tiles + 1.0) } else { 1.0 };
-        let i = u.floor().min(tiles);
-        ((i as usize) - 1, u - i)
+        match self.beyond {
+            Beyond::Clamp => {
+                let u = if u.is_finite() { u.clamp(1.0, tiles + 1.0) } else { 1.0 };
+                let i = u.floor().min(tiles);
+                ((i as usize) - 1, u - i, 0)
+            }
+            Beyond::Decay => {
+                if !u.is_finite() {
+                    return (0, 0.0, NO_SUPPORT);
+                }
+                // Far beyond the grid the point has no support; the clamp keeps the cast exact.
+                let u = u.clamp(-8.0, tiles + 8.0);
+                let i = u.floor();
+                let start = i as isize - 1;
+                let last = self.dims[axis] as isize - 4;
+                let first = start.clamp(0, last);
+                (first as usize, u - i, (start - first).clamp(-NO_SUPPORT, NO_SUPPORT))
+            }
+        }
+    }
+
+    /// The first of the 4 supporting control points along one axis and their B-spline weights.
+    #[inline]
+    pub(crate) fn weights(&self, u: f64, axis: usize) -> (usize, [f64; 4]) {
+        let (first, t, shift) = self.locate(u, axis);
+        (first, shifted(bspline_weights(t), shift))
+    }
+
+    /// [`Self::weights`] and the weights' derivatives along the axis (per grid unit).
+    #[inline]
+    pub(crate) fn weights_and_derivatives(&self, u: f64, axis: usize) -> (usize, [f64; 4], [f64; 4]) {
+        let (first, t, shift) = self.locate(u, axis);
+        (first, shifted(bspline_weights(t), shift), shifted(bspline_derivatives(t), shift))
     }
 }
 
@@ -168,10 +242,9 @@ impl BSplineFfd {
     #[inline]
     pub fn displacement(&self, p: [f64; 3]) -> [f64; 3] {
         let u = self.grid.grid_coords(p);
-        let (i0, tx) = self.grid.support(u[0], 0);
-        let (j0, ty) = self.grid.support(u[1], 1);
-        let (k0, tz) = self.grid.support(u[2], 2);
-        let (wx, wy, wz) = (bspline_weights(tx), bspline_weights(ty), bspline_weights(tz));
+        let (i0, wx) = self.grid.weights(u[0], 0);
+        let (j0, wy) = self.grid.weights(u[1], 1);
+        let (k0, wz) = self.grid.weights(u[2], 2);
         let mut d = [0.0; 3];
         for (c, wzc) in wz.iter().enumerate() {
             for (b, wyb) in wy.iter().enumerate() {
@@ -192,11 +265,10 @@ impl BSplineFfd {
     /// Displacement `D(p)` (mm) and its spatial derivative `∂D_r/∂x_c` (row-major, LPS) at a point.
     pub fn displacement_and_gradient(&self, p: [f64; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
         let u = self.grid.grid_coords(p);
-        let (i0, tx) = self.grid.support(u[0], 0);
-        let (j0, ty) = self.grid.support(u[1], 1);
-        let (k0, tz) = self.grid.support(u[2], 2);
-        let w = [bspline_weights(tx), bspline_weights(ty), bspline_weights(tz)];
-        let dw = [bspline_derivatives(tx), bspline_derivatives(ty), bspline_derivatives(tz)];
+        let (i0, wx, dx) = self.grid.weights_and_derivatives(u[0], 0);
+        let (j0, wy, dy) = self.grid.weights_and_derivatives(u[1], 1);
+        let (k0, wz, dz) = self.grid.weights_and_derivatives(u[2], 2);
+        let (w, dw) = ([wx, wy, wz], [dx, dy, dz]);
         let mut d = [0.0; 3];
         // g[r][a]: derivative of component r along grid axis a (per grid unit).
         let mut g = [[0.0; 3]; 3];
@@ -266,13 +338,7 @@ impl BSplineFfd {
         // the voxel-0 position relative to the grid origin along axis a.
         let o = self.grid.grid_coords(g.origin);
         let axis_supports = |a: usize, n: usize| -> Vec<(usize, [f64; 4])> {
-            (0..n)
-                .map(|t| {
-                    let u = o[a] + t as f64 * g.spacing[a] / self.grid.spacing;
-                    let (i0, f) = self.grid.support(u, a);
-                    (i0, bspline_weights(f))
-                })
-                .collect()
+            (0..n).map(|t| self.grid.weights(o[a] + t as f64 * g.spacing[a] / self.grid.spacing, a)).collect()
         };
         let (sx, sy, sz) = (axis_supports(0, nx), axis_supports(1, ny), axis_supports(2, nz));
         let mut out = vec![[0f32; 3]; nx * ny * nz];
@@ -434,6 +500,64 @@ mod tests {
             let (x, res) = ffd.invert_point(y, 1e-9, 200);
             assert!(res < 1e-9);
             assert!((x[0] - p[0]).abs() < 1e-8 && (x[1] - p[1]).abs() < 1e-8 && (x[2] - p[2]).abs() < 1e-8);
+        }
+    }
+
+    #[test]
+    fn a_decaying_grid_equals_the_clamped_one_inside_and_vanishes_far_beyond() {
+        let (g, cg) = grid();
+        let clamp = random_ffd(cg.clone(), 2.0);
+        let decay = BSplineFfd { grid: cg.with_beyond(Beyond::Decay), ..clamp.clone() };
+        for p in
+            [g.origin, g.center(), g.index_to_world([19.0, 15.0, 5.0]), g.index_to_world([3.3, 9.1, 0.4])]
+        {
+            let (a, b) = (clamp.displacement_and_gradient(p), decay.displacement_and_gradient(p));
+            for r in 0..3 {
+                assert!((a.0[r] - b.0[r]).abs() < 1e-12);
+                for c in 0..3 {
+                    assert!((a.1[r][c] - b.1[r][c]).abs() < 1e-12);
+                }
+            }
+        }
+        // Three control spacings (24 mm) beyond the support there is no control point left.
+        for p in
+            [g.index_to_world([-25.0, 5.0, 2.0]), g.index_to_world([5.0, 40.0, 2.0]), [1e9, 0.0, f64::NAN]]
+        {
+            assert_eq!(decay.displacement(p), [0.0; 3]);
+        }
+        // Beyond the support the clamped grid is constant along the axis; the decaying one is not.
+        let (q1, q2) = (g.index_to_world([-4.0, 7.0, 2.0]), g.index_to_world([-9.0, 7.0, 2.0]));
+        assert_eq!(clamp.displacement(q1), clamp.displacement(q2));
+        assert_ne!(decay.displacement(q1), decay.displacement(q2));
+    }
+
+    #[test]
+    fn a_decaying_grid_is_smooth_across_its_support_faces() {
+        // Finite differences of the displacement match the analytic gradient everywhere along a
+        // line that leaves the grid on both sides (no kink), and the dense evaluation agrees.
+        let (g, cg) = grid();
+        let ffd = BSplineFfd { grid: cg.clone().with_beyond(Beyond::Decay), ..random_ffd(cg, 2.0) };
+        let h = 1e-5;
+        for s in 0..=60 {
+            let p = g.index_to_world([-30.0 + s as f64 * 1.3, 7.3, 2.2]);
+            let (_, grad) = ffd.displacement_and_gradient(p);
+            let (mut pp, mut pm) = (p, p);
+            pp[0] += h;
+            pm[0] -= h;
+            let (dp, dm) = (ffd.displacement(pp), ffd.displacement(pm));
+            for r in 0..3 {
+                let fd = (dp[r] - dm[r]) / (2.0 * h);
+                assert!((fd - grad[r][0]).abs() < 1e-6, "at {s}: {fd} vs {}", grad[r][0]);
+            }
+        }
+        let wide = Geometry::new([60, 40, 12], [1.0, 1.0, 5.0], [-30.0, -8.0, -18.0]).unwrap();
+        let dense = ffd.dense(&wide);
+        for (i, j, k) in [(0, 0, 0), (5, 30, 11), (59, 39, 0), (31, 17, 6)] {
+            let d = ffd.displacement(wide.index_to_world([i as f64, j as f64, k as f64]));
+            let q = dense[wide.offset(i, j, k)];
+            for r in 0..3 {
+                assert!((d[r] - q[r] as f64).abs() < 1e-5);
+            }
         }
     }
 }

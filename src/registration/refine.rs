@@ -18,7 +18,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::ffd::{bspline_weights, BSplineFfd, ControlGrid};
+use super::ffd::{BSplineFfd, ControlGrid};
 use crate::volume::Geometry;
 
 /// Settings of the continuous refinement of each level.
@@ -97,12 +97,7 @@ impl AxisSpline {
     fn new(g: &Geometry, grid: &ControlGrid, axis: usize) -> Self {
         let o = grid.grid_coords(g.origin)[axis];
         let step = g.spacing[axis] / grid.spacing;
-        let (first, w) = (0..g.shape[axis])
-            .map(|t| {
-                let (i0, f) = grid.support(o + t as f64 * step, axis);
-                (i0, bspline_weights(f))
-            })
-            .unzip();
+        let (first, w) = (0..g.shape[axis]).map(|t| grid.weights(o + t as f64 * step, axis)).unzip();
         Self { first, w }
     }
 }
