@@ -2,7 +2,7 @@
 """Side-by-side validation harness: atlasmorph vs elastix (issue 9). Run it through compare.sh.
 
     compare.py --bin ATLASMORPH [--valdir VALDIR] [--out OUT] [--cases a,b] [--skip-elastix]
-               [--no-real] [--tongue-only]
+               [--no-real] [--reuse-atlasmorph] [--elastix-variant defaults,masked,...]
 
 For every tongue case in VALDIR/cases/<name>/ (layout in README.md) and the two real pairs ("lung",
 "brain", from ../shared/data), one after the other in this one run: `atlasmorph register`, then
@@ -25,6 +25,8 @@ ROOT = os.path.dirname(os.path.dirname(HERE))
 SHARED = os.environ.get("VALIDATION_SHARED_DATA", os.path.join(os.path.dirname(ROOT), "shared", "data"))
 PEER = os.path.join(HERE, "elastix_peer.py")
 REAL = ("lung", "brain")
+sys.path.insert(0, HERE)
+from elastix_peer import VARIANTS  # noqa: E402 - the peer's variants (it imports ITK lazily)
 
 
 def fail(msg, code=2):
@@ -256,10 +258,16 @@ def inputs_stamp(case, extra=""):
     return h.hexdigest()
 
 
-def run_elastix(case, stage_case, stage_atlas, out, skip):
-    """elastix_peer.py in a fresh process (its own wall time is recorded too); cached per case."""
+def peer_key(variant):
+    """Tool key (results.json, table row, output folder OUT/<case>/<key>/) of an elastix peer variant."""
+    return "elastix" if variant == "defaults" else f"elastix-{variant}"
+
+
+def run_elastix(case, stage_case, stage_atlas, out, skip, variant="defaults"):
+    """elastix_peer.py in a fresh process (its own wall time is recorded too); cached per case and
+    variant (the variant is part of the inputs' stamp)."""
     stamp = inputs_stamp(case, os.environ.get("ELASTIX_FINAL_GRID_MM", "20") + "|"
-                         + os.environ.get("ELASTIX_NO_BENDING_ENERGY", ""))
+                         + os.environ.get("ELASTIX_NO_BENDING_ENERGY", "") + "|variant=" + variant)
     stamp_path = os.path.join(out, "inputs.sha256")
     cached = os.path.isfile(os.path.join(out, "elastix.json")) and os.path.isfile(stamp_path)
     if cached:
@@ -267,17 +275,18 @@ def run_elastix(case, stage_case, stage_atlas, out, skip):
             cached = f.read().strip() == stamp
     if skip:
         if not cached:
-            log("  --skip-elastix: no cached elastix result for these inputs: n/a")
+            log(f"  --skip-elastix: no cached {peer_key(variant)} result for these inputs: n/a")
             return None
-        log("  elastix: cached result reused")
+        log(f"  {peer_key(variant)}: cached result reused")
     else:
         if os.path.isdir(out):
             shutil.rmtree(out)
         os.makedirs(out)
-        log("  elastix (default affine + B-spline) ...")
-        wall, rc = run([sys.executable, PEER, stage_case, stage_atlas, out], os.path.join(out, "..", "elastix.log"))
+        log(f"  {peer_key(variant)} ({VARIANTS[variant]}) ...")
+        log_path = os.path.join(out, "..", f"{peer_key(variant)}.log")
+        wall, rc = run([sys.executable, PEER, stage_case, stage_atlas, out, "--variant", variant], log_path)
         if rc != 0:
-            log(f"  elastix failed ({rc}): {last_line(os.path.join(out, '..', 'elastix.log'))}")
+            log(f"  {peer_key(variant)} failed ({rc}): {last_line(log_path)}")
             return None
         with open(os.path.join(out, "elastix.json")) as f:
             s = json.load(f)
@@ -288,7 +297,7 @@ def run_elastix(case, stage_case, stage_atlas, out, skip):
             f.write(stamp)
     with open(os.path.join(out, "elastix.json")) as f:
         s = json.load(f)
-    log(f"  elastix: {s['registration_s']:.2f} s registration (process {s.get('process_wall_s', float('nan')):.1f} s)")
+    log(f"  {peer_key(variant)}: {s['registration_s']:.2f} s registration (process {s.get('process_wall_s', float('nan')):.1f} s)")
     return s
 
 
@@ -448,13 +457,15 @@ def score_common(tool_dir, subject_img, case):
     return r, disp
 
 
-def score_case(case, am_dir, ex_dir, am, ex, binary, repair_ok):
+def score_case(case, runs, binary, repair_ok):
+    """runs: (tool key, output folder, run info or None): "atlasmorph" first, then the peer variants."""
     import numpy as np
     import SimpleITK as sitk
 
     subject_img = sitk.ReadImage(case["subject"])
-    res = {"name": case["name"], "kind": case["kind"], "meta": case.get("meta", {})}
-    for tool, d, run_info in (("atlasmorph", am_dir, am), ("elastix", ex_dir, ex)):
+    res = {"name": case["name"], "kind": case["kind"], "meta": case.get("meta", {}),
+           "tools": [k for k, _, _ in runs]}
+    for tool, d, run_info in runs:
         if run_info is None:
             res[tool] = None
             continue
@@ -472,6 +483,7 @@ def score_case(case, am_dir, ex_dir, am, ex, binary, repair_ok):
             r["jacobian_own"] = reg.get("jacobian")
             r["timings"] = reg.get("timings")
         else:
+            r["variant"] = run_info.get("variant", "defaults")
             r["wall_s"] = run_info["registration_s"]
             r["process_wall_s"] = run_info.get("process_wall_s")
             r["dense_field_error_mm"] = run_info.get("dense_field_error_mm")
@@ -482,14 +494,18 @@ def score_case(case, am_dir, ex_dir, am, ex, binary, repair_ok):
                 repair_irregular(binary, mesh_path, os.path.join(d, "mesh_repaired.vtk"), lp) if repair_ok else None
             )
         if case["kind"] == "tongue":
-            r["node_rms_mm"], r["node_max_mm"] = node_errors(nodes, read_points_csv(case["truth"]))
+            truth = read_points_csv(case["truth"])
+            r["node_rms_mm"], r["node_max_mm"] = node_errors(nodes, truth)
+            aff = os.path.join(d, "nodes_affine.csv")
+            if tool != "atlasmorph" and os.path.isfile(aff):  # the affine stage alone (exact inverse)
+                r["affine_node_rms_mm"], r["affine_node_max_mm"] = node_errors(read_points_csv(aff), truth)
         elif case["kind"] == "lung":
             fixed, moving = case["fixed_landmarks"], case["moving_landmarks"]
             fwd = transform_points(disp, fixed)  # T(f) from the written field, as tests/lung.rs compares
             r["landmark_error_mm"] = float(np.linalg.norm(fwd - moving, axis=1).mean())
             inv = nodes[0::4]  # T⁻¹(m): the exact inverse, in the subject (fixed) frame
             r["landmark_error_inverse_mm"] = float(np.linalg.norm(inv - fixed, axis=1).mean())
-            if tool == "elastix":
+            if tool != "atlasmorph":
                 exact = read_points_csv(os.path.join(d, "fixed_points_T.csv"))
                 r["landmark_error_exact_T_mm"] = float(np.linalg.norm(exact - moving, axis=1).mean())
             r["landmark_error_identity_mm"] = float(np.linalg.norm(fixed - moving, axis=1).mean())
@@ -500,8 +516,12 @@ def score_case(case, am_dir, ex_dir, am, ex, binary, repair_ok):
             r["wm_dice"] = dice(w == 2, subj == 2)
             r["mean_dice"] = (r["gm_dice"] + r["wm_dice"]) / 2
         res[tool] = r
-    a, e = res.get("atlasmorph"), res.get("elastix")
-    res["time_ratio_elastix_over_atlasmorph"] = e["wall_s"] / a["wall_s"] if a and e else None
+    a = res.get("atlasmorph")
+    res["time_ratio_over_atlasmorph"] = {
+        k: (res[k]["wall_s"] / a["wall_s"] if a and res.get(k) else None) for k in res["tools"] if k != "atlasmorph"
+    }
+    # (kept for the default peer's readers)
+    res["time_ratio_elastix_over_atlasmorph"] = res["time_ratio_over_atlasmorph"].get("elastix")
     return res
 
 
@@ -545,16 +565,16 @@ def tables(results):
     tongue = [r for r in results if r["kind"] == "tongue"]
     if tongue:
         out.append("| case | tool | node RMS / max (mm) | mask Dice | irregular before / after repair "
-                   "| voxels det ∇T ≤ 0 | dense_field_error (mm) | wall (s) | elastix / atlasmorph |")
+                   "| voxels det ∇T ≤ 0 | dense_field_error (mm) | wall (s) | peer / atlasmorph |")
         out.append("|---|---|---|---|---|---|---|---|---|")
         for r in tongue:
-            for tool in ("atlasmorph", "elastix"):
+            for tool in r["tools"]:
                 t = r.get(tool)
                 label = case_label(r) if tool == "atlasmorph" else ""
                 if t is None:
                     out.append(f"| {label} | {tool} | n/a | n/a | n/a | n/a | n/a | n/a | |")
                     continue
-                ratio = f(r["time_ratio_elastix_over_atlasmorph"]) if tool == "atlasmorph" else ""
+                ratio = "" if tool == "atlasmorph" else f(r["time_ratio_over_atlasmorph"].get(tool))
                 out.append(
                     f"| {label} | {tool} | {f(t['node_rms_mm'])} / {f(t['node_max_mm'])} | {f(t.get('dice'), '{:.4f}')} "
                     f"| {f(t['irregular_before'], '{}')} / {f(t['irregular_after'], '{}')} | {det_str(t)} "
@@ -564,38 +584,43 @@ def tables(results):
     for r in results:
         if r["kind"] == "lung":
             out.append("| lung CT pair | landmark error, mean of 10 (mm) | inverse: \\|T⁻¹(m) − f\\| (mm) | lung Dice "
-                       "| voxels det ∇T ≤ 0 | dense_field_error (mm) | wall (s) | elastix / atlasmorph |")
+                       "| voxels det ∇T ≤ 0 | dense_field_error (mm) | wall (s) | peer / atlasmorph |")
             out.append("|---|---|---|---|---|---|---|---|")
-            for tool in ("atlasmorph", "elastix"):
+            for tool in r["tools"]:
                 t = r.get(tool)
                 if t is None:
                     out.append(f"| {tool} | n/a | n/a | n/a | n/a | n/a | n/a | |")
                     continue
-                ratio = f(r["time_ratio_elastix_over_atlasmorph"]) if tool == "atlasmorph" else ""
+                ratio = "" if tool == "atlasmorph" else f(r["time_ratio_over_atlasmorph"].get(tool))
                 out.append(
                     f"| {tool} | {f(t['landmark_error_mm'])} | {f(t['landmark_error_inverse_mm'])} "
                     f"| {f(t.get('dice'), '{:.4f}')} | {det_str(t)} | {f(t['dense_field_error_mm'], '{:.2g}')} "
                     f"| {f(t['wall_s'])} | {ratio} |"
                 )
-            ident = (r.get("atlasmorph") or r.get("elastix") or {}).get("landmark_error_identity_mm")
+            ident = next((r[k]["landmark_error_identity_mm"] for k in r["tools"] if r.get(k)), None)
             out.append(f"\nLung landmarks before registration: {f(ident)} mm. Landmark error = mean |T(f) − m| "
                        "with T(f) = f + u(f), u trilinear in each tool's written displacement.\n")
         if r["kind"] == "brain":
             out.append("| brain MRI pair | GM Dice | WM Dice | mean | voxels det ∇T ≤ 0 | dense_field_error (mm) "
-                       "| wall (s) | elastix / atlasmorph |")
+                       "| wall (s) | peer / atlasmorph |")
             out.append("|---|---|---|---|---|---|---|---|")
-            for tool in ("atlasmorph", "elastix"):
+            for tool in r["tools"]:
                 t = r.get(tool)
                 if t is None:
                     out.append(f"| {tool} | n/a | n/a | n/a | n/a | n/a | n/a | |")
                     continue
-                ratio = f(r["time_ratio_elastix_over_atlasmorph"]) if tool == "atlasmorph" else ""
+                ratio = "" if tool == "atlasmorph" else f(r["time_ratio_over_atlasmorph"].get(tool))
                 out.append(
                     f"| {tool} | {f(t['gm_dice'], '{:.3f}')} | {f(t['wm_dice'], '{:.3f}')} "
                     f"| {f(t['mean_dice'], '{:.3f}')} | {det_str(t)} | {f(t['dense_field_error_mm'], '{:.2g}')} "
                     f"| {f(t['wall_s'])} | {ratio} |"
                 )
             out.append("")
+    peers = []
+    for r in results:
+        peers += [k for k in r["tools"] if k != "atlasmorph" and k not in peers]
+    out.append("Peers: " + "; ".join(f"`{peer_key(v)}` = {VARIANTS[v]}" for v in VARIANTS if peer_key(v) in peers)
+               + ". Wall of a peer = its registration call alone.")
     return "\n".join(out)
 
 
@@ -633,7 +658,14 @@ def main():
     ap.add_argument("--no-real", action="store_true", help="skip the lung and brain pairs")
     ap.add_argument("--reuse-atlasmorph", action="store_true",
                     help="reuse the atlasmorph results already in OUT (for re-running elastix alone)")
+    ap.add_argument("--elastix-variant", default="defaults",
+                    help="comma-separated elastix peer variants, one table row each: " + ", ".join(VARIANTS)
+                    + " (default: defaults)")
     args = ap.parse_args()
+    variants = [v.strip() for v in args.elastix_variant.split(",") if v.strip()]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad or not variants:
+        fail(f"unknown elastix variant(s): {', '.join(bad) or '(none)'} (have: {', '.join(VARIANTS)})")
 
     if not (os.path.isfile(args.bin) and os.access(args.bin, os.X_OK)):
         fail(f"atlasmorph binary not found or not executable: {args.bin}")
@@ -675,8 +707,11 @@ def main():
                 f.write('{"roi_margin_mm": null}\n')
             extra += ["--params", whole]
         am = run_atlasmorph(args.bin, c, os.path.join(d, "atlasmorph"), preset, extra, args.reuse_atlasmorph)
-        ex = run_elastix(c, c["stage_case"], c["stage_atlas"], os.path.join(d, "elastix"), args.skip_elastix)
-        r = score_case(c, os.path.join(d, "atlasmorph"), os.path.join(d, "elastix"), am, ex, args.bin, repair_ok)
+        runs = [("atlasmorph", os.path.join(d, "atlasmorph"), am)]
+        for v in variants:
+            out = os.path.join(d, peer_key(v))
+            runs.append((peer_key(v), out, run_elastix(c, c["stage_case"], c["stage_atlas"], out, args.skip_elastix, v)))
+        r = score_case(c, runs, args.bin, repair_ok)
         results.append(r)
     md = tables(results)
     v = versions(args.bin)

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """elastix peer of `atlasmorph register` (validation harness, issue 9).
 
-    elastix_peer.py CASE_DIR ATLAS_DIR OUT_DIR
+    elastix_peer.py CASE_DIR ATLAS_DIR OUT_DIR [--variant defaults|masked|masked-init]
 
 CASE_DIR holds subject.nii.gz (+ subject_mask.nii.gz), ATLAS_DIR atlas_image.nii.gz, atlas_mesh.vtk
 (legacy VTK, LPS mm) and optionally atlas_mask.nii.gz. All world coordinates are LPS mm (ITK).
@@ -15,7 +15,12 @@ What it does, with itk-elastix's Python API:
     ELASTIX_FINAL_GRID_MM overrides it). WriteResultImage = false in both maps, so that the timed
     call is the registration alone (no result-image resampling); CheckNumberOfSamples = false (the
     subjects' fields of view are far larger than the atlas: see below); nothing else is changed.
-    No masks.
+    No masks (variant "defaults", the default).
+  * --variant masked: the same maps plus a moving mask equal to the region atlasmorph's non-rigid
+    stages use: the atlas mesh's LPS bounding box widened by ROI_MARGIN_MM (20, atlasmorph's tongue
+    preset), rasterised on the atlas image grid (voxel centres inside the box), used by both maps,
+    ErodeMask false. --variant masked-init: masked, plus AutomaticTransformInitialization true
+    (GeometricalCenter) in the affine map. The variant is in elastix.json.
     ELASTIX_NO_BENDING_ENERGY=1 drops the default B-spline map's bending-energy term (MI alone).
   * the registration call alone is timed (time.perf_counter) -> elastix.json "registration_s".
   * T (subject -> atlas, elastix's combined transform, evaluated exactly with TransformPoint) is
@@ -27,7 +32,9 @@ What it does, with itk-elastix's Python API:
     warped_atlas_mask.nii.gz (transformix, FinalBSplineInterpolationOrder 0 = nearest neighbour,
     on the subject grid), displacement.nii.gz (transformix ComputeDeformationField: u with
     T(x) = x + u(x), LPS components, float32 vector image as ITK writes it),
-    TransformParameters.{0,1}.txt, elastix.json (figures).
+    TransformParameters.{0,1}.txt, elastix.json (figures), nodes_affine.csv (the nodes through the
+    exact inverse of the affine stage alone: where the affine stage left them), moving_mask.nii.gz
+    (masked variants).
   * optional CASE_DIR/fixed_points.csv (x,y,z LPS mm): T applied exactly -> fixed_points_T.csv
     (used by the lung pair's landmark error).
 """
@@ -106,6 +113,60 @@ def affine_of(pmap):
     return np.array(p[:9]).reshape(3, 3), c, np.array(p[9:12])
 
 
+# Peer variants (label -> what differs from the default maps). "defaults" is the issue's peer.
+VARIANTS = {
+    "defaults": "default affine + B-spline maps, no masks",
+    "masked": "default maps + moving mask (atlas mesh box + 20 mm), ErodeMask false",
+    "masked-init": "default maps + moving mask (atlas mesh box + 20 mm), ErodeMask false, "
+    "AutomaticTransformInitialization true (GeometricalCenter) in the affine map",
+}
+# atlasmorph's tongue preset: the non-rigid stages run on the mesh's bounding box widened by this.
+ROI_MARGIN_MM = 20.0
+
+
+def box_mask(shape_kji, origin, spacing, direction, lo, hi):
+    """uint8 array (k, j, i): 1 where the voxel centre's world point (LPS mm) is inside [lo, hi]."""
+    import numpy as np
+
+    D = np.asarray(direction, dtype=float).reshape(3, 3)
+    out = np.empty(shape_kji, dtype=np.uint8)
+    j, i = np.meshgrid(np.arange(shape_kji[1]), np.arange(shape_kji[2]), indexing="ij")
+    for k in range(shape_kji[0]):  # one slice at a time (the atlas has millions of voxels)
+        idx = np.stack([i, j, np.full_like(i, k)], -1).astype(float) * np.asarray(spacing, dtype=float)
+        x = np.asarray(origin, dtype=float) + idx @ D.T
+        out[k] = np.all((x >= lo) & (x <= hi), axis=-1)
+    return out
+
+
+def grid_points(size, origin, spacing, direction, stride=1):
+    """World points (LPS mm, rows) of every stride-th voxel centre along each axis of a grid."""
+    import numpy as np
+
+    grids = np.meshgrid(*[np.arange(0, n, stride) for n in size], indexing="ij")
+    idx = np.stack([g.ravel() for g in grids], -1).astype(float)
+    return np.asarray(origin, dtype=float) + (idx * np.asarray(spacing, dtype=float)) @ np.asarray(direction).T
+
+
+def affine_overlap(fixed, moving, A, c, t, roi_box, stride=4):
+    """Share of the fixed image's voxel centres (every stride-th) that the affine stage's
+    T_A(x) = A (x - c) + c + t maps into the atlas image buffer, and into the region of interest
+    box: at most these shares of elastix's random fixed samples can count (without / with the
+    moving mask) once the affine has converged."""
+    import itk
+    import numpy as np
+
+    x = grid_points([int(v) for v in fixed.GetLargestPossibleRegion().GetSize()], list(fixed.GetOrigin()),
+                    list(fixed.GetSpacing()), itk.array_from_matrix(fixed.GetDirection()), stride)
+    y = (x - c) @ A.T + c + t
+    Dm = itk.array_from_matrix(moving.GetDirection())
+    q = ((y - np.asarray(moving.GetOrigin())) @ Dm) / np.asarray(moving.GetSpacing())  # continuous index
+    n = np.asarray([int(v) for v in moving.GetLargestPossibleRegion().GetSize()])
+    r = {"fixed_fraction_in_atlas": float(np.all((q >= 0) & (q <= n - 1), axis=1).mean())}
+    lo, hi = roi_box
+    r["fixed_fraction_in_roi"] = float(np.all((y >= lo) & (y <= hi), axis=1).mean())
+    return r
+
+
 def invert_points(T, A, c, t, ys, tol=1e-4, fixed_point_steps=60, newton_steps=30):
     """x with T(x) = y for every row y of ys (T exact via TransformPoint). Returns
     (xs, residuals, iterations used at most, number of points that needed Newton)."""
@@ -141,10 +202,22 @@ def invert_points(T, A, c, t, ys, tol=1e-4, fixed_point_steps=60, newton_steps=3
 
 
 def main(argv):
-    if len(argv) != 4 or argv[1] in ("-h", "--help"):
-        print(__doc__.split("\n\n")[1] if len(argv) > 1 and argv[1] in ("-h", "--help") else "", end="")
-        fail("usage: elastix_peer.py CASE_DIR ATLAS_DIR OUT_DIR")
-    case_dir, atlas_dir, out_dir = argv[1:4]
+    usage = "usage: elastix_peer.py CASE_DIR ATLAS_DIR OUT_DIR [--variant " + "|".join(VARIANTS) + "]"
+    if len(argv) > 1 and argv[1] in ("-h", "--help"):
+        print(__doc__.split("\n\n")[1], end="")
+        fail(usage)
+    args, variant = list(argv[1:]), "defaults"
+    if "--variant" in args:
+        n = args.index("--variant")
+        if n + 1 >= len(args):
+            fail(usage)
+        variant = args[n + 1]
+        del args[n : n + 2]
+    if len(args) != 3:
+        fail(usage)
+    if variant not in VARIANTS:
+        fail(f"unknown variant {variant!r} (have: {', '.join(VARIANTS)})")
+    case_dir, atlas_dir, out_dir = args
     need = {
         "subject": os.path.join(case_dir, "subject.nii.gz"),
         "atlas image": os.path.join(atlas_dir, "atlas_image.nii.gz"),
@@ -192,10 +265,32 @@ def main(argv):
         pm_bspline["Registration"] = ["MultiResolutionRegistration"]
         for k in ("Metric0Weight", "Metric1Weight"):
             pm_bspline.erase(k) if hasattr(pm_bspline, "erase") else pm_bspline.pop(k, None)
+    masked = variant in ("masked", "masked-init")
+    if masked:
+        for pm in (pm_affine, pm_bspline):
+            pm["ErodeMask"] = ["false"]
+    if variant == "masked-init":
+        pm_affine["AutomaticTransformInitialization"] = ["true"]
     po.AddParameterMap(pm_affine)
     po.AddParameterMap(pm_bspline)
 
     reg = itk.ElastixRegistrationMethod.New(fixed, moving)
+    roi = None
+    # atlasmorph's region: the mesh's bounding box (LPS mm) widened by the margin, in the atlas frame.
+    lo = np.asarray(mesh.points, dtype=float).min(axis=0) - ROI_MARGIN_MM
+    hi = np.asarray(mesh.points, dtype=float).max(axis=0) + ROI_MARGIN_MM
+    if masked:
+        shape_kji = tuple(int(v) for v in reversed(moving.GetLargestPossibleRegion().GetSize()))
+        mm = box_mask(shape_kji, list(moving.GetOrigin()), list(moving.GetSpacing()),
+                      itk.array_from_matrix(moving.GetDirection()), lo, hi)
+        if not mm.any():
+            fail("the atlas mesh's box does not meet the atlas image", 1)
+        mask_img = itk.image_from_array(mm)
+        mask_img.CopyInformation(moving)
+        itk.imwrite(mask_img, os.path.join(out_dir, "moving_mask.nii.gz"), compression=True)
+        reg.SetMovingMask(mask_img)
+        roi = {"lo_mm": lo.tolist(), "hi_mm": hi.tolist(), "margin_mm": ROI_MARGIN_MM,
+               "voxels": int(mm.sum()), "fraction_of_atlas": float(mm.mean())}
     reg.SetParameterObject(po)
     reg.SetLogToConsole(False)
     reg.SetLogToFile(True)
@@ -210,6 +305,7 @@ def main(argv):
     tpo = reg.GetTransformParameterObject()  # elastix wrote TransformParameters.{0,1}.txt into out_dir
     T = reg.GetCombinationTransform()
     A, c, t = affine_of(tpo.GetParameterMap(0))
+    overlap = affine_overlap(fixed, moving, A, c, t, (lo, hi))
 
     # Mesh nodes through the exact inverse.
     t1 = time.perf_counter()
@@ -226,6 +322,8 @@ def main(argv):
             except Exception:  # noqa: BLE001 - data arrays meshio cannot write: keep points + cells
                 meshio.write(mesh_out, meshio.Mesh(xs, mesh.cells), file_format="vtk", binary=False)
     write_csv_points(os.path.join(out_dir, "nodes.csv"), xs)
+    # Where the affine stage alone left the nodes (its exact inverse): the affine's share of the error.
+    write_csv_points(os.path.join(out_dir, "nodes_affine.csv"), (ys - c - t) @ np.linalg.inv(A).T + c)
 
     # Dense outputs on the subject grid (transformix).
     t2 = time.perf_counter()
@@ -283,9 +381,15 @@ def main(argv):
         "tool": "elastix",
         "itk_elastix_version": pkg_version("itk-elastix"),
         "itk_version": pkg_version("itk"),
+        "variant": variant,
+        "variant_description": VARIANTS[variant],
         "parameter_maps": "GetDefaultParameterMap('affine'), GetDefaultParameterMap('bspline', 4, "
         f"{final_grid:g}); WriteResultImage false, CheckNumberOfSamples false"
+        + ("; moving mask, ErodeMask false" if masked else "")
+        + ("; AutomaticTransformInitialization true (affine)" if variant == "masked-init" else "")
         + ("; B-spline metric: Mattes MI only (no bending energy)" if mi_only else ""),
+        "moving_mask": roi,
+        "affine_overlap": overlap,
         "bending_energy_penalty": not mi_only,
         "final_grid_spacing_mm": final_grid,
         "registration_s": registration_s,

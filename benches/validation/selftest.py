@@ -9,6 +9,7 @@
 * the nearest-neighbour warp with a displacement field follows T(x) = x + u(x);
 * the peer's POINTS replacement keeps cells and data arrays byte for byte;
 * the inversion used by the peer on a known smooth transform;
+* the masked peer's region box rasterised on an oblique grid (voxel centres inside the LPS box);
 * the landmark tetrahedra are positively oriented.
 """
 
@@ -117,7 +118,16 @@ def main():
     check("inverse at 200 points", res.max() < 1e-4 and np.abs(back - ys).max() < 1e-4,
           f"worst {res.max():.1e} mm, {it} iterations, {nn} by Newton")
 
-    print(f"{8 - len(failures)} passed, {len(failures)} failed")
+    # the masked peer's moving mask: voxel centres inside an LPS box, on the oblique grid above
+    lo, hi = np.array([6.0, -8.0, 3.0]), np.array([14.0, 4.0, 18.0])
+    m = P.box_mask(X.shape[:3], org, sp, D, lo, hi)
+    brute = np.all((X >= lo) & (X <= hi), axis=-1)
+    pts = P.grid_points(list(X.shape[:3])[::-1], org, sp, D)  # (i, j, k) order, i slowest
+    check("region box rasterised on an oblique grid", m.dtype == np.uint8 and 0 < m.sum() < m.size
+          and np.array_equal(m.astype(bool), brute)
+          and np.allclose(np.sort(pts, axis=0), np.sort(X.reshape(-1, 3), axis=0)), f"{int(m.sum())} of {m.size} voxels")
+
+    print(f"{9 - len(failures)} passed, {len(failures)} failed")
     sys.exit(1 if failures else 0)
 
 
