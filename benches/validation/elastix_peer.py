@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """elastix peer of `atlasmorph register` (validation harness, issue 9).
 
-    elastix_peer.py CASE_DIR ATLAS_DIR OUT_DIR [--variant defaults|masked|masked-init]
+    elastix_peer.py CASE_DIR ATLAS_DIR OUT_DIR [--variant defaults|masked|masked-init|roi]
 
 CASE_DIR holds subject.nii.gz (+ subject_mask.nii.gz), ATLAS_DIR atlas_image.nii.gz, atlas_mesh.vtk
 (legacy VTK, LPS mm) and optionally atlas_mask.nii.gz. All world coordinates are LPS mm (ITK).
@@ -20,7 +20,10 @@ What it does, with itk-elastix's Python API:
     stages use: the atlas mesh's LPS bounding box widened by ROI_MARGIN_MM (20, atlasmorph's tongue
     preset), rasterised on the atlas image grid (voxel centres inside the box), used by both maps,
     ErodeMask false. --variant masked-init: masked, plus AutomaticTransformInitialization true
-    (GeometricalCenter) in the affine map. The variant is in elastix.json.
+    (GeometricalCenter) in the affine map. --variant roi: masked, plus a fixed mask: a first call
+    (the affine map alone, moving mask) places the region in the subject, and the subject's index
+    box covering its preimage (as atlasmorph crops the subject) is the fixed mask of the main call
+    (both maps); registration_s is the sum of both calls. The variant is in elastix.json.
     ELASTIX_NO_BENDING_ENERGY=1 drops the default B-spline map's bending-energy term (MI alone).
   * the registration call alone is timed (time.perf_counter) -> elastix.json "registration_s".
   * T (subject -> atlas, elastix's combined transform, evaluated exactly with TransformPoint) is
@@ -119,6 +122,8 @@ VARIANTS = {
     "masked": "default maps + moving mask (atlas mesh box + 20 mm), ErodeMask false",
     "masked-init": "default maps + moving mask (atlas mesh box + 20 mm), ErodeMask false, "
     "AutomaticTransformInitialization true (GeometricalCenter) in the affine map",
+    "roi": "masked, plus a fixed mask: the subject box that a first masked affine-only call maps onto "
+    "the region (atlasmorph's crop); two calls, both timed",
 }
 # atlasmorph's tongue preset: the non-rigid stages run on the mesh's bounding box widened by this.
 ROI_MARGIN_MM = 20.0
@@ -165,6 +170,24 @@ def affine_overlap(fixed, moving, A, c, t, roi_box, stride=4):
     lo, hi = roi_box
     r["fixed_fraction_in_roi"] = float(np.all((y >= lo) & (y <= hi), axis=1).mean())
     return r
+
+
+def subject_box_mask(fixed, A, c, t, lo, hi):
+    """uint8 array (k, j, i) on the fixed grid: the index box covering the preimage of the atlas box
+    [lo, hi] under T_A(x) = A (x - c) + c + t, as atlasmorph crops the subject (crop_to_region)."""
+    import itk
+    import numpy as np
+
+    corners = np.array([[(lo, hi)[(n >> a) & 1][a] for a in range(3)] for n in range(8)])
+    x = (corners - c - t) @ np.linalg.inv(A).T + c
+    D = itk.array_from_matrix(fixed.GetDirection())
+    q = ((x - np.asarray(fixed.GetOrigin())) @ D) / np.asarray(fixed.GetSpacing())
+    size = np.array([int(v) for v in fixed.GetLargestPossibleRegion().GetSize()])
+    a = np.clip(np.floor(q.min(axis=0)), 0, size - 1).astype(int)
+    b = np.clip(np.ceil(q.max(axis=0)), 0, size - 1).astype(int)
+    m = np.zeros(tuple(size[::-1]), dtype=np.uint8)
+    m[a[2] : b[2] + 1, a[1] : b[1] + 1, a[0] : b[0] + 1] = 1
+    return m
 
 
 def invert_points(T, A, c, t, ys, tol=1e-4, fixed_point_steps=60, newton_steps=30):
@@ -265,7 +288,7 @@ def main(argv):
         pm_bspline["Registration"] = ["MultiResolutionRegistration"]
         for k in ("Metric0Weight", "Metric1Weight"):
             pm_bspline.erase(k) if hasattr(pm_bspline, "erase") else pm_bspline.pop(k, None)
-    masked = variant in ("masked", "masked-init")
+    masked = variant in ("masked", "masked-init", "roi")
     if masked:
         for pm in (pm_affine, pm_bspline):
             pm["ErodeMask"] = ["false"]
@@ -291,6 +314,35 @@ def main(argv):
         reg.SetMovingMask(mask_img)
         roi = {"lo_mm": lo.tolist(), "hi_mm": hi.tolist(), "margin_mm": ROI_MARGIN_MM,
                "voxels": int(mm.sum()), "fraction_of_atlas": float(mm.mean())}
+    first_call_s = 0.0
+    if variant == "roi":
+        # A first call, the affine map alone with the moving mask, places the region in the subject;
+        # the subject box covering it becomes the fixed mask of the main call (both maps).
+        pre_dir = os.path.join(out_dir, "roi_affine")
+        os.makedirs(pre_dir, exist_ok=True)
+        po0 = itk.ParameterObject.New()
+        po0.AddParameterMap(pm_affine)
+        reg0 = itk.ElastixRegistrationMethod.New(fixed, moving)
+        reg0.SetMovingMask(mask_img)
+        reg0.SetParameterObject(po0)
+        reg0.SetLogToConsole(False)
+        reg0.SetLogToFile(True)
+        reg0.SetOutputDirectory(pre_dir)
+        t0 = time.perf_counter()
+        try:
+            reg0.UpdateLargestPossibleRegion()
+        except Exception as e:  # noqa: BLE001
+            fail(f"elastix (first, affine call) failed (see {pre_dir}/elastix.log): {str(e).strip().splitlines()[-1]}", 1)
+        first_call_s = time.perf_counter() - t0
+        A0, c0, t0_ = affine_of(reg0.GetTransformParameterObject().GetParameterMap(0))
+        fm = subject_box_mask(fixed, A0, c0, t0_, lo, hi)
+        fmask_img = itk.image_from_array(fm)
+        fmask_img.CopyInformation(fixed)
+        itk.imwrite(fmask_img, os.path.join(out_dir, "fixed_mask.nii.gz"), compression=True)
+        reg.SetFixedMask(fmask_img)
+        roi["fixed_mask_voxels"] = int(fm.sum())
+        roi["fixed_mask_fraction_of_subject"] = float(fm.mean())
+        roi["first_call_s"] = first_call_s
     reg.SetParameterObject(po)
     reg.SetLogToConsole(False)
     reg.SetLogToFile(True)
@@ -300,7 +352,7 @@ def main(argv):
         reg.UpdateLargestPossibleRegion()
     except Exception as e:  # noqa: BLE001
         fail(f"elastix failed (see {out_dir}/elastix.log): {str(e).strip().splitlines()[-1]}", 1)
-    registration_s = time.perf_counter() - t0
+    registration_s = time.perf_counter() - t0 + first_call_s
 
     tpo = reg.GetTransformParameterObject()  # elastix wrote TransformParameters.{0,1}.txt into out_dir
     T = reg.GetCombinationTransform()
@@ -387,6 +439,7 @@ def main(argv):
         f"{final_grid:g}); WriteResultImage false, CheckNumberOfSamples false"
         + ("; moving mask, ErodeMask false" if masked else "")
         + ("; AutomaticTransformInitialization true (affine)" if variant == "masked-init" else "")
+        + ("; fixed mask from a first masked affine call" if variant == "roi" else "")
         + ("; B-spline metric: Mattes MI only (no bending energy)" if mi_only else ""),
         "moving_mask": roi,
         "affine_overlap": overlap,

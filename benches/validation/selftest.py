@@ -10,6 +10,7 @@
 * the peer's POINTS replacement keeps cells and data arrays byte for byte;
 * the inversion used by the peer on a known smooth transform;
 * the masked peer's region box rasterised on an oblique grid (voxel centres inside the LPS box);
+* the roi peer's fixed mask: an index box holding every subject voxel the affine maps into the region.
 * the landmark tetrahedra are positively oriented.
 """
 
@@ -127,7 +128,29 @@ def main():
           and np.array_equal(m.astype(bool), brute)
           and np.allclose(np.sort(pts, axis=0), np.sort(X.reshape(-1, 3), axis=0)), f"{int(m.sum())} of {m.size} voxels")
 
-    print(f"{9 - len(failures)} passed, {len(failures)} failed")
+    # the roi peer's fixed mask on an oblique 40^3 grid, a rotated and shifted affine
+    import itk
+
+    img = itk.image_from_array(np.zeros((40, 40, 40), np.float32))
+    img.SetSpacing([1.0, 1.5, 2.0])
+    img.SetOrigin([5.0, -3.0, 2.0])
+    img.SetDirection(itk.matrix_from_array(np.ascontiguousarray(D)))
+    th = np.deg2rad(12)
+    Aff = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1.05]])
+    cc, tt = np.array([20.0, 10.0, 30.0]), np.array([4.0, -2.0, 6.0])
+    lo, hi = np.array([10.0, -20.0, 20.0]), np.array([30.0, 5.0, 45.0])
+    fm = P.subject_box_mask(img, Aff, cc, tt, lo, hi)
+    Xg = P.grid_points([40, 40, 40], [5.0, -3.0, 2.0], [1.0, 1.5, 2.0], D).reshape(40, 40, 40, 3).transpose(2, 1, 0, 3)
+    Yg = (Xg - cc) @ Aff.T + cc + tt
+    inside = np.all((Yg >= lo) & (Yg <= hi), axis=-1)
+    ks, js, is_ = (np.flatnonzero(fm.any(axis=ax)) for ax in ((1, 2), (0, 2), (0, 1)))
+    box = np.zeros_like(fm)
+    box[ks[0] : ks[-1] + 1, js[0] : js[-1] + 1, is_[0] : is_[-1] + 1] = 1
+    check("roi fixed mask: a box holding every voxel mapped into the region",
+          inside.any() and fm[inside].all() and np.array_equal(fm, box) and fm.sum() < fm.size,
+          f"{int(inside.sum())} voxels map inside, mask {int(fm.sum())} of {fm.size}")
+
+    print(f"{10 - len(failures)} passed, {len(failures)} failed")
     sys.exit(1 if failures else 0)
 
 
