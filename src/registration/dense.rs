@@ -3,15 +3,20 @@
 //! Evaluating every elementary B-spline at every voxel costs `N_voxels × N_cycles × 64` taps — tens of
 //! seconds on a 512×512×72 subject. Instead the non-rigid part `N = E_1 ∘ … ∘ E_N` is evaluated
 //! **exactly** on a sub-lattice of the voxel grid (every `m`-th voxel along each axis, `m` voxels
-//! about half the finest control spacing, plus one lattice node before and two after the grid)
+//! about a quarter of the finest control spacing, [`LATTICE_FRACTION`], plus one lattice node before
+//! and two after the grid)
 //! and interpolated to the voxels with separable Catmull–Rom cubic convolution (exact at lattice
 //! nodes, third-order accurate in between: the field is a composition of cubic B-splines, smooth on
 //! the scale of the finest δ). The affine is applied exactly per voxel.
 //!
-//! The result is checked against the exact `T` at up to `checks` voxels spread over the grid; when the
-//! largest difference exceeds [`DENSE_TOLERANCE_MM`] the field is evaluated exactly at every voxel
-//! instead. So the written displacement is within the
-//! tolerance of the transform at every checked voxel, and the figure reported is the measured one.
+//! Each lattice cell's interpolation error is estimated from the lattice itself (the third differences
+//! of its taps, which bound the Catmull–Rom error to third order), and the cells whose estimate
+//! exceeds [`CELL_TOLERANCE_MM`] are evaluated exactly at every voxel (where a composition of grids
+//! ends the field is steep on the scale of the lattice). The result is then checked against the exact
+//! `T` at up to `checks` voxels spread over the grid; while the largest difference exceeds
+//! [`DENSE_TOLERANCE_MM`], the cells with the next-largest estimates follow ([`CELL_REFINEMENTS`]
+//! times), and then every voxel is evaluated exactly. So the written displacement is within the tolerance of
+//! the transform at every checked voxel, and the figure reported is the measured one.
 
 use rayon::prelude::*;
 
@@ -19,35 +24,137 @@ use super::transform::{DenseTransform, Transform};
 use crate::volume::Geometry;
 
 /// Largest accepted difference (mm) between the dense field and the exact transform at the checked
-/// voxels; beyond it every voxel is evaluated exactly.
+/// voxels; beyond it more cells, and at last every voxel, are evaluated exactly.
 pub const DENSE_TOLERANCE_MM: f64 = 0.005;
 
-/// Lattice spacing as a fraction of the finest control spacing. A whole-subject grid's kink (its
-/// constant extension) lies on the subject's border, and a region-of-interest grid decays smoothly
-/// beyond its support ([`super::ffd::Beyond`]), so the field is smooth inside the voxel grid;
-/// where the check still fails, every voxel is evaluated exactly.
-const LATTICE_FRACTION: f64 = 0.5;
+/// Lattice spacing as a fraction of the finest control spacing. On the 512×512×72 validation case
+/// (δ = 5 mm, decaying grids) δ/2 flagged 41 % of the cells and the spread checks still missed;
+/// δ/4 flagged 4 %, 17 % after one refinement, and passed. The composed field is smooth except where
+/// the grids end (kinks of clamped grids, steep falls of decaying ones); the cells there have large
+/// third differences and are evaluated exactly.
+const LATTICE_FRACTION: f64 = 0.25;
+
+/// A lattice cell is interpolated when its estimated error is within this (mm): half of
+/// [`DENSE_TOLERANCE_MM`], the rest left to the higher-order terms that the estimate omits.
+const CELL_TOLERANCE_MM: f64 = DENSE_TOLERANCE_MM / 2.0;
+
+/// When the spread checks still miss, the cell threshold is divided by this, at most
+/// [`CELL_REFINEMENTS`] times, before every voxel is evaluated exactly.
+const CELL_REFINEMENT_FACTOR: f64 = 4.0;
+const CELL_REFINEMENTS: usize = 3;
+
+/// Largest Catmull–Rom error per unit third difference of the taps, along one axis. Catmull–Rom
+/// reproduces quadratics; on `x³` (third difference 6) its error is `t(1 − t)(1 − 2t)`, largest at
+/// `t = (3 − √3)/6` where it is 0.0962.
+const CATMULL_ROM_CUBIC_ERROR: f64 = 0.0962 / 6.0;
+
+/// Largest sum of the absolute Catmull–Rom weights (at `t = ½`: 1/16 + 9/16 + 9/16 + 1/16): how much
+/// interpolating along the other axes can amplify one axis' error.
+const CATMULL_ROM_WEIGHT_SUM: f64 = 1.25;
 
 /// `T` on every voxel of `g` and the largest difference (mm) from the exact `T` at up to `checks`
 /// voxels spread over the grid.
 pub fn dense_transform(t: &Transform, g: &Geometry, checks: usize) -> (DenseTransform, f64) {
+    let (dense, report) = dense_with_report(t, g, checks);
+    (dense, report.error_mm)
+}
+
+/// How a dense field was made.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct DenseReport {
+    /// Largest difference (mm) from the exact transform at the checked voxels.
+    error_mm: f64,
+    /// Lattice cells, and how many of them were evaluated exactly at every voxel.
+    cells: usize,
+    exact_cells: usize,
+}
+
+fn dense_with_report(t: &Transform, g: &Geometry, checks: usize) -> (DenseTransform, DenseReport) {
     let finest = t.elementary.iter().map(|e| e.grid.spacing).fold(f64::INFINITY, f64::min);
     let stride = if finest.is_finite() {
         [0, 1, 2].map(|a| ((LATTICE_FRACTION * finest / g.spacing[a]).floor() as usize).max(1))
     } else {
         [1; 3]
     };
-    let dense = interpolated(t, g, stride);
-    let err = worst_difference(t, &dense, checks);
-    if err <= DENSE_TOLERANCE_MM || stride == [1; 3] {
-        return (dense, err);
+    let (mut dense, estimates) = interpolated(t, g, stride);
+    let cells = estimates.len();
+    // Cells whose estimate exceeds the threshold are evaluated exactly; when the spread checks still
+    // miss, the threshold is lowered and the next cells follow (the estimate orders the cells by
+    // their error, but its scale omits the higher-order terms).
+    let mut threshold = CELL_TOLERANCE_MM;
+    let mut exact_cells = exact_where_needed(t, &mut dense, stride, &estimates, threshold, f64::INFINITY);
+    let mut error_mm = worst_difference(t, &dense, checks);
+    for _ in 0..CELL_REFINEMENTS {
+        if error_mm <= DENSE_TOLERANCE_MM || stride == [1; 3] {
+            return (dense, DenseReport { error_mm, cells, exact_cells });
+        }
+        let lower = threshold / CELL_REFINEMENT_FACTOR;
+        exact_cells += exact_where_needed(t, &mut dense, stride, &estimates, lower, threshold);
+        threshold = lower;
+        error_mm = worst_difference(t, &dense, checks);
     }
-    // Detail the cubic cannot follow: finer lattices fail alike (as measured on kinked fields), so
-    // go straight to exact evaluation at every voxel (the rejected field freed first).
+    if error_mm <= DENSE_TOLERANCE_MM || stride == [1; 3] {
+        return (dense, DenseReport { error_mm, cells, exact_cells });
+    }
+    // The estimates missed detail that the spread checks found: evaluate every voxel exactly (the
+    // rejected field freed first).
     drop(dense);
     let exact = DenseTransform::new(t, g);
-    let err = worst_difference(t, &exact, checks);
-    (exact, err)
+    let error_mm = worst_difference(t, &exact, checks);
+    (exact, DenseReport { error_mm, cells, exact_cells: cells })
+}
+
+/// The exact `T(x) − x` (mm) at voxel `(i, j, k)`.
+#[inline]
+fn exact_at(t: &Transform, g: &Geometry, i: usize, j: usize, k: usize) -> [f32; 3] {
+    let x = g.index_to_world([i as f64, j as f64, k as f64]);
+    let y = t.apply(x);
+    [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32]
+}
+
+/// Every lattice cell (the voxels between lattice nodes, `m` per axis; index `ci + cx·(cj + cy·ck)`)
+/// whose error estimate lies in `(above, up_to]` is evaluated exactly at every voxel. Returns how
+/// many.
+fn exact_where_needed(
+    t: &Transform,
+    dense: &mut DenseTransform,
+    m: [usize; 3],
+    estimates: &[f32],
+    above: f64,
+    up_to: f64,
+) -> usize {
+    if estimates.is_empty() {
+        return 0;
+    }
+    let g = dense.geometry.clone();
+    let [nx, ny, nz] = g.shape;
+    let (cx, cy) = (nx.div_ceil(m[0]), ny.div_ceil(m[1]));
+    dense
+        .displacement
+        .par_chunks_mut(nx * ny * m[2])
+        .enumerate()
+        .map(|(ck, slab)| {
+            let (k0, k1) = (ck * m[2], ((ck + 1) * m[2]).min(nz));
+            let mut exact_cells = 0;
+            for cj in 0..cy {
+                let chosen = |ci: &usize| {
+                    let e = estimates[ci + cx * (cj + cy * ck)] as f64;
+                    e > above && e <= up_to
+                };
+                for ci in (0..cx).filter(chosen) {
+                    exact_cells += 1;
+                    for k in k0..k1 {
+                        for j in cj * m[1]..((cj + 1) * m[1]).min(ny) {
+                            for i in ci * m[0]..((ci + 1) * m[0]).min(nx) {
+                                slab[i + nx * (j + ny * (k - k0))] = exact_at(t, &g, i, j, k);
+                            }
+                        }
+                    }
+                }
+            }
+            exact_cells
+        })
+        .sum()
 }
 
 /// Catmull–Rom weights of the taps at −1, 0, 1, 2 for a local coordinate `t ∈ [0, 1)`.
@@ -89,11 +196,12 @@ impl LatticeAxis {
 }
 
 /// The non-rigid displacement exactly on a lattice of stride `m`, interpolated separably, then the
-/// affine applied exactly.
-fn interpolated(t: &Transform, g: &Geometry, m: [usize; 3]) -> DenseTransform {
+/// affine applied exactly; and each lattice cell's error estimate (mm, [`cell_estimates`]; none
+/// when every voxel was evaluated exactly).
+fn interpolated(t: &Transform, g: &Geometry, m: [usize; 3]) -> (DenseTransform, Vec<f32>) {
     let [nx, ny, nz] = g.shape;
     if m == [1; 3] || t.elementary.is_empty() {
-        return DenseTransform::new(t, g);
+        return (DenseTransform::new(t, g), Vec::new());
     }
     let ax = [0, 1, 2].map(|a| LatticeAxis::new(g.shape[a], m[a]));
     let [lx, ly, lz] = [ax[0].nodes, ax[1].nodes, ax[2].nodes];
@@ -108,6 +216,7 @@ fn interpolated(t: &Transform, g: &Geometry, m: [usize; 3]) -> DenseTransform {
             }
         }
     });
+    let estimates = cell_estimates(&lattice, &ax, g.shape);
     // Along i: lattice rows (b, c) → voxel rows.
     let mut rows = vec![[0f64; 3]; nx * ly * lz];
     rows.par_chunks_mut(nx).enumerate().for_each(|(bc, out)| {
@@ -132,7 +241,49 @@ fn interpolated(t: &Transform, g: &Geometry, m: [usize; 3]) -> DenseTransform {
             }
         }
     });
-    DenseTransform { geometry: g.clone(), displacement }
+    (DenseTransform { geometry: g.clone(), displacement }, estimates)
+}
+
+/// Per lattice cell (index `ci + cx·(cj + cy·ck)`), an estimate of its Catmull–Rom error (mm). Along an interpolated axis the error is at most
+/// [`CATMULL_ROM_CUBIC_ERROR`] times the third difference of the four taps (to third order), and
+/// the other axes' interpolation scales it by at most [`CATMULL_ROM_WEIGHT_SUM`] each; the estimate
+/// is the sum over the axes of the largest third difference among the cell's 4×4×4 taps.
+fn cell_estimates(lattice: &[[f64; 3]], ax: &[LatticeAxis; 3], shape: [usize; 3]) -> Vec<f32> {
+    let [lx, ly, _] = [ax[0].nodes, ax[1].nodes, ax[2].nodes];
+    let c = [0, 1, 2].map(|a| shape[a].div_ceil(ax[a].m));
+    let node = |p: [usize; 3]| lattice[p[0] + lx * (p[1] + ly * p[2])];
+    let interpolated_axes = ax.iter().filter(|a| a.m > 1).count() as i32;
+    let gain = CATMULL_ROM_CUBIC_ERROR * CATMULL_ROM_WEIGHT_SUM.powi(interpolated_axes - 1);
+    (0..c[0] * c[1] * c[2])
+        .into_par_iter()
+        .map(|cell| {
+            // Cell (ci, cj, ck) interpolates from storage nodes ci … ci + 3 along each axis.
+            let first = [cell % c[0], (cell / c[0]) % c[1], cell / (c[0] * c[1])];
+            let mut estimate = 0.0;
+            for a in (0..3).filter(|&a| ax[a].m > 1) {
+                let (b, d) = ((a + 1) % 3, (a + 2) % 3);
+                let mut worst = 0f64;
+                for q in 0..4 {
+                    for r in 0..4 {
+                        let at = |s: usize| {
+                            let mut p = first;
+                            p[a] += s;
+                            p[b] += q;
+                            p[d] += r;
+                            node(p)
+                        };
+                        let (f0, f1, f2, f3) = (at(0), at(1), at(2), at(3));
+                        for comp in 0..3 {
+                            let third = f3[comp] - 3.0 * f2[comp] + 3.0 * f1[comp] - f0[comp];
+                            worst = worst.max(third.abs());
+                        }
+                    }
+                }
+                estimate += gain * worst;
+            }
+            estimate as f32
+        })
+        .collect()
 }
 
 #[inline]
@@ -210,5 +361,48 @@ mod tests {
             let v: f64 = (0..4).map(|q| w[q] * f(q as f64 - 1.0)).sum();
             assert!((v - f(t)).abs() < 1e-12, "t {t}: {v} vs {}", f(t));
         }
+    }
+
+    #[test]
+    fn steep_edges_of_a_region_are_evaluated_exactly_and_the_rest_interpolated() {
+        // Decaying grids on the middle of the subject only (a region of interest), each near the
+        // 0.4·δ bound and smooth inside (wavelengths 57–125 mm): beyond the region the composed
+        // field falls steeply to zero.
+        let dir = [[0.96, -0.2, 0.19], [0.24, 0.95, -0.2], [-0.14, 0.24, 0.96]];
+        // A subject 2.3× the region across, as a tongue in a head scan.
+        let g =
+            Geometry::with_direction([230, 220, 30], [0.5, 0.5, 2.0], [-20.0, -18.0, -25.0], dir).unwrap();
+        let roi = Geometry::with_direction(
+            [100, 96, 15],
+            [0.5, 0.5, 2.0],
+            g.index_to_world([65.0, 62.0, 7.0]),
+            dir,
+        )
+        .unwrap();
+        let mut t = Transform::identity();
+        for c in 0..6 {
+            let delta = if c < 3 { 10.0 } else { 5.0 };
+            let mut e = crate::registration::transform::tests::wavy_with(
+                &roi,
+                delta,
+                0.38 * delta,
+                c as f64,
+                [0.11, 0.07, 0.05, 0.09],
+            );
+            e.grid = e.grid.with_beyond(crate::registration::ffd::Beyond::Decay);
+            t.elementary.push(e);
+        }
+        let (dense, report) = dense_with_report(&t, &g, 2000);
+        eprintln!("{report:?}");
+        let exact = DenseTransform::new(&t, &g);
+        let worst = dense
+            .displacement
+            .iter()
+            .zip(&exact.displacement)
+            .map(|(a, b)| (0..3).map(|r| (a[r] - b[r]).abs()).fold(0f32, f32::max))
+            .fold(0f32, f32::max) as f64;
+        assert!(worst <= 2.0 * DENSE_TOLERANCE_MM, "worst {worst} mm ({report:?})");
+        // Some cells needed the exact evaluation, and most did not.
+        assert!(report.exact_cells > 0 && 4 * report.exact_cells < report.cells, "{report:?}");
     }
 }

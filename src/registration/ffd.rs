@@ -41,12 +41,18 @@ pub fn bspline_derivatives(t: f64) -> [f64; 4] {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Beyond {
-    /// The coordinates clamped to the support: constant along each axis beyond it (a whole-image
-    /// grid: points outside the subject move as its border does).
+    /// The coordinates clamped to the support: constant along each axis beyond it (points outside
+    /// the grid move as its border does). A kink at the support's faces, which a composition of
+    /// transforms can carry inside the subject; the dense outputs evaluate the cells around it
+    /// exactly. [`ControlGrid::covering`] makes such grids, and transforms written before
+    /// [`ControlGrid::beyond`] existed have them.
     #[default]
     Clamp,
-    /// The control points beyond the grid are zero: the displacement decays smoothly to zero (a
-    /// region-of-interest grid: no kink inside the subject, so dense outputs stay smooth).
+    /// The control points beyond the grid are zero: the displacement decays smoothly to zero within
+    /// three control spacings, so every composition is smooth (C²) and the dense outputs can be
+    /// interpolated from a lattice. Tried as the default for the registration's grids and not
+    /// adopted: as accurate and no faster (a repaired mesh of the validation set kept one
+    /// irregular element it did not keep with clamped grids).
     Decay,
 }
 
@@ -88,7 +94,7 @@ pub struct ControlGrid {
 
 impl ControlGrid {
     /// The grid with spacing `delta` mm covering `image`: one control point before voxel 0 and two
-    /// past the last voxel along each axis (the cubic support).
+    /// past the last voxel along each axis (the cubic support); clamped beyond ([`Beyond::Clamp`]).
     pub fn covering(image: &Geometry, delta: f64) -> Self {
         let mut dims = [0usize; 3];
         for (a, d) in dims.iter_mut().enumerate() {
@@ -202,6 +208,18 @@ impl ControlGrid {
         }
     }
 
+    /// Whether any control point supports grid coordinates `u` (always, for a clamped grid); beyond
+    /// that a decaying grid's displacement is zero, and evaluating it can stop at once (most of a
+    /// subject lies there when the grid covers only the region of interest).
+    #[inline]
+    pub(crate) fn supports(&self, u: [f64; 3]) -> bool {
+        match self.beyond {
+            Beyond::Clamp => true,
+            // Taps i−1 … i+2 of tile i = ⌊u⌋ reach the grid's indices 0 … dims−1.
+            Beyond::Decay => (0..3).all(|a| u[a] > -2.0 && u[a] < self.dims[a] as f64 + 1.0),
+        }
+    }
+
     /// The first of the 4 supporting control points along one axis and their B-spline weights.
     #[inline]
     pub(crate) fn weights(&self, u: f64, axis: usize) -> (usize, [f64; 4]) {
@@ -242,6 +260,9 @@ impl BSplineFfd {
     #[inline]
     pub fn displacement(&self, p: [f64; 3]) -> [f64; 3] {
         let u = self.grid.grid_coords(p);
+        if !self.grid.supports(u) {
+            return [0.0; 3];
+        }
         let (i0, wx) = self.grid.weights(u[0], 0);
         let (j0, wy) = self.grid.weights(u[1], 1);
         let (k0, wz) = self.grid.weights(u[2], 2);
@@ -265,6 +286,9 @@ impl BSplineFfd {
     /// Displacement `D(p)` (mm) and its spatial derivative `∂D_r/∂x_c` (row-major, LPS) at a point.
     pub fn displacement_and_gradient(&self, p: [f64; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
         let u = self.grid.grid_coords(p);
+        if !self.grid.supports(u) {
+            return ([0.0; 3], [[0.0; 3]; 3]);
+        }
         let (i0, wx, dx) = self.grid.weights_and_derivatives(u[0], 0);
         let (j0, wy, dy) = self.grid.weights_and_derivatives(u[1], 1);
         let (k0, wz, dz) = self.grid.weights_and_derivatives(u[2], 2);
@@ -506,7 +530,7 @@ mod tests {
     #[test]
     fn a_decaying_grid_equals_the_clamped_one_inside_and_vanishes_far_beyond() {
         let (g, cg) = grid();
-        let clamp = random_ffd(cg.clone(), 2.0);
+        let clamp = random_ffd(cg.clone().with_beyond(Beyond::Clamp), 2.0);
         let decay = BSplineFfd { grid: cg.with_beyond(Beyond::Decay), ..clamp.clone() };
         for p in
             [g.origin, g.center(), g.index_to_world([19.0, 15.0, 5.0]), g.index_to_world([3.3, 9.1, 0.4])]

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::affine::{register_affine, AffineError, AffineResult};
-use super::ffd::{BSplineFfd, Beyond, ControlGrid};
+use super::ffd::{BSplineFfd, ControlGrid};
 use super::labels::{LabelError, LabelSet};
 use super::params::{FfdStageParams, RegistrationParams};
 use super::refine::{refine_level, RefineCriterion, RefineInput};
@@ -242,10 +242,6 @@ pub fn register_region(
         (Some(r), Some(m)) => crop_to_region(&fixed, &transform, r, m),
         _ => fixed,
     };
-    // A grid on part of the subject decays beyond it: a constant extension would put a kink inside
-    // the subject, where the dense outputs are written. A whole-subject grid clamps (points outside
-    // the subject move as its border does).
-    let beyond = if fixed.geometry.shape == subject.geometry.shape { Beyond::Clamp } else { Beyond::Decay };
 
     let t2 = Instant::now();
     let total_cycles: usize = params.stages.iter().map(|s| s.levels * s.cycles).sum();
@@ -260,7 +256,7 @@ pub fn register_region(
             let level_images = |v: &Volume| downsample(v, [target; 3]);
             let (fixed_l, moving_l) = (level_images(&fixed)?, level_images(&moving)?);
             let work = fixed_l.geometry.clone();
-            let grid = ControlGrid::covering(&fixed.geometry, delta).with_beyond(beyond);
+            let grid = ControlGrid::covering(&fixed.geometry, delta);
             let tents = Tents::new(&work, &grid);
             let weight_sums = tents.weight_sums();
             // The 6-neighbour control grid in the solvers' canonical order (so they can sweep lines).
