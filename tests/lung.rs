@@ -1,7 +1,8 @@
 //! The lung CT pair (elastix test data): fixed = baseline (the subject), moving = follow-up (the
 //! atlas). With `--preset lung` the warped follow-up lung mask must reach Dice ≥ 0.98 with the
 //! baseline mask, and the mean error of the 10 landmark pairs must fall below its value after the
-//! affine stage alone.
+//! affine stage alone; both landmark errors stay within bounds near their measured values (the
+//! consts below).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -11,6 +12,16 @@ use atlasmorph::registration::params::RegistrationParams;
 use atlasmorph::registration::pipeline::register;
 use atlasmorph::registration::transform::Transform;
 use atlasmorph::volume::{resample, Interpolation, Volume};
+
+/// Mean landmark error (mm) after the whole registration: below elastix's 2.24 mm on this pair
+/// (issue 9's target); measured 2.02.
+const LANDMARKS_FULL_MM: f64 = 2.24;
+/// Mean landmark error (mm) after the affine stage alone; measured 5.72.
+const LANDMARKS_AFFINE_MM: f64 = 6.0;
+/// The landmarks before registration (a check of the data); measured 34.86 mm (31–43 per pair).
+const LANDMARKS_IDENTITY_MM: (f64, f64) = (34.0, 36.0);
+/// Lung Dice after registration; measured 0.9842.
+const DICE_MIN: f64 = 0.98;
 
 fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/lung-ct-pair").join(name)
@@ -63,12 +74,7 @@ fn lung_preset_reaches_dice_098_and_improves_landmarks() {
     let moving = load("lung_followup_ct.nii.gz");
     let fixed_mask = load("lung_baseline_lungmask.nii.gz");
     let moving_mask = load("lung_followup_lungmask.nii.gz");
-    let mut params = RegistrationParams::lung();
-    for (i, key) in ["LAMBDA1", "LAMBDA2"].iter().enumerate() {
-        if let Some(v) = std::env::var(key).ok().and_then(|s| s.parse().ok()) {
-            params.stages[i].lambda = v;
-        }
-    }
+    let params = RegistrationParams::lung();
     let cancel = AtomicBool::new(false);
     let reg = register(&fixed, &moving, &params, &|_| {}, &cancel).unwrap();
     let (lf, lm) = landmarks();
@@ -95,7 +101,11 @@ fn lung_preset_reaches_dice_098_and_improves_landmarks() {
     }
     eprintln!("timings {:?}", reg.timings);
     eprintln!("Dice affine {dice_affine:.4}, full {dice_full:.4}; landmarks identity {err_identity:.2} mm, affine {err_affine:.2} mm, full {err_full:.2} mm");
-    assert!(dice_full >= 0.98, "Dice {dice_full}");
+    assert!(dice_full >= DICE_MIN, "Dice {dice_full}");
+    let (lo, hi) = LANDMARKS_IDENTITY_MM;
+    assert!((lo..=hi).contains(&err_identity), "landmarks before registration {err_identity} mm");
+    assert!(err_affine <= LANDMARKS_AFFINE_MM, "landmarks after the affine stage {err_affine} mm");
+    assert!(err_full <= LANDMARKS_FULL_MM, "landmarks after registration {err_full} mm");
     assert!(err_full < err_affine, "landmarks {err_full} vs affine {err_affine}");
     assert_eq!(reg.transform.jacobian_stats(&fixed.geometry).non_positive, 0);
 }

@@ -127,10 +127,12 @@ pub fn load_params(preset: Preset, file: Option<&Path>) -> Result<RegistrationPa
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::registration::params::FfdStageParams;
 
     #[test]
     fn partial_override_changes_only_the_given_fields() {
-        let base = RegistrationParams::lung();
+        let mut base = RegistrationParams::lung();
+        base.stages.push(FfdStageParams { initial_spacing_mm: 25.0, ..FfdStageParams::default() });
         let patch = serde_json::json!({"stages": [{"lambda": 0.123}, {}]});
         let p = apply_override(&base, &patch).unwrap();
         assert_eq!(p.stages[0].lambda, 0.123);
