@@ -416,8 +416,10 @@ fn ansys_malformed_files_name_the_line() {
     check(err(&node.replace("3 0 1 0", "3 0 1x 0"), elem), "n", 3);
     check(err(&node.replace("3 0 1 0", "3 0 1"), elem), "n", 3);
     check(err(&node.replace("5 1 1 1", "2 1 1 1"), elem), "n", 5);
+    // A node id that is not in the node file.
     check(err(node, &format!("{elem}1 2 3 3 4 4 4 9 1 1 1 1 0 2\n")), "e", 2);
-    check(err(node, &format!("{elem}1 2 3 3 4 4 4 9 1 1 1 1 0 2\n")), "e", 2);
+    // A degenerate brick of none of ANSYS' forms (O = P but K ≠ L and not M = N = O = P).
+    check(err(node, &format!("{elem}1 2 3 4 5 5 6 6 1 1 1 1 0 2\n")), "e", 2);
     check(err(node, &format!("{elem}1 2 3 4\n")), "e", 2);
     check(err(node, &format!("{elem}1 2 3 4 5 5 5 5 1 1 1 1 0 1\n")), "e", 2);
     check(err(node, &format!("{elem}\n\n1 1 3 4 5 5 5 5 1 1 1 1 0 3\n")), "e", 4);

@@ -243,11 +243,37 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("atlasmorph-config-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let f = dir.join("c.toml");
-        std::fs::write(&f, "workers = 3\nmax_voxels = 1000\n").unwrap();
-        let c = Config::load(Some(&f), &[("max_voxels", "2000".into())]).unwrap();
-        assert_eq!(c.workers, 3);
-        assert_eq!(c.max_voxels, 2000);
-        assert_eq!(c.lease_seconds, 30);
+        std::fs::write(&f, "workers = 3\nmax_voxels = 1000\njob_cache_ms = 100\n").unwrap();
+        // This is the only test of the crate that reads these variables (Config::load).
+        let vars = [
+            ("ATLASMORPH_MAX_VOXELS", "1500"),
+            ("ATLASMORPH_JOB_CACHE_MS", "300"),
+            ("ATLASMORPH_LEASE_SECONDS", "7"),
+            ("ATLASMORPH_CALLBACK_ALLOWED_HOSTS", "a.example, *.b.example"),
+        ];
+        for (k, v) in vars {
+            std::env::set_var(k, v);
+        }
+        let c = Config::load(Some(&f), &[("max_voxels", "2000".into())]);
+        std::env::set_var("ATLASMORPH_REQUIRE_AUTH", "maybe");
+        let bad = Config::load(Some(&f), &[]);
+        for (k, _) in vars {
+            std::env::remove_var(k);
+        }
+        std::env::remove_var("ATLASMORPH_REQUIRE_AUTH");
+        let c = c.unwrap();
+        // default ← file ← environment ← flag.
+        assert_eq!(c.workers, 3, "file over default");
+        assert_eq!(c.job_cache_ms, 300, "environment over file");
+        assert_eq!(c.lease_seconds, 7, "environment over default");
+        assert_eq!(c.max_voxels, 2000, "flag over environment and file");
+        assert_eq!(c.callback_allowed_hosts, ["a.example", "*.b.example"]);
+        let e = bad.unwrap_err().to_string();
+        assert!(e.contains("ATLASMORPH_REQUIRE_AUTH") && e.contains("not true or false"), "{e}");
+        // Cleared: the file and defaults again.
+        let c = Config::load(Some(&f), &[]).unwrap();
+        assert_eq!((c.job_cache_ms, c.lease_seconds, c.max_voxels), (100, 30, 1000));
+        assert!(c.callback_allowed_hosts.is_empty());
         std::fs::write(&f, "wrkers = 3\n").unwrap();
         let e = Config::load(Some(&f), &[]).unwrap_err().to_string();
         assert!(e.contains("unknown key 'wrkers'"), "{e}");

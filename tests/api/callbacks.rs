@@ -1,6 +1,7 @@
 //! Outbound callbacks (issue 10, item 3): an allow-list, internal addresses refused unless allowed,
 //! no redirects, an HMAC-SHA256 signature.
 
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use axum::http::{HeaderMap, StatusCode};
@@ -9,37 +10,60 @@ use sha2::{Digest, Sha256};
 
 use crate::helpers::*;
 
-/// What a receiver got: (path, signature header, body).
-type Got = (String, Option<String>, Vec<u8>);
+/// What a receiver got: (path, signature header, body, when).
+type Got = (String, Option<String>, Vec<u8>, std::time::Instant);
 
-/// A receiver on loopback: `/hook` answers 200, `/redirect` answers 307 to `/stolen`.
-async fn receiver() -> (u16, tokio::sync::mpsc::UnboundedReceiver<Got>) {
-    let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
-    let record = move |path: &'static str| {
-        let tx = tx.clone();
-        move |headers: HeaderMap, body: axum::body::Bytes| {
-            let tx = tx.clone();
+/// Every request a receiver got, in order.
+#[derive(Clone, Default)]
+struct Hits(Arc<Mutex<Vec<Got>>>);
+
+impl Hits {
+    fn all(&self) -> Vec<Got> {
+        self.0.lock().unwrap().clone()
+    }
+
+    fn paths(&self) -> Vec<String> {
+        self.all().into_iter().map(|g| g.0).collect()
+    }
+}
+
+/// A receiver on loopback that records every request: `/hook` answers 200, `/redirect` answers
+/// 307 to `/stolen`, `/flaky/N` answers 503 to its first N requests and 200 after.
+async fn receiver() -> (u16, Hits) {
+    use axum::response::IntoResponse;
+    let hits = Hits::default();
+    let h = hits.clone();
+    let app = axum::Router::new().fallback(
+        move |uri: axum::http::Uri, headers: HeaderMap, body: axum::body::Bytes| {
+            let h = h.clone();
             async move {
+                let path = uri.path().to_string();
                 let sig =
                     headers.get("x-atlasmorph-signature").and_then(|v| v.to_str().ok()).map(String::from);
-                let _ = tx.send((path.to_string(), sig, body.to_vec()));
+                let earlier = {
+                    let mut all = h.0.lock().unwrap();
+                    let earlier = all.iter().filter(|g| g.0 == path).count();
+                    all.push((path.clone(), sig, body.to_vec(), std::time::Instant::now()));
+                    earlier
+                };
                 if path == "/redirect" {
                     (StatusCode::TEMPORARY_REDIRECT, [("location", "/stolen")]).into_response()
+                } else if let Some(n) = path.strip_prefix("/flaky/").and_then(|n| n.parse::<usize>().ok()) {
+                    if earlier < n {
+                        StatusCode::SERVICE_UNAVAILABLE.into_response()
+                    } else {
+                        "ok".into_response()
+                    }
                 } else {
                     "ok".into_response()
                 }
             }
-        }
-    };
-    use axum::response::IntoResponse;
-    let app = axum::Router::new()
-        .route("/hook", axum::routing::post(record("/hook")))
-        .route("/redirect", axum::routing::post(record("/redirect")))
-        .route("/stolen", axum::routing::post(record("/stolen")));
+        },
+    );
     let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let port = l.local_addr().unwrap().port();
     tokio::spawn(async move { axum::serve(l, app).await.unwrap() });
-    (port, rx)
+    (port, hits)
 }
 
 fn hmac(key: &[u8], msg: &[u8]) -> String {
@@ -68,7 +92,7 @@ async fn without_an_allow_list_callbacks_are_refused_saying_so() {
 
 #[tokio::test]
 async fn internal_and_unlisted_hosts_are_refused() {
-    let (port, mut got) = receiver().await;
+    let (port, got) = receiver().await;
     let dir = fresh_dir("callbacks-blocked");
     // localhost and the metadata address are listed, but internal addresses are not allowed.
     let app = spawn_app_with(
@@ -93,21 +117,13 @@ async fn internal_and_unlisted_hosts_are_refused() {
     assert_eq!(s, 202, "{job}");
     let id = job["id"].as_str().unwrap();
     app.wait_state(id, &["succeeded", "failed"], Duration::from_secs(120)).await;
-    let t = std::time::Instant::now();
-    loop {
-        let metrics = app.get("/metrics").await.text().await.unwrap();
-        if metrics.contains("atlasmorph_callbacks_total{outcome=\"blocked\"} 1") {
-            break;
-        }
-        assert!(t.elapsed() < Duration::from_secs(20), "{metrics}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    assert!(got.try_recv().is_err(), "the receiver on loopback was reached");
+    wait_callbacks(&app, "blocked", 1).await;
+    assert!(got.all().is_empty(), "the receiver on loopback was reached: {:?}", got.paths());
 }
 
 #[tokio::test]
 async fn an_allowed_callback_is_signed_and_redirects_are_not_followed() {
-    let (port, mut got) = receiver().await;
+    let (port, got) = receiver().await;
     let dir = fresh_dir("callbacks-signed");
     let app = spawn_app_with(
         &dir,
@@ -122,23 +138,23 @@ async fn an_allowed_callback_is_signed_and_redirects_are_not_followed() {
     let v = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
     let (s, job) = job_with(&app, &v, &format!("http://127.0.0.1:{port}/hook")).await;
     assert_eq!(s, 202, "{job}");
-    let (path, sig, body) =
-        tokio::time::timeout(Duration::from_secs(120), got.recv()).await.unwrap().unwrap();
-    assert_eq!(path, "/hook");
-    let sent: Value = serde_json::from_slice(&body).unwrap();
+    wait_callbacks(&app, "delivered", 1).await;
+    let hits = got.all();
+    assert_eq!(got.paths(), ["/hook"], "one delivery");
+    let (_, sig, body, _) = &hits[0];
+    let sent: Value = serde_json::from_slice(body).unwrap();
     assert_eq!(sent["id"], job["id"]);
-    let sig = sig.expect("signature header");
+    assert_eq!(sent["state"], "succeeded");
+    let sig = sig.as_deref().expect("signature header");
     let (t, v1) = sig.split_once(",v1=").unwrap();
     let t = t.strip_prefix("t=").unwrap();
     let mut msg = format!("{t}.").into_bytes();
-    msg.extend_from_slice(&body);
+    msg.extend_from_slice(body);
     assert_eq!(v1, hmac(b"s3cret", &msg), "{sig}");
 
-    // A 307 answer is not followed to /stolen.
+    // A 307 answer is not followed to /stolen (and with one attempt, not retried).
     let (s, _) = job_with(&app, &v, &format!("http://127.0.0.1:{port}/redirect")).await;
     assert_eq!(s, 202);
-    let (path, _, _) = tokio::time::timeout(Duration::from_secs(120), got.recv()).await.unwrap().unwrap();
-    assert_eq!(path, "/redirect");
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    assert!(got.try_recv().is_err(), "the redirect was followed");
+    wait_callbacks(&app, "abandoned", 1).await;
+    assert_eq!(got.paths(), ["/hook", "/redirect"], "the redirect was followed or retried");
 }

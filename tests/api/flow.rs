@@ -169,8 +169,9 @@ async fn upload_atlas_and_subject_run_a_job_and_download_every_result() {
     let hook = tokio::time::timeout(Duration::from_secs(20), hooks.recv()).await.unwrap().unwrap();
     assert_eq!(hook["id"], id.as_str());
     assert_eq!(hook["state"], "succeeded");
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    assert!(hooks.try_recv().is_err());
+    // Its delivery has ended (counted by the server): nothing else came.
+    wait_callbacks(&app, "delivered", 1).await;
+    assert!(hooks.try_recv().is_err(), "the callback came twice");
 
     // Listing and metrics see it.
     let list: Value = app.get("/v1/jobs?state=succeeded").await.json().await.unwrap();

@@ -246,3 +246,18 @@ pub async fn problem(r: reqwest::Response) -> (u16, String) {
     assert!(!body["detail"].as_str().unwrap_or("").is_empty(), "{body}");
     (s, body["code"].as_str().unwrap_or("").to_string())
 }
+
+/// Wait until the server has counted `n` callbacks ending with `outcome` (delivered, blocked,
+/// abandoned): then no attempt of those callbacks is still under way.
+pub async fn wait_callbacks(app: &TestApp, outcome: &str, n: usize) {
+    let want = format!("atlasmorph_callbacks_total{{outcome=\"{outcome}\"}} {n}\n");
+    let t = Instant::now();
+    loop {
+        let metrics = app.get("/metrics").await.text().await.unwrap();
+        if metrics.contains(&want) {
+            return;
+        }
+        assert!(t.elapsed() < Duration::from_secs(180), "no {want:?} in {metrics}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}

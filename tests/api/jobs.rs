@@ -46,22 +46,44 @@ async fn cancelling_a_running_job_stops_it_and_a_queued_one_at_once() {
 async fn cancelling_during_registration_stops_within_a_cycle() {
     let app = spawn_app().await;
     let s = subject(&app).await;
-    // The full tongue preset: long enough to catch it in the FFD stage.
-    let (_, job) = app.create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": s["id"]})).await;
+    // One FFD level of many cycles: every cycle costs about the same, and the job is long enough
+    // to measure a few of them before cancelling.
+    let params = json!({"stages": [{"levels": 1, "cycles": 20, "initial_spacing_mm": 10.0}]});
+    let (_, job) = app
+        .create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": s["id"], "params": params}))
+        .await;
     let id = job["id"].as_str().unwrap();
+    // The moments each new FFD cycle was first seen.
+    let mut seen: Vec<(u64, Instant)> = Vec::new();
     let t = Instant::now();
-    loop {
+    while seen.len() < 4 {
         let j = app.job(id).await;
+        assert!(j["state"] != "succeeded", "finished before four FFD cycles were seen");
         if j["progress"]["stage"] == "ffd" {
-            break;
+            let c = j["progress"]["cycle"].as_u64().unwrap();
+            if seen.last().map(|l| l.0) != Some(c) {
+                seen.push((c, Instant::now()));
+            }
         }
-        assert!(j["state"] != "succeeded", "finished before the FFD stage was seen");
-        assert!(t.elapsed() < Duration::from_secs(120));
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        assert!(t.elapsed() < Duration::from_secs(240), "{j}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
     }
+    // Seconds per cycle from the first to the last cycle seen (polls may skip a cycle).
+    let (first, last) = (seen[0], seen[seen.len() - 1]);
+    let cycle_s = (last.1 - first.1).as_secs_f64() / (last.0 - first.0) as f64;
+    let cancelled_at = Instant::now();
+    let at_cycle = last.0;
     app.post_json(&format!("/v1/jobs/{id}/cancel"), &json!({})).await;
-    let done = app.wait_state(id, &["cancelled", "succeeded", "failed"], Duration::from_secs(60)).await;
+    let done = app.wait_state(id, &["cancelled", "succeeded", "failed"], Duration::from_secs(120)).await;
+    let latency = cancelled_at.elapsed().as_secs_f64();
     assert_eq!(done["state"], "cancelled", "{done}");
+    // The flag is read before each cycle: the cycle running then ends, and at most one more starts
+    // (when the cancel landed between the progress report and the check).
+    let end_cycle = done["progress"]["cycle"].as_u64().unwrap();
+    assert!(end_cycle <= at_cycle + 1, "cancelled at cycle {at_cycle}, still ran cycle {end_cycle}");
+    // Measured 0.049 s per cycle and 0.102 s to stop; 0.5 s covers the polling and the store.
+    eprintln!("cycle {cycle_s:.3} s, cancel latency {latency:.3} s");
+    assert!(latency <= 2.0 * cycle_s + 0.5, "stopping took {latency:.2} s, a cycle {cycle_s:.2} s");
 }
 
 #[tokio::test]

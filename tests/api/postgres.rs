@@ -73,13 +73,27 @@ async fn concurrent_claims(url: &str) {
     }
     let mut all = Vec::new();
     for h in handles {
-        all.extend(h.await.unwrap());
+        let got = h.await.unwrap();
+        // Each worker's claims follow the queue order: interactive (odd) jobs before batch (even)
+        // ones, older first. A job a worker skipped because another held its row lock was claimed
+        // by that other worker, so no later claim of this worker can be ahead of an earlier one.
+        let keys: Vec<(bool, usize)> = got
+            .iter()
+            .map(|id| {
+                let i: usize = id.strip_prefix("job_").unwrap().parse().unwrap();
+                (i % 2 == 0, i)
+            })
+            .collect();
+        assert!(
+            keys.windows(2).all(|w| w[0] < w[1]),
+            "a worker's claims are out of queue order: {got:?} ({url})"
+        );
+        all.extend(got);
     }
     let n = all.len();
     all.sort();
     all.dedup();
     assert_eq!((n, all.len()), (40, 40), "a job was claimed twice or not at all ({url})");
-    // Interactive (odd) jobs were all claimed before any batch job: check on a fresh order.
     let counts = repo.job_counts().await.unwrap();
     assert!(counts.contains(&(JobState::Running, 40)), "{counts:?}");
 }

@@ -3,6 +3,7 @@
 use std::time::Duration;
 
 use serde_json::{json, Value};
+use sha2::Digest;
 
 use crate::helpers::*;
 
@@ -22,9 +23,32 @@ async fn tenants_are_isolated_and_tokens_required() {
     app.token = Some("am_wrong".into());
     let (s, c) = problem(app.get("/v1/atlases").await).await;
     assert_eq!((s, c.as_str()), (401, "unauthorized"));
-    // Tokens are stored hashed.
-    let db = std::fs::read(dir.join("atlasmorph.db")).unwrap();
-    assert!(!db.windows(ta.len()).any(|w| w == ta.as_bytes()), "a token is stored in clear");
+    // Tokens are stored hashed: the token table (read through SQLite, so rows still in the WAL count)
+    // holds exactly the two SHA-256 digests, and no file of the store holds a token in clear.
+    {
+        use sqlx::{Connection, Row};
+        let url = format!("sqlite://{}?mode=ro", dir.join("atlasmorph.db").display());
+        let mut conn = sqlx::SqliteConnection::connect(&url).await.unwrap();
+        let rows = sqlx::query("SELECT hash, tenant FROM tokens ORDER BY tenant")
+            .fetch_all(&mut conn)
+            .await
+            .unwrap();
+        let rows: Vec<(String, String)> =
+            rows.iter().map(|r| (r.get::<String, _>("hash"), r.get::<String, _>("tenant"))).collect();
+        let want = |t: &str| format!("{:x}", sha2::Sha256::digest(t.as_bytes()));
+        assert_eq!(
+            rows,
+            [(want(&ta), "hospital-a".to_string()), (want(&tb), "hospital-b".to_string())],
+            "the token table"
+        );
+        conn.close().await.unwrap();
+        for name in ["atlasmorph.db", "atlasmorph.db-wal", "atlasmorph.db-shm"] {
+            let bytes = std::fs::read(dir.join(name)).unwrap_or_default();
+            for t in [&ta, &tb] {
+                assert!(!bytes.windows(t.len()).any(|w| w == t.as_bytes()), "a token is in clear in {name}");
+            }
+        }
+    }
 
     app.token = Some(ta.clone());
     let v = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
