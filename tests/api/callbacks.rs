@@ -158,3 +158,41 @@ async fn an_allowed_callback_is_signed_and_redirects_are_not_followed() {
     wait_callbacks(&app, "abandoned", 1).await;
     assert_eq!(got.paths(), ["/hook", "/redirect"], "the redirect was followed or retried");
 }
+
+#[tokio::test]
+async fn a_failing_receiver_is_retried_with_back_off_until_the_attempts_run_out() {
+    let (port, got) = receiver().await;
+    let dir = fresh_dir("callbacks-retry");
+    let app = spawn_app_with(
+        &dir,
+        &[
+            ("ATLASMORPH_CALLBACK_ALLOWED_HOSTS", "127.0.0.1"),
+            ("ATLASMORPH_CALLBACK_ALLOW_PRIVATE_ADDRESSES", "true"),
+            ("ATLASMORPH_CALLBACK_ATTEMPTS", "3"),
+            ("ATLASMORPH_CALLBACK_BACKOFF_SECONDS", "0.3"),
+        ],
+    )
+    .await;
+    let v = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
+    // Fails twice, then takes it: the third attempt delivers.
+    let (s, job) = job_with(&app, &v, &format!("http://127.0.0.1:{port}/flaky/2")).await;
+    assert_eq!(s, 202, "{job}");
+    wait_callbacks(&app, "delivered", 1).await;
+    let hits = got.all();
+    assert_eq!(got.paths(), ["/flaky/2"; 3]);
+    assert!(hits.iter().all(|h| h.2 == hits[0].2), "the retries sent another body");
+    let sent: Value = serde_json::from_slice(&hits[0].2).unwrap();
+    assert_eq!((sent["id"].as_str(), sent["state"].as_str()), (job["id"].as_str(), Some("succeeded")));
+    // The back-off doubles: at least 0.3 s, then 0.6 s between the attempts.
+    let gaps: Vec<f64> = hits.windows(2).map(|w| (w[1].3 - w[0].3).as_secs_f64()).collect();
+    assert!(gaps[0] >= 0.29 && gaps[1] >= 0.59, "gaps {gaps:?}");
+
+    // Always failing: three attempts, then abandoned (and nothing more).
+    let (s, _) = job_with(&app, &v, &format!("http://127.0.0.1:{port}/flaky/99")).await;
+    assert_eq!(s, 202);
+    wait_callbacks(&app, "abandoned", 1).await;
+    let paths = got.paths();
+    assert_eq!(&paths[3..], ["/flaky/99"; 3], "{paths:?}");
+    let metrics = app.get("/metrics").await.text().await.unwrap();
+    assert!(metrics.contains("atlasmorph_callbacks_total{outcome=\"delivered\"} 1\n"), "{metrics}");
+}

@@ -9,6 +9,14 @@ use serde_json::{json, Value};
 use crate::helpers::*;
 use atlasmorph::io::mesh_formats::{read_mesh_bytes, MeshFormat, ReadOptions};
 
+/// Largest node difference (mm) between the served mesh and `atlasmorph register`'s for the same
+/// inputs and parameters.
+const FLOW_VS_CLI_MM: f64 = 1e-6;
+
+/// Mean node error (mm) of the built-in atlas on the demo subject with the quick parameters
+/// (two FFD levels of two cycles), against the demo's known deformation; measured 0.93.
+const BUILTIN_QUICK_MEAN_NODE_ERROR_MM: f64 = 1.1;
+
 /// A tiny HTTP receiver for callbacks: the bodies it got.
 async fn callback_receiver() -> (String, tokio::sync::mpsc::UnboundedReceiver<Value>) {
     let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
@@ -128,6 +136,50 @@ async fn upload_atlas_and_subject_run_a_job_and_download_every_result() {
         assert_eq!(mesh.points.len(), 946, "{fmt}");
         assert_eq!(mesh.cells.len(), 740, "{fmt}");
     }
+    // The same inputs and parameters through `atlasmorph register` give the same nodes.
+    let cli_out = fresh_dir("flow-cli");
+    let served = read_mesh_bytes(
+        &app.get(&format!("/v1/jobs/{id}/mesh?format=vtk")).await.bytes().await.unwrap(),
+        MeshFormat::Vtk,
+        &ReadOptions::default(),
+    )
+    .unwrap();
+    let cli = {
+        let (inputs, out) = (inputs.clone(), cli_out.clone());
+        tokio::task::spawn_blocking(move || {
+            let params = out.join("params.json");
+            std::fs::write(&params, quick_params().to_string()).unwrap();
+            let o = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+                .arg("register")
+                .args(["--atlas-image".as_ref(), inputs.join("atlas_image.nii.gz").as_os_str()])
+                .args(["--atlas-mesh".as_ref(), inputs.join("atlas_mesh.vtk").as_os_str()])
+                .args(["--atlas-mask".as_ref(), inputs.join("atlas_mask.nii.gz").as_os_str()])
+                .args(["--subject".as_ref(), inputs.join("subject.nii.gz").as_os_str()])
+                .args(["--subject-mask".as_ref(), inputs.join("subject_mask.nii.gz").as_os_str()])
+                .args(["--params".as_ref(), params.as_os_str()])
+                .args(["--threads", "2", "--out"])
+                .arg(&out)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            atlasmorph::io::mesh_formats::read_mesh(&out.join("mesh.vtk"), &ReadOptions::default()).unwrap()
+        })
+        .await
+        .unwrap()
+    };
+    assert_eq!(served.cells, cli.cells);
+    let d = served
+        .points
+        .iter()
+        .zip(&cli.points)
+        .flat_map(|(p, q)| (0..3).map(move |k| (p[k] - q[k]).abs()))
+        .fold(0.0, f64::max);
+    // Measured 0 mm: the same computation, written to the same digits.
+    assert!(d <= FLOW_VS_CLI_MM, "the served mesh is {d} mm from the CLI's");
+    let (s, code) = problem(app.get(&format!("/v1/jobs/{id}/mesh?format=xyz")).await).await;
+    assert_eq!((s, code.as_str()), (400, "invalid_request"), "an unknown mesh format");
+    // Volumes are not listed (README): the collection takes POST only.
+    assert_eq!(app.get("/v1/volumes").await.status(), 405);
     let feb = app.get(&format!("/v1/jobs/{id}/mesh?format=feb")).await;
     assert_eq!(feb.status(), 200);
     assert!(feb.text().await.unwrap().contains("<febio_spec"));
@@ -198,6 +250,25 @@ async fn the_builtin_atlas_registers_the_demo_subject() {
     let done = app.wait_state(id, &["succeeded", "failed"], Duration::from_secs(300)).await;
     assert_eq!(done["state"], "succeeded", "{done}");
     assert_eq!(done["priority"], "batch");
+    // The demo subject has a known answer: the served mesh's nodes against it.
+    let atlas = atlasmorph::demo::demo_atlas().unwrap();
+    let truth = atlasmorph::demo::demo_truth(&atlas);
+    let bytes = app.get(&format!("/v1/jobs/{id}/mesh?format=json")).await.bytes().await.unwrap();
+    let mesh = read_mesh_bytes(&bytes, MeshFormat::Json, &ReadOptions::default()).unwrap();
+    assert_eq!(mesh.cells, atlas.mesh.cells);
+    let mean = atlas
+        .mesh
+        .points
+        .iter()
+        .zip(&mesh.points)
+        .map(|(y, p)| {
+            let t = truth.apply(*y);
+            ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2)).sqrt()
+        })
+        .sum::<f64>()
+        / mesh.points.len() as f64;
+    eprintln!("built-in atlas, quick parameters: mean node error {mean:.3} mm");
+    assert!(mean <= BUILTIN_QUICK_MEAN_NODE_ERROR_MM, "mean node error {mean} mm");
     // No masks: no overlap.
     let (s, code) = problem(app.get(&format!("/v1/jobs/{id}/overlap")).await).await;
     assert_eq!((s, code.as_str()), (404, "no_such_result"));

@@ -205,3 +205,66 @@ async fn jobs_list_pages_and_filters() {
     let (s, code) = problem(app.get("/v1/jobs?limit=0").await).await;
     assert_eq!((s, code.as_str()), (400, "invalid_request"));
 }
+
+#[tokio::test]
+async fn a_job_out_of_attempts_fails_saying_so() {
+    let dir = fresh_dir("attempts");
+    let app =
+        spawn_app_with(&dir, &[("ATLASMORPH_FAILPOINT", "transient_once"), ("ATLASMORPH_MAX_ATTEMPTS", "1")])
+            .await;
+    let s = subject(&app).await;
+    let (_, job) = app.create_job(&demo_job(&s)).await;
+    let id = job["id"].as_str().unwrap();
+    let done = app.wait_state(id, &["failed", "succeeded"], Duration::from_secs(120)).await;
+    // The transient failure that `a_transient_failure_is_retried` survives ends this job.
+    assert_eq!(done["state"], "failed", "{done}");
+    assert_eq!(done["attempts"], 1, "{done}");
+    assert_eq!(done["error"]["code"], "injected", "{done}");
+    let message = done["error"]["message"].as_str().unwrap();
+    assert!(message.contains("(after 1 attempts)"), "{message}");
+}
+
+#[tokio::test]
+async fn heartbeats_keep_a_job_longer_than_its_lease_on_one_attempt() {
+    let dir = fresh_dir("lease");
+    // A 2 s lease and a job that waits 6 s before computing: three leases long.
+    let app =
+        spawn_app_with(&dir, &[("ATLASMORPH_LEASE_SECONDS", "2"), ("ATLASMORPH_FAILPOINT", "delay_ms:6000")])
+            .await;
+    let s = subject(&app).await;
+    let (_, job) = app.create_job(&demo_job(&s)).await;
+    let id = job["id"].as_str().unwrap();
+    let done = app.wait_state(id, &["failed", "succeeded"], Duration::from_secs(300)).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert_eq!(done["attempts"], 1, "the lease lapsed and the job ran again: {done}");
+    let ran = done["timings"]["run_seconds"].as_f64().unwrap();
+    assert!(ran >= 6.0, "the job ran {ran} s, not longer than its lease");
+}
+
+#[tokio::test]
+async fn a_separate_worker_process_runs_the_jobs() {
+    let dir = fresh_dir("worker");
+    // The API alone; a `worker` process on the same data folder (SQLite and blobs) runs the jobs.
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_WORKERS", "0")]).await;
+    let log = std::fs::File::create(dir.join("worker.log")).unwrap();
+    let mut worker = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+        .args(["worker", "--threads", "2", "--data-dir"])
+        .arg(&dir)
+        .env("RUST_LOG", "info,sqlx=warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let s = subject(&app).await;
+    let (_, job) = app.create_job(&demo_job(&s)).await;
+    let id = job["id"].as_str().unwrap();
+    let done = app.wait_state(id, &["failed", "succeeded"], Duration::from_secs(300)).await;
+    worker.kill().unwrap();
+    worker.wait().unwrap();
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let text = std::fs::read_to_string(dir.join("worker.log")).unwrap();
+    assert!(text.contains("job ended") && text.contains(id), "the worker did not run it: {text}");
+    let server = std::fs::read_to_string(dir.join("server.log")).unwrap();
+    assert!(!server.contains("job started"), "the API process ran it: {server}");
+    assert_eq!(app.get(&format!("/v1/jobs/{id}/mesh")).await.status(), 200);
+}
