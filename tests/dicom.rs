@@ -455,6 +455,58 @@ fn stored_values_match_pydicom() {
     assert_eq!(checked, e["files"].as_object().unwrap().len());
 }
 
+/// Largest |ours − pydicom| of one stored value per lossy file, and the mean |difference|; measured
+/// (max, mean): JPEG 2000 (0, 0), 12-bit JPEG extended (1, 0.0138), 8-bit baseline YBR→RGB
+/// (1, 0.0100).
+const LOSSY_MAX_ABS: [(&str, f64, f64); 3] = [
+    ("pydicom_small/JPEG2000.dcm", 0.0, 0.0),
+    ("pydicom_small/JPGExtended.dcm", 1.0, 0.02),
+    ("pydicom_small/SC_rgb_jpeg_dcmtk.dcm", 1.0, 0.02),
+];
+
+/// Lossy decodes pixel by pixel against the arrays pydicom + pylibjpeg decode
+/// (`tests/fixtures/dicom_lossy`, made by `make_dicom_lossy_refs.py`): a transposed, shifted or
+/// mis-scaled decode fails even where min, max and mean agree.
+#[test]
+fn lossy_decodes_match_pydicom_pixel_by_pixel() {
+    use std::io::Read;
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dicom_lossy");
+    let manifest: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    let files = manifest["files"].as_object().unwrap();
+    assert_eq!(files.len(), LOSSY_MAX_ABS.len());
+    for (name, max_bound, mean_bound) in LOSSY_MAX_ABS {
+        let f = &files[name];
+        let mut raw = Vec::new();
+        flate2::read::GzDecoder::new(
+            std::fs::File::open(dir.join(f["reference"].as_str().unwrap())).unwrap(),
+        )
+        .read_to_end(&mut raw)
+        .unwrap();
+        let want: Vec<f64> = match f["dtype"].as_str().unwrap() {
+            "uint8" => raw.iter().map(|b| f64::from(*b)).collect(),
+            "uint16" => raw.chunks(2).map(|b| f64::from(u16::from_le_bytes([b[0], b[1]]))).collect(),
+            "int16" => raw.chunks(2).map(|b| f64::from(i16::from_le_bytes([b[0], b[1]]))).collect(),
+            d => panic!("{name}: dtype {d}"),
+        };
+        let px = read_stored_values(&data(&format!("dicom-transfer-syntaxes/{name}"))).unwrap();
+        let shape: Vec<usize> =
+            f["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
+        assert_eq!(px.shape, shape, "{name}");
+        assert_eq!(px.values.len(), want.len(), "{name}");
+        let (mut max, mut sum) = (0.0f64, 0.0);
+        for (n, w) in want.iter().enumerate() {
+            let d = (px.values.get(n).unwrap() - w).abs();
+            max = max.max(d);
+            sum += d;
+        }
+        let mean = sum / want.len() as f64;
+        eprintln!("{name}: max |ours − pydicom| {max}, mean {mean:.4}");
+        assert!(max <= max_bound, "{name}: a value differs by {max} from pydicom's");
+        assert!(mean <= mean_bound, "{name}: mean difference {mean}");
+    }
+}
+
 /// The in-memory decoder gives the same values as the file decoder.
 #[test]
 fn stored_values_from_memory_match_file() {

@@ -1354,3 +1354,177 @@ fn declared_counts_over_the_limits_are_refused_before_reading() {
         );
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Hexahedra, wedges and pyramids from other tools, and our files read by them
+// ---------------------------------------------------------------------------------------------
+
+fn fixtures(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel)
+}
+
+fn kind_of(name: &str) -> CellKind {
+    match name {
+        "hexahedron" => CellKind::Hexahedron,
+        "wedge" => CellKind::Wedge,
+        "pyramid" => CellKind::Pyramid,
+        "tetra" => CellKind::Tetra,
+        k => panic!("cell kind {k}"),
+    }
+}
+
+/// Cells from `[{"kind": …, "nodes": […]}]`.
+fn cells_of(v: &serde_json::Value) -> Vec<atlasmorph::mesh::Cell> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            let nodes: Vec<u32> =
+                c["nodes"].as_array().unwrap().iter().map(|n| n.as_u64().unwrap() as u32).collect();
+            atlasmorph::mesh::Cell::new(kind_of(c["kind"].as_str().unwrap()), &nodes).unwrap()
+        })
+        .collect()
+}
+
+fn points_of(v: &serde_json::Value) -> Vec<[f64; 3]> {
+    v.as_array().unwrap().iter().map(|p| [0, 1, 2].map(|a| p[a].as_f64().unwrap())).collect()
+}
+
+/// Signed volume (mm³) of a cell by the divergence theorem over its faces split into triangles from
+/// each face's first node (exact for planar faces; the fixtures' faces are nearly planar).
+fn signed_volume(m: &Mesh, c: &atlasmorph::mesh::Cell) -> f64 {
+    let faces: &[&[usize]] = match c.kind {
+        CellKind::Tetra => &[&[0, 2, 1], &[0, 1, 3], &[1, 2, 3], &[0, 3, 2]],
+        CellKind::Pyramid => &[&[0, 3, 2, 1], &[0, 1, 4], &[1, 2, 4], &[2, 3, 4], &[3, 0, 4]],
+        CellKind::Wedge => &[&[0, 2, 1], &[3, 4, 5], &[0, 1, 4, 3], &[1, 2, 5, 4], &[2, 0, 3, 5]],
+        CellKind::Hexahedron => {
+            &[&[0, 3, 2, 1], &[4, 5, 6, 7], &[0, 1, 5, 4], &[1, 2, 6, 5], &[2, 3, 7, 6], &[3, 0, 4, 7]]
+        }
+    };
+    let p = m.cell_points(c);
+    let mut v = 0.0;
+    for f in faces {
+        for k in 1..f.len() - 1 {
+            let (a, b, d) = (p[f[0]], p[f[k]], p[f[k + 1]]);
+            v += a[0] * (b[1] * d[2] - b[2] * d[1]) - a[1] * (b[0] * d[2] - b[2] * d[0])
+                + a[2] * (b[0] * d[1] - b[1] * d[0]);
+        }
+    }
+    v / 6.0
+}
+
+/// One hexahedron, wedge, pyramid and tetrahedron written by VTK, meshio and Gmsh themselves
+/// (`tests/fixtures/make_element_fixtures.py`): ours reads every file node by node and cell by cell
+/// as the format's own tool reads it, and the reference cells have VTK's positive volumes.
+#[test]
+fn element_files_written_by_vtk_meshio_and_gmsh() {
+    let e: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixtures("elements/expected.json")).unwrap()).unwrap();
+    let points = points_of(&e["points"]);
+    let reference = cells_of(&e["cells"]);
+    let kinds: Vec<CellKind> = reference.iter().map(|c| c.kind).collect();
+    assert_eq!(kinds, [CellKind::Hexahedron, CellKind::Wedge, CellKind::Pyramid, CellKind::Tetra]);
+    let files = e["files"].as_object().unwrap();
+    assert_eq!(files.len(), 11);
+    for (name, f) in files {
+        let m = read(&fixtures(&format!("elements/{name}")));
+        assert_eq!(m.points.len(), points.len(), "{name}");
+        for (p, q) in m.points.iter().zip(&points) {
+            for a in 0..3 {
+                // VTK's legacy ASCII writer prints 6 significant digits.
+                assert!((p[a] - q[a]).abs() <= 1e-4, "{name}: {p:?} vs {q:?}");
+            }
+        }
+        assert_eq!(m.cells, cells_of(&f["cells"]), "{name} (read by {})", f["read_by"]);
+        // VTK's and Gmsh's own files hold the reference cells (Gmsh's MSH 2.2 numbers them by kind;
+        // meshio's Abaqus file has no pyramid); meshio's VTK files hold its reversed wedge.
+        let expected_same = !name.starts_with("meshio") || name.ends_with(".msh") || name.ends_with(".inp");
+        assert_eq!(f["same_as_reference"].as_bool(), Some(expected_same), "{name}");
+        for c in &m.cells {
+            assert_eq!(reference.contains(c), expected_same || c.kind != CellKind::Wedge, "{name}: {c:?}");
+        }
+    }
+    // VTK's volumes of the reference cells, and ours (by faces) agree in sign and size.
+    let m = Mesh { points, cells: reference, ..Mesh::default() };
+    for (c, v) in m.cells.iter().zip(e["vtk_volumes"].as_array().unwrap()) {
+        let (ours, vtk) = (signed_volume(&m, c), v.as_f64().unwrap());
+        assert!(vtk > 0.0 && (ours - vtk).abs() <= 0.02 * vtk, "{:?}: {ours} vs VTK {vtk}", c.kind);
+    }
+}
+
+/// The Python with VTK, Gmsh and meshio (`.ci/run` makes `target/py`; `ATLASMORPH_PYTHON` overrides).
+/// Without it the test fails under CI and is skipped, saying so, elsewhere.
+fn tool_python() -> Option<PathBuf> {
+    let p = std::env::var_os("ATLASMORPH_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("target/py/bin/python"));
+    if p.exists() {
+        return Some(p);
+    }
+    assert!(std::env::var_os("CI").is_none(), "{} is missing: .ci/run makes it", p.display());
+    eprintln!("skipped: no {} (run .ci/run, or set ATLASMORPH_PYTHON)", p.display());
+    None
+}
+
+/// Our writers' VTK, VTU, Gmsh and Abaqus files of the reference cells and of the mixed tongue mesh,
+/// read back by VTK, Gmsh and meshio: the same points and the same cells, node by node.
+#[test]
+fn our_files_read_back_by_vtk_gmsh_and_meshio() {
+    let Some(python) = tool_python() else { return };
+    let e: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixtures("elements/expected.json")).unwrap()).unwrap();
+    let small = Mesh { points: points_of(&e["points"]), cells: cells_of(&e["cells"]), ..Mesh::default() };
+    let mixed = read(&mixed_path());
+    assert!(mixed.count_by_kind().len() >= 3, "{:?}", mixed.count_by_kind());
+    // meshio (the only Abaqus reader at hand) has no C3D5 pyramid: the .inp files go without them.
+    let no_pyramids = |m: &Mesh| Mesh {
+        points: m.points.clone(),
+        cells: m.cells.iter().filter(|c| c.kind != CellKind::Pyramid).copied().collect(),
+        ..Mesh::default()
+    };
+    let (small_inp, mixed_inp) = (no_pyramids(&small), no_pyramids(&mixed));
+    let mut files = Vec::new();
+    for (what, m, inp) in [("small", &small, &small_inp), ("mixed", &mixed, &mixed_inp)] {
+        for ext in ["vtk", "vtu", "msh"] {
+            let p = temp(&format!("{what}.{ext}"));
+            write_mesh(&p, m).unwrap();
+            files.push((p, m));
+        }
+        let p = temp(&format!("{what}.inp"));
+        write_mesh(&p, inp).unwrap();
+        files.push((p, inp));
+        let p = temp(&format!("{what}-binary.vtk"));
+        vtk::write_vtk_with(&p, m, VtkEncoding::Binary).unwrap();
+        files.push((p, m));
+    }
+    let out = std::process::Command::new(&python)
+        .arg(fixtures("read_mesh_with_tools.py"))
+        .args(files.iter().map(|(p, _)| p))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for (p, m) in &files {
+        let g = &got[p.to_str().unwrap()];
+        let by = g["read_by"].as_str().unwrap();
+        let pts = points_of(&g["points"]);
+        assert_eq!(pts.len(), m.points.len(), "{} ({by})", p.display());
+        let worst = pts
+            .iter()
+            .zip(&m.points)
+            .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs() / b[k].abs().max(1.0)))
+            .fold(0.0, f64::max);
+        assert!(worst <= 1e-6, "{} ({by}): points off by {worst}", p.display());
+        assert_eq!(cells_of(&g["cells"]), m.cells, "{} ({by})", p.display());
+        if let Some(mc) = g.get("meshio_cells") {
+            // meshio groups cells by kind; compare as sets.
+            let mut a = cells_of(mc);
+            let mut b = m.cells.clone();
+            let key = |c: &atlasmorph::mesh::Cell| (c.kind, c.nodes().to_vec());
+            a.sort_by_key(key);
+            b.sort_by_key(key);
+            assert_eq!(a, b, "{} (meshio)", p.display());
+        }
+        let _ = std::fs::remove_file(p);
+    }
+}
