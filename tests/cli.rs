@@ -10,9 +10,10 @@ use atlasmorph::demo::{demo_atlas, demo_subject, demo_truth};
 use atlasmorph::io::mesh_formats::{read_mesh, write_mesh, ReadOptions};
 use serde_json::Value;
 
-/// Mean node error (mm) of `demo`'s written mesh against the known deformation; measured 0.633.
+/// Mean node error (mm) of `demo`'s written mesh against the known deformation; measured 0.629
+/// (the bounds here leave 10–15 % for other compilers and processors).
 const DEMO_MEAN_NODE_ERROR_MM: f64 = 0.70;
-/// Largest node error (mm) of the same; measured 2.316.
+/// Largest node error (mm) of the same; measured 2.311.
 const DEMO_MAX_NODE_ERROR_MM: f64 = 2.6;
 /// Mean node error (mm) of `register` with two quick FFD levels of two cycles on the demo inputs;
 /// measured 0.897 (largest 2.586).

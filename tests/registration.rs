@@ -6,6 +6,15 @@ use atlasmorph::registration::params::RegistrationParams;
 use atlasmorph::registration::pipeline::register;
 use atlasmorph::volume::{Geometry, Volume};
 
+/// Mean node error (mm) after recovering the known smooth deformation; measured 0.614 (2.495
+/// before), the same on 1 and 2 threads. The bound leaves about 15 % for other compilers and
+/// processors and for small legitimate changes; a fifth worse fails.
+const SMOOTH_MEAN_NODE_ERROR_MM: f64 = 0.70;
+/// Largest corner displacement (mm) registering an image onto itself with the affine stage (MI's
+/// small estimation bias on identical images); measured 0.095, on 1 and 2 threads. Bound: 25 % over,
+/// 6 % of the 2 mm voxel.
+const IDENTITY_CORNER_MM: f64 = 0.12;
+
 /// A smooth textured phantom: an ellipsoid "tongue" whose inside carries a smooth pattern with a
 /// wavelength of ~20 mm, so the deformation is identifiable everywhere inside (LPS mm).
 fn phantom(p: [f64; 3]) -> f64 {
@@ -74,7 +83,7 @@ fn recovers_a_known_smooth_deformation() {
     }
     eprintln!("mean node error before {before:.3} mm, after {after:.3} mm, worst inversion residual {worst_res:.2e}");
     assert!(after < 0.5 * before, "error {after} vs {before}");
-    assert!(after < 1.0, "mean node error {after} mm (voxel 2×2×3.5 mm)");
+    assert!(after <= SMOOTH_MEAN_NODE_ERROR_MM, "mean node error {after} mm (voxel 2×2×3.5 mm)");
     assert!(worst_res < 1e-3);
     let j = t.jacobian_stats(&g);
     assert_eq!(j.non_positive, 0);
@@ -101,12 +110,14 @@ fn identical_images_give_the_identity() {
     }
     let p = [3.0, -4.0, 5.0];
     assert_eq!(reg.transform.apply(p), p);
-    // With the affine stage: within half a millimetre of the identity over the image (MI's small
-    // estimation bias on identical images).
+    // With the affine stage: close to the identity over the image (MI's small estimation bias on
+    // identical images moves the corners a little).
     let reg = register(&img, &img, &RegistrationParams::tongue(), &|_| {}, &cancel).unwrap();
+    let mut worst = 0.0f64;
     for c in g.corners() {
         let q = reg.transform.apply(c);
-        let d = ((q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2) + (q[2] - c[2]).powi(2)).sqrt();
-        assert!(d < 0.75, "corner {c:?} moved {d} mm");
+        worst = worst.max(((q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2) + (q[2] - c[2]).powi(2)).sqrt());
     }
+    eprintln!("identical images with the affine stage: corners move up to {worst:.3} mm");
+    assert!(worst <= IDENTITY_CORNER_MM, "a corner moved {worst} mm");
 }

@@ -88,8 +88,12 @@ fn check(name: &str, o: &Outcome, rms_bound: f64, dice_bound: f64) {
     assert!(o.rms <= rms_bound, "{name}: node RMS {} mm > {rms_bound}", o.rms);
     assert!(o.rms < 0.5 * o.affine_rms, "{name}: the non-rigid stages must halve the affine error");
     assert!(o.dice >= dice_bound, "{name}: Dice {}", o.dice);
-    assert!(o.dense_error <= 0.01, "{name}: dense field error {} mm", o.dense_error);
-    assert!(o.written_error <= 0.01, "{name}: written displacement off by {} mm", o.written_error);
+    assert!(o.dense_error <= DENSE_ERROR_MM, "{name}: dense field error {} mm", o.dense_error);
+    assert!(
+        o.written_error <= WRITTEN_ERROR_MM,
+        "{name}: written displacement off by {} mm",
+        o.written_error
+    );
     assert_eq!(o.non_positive, 0, "{name}: folded voxels in the dense field");
     assert_eq!(o.irregular_after, 0, "{name}: irregular elements after repair");
 }
@@ -97,13 +101,13 @@ fn check(name: &str, o: &Outcome, rms_bound: f64, dice_bound: f64) {
 #[test]
 fn coronal_thick_slices_from_another_scanner() {
     let o = run("coronal-256x32-1x5", 2);
-    check("coronal-256x32-1x5 (small 2)", &o, RMS_CORONAL, 0.95);
+    check("coronal-256x32-1x5 (small 2)", &o, RMS_CORONAL, DICE_CORONAL);
 }
 
 #[test]
 fn oblique_with_a_lesion() {
     let o = run("oblique-256x25-0.8x4-lesion", 2);
-    check("oblique-256x25-0.8x4-lesion (small 2)", &o, RMS_OBLIQUE, 0.95);
+    check("oblique-256x25-0.8x4-lesion (small 2)", &o, RMS_OBLIQUE, DICE_OBLIQUE);
 }
 
 /// Node RMS bound (mm) of the small coronal case; measured 1.178 (affine alone 2.925; Dice 0.9714).
@@ -111,3 +115,19 @@ const RMS_CORONAL: f64 = 1.35;
 /// Node RMS bound (mm) of the small oblique lesion case; measured 0.951 (affine alone 3.036; Dice
 /// 0.9792).
 const RMS_OBLIQUE: f64 = 1.10;
+/// Dice bounds of the warped atlas mask against the subject's: measured 0.9714 (coronal) and 0.9792
+/// (oblique); the bounds allow a quarter more disagreement (1 − Dice).
+const DICE_CORONAL: f64 = 0.964;
+const DICE_OBLIQUE: f64 = 0.974;
+/// `dense_field_error_mm` bound (the dense outputs against the exact transform at 4000 voxels);
+/// measured 9.53e-7 in both cases (9.54e-7 after commit 915b150's decaying region grids): the f32
+/// rounding of the stored field (half an f32 ulp is 9.5e-7 mm for displacements of 16–32 mm). The
+/// bound is twice it: an interpolation error of 2 nm fails, where the job accepts up to
+/// `DENSE_TOLERANCE_MM` = 5 µm.
+const DENSE_ERROR_MM: f64 = 2e-6;
+/// The written `displacement.nii.gz` against the exact transform at every 997th voxel, the voxel
+/// positions taken from the geometry read back (f32 in the header) and the field stored as f32;
+/// measured 3.11e-6 (coronal) and 5.38e-6 (oblique; 1.16e-5 with the interpolated lattice of
+/// commit 915b150). Bound: 30 % over the larger, 15 nm; a displacement off by a voxel, an axis or a
+/// sign is off by millimetres.
+const WRITTEN_ERROR_MM: f64 = 1.5e-5;
