@@ -1452,8 +1452,10 @@ fn element_files_written_by_vtk_meshio_and_gmsh() {
     }
 }
 
-/// The Python with VTK, Gmsh and meshio (`.ci/run` makes `target/py`; `ATLASMORPH_PYTHON` overrides).
-/// Without it the test fails under CI and is skipped, saying so, elsewhere.
+/// The Python with VTK, Gmsh and meshio: `ATLASMORPH_PYTHON`, else `target/py/bin/python`, the venv
+/// `.ci/run` makes from `tests/fixtures/requirements.txt` (and exports as `ATLASMORPH_PYTHON`).
+/// Without it the test fails under CI (`CI` set, not `false` or `0`) and is skipped, saying so,
+/// elsewhere; an interpreter without the tools fails everywhere (the script's import error).
 fn tool_python() -> Option<PathBuf> {
     let p = std::env::var_os("ATLASMORPH_PYTHON")
         .map(PathBuf::from)
@@ -1461,7 +1463,8 @@ fn tool_python() -> Option<PathBuf> {
     if p.exists() {
         return Some(p);
     }
-    assert!(std::env::var_os("CI").is_none(), "{} is missing: .ci/run makes it", p.display());
+    let ci = std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "false" && v != "0");
+    assert!(!ci, "{} is missing (CI): .ci/run makes it from tests/fixtures/requirements.txt", p.display());
     eprintln!("skipped: no {} (run .ci/run, or set ATLASMORPH_PYTHON)", p.display());
     None
 }
