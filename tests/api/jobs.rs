@@ -46,22 +46,44 @@ async fn cancelling_a_running_job_stops_it_and_a_queued_one_at_once() {
 async fn cancelling_during_registration_stops_within_a_cycle() {
     let app = spawn_app().await;
     let s = subject(&app).await;
-    // The full tongue preset: long enough to catch it in the FFD stage.
-    let (_, job) = app.create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": s["id"]})).await;
+    // One FFD level of many cycles: every cycle costs about the same, and the job is long enough
+    // to measure a few of them before cancelling.
+    let params = json!({"stages": [{"levels": 1, "cycles": 20, "initial_spacing_mm": 10.0}]});
+    let (_, job) = app
+        .create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": s["id"], "params": params}))
+        .await;
     let id = job["id"].as_str().unwrap();
+    // The moments each new FFD cycle was first seen.
+    let mut seen: Vec<(u64, Instant)> = Vec::new();
     let t = Instant::now();
-    loop {
+    while seen.len() < 4 {
         let j = app.job(id).await;
+        assert!(j["state"] != "succeeded", "finished before four FFD cycles were seen");
         if j["progress"]["stage"] == "ffd" {
-            break;
+            let c = j["progress"]["cycle"].as_u64().unwrap();
+            if seen.last().map(|l| l.0) != Some(c) {
+                seen.push((c, Instant::now()));
+            }
         }
-        assert!(j["state"] != "succeeded", "finished before the FFD stage was seen");
-        assert!(t.elapsed() < Duration::from_secs(120));
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        assert!(t.elapsed() < Duration::from_secs(240), "{j}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
     }
+    // Seconds per cycle from the first to the last cycle seen (polls may skip a cycle).
+    let (first, last) = (seen[0], seen[seen.len() - 1]);
+    let cycle_s = (last.1 - first.1).as_secs_f64() / (last.0 - first.0) as f64;
+    let cancelled_at = Instant::now();
+    let at_cycle = last.0;
     app.post_json(&format!("/v1/jobs/{id}/cancel"), &json!({})).await;
-    let done = app.wait_state(id, &["cancelled", "succeeded", "failed"], Duration::from_secs(60)).await;
+    let done = app.wait_state(id, &["cancelled", "succeeded", "failed"], Duration::from_secs(120)).await;
+    let latency = cancelled_at.elapsed().as_secs_f64();
     assert_eq!(done["state"], "cancelled", "{done}");
+    // The flag is read before each cycle: the cycle running then ends, and at most one more starts
+    // (when the cancel landed between the progress report and the check).
+    let end_cycle = done["progress"]["cycle"].as_u64().unwrap();
+    assert!(end_cycle <= at_cycle + 1, "cancelled at cycle {at_cycle}, still ran cycle {end_cycle}");
+    // Measured 0.049 s per cycle and 0.102 s to stop; 0.5 s covers the polling and the store.
+    eprintln!("cycle {cycle_s:.3} s, cancel latency {latency:.3} s");
+    assert!(latency <= 2.0 * cycle_s + 0.5, "stopping took {latency:.2} s, a cycle {cycle_s:.2} s");
 }
 
 #[tokio::test]
@@ -182,4 +204,67 @@ async fn jobs_list_pages_and_filters() {
     assert_eq!((s, code.as_str()), (400, "invalid_request"));
     let (s, code) = problem(app.get("/v1/jobs?limit=0").await).await;
     assert_eq!((s, code.as_str()), (400, "invalid_request"));
+}
+
+#[tokio::test]
+async fn a_job_out_of_attempts_fails_saying_so() {
+    let dir = fresh_dir("attempts");
+    let app =
+        spawn_app_with(&dir, &[("ATLASMORPH_FAILPOINT", "transient_once"), ("ATLASMORPH_MAX_ATTEMPTS", "1")])
+            .await;
+    let s = subject(&app).await;
+    let (_, job) = app.create_job(&demo_job(&s)).await;
+    let id = job["id"].as_str().unwrap();
+    let done = app.wait_state(id, &["failed", "succeeded"], Duration::from_secs(120)).await;
+    // The transient failure that `a_transient_failure_is_retried` survives ends this job.
+    assert_eq!(done["state"], "failed", "{done}");
+    assert_eq!(done["attempts"], 1, "{done}");
+    assert_eq!(done["error"]["code"], "injected", "{done}");
+    let message = done["error"]["message"].as_str().unwrap();
+    assert!(message.contains("(after 1 attempts)"), "{message}");
+}
+
+#[tokio::test]
+async fn heartbeats_keep_a_job_longer_than_its_lease_on_one_attempt() {
+    let dir = fresh_dir("lease");
+    // A 2 s lease and a job that waits 6 s before computing: three leases long.
+    let app =
+        spawn_app_with(&dir, &[("ATLASMORPH_LEASE_SECONDS", "2"), ("ATLASMORPH_FAILPOINT", "delay_ms:6000")])
+            .await;
+    let s = subject(&app).await;
+    let (_, job) = app.create_job(&demo_job(&s)).await;
+    let id = job["id"].as_str().unwrap();
+    let done = app.wait_state(id, &["failed", "succeeded"], Duration::from_secs(300)).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert_eq!(done["attempts"], 1, "the lease lapsed and the job ran again: {done}");
+    let ran = done["timings"]["run_seconds"].as_f64().unwrap();
+    assert!(ran >= 6.0, "the job ran {ran} s, not longer than its lease");
+}
+
+#[tokio::test]
+async fn a_separate_worker_process_runs_the_jobs() {
+    let dir = fresh_dir("worker");
+    // The API alone; a `worker` process on the same data folder (SQLite and blobs) runs the jobs.
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_WORKERS", "0")]).await;
+    let log = std::fs::File::create(dir.join("worker.log")).unwrap();
+    let mut worker = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+        .args(["worker", "--threads", "2", "--data-dir"])
+        .arg(&dir)
+        .env("RUST_LOG", "info,sqlx=warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let s = subject(&app).await;
+    let (_, job) = app.create_job(&demo_job(&s)).await;
+    let id = job["id"].as_str().unwrap();
+    let done = app.wait_state(id, &["failed", "succeeded"], Duration::from_secs(300)).await;
+    worker.kill().unwrap();
+    worker.wait().unwrap();
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let text = std::fs::read_to_string(dir.join("worker.log")).unwrap();
+    assert!(text.contains("job ended") && text.contains(id), "the worker did not run it: {text}");
+    let server = std::fs::read_to_string(dir.join("server.log")).unwrap();
+    assert!(!server.contains("job started"), "the API process ran it: {server}");
+    assert_eq!(app.get(&format!("/v1/jobs/{id}/mesh")).await.status(), 200);
 }
