@@ -1,6 +1,7 @@
 //! A short-lived cache of job JSON for `GET /v1/jobs/{id}`, the endpoint clients poll. Changes
 //! made by this process (progress, end, cancel) remove the entry at once; changes made by other
-//! processes (separate workers) show within `job_cache_ms`.
+//! processes (separate workers) show within `job_cache_ms`. Each local change is also announced
+//! to [`JobCache::subscribe`]rs (the job event streams), so they need not poll the store.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -15,7 +16,12 @@ pub struct JobCache {
     /// Single flight: one store read per job at a time refreshes an entry while the other
     /// requests for it wait, instead of all of them reading the store at once.
     stripes: Vec<tokio::sync::Mutex<()>>,
+    /// Ids of jobs changed by this process.
+    changes: tokio::sync::broadcast::Sender<std::sync::Arc<str>>,
 }
+
+/// Announcements kept for a slow event stream before it misses some (it then reads the store).
+const CHANGE_BACKLOG: usize = 1024;
 
 impl JobCache {
     /// A cache keeping entries for `ttl_ms` (0: never keeps anything).
@@ -24,6 +30,7 @@ impl JobCache {
             ttl: Duration::from_millis(ttl_ms),
             map: Mutex::new(HashMap::new()),
             stripes: (0..16).map(|_| tokio::sync::Mutex::new(())).collect(),
+            changes: tokio::sync::broadcast::channel(CHANGE_BACKLOG).0,
         }
     }
 
@@ -56,11 +63,18 @@ impl JobCache {
         }
     }
 
-    /// Forget a job (it changed).
+    /// Forget a job (it changed) and announce the change.
     pub fn invalidate(&self, id: &str) {
         if let Ok(mut map) = self.map.lock() {
             map.remove(id);
         }
+        // No receivers is not an error: nobody follows the job.
+        let _ = self.changes.send(id.into());
+    }
+
+    /// The ids of jobs this process changes from now on.
+    pub fn subscribe(&self) -> tokio::sync::broadcast::Receiver<std::sync::Arc<str>> {
+        self.changes.subscribe()
     }
 }
 

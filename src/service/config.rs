@@ -72,6 +72,30 @@ pub struct Config {
     pub callback_allow_private_addresses: bool,
     /// Key of the `X-Atlasmorph-Signature` HMAC-SHA256 header on callbacks (empty: unsigned).
     pub callback_secret: String,
+    /// Connections served at once; further clients wait in the listen backlog until one closes.
+    pub max_connections: u64,
+    /// Seconds from the first byte of a request to the end of its head before the connection is
+    /// closed (slow-header clients).
+    pub header_read_timeout_seconds: u64,
+    /// Seconds a connection with no request in progress stays open (from accept, or from the end
+    /// of the previous response).
+    pub idle_timeout_seconds: u64,
+    /// Seconds a request body may take in all, from its head (408 `body_timeout` after it).
+    pub body_deadline_seconds: u64,
+    /// Longest gap (seconds) between two chunks of a request body (408 `body_timeout` after it).
+    pub body_stall_timeout_seconds: u64,
+    /// Job event streams (`GET /v1/jobs/{id}/events`) one tenant may hold open at once (beyond:
+    /// 429 `too_many_streams`).
+    pub max_sse_streams_per_tenant: u64,
+    /// Seconds an event stream lives at most; it then ends with an `end` event (reconnect to
+    /// continue).
+    pub sse_max_seconds: u64,
+    /// Seconds an event stream stays open while its job is waiting (queued); it then ends with an
+    /// `end` event.
+    pub sse_not_running_seconds: u64,
+    /// Milliseconds between an event stream's store reads when nothing was announced in this
+    /// process (changes made by separate `worker` processes show within this time).
+    pub sse_poll_ms: u64,
     /// Log as JSON lines instead of text.
     pub log_json: bool,
 }
@@ -106,6 +130,15 @@ impl Default for Config {
             callback_allowed_hosts: Vec::new(),
             callback_allow_private_addresses: false,
             callback_secret: String::new(),
+            max_connections: 1024,
+            header_read_timeout_seconds: 10,
+            idle_timeout_seconds: 60,
+            body_deadline_seconds: 3600,
+            body_stall_timeout_seconds: 60,
+            max_sse_streams_per_tenant: 8,
+            sse_max_seconds: 3600,
+            sse_not_running_seconds: 300,
+            sse_poll_ms: 2000,
             log_json: false,
         }
     }
@@ -184,6 +217,23 @@ impl Config {
         }
         if self.max_attempts == 0 {
             return bad("max_attempts must be at least 1");
+        }
+        for (key, value) in [
+            ("max_connections", self.max_connections),
+            ("header_read_timeout_seconds", self.header_read_timeout_seconds),
+            ("idle_timeout_seconds", self.idle_timeout_seconds),
+            ("body_deadline_seconds", self.body_deadline_seconds),
+            ("body_stall_timeout_seconds", self.body_stall_timeout_seconds),
+            ("max_sse_streams_per_tenant", self.max_sse_streams_per_tenant),
+            ("sse_max_seconds", self.sse_max_seconds),
+            ("sse_not_running_seconds", self.sse_not_running_seconds),
+        ] {
+            if value == 0 {
+                return Err(ConfigError::Invalid(format!("{key} must be at least 1")));
+            }
+        }
+        if self.sse_poll_ms < 50 {
+            return bad("sse_poll_ms must be at least 50");
         }
         if self.listen.parse::<std::net::SocketAddr>().is_err() {
             return bad("listen must be an address and port such as 127.0.0.1:8080");

@@ -89,6 +89,18 @@ pub enum ApiError {
     /// A state conflict (cancel a finished job, delete a volume in use, reused idempotency key).
     #[error("{0}")]
     Conflict(String),
+    /// The request body did not arrive within its deadline or stalled between chunks.
+    #[error(
+        "the request body did not arrive in time (limits: body_deadline_seconds in all, \
+         body_stall_timeout_seconds between chunks); retry on a faster connection"
+    )]
+    BodyTimeout,
+    /// The tenant already holds its limit of open event streams.
+    #[error(
+        "this tenant already has {limit} open job event streams (max_sse_streams_per_tenant); close \
+         one, or poll GET /v1/jobs/{{id}}"
+    )]
+    TooManyStreams { limit: u64 },
     /// The queue is full.
     #[error("the job queue is full ({limit} jobs waiting); retry later")]
     QueueFull { limit: u64, retry_after_s: u64 },
@@ -130,6 +142,8 @@ impl ApiError {
             NotFinished { .. } => ("job_not_finished", StatusCode::CONFLICT),
             NoSuchResult(_) => ("no_such_result", StatusCode::NOT_FOUND),
             Conflict(_) => ("conflict", StatusCode::CONFLICT),
+            BodyTimeout => ("body_timeout", StatusCode::REQUEST_TIMEOUT),
+            TooManyStreams { .. } => ("too_many_streams", StatusCode::TOO_MANY_REQUESTS),
             QueueFull { .. } => ("queue_full", StatusCode::TOO_MANY_REQUESTS),
             UnknownHost(_) => ("unknown_host", StatusCode::MISDIRECTED_REQUEST),
             CrossOrigin(_) => ("cross_origin", StatusCode::FORBIDDEN),
@@ -191,6 +205,12 @@ impl IntoResponse for ApiError {
                 if let Ok(v) = HeaderValue::from_str(&retry_after_s.to_string()) {
                     resp.headers_mut().insert(header::RETRY_AFTER, v);
                 }
+            }
+            ApiError::TooManyStreams { .. } => {
+                resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+            }
+            ApiError::BodyTimeout => {
+                resp.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
             }
             ApiError::Unauthorized(_) => {
                 resp.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));

@@ -12,6 +12,8 @@ pub mod builtin;
 pub mod cache;
 pub mod config;
 pub mod error;
+pub mod events;
+pub mod http;
 pub mod ingest;
 pub mod job_limits;
 pub mod jobs;
@@ -56,6 +58,8 @@ pub struct AppState {
     pub job_cache: Arc<cache::JobCache>,
     /// Memory that decoding uploads may hold at once (`max_ingest_memory_bytes`).
     pub ingest_budget: budget::MemoryBudget,
+    /// Open job event streams per tenant (`max_sse_streams_per_tenant`).
+    pub sse_slots: Arc<events::StreamSlots>,
 }
 
 impl AppState {
@@ -135,6 +139,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     let require_auth = config.require_auth || !config.is_loopback();
     let config_cache_ms = config.job_cache_ms;
     let ingest_budget = budget::MemoryBudget::new(config.max_ingest_memory_bytes);
+    let sse_slots = Arc::new(events::StreamSlots::new(config.max_sse_streams_per_tenant));
     Ok(AppState {
         config: Arc::new(config),
         repo: Arc::new(repo),
@@ -146,6 +151,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         require_auth,
         job_cache: Arc::new(cache::JobCache::new(config_cache_ms)),
         ingest_budget,
+        sse_slots,
     })
 }
 
@@ -191,11 +197,13 @@ impl Application {
         });
         let workers = jobs::spawn_workers(&self.state, self.workers, rx);
         let app = routes::router(self.state.clone());
-        let serve = axum::serve(self.listener, app).with_graceful_shutdown(async move {
+        let limits = http::ConnLimits::of(&self.state.config);
+        http::serve(self.listener, app, limits, async move {
             shutdown_signal().await;
             let _ = tx.send(true);
-        });
-        serve.await.map_err(ServiceError::Serve)?;
+        })
+        .await
+        .map_err(ServiceError::Serve)?;
         for w in workers {
             w.abort();
         }

@@ -52,20 +52,13 @@ pub struct Budget {
 pub async fn spool<S, E>(mut stream: S, path: &Path, budget: &mut Budget) -> ApiResult<Spooled>
 where
     S: futures_util::Stream<Item = Result<bytes::Bytes, E>> + Unpin,
-    E: std::fmt::Display,
+    E: std::error::Error + 'static,
 {
     let mut file = tokio::fs::File::create(path).await.map_err(|e| ApiError::Internal(e.to_string()))?;
     let mut hasher = Sha256::new();
     let mut bytes = 0u64;
     while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|e| {
-            let text = e.to_string();
-            if text.contains("length limit") {
-                ApiError::BodyTooLarge { limit: budget.limit }
-            } else {
-                ApiError::InvalidRequest(format!("the request body could not be read: {text}"))
-            }
-        })?;
+        let chunk = chunk.map_err(|e| body_error(&e, budget.limit))?;
         bytes += chunk.len() as u64;
         budget.used += chunk.len() as u64;
         if budget.used > budget.limit {
@@ -77,6 +70,23 @@ where
     }
     file.flush().await.map_err(|e| ApiError::Internal(e.to_string()))?;
     Ok(Spooled { path: path.to_path_buf(), bytes, sha256: hex(&hasher.finalize()) })
+}
+
+/// The error for a request body that failed while being read: its deadline or stall timeout
+/// (408), the length limit (413), or a broken body (400). The cause is found in the error chain
+/// (axum and multer wrap the body's own error).
+pub fn body_error(e: &(dyn std::error::Error + 'static), limit: u64) -> ApiError {
+    let mut cause = Some(e);
+    while let Some(c) = cause {
+        if c.is::<tower_http::timeout::TimeoutError>() {
+            return ApiError::BodyTimeout;
+        }
+        if c.is::<http_body_util::LengthLimitError>() {
+            return ApiError::BodyTooLarge { limit };
+        }
+        cause = c.source();
+    }
+    ApiError::InvalidRequest(format!("the request body could not be read: {e}"))
 }
 
 /// Write a whole body to `path` under `limit` bytes.
@@ -135,8 +145,7 @@ pub async fn read_small(body: Body, limit: u64) -> ApiResult<bytes::Bytes> {
     let mut stream = body.into_data_stream();
     let mut out = bytes::BytesMut::new();
     while let Some(chunk) = stream.next().await {
-        let chunk = chunk
-            .map_err(|e| ApiError::InvalidRequest(format!("the request body could not be read: {e}")))?;
+        let chunk = chunk.map_err(|e| body_error(&e, limit))?;
         if out.len() as u64 + chunk.len() as u64 > limit {
             drain(&mut stream).await;
             return Err(ApiError::BodyTooLarge { limit });

@@ -4,6 +4,7 @@
 mod helpers;
 
 mod callbacks;
+mod connections;
 mod edges;
 mod errors;
 mod flow;

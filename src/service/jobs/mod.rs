@@ -73,6 +73,7 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
     let cancel = Arc::new(AtomicBool::new(job.cancel_requested));
     let lost = Arc::new(AtomicBool::new(false));
     state.cancels.lock().map(|mut m| m.insert(id.clone(), cancel.clone())).ok();
+    state.job_cache.invalidate(&id);
 
     // Heartbeats: extend the lease; pick up cancellation from other processes; notice a lost lease.
     let hb = {

@@ -107,7 +107,7 @@ pub async fn upload(
     let mut budget = Budget { limit, used: 0 };
     let (mut image, mut mesh, mut mask, mut meta) = (None, None, None, AtlasMetadata::default());
     let mut mesh_name = String::new();
-    while let Some(field) = mp.next_field().await.map_err(|e| ApiError::InvalidRequest(e.body_text()))? {
+    while let Some(field) = mp.next_field().await.map_err(super::volumes::multipart_error(limit))? {
         let name = field.name().unwrap_or("").to_string();
         let path = scratch.0.join(format!("part-{name}"));
         match name.as_str() {

@@ -2,7 +2,6 @@
 
 use std::convert::Infallible;
 use std::sync::atomic::Ordering;
-use std::time::Duration;
 
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
@@ -454,6 +453,7 @@ pub async fn cancel(
         .request_cancel(&tenant.0, &id, now_ms())
         .await?
         .ok_or(ApiError::NotFound { what: "job", id: id.clone() })?;
+    state.job_cache.invalidate(&id);
     if let Ok(m) = state.cancels.lock() {
         if let Some(flag) = m.get(&id) {
             flag.store(true, Ordering::Relaxed);
@@ -468,13 +468,17 @@ pub async fn cancel(
 /// Follow a job (server-sent events).
 ///
 /// An event `job` with the job's JSON each time its state or progress changes; the stream ends
-/// after the event of the final state.
+/// after the event of the final state. A stream also ends, with an event `end` whose data is
+/// `{"reason": "max_lifetime"}` or `{"reason": "not_running"}`, after `sse_max_seconds`, or after
+/// `sse_not_running_seconds` while the job waits in the queue; reconnect to follow on. A tenant may
+/// hold `max_sse_streams_per_tenant` streams at once.
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", operation_id = "job_events", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
     responses(
-        (status = 200, description = "`text/event-stream` of `job` events", content_type = "text/event-stream", body = String),
+        (status = 200, description = "`text/event-stream` of `job` events (and a last `end` event when the stream is cut short)", content_type = "text/event-stream", body = String),
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The tenant already holds `max_sse_streams_per_tenant` streams (`too_many_streams`)", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn events(
     State(state): State<AppState>,
@@ -486,36 +490,10 @@ pub async fn events(
         .job(&tenant.0, &id)
         .await?
         .ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
-    let stream = async_stream(state, tenant.0, id);
+    let slot = state
+        .sse_slots
+        .try_acquire(&tenant.0)
+        .ok_or(ApiError::TooManyStreams { limit: state.config.max_sse_streams_per_tenant })?;
+    let stream = crate::service::events::follow(state, tenant.0, id, slot);
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
-}
-
-fn async_stream(
-    state: AppState,
-    tenant: String,
-    id: String,
-) -> impl futures_util::Stream<Item = Result<Event, Infallible>> {
-    // Poll the store: works the same when the worker is another process.
-    futures_util::stream::unfold(
-        (state, tenant, id, String::new(), false),
-        |(state, tenant, id, last, done)| async move {
-            if done {
-                return None;
-            }
-            loop {
-                let job = match state.repo.job(&tenant, &id).await {
-                    Ok(Some(j)) => j,
-                    _ => return None,
-                };
-                let view = JobView::of(&job);
-                let key = format!("{:?}{:?}{}", job.state, job.progress, job.attempts);
-                if key != last {
-                    let data = serde_json::to_string(&view).unwrap_or_default();
-                    let ev = Event::default().event("job").data(data);
-                    return Some((Ok(ev), (state, tenant, id, key, job.state.is_terminal())));
-                }
-                tokio::time::sleep(Duration::from_millis(250)).await;
-            }
-        },
-    )
 }

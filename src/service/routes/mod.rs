@@ -23,6 +23,8 @@ use super::AppState;
 
 /// The application router.
 pub fn router(state: AppState) -> Router {
+    let body_stall = Duration::from_secs(state.config.body_stall_timeout_seconds);
+    let body_deadline = Duration::from_secs(state.config.body_deadline_seconds);
     let uploads = Router::new()
         .route("/v1/volumes", post(volumes::upload))
         .route("/v1/atlases", post(atlases::upload).get(atlases::list))
@@ -64,7 +66,8 @@ pub fn router(state: AppState) -> Router {
         }))
         .layer(PropagateRequestIdLayer::x_request_id())
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
-        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(Duration::from_secs(3600)))
+        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(body_stall))
+        .layer(tower_http::timeout::RequestBodyDeadlineLayer::new(body_deadline))
 }
 
 /// HTTP latency per route template and status.

@@ -176,13 +176,17 @@ async fn multipart_upload(
     Ok((items, upload))
 }
 
-fn multipart_error(limit: u64) -> impl Fn(axum::extract::multipart::MultipartError) -> ApiError {
+pub(crate) fn multipart_error(limit: u64) -> impl Fn(axum::extract::multipart::MultipartError) -> ApiError {
     move |e| {
         let text = e.body_text();
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE || text.contains("length limit") {
-            ApiError::BodyTooLarge { limit }
-        } else {
-            ApiError::InvalidRequest(format!("malformed multipart body: {text}"))
+            return ApiError::BodyTooLarge { limit };
+        }
+        match crate::service::upload::body_error(&e, limit) {
+            ApiError::InvalidRequest(_) => {
+                ApiError::InvalidRequest(format!("malformed multipart body: {text}"))
+            }
+            other => other,
         }
     }
 }
