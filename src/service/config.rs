@@ -49,8 +49,11 @@ pub struct Config {
     pub max_job_memory_bytes: u64,
     /// Seconds a job attempt may run before the worker stops it (`timed_out`, not retried).
     pub job_timeout_seconds: u64,
-    /// Most jobs waiting (queued) before `POST /v1/jobs` answers 429.
+    /// Most jobs waiting (queued) before `POST /v1/jobs` answers 429 `queue_full`.
     pub max_queued_jobs: u64,
+    /// Most jobs one tenant may have waiting (queued) before `POST /v1/jobs` answers 429
+    /// `tenant_quota`, so that one tenant cannot fill the whole queue.
+    pub max_queued_jobs_per_tenant: u64,
     /// Seconds a worker's lease on a job lasts without a heartbeat.
     pub lease_seconds: u64,
     /// Most times a job is started (crashes and transient failures count).
@@ -121,6 +124,7 @@ impl Default for Config {
             max_job_memory_bytes: 8 << 30,
             job_timeout_seconds: 3600,
             max_queued_jobs: 1000,
+            max_queued_jobs_per_tenant: 200,
             lease_seconds: 30,
             max_attempts: 3,
             require_auth: false,
@@ -220,6 +224,7 @@ impl Config {
         }
         for (key, value) in [
             ("max_connections", self.max_connections),
+            ("max_queued_jobs_per_tenant", self.max_queued_jobs_per_tenant),
             ("header_read_timeout_seconds", self.header_read_timeout_seconds),
             ("idle_timeout_seconds", self.idle_timeout_seconds),
             ("body_deadline_seconds", self.body_deadline_seconds),

@@ -101,6 +101,12 @@ pub enum ApiError {
          one, or poll GET /v1/jobs/{{id}}"
     )]
     TooManyStreams { limit: u64 },
+    /// The tenant holds its quota of waiting jobs.
+    #[error(
+        "this tenant already has {limit} jobs waiting (max_queued_jobs_per_tenant = {limit}); retry once \
+         some have started"
+    )]
+    TenantQuota { limit: u64, retry_after_s: u64 },
     /// The queue is full.
     #[error("the job queue is full ({limit} jobs waiting); retry later")]
     QueueFull { limit: u64, retry_after_s: u64 },
@@ -145,6 +151,7 @@ impl ApiError {
             BodyTimeout => ("body_timeout", StatusCode::REQUEST_TIMEOUT),
             TooManyStreams { .. } => ("too_many_streams", StatusCode::TOO_MANY_REQUESTS),
             QueueFull { .. } => ("queue_full", StatusCode::TOO_MANY_REQUESTS),
+            TenantQuota { .. } => ("tenant_quota", StatusCode::TOO_MANY_REQUESTS),
             UnknownHost(_) => ("unknown_host", StatusCode::MISDIRECTED_REQUEST),
             CrossOrigin(_) => ("cross_origin", StatusCode::FORBIDDEN),
             Unavailable(_) => ("unavailable", StatusCode::SERVICE_UNAVAILABLE),
@@ -201,7 +208,7 @@ impl IntoResponse for ApiError {
         let mut resp = (status, axum::Json(body)).into_response();
         resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
         match &self {
-            ApiError::QueueFull { retry_after_s, .. } => {
+            ApiError::QueueFull { retry_after_s, .. } | ApiError::TenantQuota { retry_after_s, .. } => {
                 if let Ok(v) = HeaderValue::from_str(&retry_after_s.to_string()) {
                     resp.headers_mut().insert(header::RETRY_AFTER, v);
                 }

@@ -12,5 +12,6 @@ mod jobs;
 mod limits;
 mod memory;
 mod postgres;
+mod queue_bound;
 mod tenants;
 mod uploads;

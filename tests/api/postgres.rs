@@ -10,7 +10,7 @@ use atlasmorph::service::store::sql::SqlRepo;
 use atlasmorph::service::store::{JobRecord, JobSpec, JobState, Priority, Progress, Repo};
 
 /// A fresh database; its URL.
-async fn fresh_database() -> String {
+pub async fn fresh_database() -> String {
     use sqlx::Connection;
     let admin = std::env::var("ATLASMORPH_TEST_POSTGRES")
         .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());

@@ -18,7 +18,7 @@ use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::job_limits::JobLimitError;
 use crate::service::jobs::callback_url::CallbackUrl;
 use crate::service::store::{
-    now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress,
+    now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress, QueueLimits,
 };
 use crate::service::AppState;
 
@@ -334,7 +334,11 @@ pub async fn create(
         started_ms: None,
         finished_ms: None,
     };
-    let job = match state.repo.insert_job(&job, state.config.max_queued_jobs).await? {
+    let limits = QueueLimits {
+        max_queued: state.config.max_queued_jobs,
+        max_queued_per_tenant: state.config.max_queued_jobs_per_tenant,
+    };
+    let job = match state.repo.insert_job_limited(&job, limits).await? {
         Inserted::Created(j) => {
             tracing::info!(job = %j.id, "job queued");
             state.job_notify.notify_one();
@@ -346,6 +350,12 @@ pub async fn create(
         }
         Inserted::QueueFull => {
             return Err(ApiError::QueueFull { limit: state.config.max_queued_jobs, retry_after_s: 30 })
+        }
+        Inserted::TenantQuota => {
+            return Err(ApiError::TenantQuota {
+                limit: state.config.max_queued_jobs_per_tenant,
+                retry_after_s: 30,
+            })
         }
     };
     let view = JobView::of(&job);

@@ -43,6 +43,17 @@ pub enum Inserted {
     Existing(JobRecord),
     /// The queue already holds its limit of waiting jobs.
     QueueFull,
+    /// The tenant already holds its limit of waiting jobs.
+    TenantQuota,
+}
+
+/// Bounds on waiting (queued) jobs, checked atomically with the insert.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct QueueLimits {
+    /// Queued jobs of all tenants together.
+    pub max_queued: u64,
+    /// Queued jobs of one tenant.
+    pub max_queued_per_tenant: u64,
 }
 
 /// What a heartbeat found.
@@ -98,8 +109,16 @@ pub trait Repo: Send + Sync {
     /// A tenant's atlases and the built-in ones.
     async fn atlases(&self, tenant: &str) -> Result<Vec<AtlasRecord>, StoreError>;
 
-    /// Record a queued job, unless its idempotency key exists or the queue is full.
-    async fn insert_job(&self, job: &JobRecord, max_queued: u64) -> Result<Inserted, StoreError>;
+    /// Record a queued job, unless its idempotency key exists or the queue is full (no
+    /// per-tenant bound).
+    async fn insert_job(&self, job: &JobRecord, max_queued: u64) -> Result<Inserted, StoreError> {
+        self.insert_job_limited(job, QueueLimits { max_queued, max_queued_per_tenant: u64::MAX }).await
+    }
+    /// Record a queued job, unless its idempotency key exists, the queue is full or the tenant
+    /// holds its quota of queued jobs. The bounds are checked in the same statement (SQLite) or
+    /// transaction under one lock (PostgreSQL) as the insert, so concurrent requests cannot
+    /// overshoot them.
+    async fn insert_job_limited(&self, job: &JobRecord, limits: QueueLimits) -> Result<Inserted, StoreError>;
     /// A tenant's job.
     async fn job(&self, tenant: &str, id: &str) -> Result<Option<JobRecord>, StoreError>;
     /// A job by id alone (workers).

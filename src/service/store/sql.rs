@@ -75,6 +75,14 @@ impl SqlRepo {
     }
 }
 
+/// The PostgreSQL advisory lock that serialises inserts into the queue ("atlasmor").
+const QUEUE_LOCK_KEY: i64 = 0x6174_6c61_736d_6f72;
+
+/// A count bound as an SQL integer (`u64::MAX`: no bound).
+fn clamp_i64(n: u64) -> i64 {
+    i64::try_from(n).unwrap_or(i64::MAX)
+}
+
 fn to_json<T: serde::Serialize>(v: &T) -> String {
     serde_json::to_string(v).unwrap_or_else(|_| "null".into())
 }
@@ -199,22 +207,29 @@ impl Repo for SqlRepo {
         rows.iter().map(atlas_from_row).collect()
     }
 
-    async fn insert_job(&self, job: &JobRecord, max_queued: u64) -> Result<Inserted, StoreError> {
+    async fn insert_job_limited(&self, job: &JobRecord, limits: QueueLimits) -> Result<Inserted, StoreError> {
         if let Some(key) = &job.idempotency_key {
             if let Some(existing) = self.job_by_key(&job.tenant, key).await? {
                 return Ok(Inserted::Existing(existing));
             }
         }
-        let row = sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE state = 'queued'")
-            .fetch_one(&self.pool)
-            .await?;
-        if row.try_get::<i64, _>("n")? as u64 >= max_queued {
-            return Ok(Inserted::QueueFull);
+        let mut tx = self.pool.begin().await?;
+        if self.postgres {
+            // READ COMMITTED gives each statement its own snapshot: without one lock, two inserts
+            // could both see room for one more. Held until commit.
+            sqlx::query("SELECT 1 AS locked FROM (SELECT pg_advisory_xact_lock($1)) AS l")
+                .bind(QUEUE_LOCK_KEY)
+                .execute(&mut *tx)
+                .await?;
         }
+        // SQLite: one writer at a time, and a write statement takes the write lock before it reads,
+        // so the counts and the insert are one atomic step.
         let result = sqlx::query(
             "INSERT INTO jobs (id, tenant, state, priority, spec, idempotency_key, request_hash, attempts, \
              max_attempts, not_before, cancel_requested, progress, created_at, subject_volume_id, \
-             subject_mask_volume_id) VALUES ($1, $2, $3, $4, $5, $6, $7, 0, $8, $9, 0, $10, $11, $12, $13)",
+             subject_mask_volume_id) SELECT $1, $2, $3, $4, $5, $6, $7, 0, $8, $9, 0, $10, $11, $12, $13 \
+             WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $14 \
+             AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant = $2) < $15",
         )
         .bind(&job.id)
         .bind(&job.tenant)
@@ -229,12 +244,33 @@ impl Repo for SqlRepo {
         .bind(job.created_ms)
         .bind(&job.spec.subject_volume_id)
         .bind(&job.spec.subject_mask_volume_id)
-        .execute(&self.pool)
+        .bind(clamp_i64(limits.max_queued))
+        .bind(clamp_i64(limits.max_queued_per_tenant))
+        .execute(&mut *tx)
         .await;
         match result {
-            Ok(_) => Ok(Inserted::Created(job.clone())),
+            Ok(r) if r.rows_affected() == 1 => {
+                tx.commit().await?;
+                Ok(Inserted::Created(job.clone()))
+            }
+            Ok(_) => {
+                // Which bound: read under the same lock, for the answer only.
+                let row =
+                    sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE state = 'queued' AND tenant = $1")
+                        .bind(&job.tenant)
+                        .fetch_one(&mut *tx)
+                        .await?;
+                let tenant_queued = row.try_get::<i64, _>("n")? as u64;
+                tx.rollback().await?;
+                Ok(if tenant_queued >= limits.max_queued_per_tenant {
+                    Inserted::TenantQuota
+                } else {
+                    Inserted::QueueFull
+                })
+            }
             // Two requests with one key at once: the other one won.
             Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
+                drop(tx);
                 match self.job_by_key(&job.tenant, job.idempotency_key.as_deref().unwrap_or("")).await? {
                     Some(existing) => Ok(Inserted::Existing(existing)),
                     None => Err(StoreError::Corrupt(format!("job {}", job.id), "duplicate id".into())),
