@@ -5,6 +5,7 @@ mod helpers;
 
 mod callbacks;
 mod connections;
+mod durability;
 mod edges;
 mod errors;
 mod flow;

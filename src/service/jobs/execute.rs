@@ -17,7 +17,14 @@ use crate::service::store::{Finish, JobRecord, Progress};
 use crate::service::AppState;
 use crate::workflow::{run_job, JobError, JobInputs, JobOptions};
 
-/// Files a succeeded job stores under `results/{id}/`.
+/// The folder of one attempt's results: `results/{job}/a{attempt}`. A worker that lost its lease
+/// writes only under its own attempt, so it cannot touch the files of the attempt that owns the job
+/// now; the job's row (its `attempts` when it `succeeded`) names the folder that counts.
+pub fn result_prefix(job_id: &str, attempt: u64) -> String {
+    format!("results/{job_id}/a{attempt}")
+}
+
+/// Files a succeeded job stores under [`result_prefix`].
 pub const RESULT_FILES: [&str; 11] = [
     "mesh.vtk",
     "registration.json",
@@ -84,13 +91,20 @@ async fn blob(state: &AppState, job: &JobRecord, key: &str) -> Result<PathBuf, F
 
 /// Named failure points for tests (honoured only in builds with debug assertions):
 /// `ATLASMORPH_FAILPOINT=panic` panics inside the job; `delay_ms:N` waits N ms (cancellable)
-/// before computing; `transient_once` fails the first attempt with a transient error.
+/// before computing; `transient_once` fails the first attempt with a transient error; `lose_lease`
+/// makes attempt 1 send no heartbeats and wait 4 s, so another worker takes the job over.
 fn failpoint() -> Option<String> {
     if cfg!(debug_assertions) {
         std::env::var("ATLASMORPH_FAILPOINT").ok()
     } else {
         None
     }
+}
+
+/// Whether this attempt is to stop sending heartbeats (test failpoint `lose_lease`: attempt 1 runs
+/// 4 s without them, so its lease expires and another worker takes the job).
+pub(super) fn suppress_heartbeats(attempt: u64) -> bool {
+    attempt == 1 && failpoint().as_deref() == Some("lose_lease")
 }
 
 /// Run one attempt; the returned [`Finish`] says how the job ends (or is retried).
@@ -178,7 +192,11 @@ fn compute(
     let fail = |code: JobFailureCode, message: &dyn std::fmt::Display| code.finish(attempt, message);
     let input =
         |what: &str, e: &dyn std::fmt::Display| fail(JobFailureCode::InvalidInput, &format!("{what}: {e}"));
-    if let Some(ms) = fp.and_then(|f| f.strip_prefix("delay_ms:")).and_then(|v| v.parse::<u64>().ok()) {
+    let delay_ms = match fp {
+        Some("lose_lease") if attempt == 1 => Some(4000),
+        _ => fp.and_then(|f| f.strip_prefix("delay_ms:")).and_then(|v| v.parse::<u64>().ok()),
+    };
+    if let Some(ms) = delay_ms {
         let until = std::time::Instant::now() + std::time::Duration::from_millis(ms);
         while std::time::Instant::now() < until && !cancel.load(Ordering::Relaxed) {
             std::thread::sleep(std::time::Duration::from_millis(20));
@@ -237,7 +255,7 @@ fn compute(
 }
 
 async fn store_results(state: &AppState, job: &JobRecord, work: &Path, summary: serde_json::Value) -> Finish {
-    let prefix = format!("results/{}", job.id);
+    let prefix = result_prefix(&job.id, job.attempts);
     if let Err(e) = state.blobs.delete_prefix(&prefix).await {
         return fail(job, JobFailureCode::StoreUnavailable, e);
     }

@@ -11,6 +11,8 @@ pub mod callback_url;
 mod execute;
 pub mod failure;
 
+pub use execute::result_prefix;
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -47,8 +49,11 @@ async fn worker_loop(state: AppState, worker: String, mut shutdown: watch::Recei
         if *shutdown.borrow() {
             break;
         }
-        match state.repo.claim(&worker, now_ms(), lease_ms).await {
-            Ok(Some(job)) => run_one(&state, &worker, job).await,
+        // One lease-owner name per claim: a finish or heartbeat from an earlier claim of the same
+        // worker (a lease it lost) can never pass for the current one.
+        let claimant = format!("{worker}/{}", uuid::Uuid::new_v4().simple());
+        match state.repo.claim(&claimant, now_ms(), lease_ms).await {
+            Ok(Some(job)) => run_one(&state, &claimant, job).await,
             Ok(None) => {
                 tokio::select! {
                     _ = state.job_notify.notified() => {}
@@ -80,10 +85,14 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
         let (repo, id, worker) = (state.repo.clone(), id.clone(), worker.to_string());
         let (cancel, lost) = (cancel.clone(), lost.clone());
         let lease_ms = state.config.lease_seconds as i64 * 1000;
+        let silent = execute::suppress_heartbeats(job.attempts);
         tokio::spawn(async move {
             let every = Duration::from_millis((lease_ms / 3).max(200) as u64);
             loop {
                 tokio::time::sleep(every).await;
+                if silent {
+                    continue;
+                }
                 match repo.heartbeat(&id, &worker, now_ms() + lease_ms).await {
                     Ok(Heartbeat::Held { cancel_requested }) => {
                         if cancel_requested {
@@ -168,7 +177,14 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
                 callback::after_end(state, &id).await;
             }
         }
-        Ok(false) => tracing::warn!(job = %id, "lease lost before the end was recorded"),
+        Ok(false) => {
+            tracing::warn!(job = %id, attempt = job.attempts, "lease lost before the end was recorded");
+            // This attempt's results are nobody's: the job belongs to another attempt now.
+            let prefix = execute::result_prefix(&id, job.attempts);
+            if let Err(e) = state.blobs.delete_prefix(&prefix).await {
+                tracing::warn!(job = %id, error = %e, "results of a lost attempt not removed");
+            }
+        }
         Err(e) => {
             tracing::error!(job = %id, error = %e, "the end of the job was not recorded; it will run again")
         }

@@ -12,11 +12,23 @@ use crate::io::mesh_formats::{read_mesh, write_mesh, ReadOptions};
 use crate::preview::Plane;
 use crate::service::auth::Tenant;
 use crate::service::error::{ApiError, ApiResult, Problem};
-use crate::service::store::JobState;
+use crate::service::jobs::result_prefix;
+use crate::service::store::{JobRecord, JobState};
 use crate::service::upload::ScratchDir;
 use crate::service::AppState;
 
-async fn succeeded(state: &AppState, tenant: &Tenant, id: &str) -> ApiResult<()> {
+/// The key of a succeeded job's result file: under the attempt that succeeded, or where jobs
+/// stored before attempt-scoped results kept it (`results/{id}/{file}`).
+async fn result_key(state: &AppState, j: &JobRecord, file: &str) -> ApiResult<String> {
+    let key = format!("{}/{file}", result_prefix(&j.id, j.attempts));
+    let legacy = format!("results/{}/{file}", j.id);
+    if state.blobs.local_path(&key).await?.is_none() && state.blobs.local_path(&legacy).await?.is_some() {
+        return Ok(legacy);
+    }
+    Ok(key)
+}
+
+async fn succeeded(state: &AppState, tenant: &Tenant, id: &str) -> ApiResult<JobRecord> {
     let j = state
         .repo
         .job(&tenant.0, id)
@@ -25,7 +37,7 @@ async fn succeeded(state: &AppState, tenant: &Tenant, id: &str) -> ApiResult<()>
     if j.state != JobState::Succeeded {
         return Err(ApiError::NotFinished { state: j.state.as_str().into() });
     }
-    Ok(())
+    Ok(j)
 }
 
 async fn send(
@@ -130,14 +142,14 @@ pub async fn mesh(
     let Query(q) = query.map_err(|_| {
         ApiError::InvalidRequest("format must be one of vtk, vtu, msh, inp, feb, json".into())
     })?;
-    succeeded(&state, &tenant, &id).await?;
+    let j = succeeded(&state, &tenant, &id).await?;
     let format = q.format.unwrap_or_default();
-    let key = format!("results/{id}/mesh.{}", format.ext());
+    let key = result_key(&state, &j, &format!("mesh.{}", format.ext())).await?;
     if format != MeshDownload::Vtk && state.blobs.local_path(&key).await?.is_none() {
         // Converted once from the stored VTK, then kept.
         let src = state
             .blobs
-            .local_path(&format!("results/{id}/mesh.vtk"))
+            .local_path(&result_key(&state, &j, "mesh.vtk").await?)
             .await?
             .ok_or_else(|| ApiError::NoSuchResult("this job has no mesh".into()))?;
         let scratch = ScratchDir::new(&state.blobs.scratch())?;
@@ -166,8 +178,8 @@ macro_rules! result_route {
                 (status = 409, description = "The job has not succeeded", body = Problem, content_type = "application/problem+json"),
             ))]
         pub async fn $fn(State(state): State<AppState>, tenant: Tenant, Path(id): Path<String>) -> ApiResult<Response> {
-            succeeded(&state, &tenant, &id).await?;
-            send(&state, &format!("results/{id}/{}", $file), $ct, None).await
+            let j = succeeded(&state, &tenant, &id).await?;
+            send(&state, &result_key(&state, &j, $file).await?, $ct, None).await
         }
     };
 }
@@ -228,11 +240,11 @@ pub async fn preview(
 ) -> ApiResult<Response> {
     let Query(q) =
         query.map_err(|_| ApiError::InvalidRequest("plane must be sagittal, coronal or axial".into()))?;
-    succeeded(&state, &tenant, &id).await?;
+    let j = succeeded(&state, &tenant, &id).await?;
     let plane = match q.plane.unwrap_or(Plane::Sagittal) {
         Plane::Sagittal => "sagittal",
         Plane::Coronal => "coronal",
         Plane::Axial => "axial",
     };
-    send(&state, &format!("results/{id}/preview_{plane}.png"), "image/png", None).await
+    send(&state, &result_key(&state, &j, &format!("preview_{plane}.png")).await?, "image/png", None).await
 }

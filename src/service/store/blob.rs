@@ -1,5 +1,15 @@
 //! [`BlobStore`] on a local folder: `DIR/blobs/{key}`, written by rename from `DIR/tmp` so a blob
 //! is either absent or complete.
+//!
+//! Durability order of [`LocalBlobs::put_file`] (every blob: uploads, atlases, results):
+//! 1. the source file's data is fsynced (`sync_all`);
+//! 2. it is renamed into place (or copied beside the target, fsynced, and renamed);
+//! 3. the target's folder is fsynced, and so is every folder up to `blobs/` that the put created,
+//!    so the new names survive a power loss.
+//!
+//! Only then does `put_file` return, and only then do callers commit the row that points at the
+//! blob (`insert_volume`, `upsert_atlas`, the conditional `succeeded` update of the job). A crash
+//! at any step leaves at most an unreferenced file, never a row pointing at a missing or short one.
 
 use std::path::{Component, Path, PathBuf};
 
@@ -35,6 +45,19 @@ impl LocalBlobs {
     }
 }
 
+/// Flush a file's data and metadata to the device.
+async fn sync_file(path: &Path) -> std::io::Result<()> {
+    tokio::fs::File::open(path).await?.sync_all().await
+}
+
+/// Flush a folder's entries (names created or renamed in it) to the device.
+async fn sync_dir(path: &Path) -> std::io::Result<()> {
+    let path = path.to_path_buf();
+    tokio::task::spawn_blocking(move || std::fs::File::open(&path)?.sync_all())
+        .await
+        .map_err(std::io::Error::other)?
+}
+
 /// A string made safe as one path component of a key (tenant names, ids).
 pub fn key_safe(s: &str) -> String {
     let cleaned: String =
@@ -51,15 +74,36 @@ impl BlobStore for LocalBlobs {
     async fn put_file(&self, key: &str, src: &Path) -> Result<(), StoreError> {
         let dst = self.path(key)?;
         let err = |source| StoreError::Blob { key: key.to_string(), source };
-        if let Some(parent) = dst.parent() {
-            tokio::fs::create_dir_all(parent).await.map_err(err)?;
+        let parent = dst.parent().unwrap_or(&self.root).to_path_buf();
+        // The first folder that does not exist yet: from it down, new names need their parent synced.
+        let mut first_new = parent.clone();
+        while !tokio::fs::try_exists(&first_new).await.unwrap_or(false) && first_new != self.root {
+            match first_new.parent() {
+                Some(p) => first_new = p.to_path_buf(),
+                None => break,
+            }
         }
+        tokio::fs::create_dir_all(&parent).await.map_err(err)?;
+        sync_file(src).await.map_err(err)?;
         if tokio::fs::rename(src, &dst).await.is_err() {
-            // Another file system: copy beside the target, then rename.
+            // Another file system: copy beside the target, sync it, then rename.
             let part = dst.with_extension("part");
             tokio::fs::copy(src, &part).await.map_err(err)?;
+            sync_file(&part).await.map_err(err)?;
             tokio::fs::rename(&part, &dst).await.map_err(err)?;
             let _ = tokio::fs::remove_file(src).await;
+        }
+        // The target's folder, then each newly created folder's parent, up to the first that existed.
+        let mut dir = parent.as_path();
+        loop {
+            sync_dir(dir).await.map_err(err)?;
+            if dir == first_new || dir == self.root {
+                break;
+            }
+            match dir.parent() {
+                Some(p) => dir = p,
+                None => break,
+            }
         }
         Ok(())
     }
@@ -109,6 +153,31 @@ mod tests {
             assert!(b.path(bad).is_err(), "{bad}");
         }
         assert_eq!(key_safe("../t en"), "___t_en");
+        let _ = std::fs::remove_dir_all(dir);
+    }
+
+    /// Attempt-scoped result keys: a stale attempt that stores (and then removes) its results
+    /// leaves the new attempt's files as they were.
+    #[tokio::test]
+    async fn a_stale_attempt_cannot_touch_the_new_attempts_results() {
+        use crate::service::jobs::result_prefix;
+        let dir = std::env::temp_dir().join(format!("atlasmorph-attempts-{}", uuid::Uuid::new_v4().simple()));
+        let b = LocalBlobs::open(&dir).unwrap();
+        let put = |attempt: u64, text: &'static str| {
+            let (b, src) = (&b, dir.join(format!("src-{attempt}")));
+            async move {
+                std::fs::write(&src, text).unwrap();
+                b.put_file(&format!("{}/mesh.vtk", result_prefix("job_1", attempt)), &src).await.unwrap();
+            }
+        };
+        put(2, "attempt 2").await;
+        // Attempt 1 lost its lease but carries on: it stores its results, then (its end refused)
+        // removes them.
+        put(1, "attempt 1").await;
+        b.delete_prefix(&result_prefix("job_1", 1)).await.unwrap();
+        let kept = b.local_path(&format!("{}/mesh.vtk", result_prefix("job_1", 2))).await.unwrap().unwrap();
+        assert_eq!(std::fs::read_to_string(kept).unwrap(), "attempt 2");
+        assert!(b.local_path(&format!("{}/mesh.vtk", result_prefix("job_1", 1))).await.unwrap().is_none());
         let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -33,7 +33,9 @@ impl SqlRepo {
                     if !postgres {
                         conn.execute("PRAGMA journal_mode = WAL").await?;
                         conn.execute("PRAGMA busy_timeout = 10000").await?;
-                        conn.execute("PRAGMA synchronous = NORMAL").await?;
+                        // FULL: a commit (a 202'd job, a `succeeded` row) survives a power loss;
+                        // NORMAL in WAL mode may lose the last commits.
+                        conn.execute("PRAGMA synchronous = FULL").await?;
                     }
                     Ok(())
                 })
