@@ -7,6 +7,25 @@ use super::error::Problem;
 use super::routes::{atlases, jobs, ops, results, volumes};
 use super::store::{AtlasInfo, JobFailure, JobState, Priority, Progress, VolumeInfo};
 
+// A file's raw bytes as a request or response body: `{"type": "string", "format": "binary"}`, which
+// client generators map to a file or bytes type. Documentation only; handlers stream the bytes.
+/// The file's bytes.
+#[derive(utoipa::ToSchema)]
+#[schema(value_type = String, format = Binary)]
+#[allow(dead_code)]
+pub struct Binary(Vec<u8>);
+
+/// A parameter preset (the documented form of `registration::params::Preset`).
+#[derive(utoipa::ToSchema)]
+#[schema(rename_all = "snake_case")]
+#[allow(dead_code)]
+pub enum PresetName {
+    /// Head and neck MR (tongue atlas).
+    Tongue,
+    /// Thorax CT (lung atlas).
+    Lung,
+}
+
 /// The API.
 #[derive(OpenApi)]
 #[openapi(
@@ -28,7 +47,7 @@ use super::store::{AtlasInfo, JobFailure, JobState, Priority, Progress, VolumeIn
     ),
     components(schemas(
         Problem, VolumeInfo, volumes::VolumeList, AtlasInfo, atlases::AtlasList, atlases::AtlasMetadata,
-        atlases::MeshFrame, jobs::CreateJob, jobs::JobView, jobs::JobList, jobs::JobTimings, jobs::JobLinks,
+        atlases::MeshFrame, jobs::CreateJob, PresetName, jobs::JobView, jobs::JobList, jobs::JobTimings, jobs::JobLinks,
         JobState, Priority, Progress, JobFailure, results::MeshDownload, ops::Health,
     )),
     modifiers(&BearerAuth),

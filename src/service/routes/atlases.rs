@@ -18,6 +18,7 @@ use crate::service::auth::Tenant;
 use crate::service::budget::{MemoryBudget, Reservation};
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::ingest::{self, Limits};
+use crate::service::openapi::PresetName;
 use crate::service::store::{now_ms, rfc3339, AtlasInfo, AtlasRecord};
 use crate::service::upload::{check_content_length, media_type, spool, Budget, ScratchDir};
 use crate::service::AppState;
@@ -37,10 +38,10 @@ pub struct AtlasMetadata {
     /// `inp`, `json`.
     pub mesh_format: Option<String>,
     /// Preset for jobs that name none: `tongue` (default) or `lung`.
-    #[schema(value_type = Option<String>, example = "tongue")]
+    #[schema(value_type = Option<PresetName>, example = "tongue")]
     pub preset: Option<Preset>,
     /// Partial parameter override for jobs that give none.
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub params: Option<serde_json::Value>,
 }
 
@@ -55,19 +56,21 @@ pub enum MeshFrame {
 }
 
 /// The parts of an atlas upload.
-#[derive(ToSchema)]
+#[derive(ToSchema, Deserialize)]
+#[serde(deny_unknown_fields)]
 #[allow(dead_code)]
 pub struct AtlasForm {
     /// Atlas image: NIfTI, or a zip of one DICOM series.
-    #[schema(content_media_type = "application/octet-stream")]
+    #[schema(value_type = String, format = Binary, content_media_type = "application/octet-stream")]
     image: Vec<u8>,
     /// Atlas FE mesh (VTK legacy, VTU, Gmsh, Abaqus, atlasmorph JSON; by the part's file name).
-    #[schema(content_media_type = "application/octet-stream")]
+    #[schema(value_type = String, format = Binary, content_media_type = "application/octet-stream")]
     mesh: Vec<u8>,
     /// Optional atlas mask (NIfTI).
-    #[schema(content_media_type = "application/octet-stream")]
+    #[schema(value_type = String, format = Binary, content_media_type = "application/octet-stream", required = false)]
     mask: Option<Vec<u8>>,
-    /// Optional metadata.
+    /// Optional metadata (JSON).
+    #[schema(value_type = AtlasMetadata, required = false)]
     metadata: Option<AtlasMetadata>,
 }
 
@@ -128,8 +131,10 @@ pub async fn upload(
             "mesh" => mesh = Some(sp.path),
             _ => {
                 let text = tokio::fs::read(&sp.path).await.map_err(|e| ApiError::Internal(e.to_string()))?;
-                meta = serde_json::from_slice(&text)
+                // `null` (the schema's "no metadata") keeps the defaults.
+                let given: Option<AtlasMetadata> = serde_json::from_slice(&text)
                     .map_err(|e| ApiError::InvalidRequest(format!("metadata part: {e}")))?;
+                meta = given.unwrap_or_default();
             }
         }
     }

@@ -17,6 +17,7 @@ use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::job_limits::JobLimitError;
 use crate::service::jobs::callback_url::CallbackUrl;
+use crate::service::openapi::PresetName;
 use crate::service::store::{
     now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress, QueueLimits,
 };
@@ -36,10 +37,10 @@ pub struct CreateJob {
     /// A subject mask (a volume id on the subject grid); with an atlas mask gives `/overlap`.
     pub subject_mask_volume_id: Option<String>,
     /// Parameter preset, `tongue` or `lung` (default: the atlas's).
-    #[schema(value_type = Option<String>, example = "tongue")]
+    #[schema(value_type = Option<PresetName>, example = "tongue")]
     pub preset: Option<Preset>,
     /// Partial parameter override (only the fields given change; default: the atlas's).
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub params: Option<serde_json::Value>,
     /// `interactive` (default) runs before every `batch` job.
     pub priority: Option<Priority>,
@@ -61,7 +62,7 @@ pub struct JobTimings {
     /// From the last start to the end (or to now while running).
     pub run_seconds: Option<f64>,
     /// Per pipeline step, once succeeded (`affine`, `ffd`, `morph`, `write`, …).
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub steps: Option<serde_json::Value>,
 }
 
@@ -109,7 +110,7 @@ pub struct JobView {
     /// Subject mask volume.
     pub subject_mask_volume_id: Option<String>,
     /// Preset (`tongue` or `lung`).
-    #[schema(value_type = String)]
+    #[schema(value_type = PresetName)]
     pub preset: Preset,
     /// Times started (a crashed worker's job is started again).
     pub attempts: u64,
@@ -122,7 +123,7 @@ pub struct JobView {
     /// Seconds spent.
     pub timings: JobTimings,
     /// Key figures once succeeded (Jacobian, quality, repair, overlap).
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
     /// Created (RFC 3339).
     pub created_at: String,
@@ -209,6 +210,7 @@ pub struct JobQuery {
     /// Only jobs in this state.
     pub state: Option<JobState>,
     /// Page size, 1–200 (default 50).
+    #[param(minimum = 1, maximum = 200)]
     pub limit: Option<u32>,
     /// The `next_cursor` of the previous page.
     pub cursor: Option<String>,
@@ -220,7 +222,7 @@ pub struct JobQuery {
 /// With an `Idempotency-Key` header, a repeated request returns the job the first one made.
 #[utoipa::path(post, path = "/v1/jobs", operation_id = "create_job", tag = "jobs",
     request_body = CreateJob,
-    params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries of this request safe")),
+    params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries of this request safe: 1–200 visible ASCII characters", min_length = 1, max_length = 200, pattern = "^[!-~]{1,200}$")),
     responses(
         (status = 202, description = "Queued (or the job an earlier request with this key made)", body = JobView,
          headers(("Location" = String, description = "The job's URL"))),
@@ -231,7 +233,7 @@ pub struct JobQuery {
         (status = 413, description = "Request body over 2 MiB", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not `application/json`", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid parameters or callback URL (`invalid_params`: limits are stages ≤ 4, levels ≤ 6, cycles ≤ 20, finest control-point spacing ≥ 2 mm and ≥ the subject's smallest voxel edge, control points ≤ `max_control_points`, solver sweeps ≤ 100), or a job whose estimated peak memory exceeds `max_job_memory_bytes` (`job_too_large`, with the estimate)", body = Problem, content_type = "application/problem+json"),
-        (status = 429, description = "Queue full; see Retry-After", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Queue full (`queue_full`, `max_queued_jobs`) or the tenant's quota of waiting jobs reached (`tenant_quota`, `max_queued_jobs_per_tenant`); see Retry-After", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn create(
     State(state): State<AppState>,

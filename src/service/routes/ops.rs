@@ -23,7 +23,7 @@ pub struct Health {
 }
 
 /// Liveness: the process answers.
-#[utoipa::path(get, path = "/healthz", operation_id = "healthz", tag = "operations",
+#[utoipa::path(get, path = "/healthz", operation_id = "healthz", tag = "operations", security(()),
     responses((status = 200, description = "Alive", body = Health),
               (status = 500, description = "Never sent by a live process", body = Problem, content_type = "application/problem+json")))]
 pub async fn healthz() -> Json<Health> {
@@ -31,7 +31,7 @@ pub async fn healthz() -> Json<Health> {
 }
 
 /// Readiness: the job store answers and the built-in atlas is in place.
-#[utoipa::path(get, path = "/readyz", operation_id = "readyz", tag = "operations",
+#[utoipa::path(get, path = "/readyz", operation_id = "readyz", tag = "operations", security(()),
     responses((status = 200, description = "Ready", body = Health),
               (status = 503, description = "Not ready yet, or the store is unreachable", body = Problem, content_type = "application/problem+json")))]
 pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
@@ -69,7 +69,7 @@ pub async fn metrics(State(state): State<AppState>, _tenant: Tenant) -> ApiResul
 }
 
 /// This document.
-#[utoipa::path(get, path = "/openapi.json", operation_id = "openapi", tag = "operations",
+#[utoipa::path(get, path = "/openapi.json", operation_id = "openapi", tag = "operations", security(()),
     responses((status = 200, description = "OpenAPI 3.1 document", body = Object),
               (status = 500, description = "Never sent", body = Problem, content_type = "application/problem+json")))]
 pub async fn openapi() -> Response {

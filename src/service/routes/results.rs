@@ -13,6 +13,7 @@ use crate::preview::Plane;
 use crate::service::auth::Tenant;
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::jobs::result_prefix;
+use crate::service::openapi::Binary;
 use crate::service::store::{JobRecord, JobState};
 use crate::service::upload::ScratchDir;
 use crate::service::AppState;
@@ -95,13 +96,6 @@ impl MeshDownload {
             MeshDownload::Json => "json",
         }
     }
-    fn content_type(self) -> &'static str {
-        match self {
-            MeshDownload::Vtu | MeshDownload::Feb => "application/xml",
-            MeshDownload::Json => "application/json",
-            _ => "text/plain; charset=utf-8",
-        }
-    }
 }
 
 /// `?format=` of the mesh download.
@@ -117,7 +111,7 @@ pub struct MeshQuery {
 #[into_params(parameter_in = Query)]
 pub struct PreviewQuery {
     /// `sagittal` (default), `coronal` or `axial`.
-    #[param(value_type = Option<String>)]
+    #[param(value_type = Option<String>, pattern = "^(sagittal|coronal|axial)$")]
     pub plane: Option<Plane>,
 }
 
@@ -128,8 +122,9 @@ pub struct PreviewQuery {
 #[utoipa::path(get, path = "/v1/jobs/{id}/mesh", operation_id = "get_mesh", tag = "results",
     params(("id" = String, Path, description = "Job id"), MeshQuery),
     responses(
-        (status = 200, description = "The mesh file", content_type = "application/octet-stream", body = String),
+        (status = 200, description = "The mesh file (named `{id}.{format}` in `Content-Disposition`)", content_type = "application/octet-stream", body = inline(Binary)),
         (status = 400, description = "Unknown format", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The job has not succeeded", body = Problem, content_type = "application/problem+json"),
     ))]
@@ -164,16 +159,20 @@ pub async fn mesh(
         state.blobs.put_file(&key, &out).await?;
     }
     let name = format!("{id}.{}", format.ext());
-    send(&state, &key, format.content_type(), Some(&name)).await
+    // An attachment in any format: one documented media type, the file name tells the format.
+    send(&state, &key, "application/octet-stream", Some(&name)).await
 }
 
+/// A stored result as a route; `$ok` is its documented 200 response (a JSON object or
+/// [`Binary`] bytes of the route's content type).
 macro_rules! result_route {
-    ($fn:ident, $opid:literal, $path:literal, $file:literal, $ct:literal, $doc:literal, $what:literal) => {
+    ($fn:ident, $opid:literal, $path:literal, $file:literal, $ct:literal, $doc:literal, $ok:tt) => {
         #[doc = $doc]
         #[utoipa::path(get, path = $path, operation_id = $opid, tag = "results",
             params(("id" = String, Path, description = "Job id")),
             responses(
-                (status = 200, description = $what, content_type = $ct, body = String),
+                $ok,
+                (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
                 (status = 404, description = "No such job, or the job has no such result", body = Problem, content_type = "application/problem+json"),
                 (status = 409, description = "The job has not succeeded", body = Problem, content_type = "application/problem+json"),
             ))]
@@ -191,7 +190,7 @@ result_route!(
     "quality.json",
     "application/json",
     "Quality of the morphed mesh (paper Tables 1–2; the JSON of `atlasmorph quality --json`).",
-    "Quality summary"
+    (status = 200, description = "Quality summary", content_type = "application/json", body = Object)
 );
 result_route!(
     registration,
@@ -200,10 +199,17 @@ result_route!(
     "registration.json",
     "application/json",
     "The registration report: parameters, per-cycle MRF energies and bounds, Jacobian, timings.",
-    "Registration report"
+    (status = 200, description = "Registration report", content_type = "application/json", body = Object)
 );
-result_route!(overlap, "get_overlap", "/v1/jobs/{id}/overlap", "overlap.json", "application/json",
-    "Overlap of the warped atlas mask with the subject mask (Dice, Jaccard, Hausdorff, mean surface distance, mm).", "Overlap figures (only when both masks were given)");
+result_route!(
+    overlap,
+    "get_overlap",
+    "/v1/jobs/{id}/overlap",
+    "overlap.json",
+    "application/json",
+    "Overlap of the warped atlas mask with the subject mask (Dice, Jaccard, Hausdorff, mean surface distance, mm).",
+    (status = 200, description = "Overlap figures (only when both masks were given)", content_type = "application/json", body = Object)
+);
 result_route!(
     displacement,
     "get_displacement",
@@ -211,7 +217,12 @@ result_route!(
     "displacement.nii.gz",
     "application/gzip",
     "The dense displacement T(x) − x on the subject grid (NIfTI, intent 1007 vector, LPS mm).",
-    "NIfTI displacement field"
+    (
+        status = 200,
+        description = "NIfTI displacement field",
+        content_type = "application/gzip",
+        body = inline(Binary)
+    )
 );
 result_route!(
     warped_atlas,
@@ -220,15 +231,16 @@ result_route!(
     "warped_atlas.nii.gz",
     "application/gzip",
     "The atlas image warped onto the subject grid (NIfTI float32).",
-    "NIfTI image"
+    (status = 200, description = "NIfTI image", content_type = "application/gzip", body = inline(Binary))
 );
 
 /// A preview PNG: a subject slice with the morphed mesh's outline (like the paper's Fig. 7).
 #[utoipa::path(get, path = "/v1/jobs/{id}/preview.png", operation_id = "get_preview", tag = "results",
     params(("id" = String, Path, description = "Job id"), PreviewQuery),
     responses(
-        (status = 200, description = "PNG image", content_type = "image/png", body = String),
+        (status = 200, description = "PNG image", content_type = "image/png", body = inline(Binary)),
         (status = 400, description = "Unknown plane", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The job has not succeeded", body = Problem, content_type = "application/problem+json"),
     ))]

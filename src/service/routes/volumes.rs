@@ -9,6 +9,7 @@ use utoipa::ToSchema;
 use crate::service::auth::Tenant;
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::ingest::{self, Ingested};
+use crate::service::openapi::Binary;
 use crate::service::store::{now_ms, rfc3339, VolumeInfo, VolumeRecord};
 use crate::service::upload::{
     check_content_length, media_type, spool, spool_body, Budget, ScratchDir, Spooled,
@@ -24,11 +25,12 @@ pub struct VolumeList {
 }
 
 /// A multipart upload: one or more `file` parts (DICOM instances, or one NIfTI).
-#[derive(ToSchema)]
+#[derive(ToSchema, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 #[allow(dead_code)]
 pub struct VolumeForm {
     /// A DICOM instance or a NIfTI file (repeat the part for each DICOM file).
-    #[schema(content_media_type = "application/octet-stream")]
+    #[schema(value_type = String, format = Binary, content_media_type = "application/octet-stream")]
     file: Vec<u8>,
 }
 
@@ -42,9 +44,13 @@ const ACCEPTED: &str =
 /// with one or more `file` parts. The body is streamed to disk, then checked and decoded; one
 /// volume is stored per DICOM series found.
 #[utoipa::path(post, path = "/v1/volumes", operation_id = "upload_volume", tag = "volumes",
-    request_body(content(
-        ("application/octet-stream"), ("application/gzip"), ("application/zip"),
-        (inline(VolumeForm) = "multipart/form-data"))),
+    request_body(description = "A NIfTI file (`application/octet-stream` or `application/gzip`), one DICOM file \
+        (`application/dicom`), a zip of DICOM files (`application/zip`), or `multipart/form-data` with `file` parts; \
+        at most `max_body_bytes` (default 4 GiB)",
+        content(
+            (inline(Binary) = "application/octet-stream"), (inline(Binary) = "application/gzip"),
+            (inline(Binary) = "application/dicom"), (inline(Binary) = "application/zip"),
+            (inline(VolumeForm) = "multipart/form-data"))),
     responses(
         (status = 201, description = "Stored", body = VolumeList),
         (status = 400, description = "Malformed request", body = Problem, content_type = "application/problem+json"),

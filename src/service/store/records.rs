@@ -175,10 +175,10 @@ pub struct AtlasInfo {
     /// The atlas image's spacing (mm).
     pub image_spacing: [f64; 3],
     /// Preset used when a job names none (`tongue` or `lung`).
-    #[schema(value_type = String)]
+    #[schema(value_type = crate::service::openapi::PresetName)]
     pub default_preset: crate::registration::params::Preset,
     /// Parameter override applied when a job gives none.
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub default_params: Option<serde_json::Value>,
     /// Built into the service (visible to every tenant, read-only).
     pub builtin: bool,
