@@ -4,6 +4,8 @@
 mod helpers;
 
 mod callbacks;
+mod connections;
+mod durability;
 mod edges;
 mod errors;
 mod flow;
@@ -11,5 +13,6 @@ mod jobs;
 mod limits;
 mod memory;
 mod postgres;
+mod queue_bound;
 mod tenants;
 mod uploads;

@@ -2,7 +2,6 @@
 
 use std::convert::Infallible;
 use std::sync::atomic::Ordering;
-use std::time::Duration;
 
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
@@ -18,8 +17,9 @@ use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::job_limits::JobLimitError;
 use crate::service::jobs::callback_url::CallbackUrl;
+use crate::service::openapi::PresetName;
 use crate::service::store::{
-    now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress,
+    now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress, QueueLimits,
 };
 use crate::service::AppState;
 
@@ -37,10 +37,10 @@ pub struct CreateJob {
     /// A subject mask (a volume id on the subject grid); with an atlas mask gives `/overlap`.
     pub subject_mask_volume_id: Option<String>,
     /// Parameter preset, `tongue` or `lung` (default: the atlas's).
-    #[schema(value_type = Option<String>, example = "tongue")]
+    #[schema(value_type = Option<PresetName>, example = "tongue")]
     pub preset: Option<Preset>,
     /// Partial parameter override (only the fields given change; default: the atlas's).
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub params: Option<serde_json::Value>,
     /// `interactive` (default) runs before every `batch` job.
     pub priority: Option<Priority>,
@@ -62,7 +62,7 @@ pub struct JobTimings {
     /// From the last start to the end (or to now while running).
     pub run_seconds: Option<f64>,
     /// Per pipeline step, once succeeded (`affine`, `ffd`, `morph`, `write`, …).
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub steps: Option<serde_json::Value>,
 }
 
@@ -110,7 +110,7 @@ pub struct JobView {
     /// Subject mask volume.
     pub subject_mask_volume_id: Option<String>,
     /// Preset (`tongue` or `lung`).
-    #[schema(value_type = String)]
+    #[schema(value_type = PresetName)]
     pub preset: Preset,
     /// Times started (a crashed worker's job is started again).
     pub attempts: u64,
@@ -123,7 +123,7 @@ pub struct JobView {
     /// Seconds spent.
     pub timings: JobTimings,
     /// Key figures once succeeded (Jacobian, quality, repair, overlap).
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
     /// Created (RFC 3339).
     pub created_at: String,
@@ -210,6 +210,7 @@ pub struct JobQuery {
     /// Only jobs in this state.
     pub state: Option<JobState>,
     /// Page size, 1–200 (default 50).
+    #[param(minimum = 1, maximum = 200)]
     pub limit: Option<u32>,
     /// The `next_cursor` of the previous page.
     pub cursor: Option<String>,
@@ -221,7 +222,7 @@ pub struct JobQuery {
 /// With an `Idempotency-Key` header, a repeated request returns the job the first one made.
 #[utoipa::path(post, path = "/v1/jobs", operation_id = "create_job", tag = "jobs",
     request_body = CreateJob,
-    params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries of this request safe")),
+    params(("Idempotency-Key" = Option<String>, Header, description = "Makes retries of this request safe: 1–200 visible ASCII characters", min_length = 1, max_length = 200, pattern = "^[!-~]{1,200}$")),
     responses(
         (status = 202, description = "Queued (or the job an earlier request with this key made)", body = JobView,
          headers(("Location" = String, description = "The job's URL"))),
@@ -232,7 +233,7 @@ pub struct JobQuery {
         (status = 413, description = "Request body over 2 MiB", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not `application/json`", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid parameters or callback URL (`invalid_params`: limits are stages ≤ 4, levels ≤ 6, cycles ≤ 20, finest control-point spacing ≥ 2 mm and ≥ the subject's smallest voxel edge, control points ≤ `max_control_points`, solver sweeps ≤ 100), or a job whose estimated peak memory exceeds `max_job_memory_bytes` (`job_too_large`, with the estimate)", body = Problem, content_type = "application/problem+json"),
-        (status = 429, description = "Queue full; see Retry-After", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Queue full (`queue_full`, `max_queued_jobs`) or the tenant's quota of waiting jobs reached (`tenant_quota`, `max_queued_jobs_per_tenant`); see Retry-After", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn create(
     State(state): State<AppState>,
@@ -335,7 +336,11 @@ pub async fn create(
         started_ms: None,
         finished_ms: None,
     };
-    let job = match state.repo.insert_job(&job, state.config.max_queued_jobs).await? {
+    let limits = QueueLimits {
+        max_queued: state.config.max_queued_jobs,
+        max_queued_per_tenant: state.config.max_queued_jobs_per_tenant,
+    };
+    let job = match state.repo.insert_job_limited(&job, limits).await? {
         Inserted::Created(j) => {
             tracing::info!(job = %j.id, "job queued");
             state.job_notify.notify_one();
@@ -347,6 +352,12 @@ pub async fn create(
         }
         Inserted::QueueFull => {
             return Err(ApiError::QueueFull { limit: state.config.max_queued_jobs, retry_after_s: 30 })
+        }
+        Inserted::TenantQuota => {
+            return Err(ApiError::TenantQuota {
+                limit: state.config.max_queued_jobs_per_tenant,
+                retry_after_s: 30,
+            })
         }
     };
     let view = JobView::of(&job);
@@ -454,6 +465,7 @@ pub async fn cancel(
         .request_cancel(&tenant.0, &id, now_ms())
         .await?
         .ok_or(ApiError::NotFound { what: "job", id: id.clone() })?;
+    state.job_cache.invalidate(&id);
     if let Ok(m) = state.cancels.lock() {
         if let Some(flag) = m.get(&id) {
             flag.store(true, Ordering::Relaxed);
@@ -468,13 +480,17 @@ pub async fn cancel(
 /// Follow a job (server-sent events).
 ///
 /// An event `job` with the job's JSON each time its state or progress changes; the stream ends
-/// after the event of the final state.
+/// after the event of the final state. A stream also ends, with an event `end` whose data is
+/// `{"reason": "max_lifetime"}` or `{"reason": "not_running"}`, after `sse_max_seconds`, or after
+/// `sse_not_running_seconds` while the job waits in the queue; reconnect to follow on. A tenant may
+/// hold `max_sse_streams_per_tenant` streams at once.
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", operation_id = "job_events", tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
     responses(
-        (status = 200, description = "`text/event-stream` of `job` events", content_type = "text/event-stream", body = String),
+        (status = 200, description = "`text/event-stream` of `job` events (and a last `end` event when the stream is cut short)", content_type = "text/event-stream", body = String),
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job for this tenant", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The tenant already holds `max_sse_streams_per_tenant` streams (`too_many_streams`)", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn events(
     State(state): State<AppState>,
@@ -486,36 +502,10 @@ pub async fn events(
         .job(&tenant.0, &id)
         .await?
         .ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
-    let stream = async_stream(state, tenant.0, id);
+    let slot = state
+        .sse_slots
+        .try_acquire(&tenant.0)
+        .ok_or(ApiError::TooManyStreams { limit: state.config.max_sse_streams_per_tenant })?;
+    let stream = crate::service::events::follow(state, tenant.0, id, slot);
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
-}
-
-fn async_stream(
-    state: AppState,
-    tenant: String,
-    id: String,
-) -> impl futures_util::Stream<Item = Result<Event, Infallible>> {
-    // Poll the store: works the same when the worker is another process.
-    futures_util::stream::unfold(
-        (state, tenant, id, String::new(), false),
-        |(state, tenant, id, last, done)| async move {
-            if done {
-                return None;
-            }
-            loop {
-                let job = match state.repo.job(&tenant, &id).await {
-                    Ok(Some(j)) => j,
-                    _ => return None,
-                };
-                let view = JobView::of(&job);
-                let key = format!("{:?}{:?}{}", job.state, job.progress, job.attempts);
-                if key != last {
-                    let data = serde_json::to_string(&view).unwrap_or_default();
-                    let ev = Event::default().event("job").data(data);
-                    return Some((Ok(ev), (state, tenant, id, key, job.state.is_terminal())));
-                }
-                tokio::time::sleep(Duration::from_millis(250)).await;
-            }
-        },
-    )
 }
