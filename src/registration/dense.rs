@@ -327,6 +327,15 @@ mod tests {
         crate::registration::transform::tests::wavy_with(g, delta, amp, phase, [0.31, 0.27, 0.15, 0.29])
     }
 
+    /// Largest component difference (mm) between two fields over every voxel.
+    fn worst_voxel_difference(a: &DenseTransform, b: &DenseTransform) -> f64 {
+        a.displacement
+            .iter()
+            .zip(&b.displacement)
+            .map(|(a, b)| (0..3).map(|r| (a[r] - b[r]).abs()).fold(0f32, f32::max))
+            .fold(0f32, f32::max) as f64
+    }
+
     #[test]
     fn the_dense_field_is_within_the_tolerance_of_the_exact_transform_at_every_voxel() {
         // An oblique, anisotropic grid and 15 elementary transforms down to δ = 5 mm, each at the
@@ -340,13 +349,7 @@ mod tests {
             t.elementary.push(wavy(&g, *delta, 0.15 * delta, c as f64));
         }
         let (dense, reported) = dense_transform(&t, &g, 500);
-        let exact = DenseTransform::new(&t, &g);
-        let worst = dense
-            .displacement
-            .iter()
-            .zip(&exact.displacement)
-            .map(|(a, b)| (0..3).map(|r| (a[r] - b[r]).abs()).fold(0f32, f32::max))
-            .fold(0f32, f32::max) as f64;
+        let worst = worst_voxel_difference(&dense, &DenseTransform::new(&t, &g));
         // Every voxel, not only the checked ones, within twice the refinement tolerance.
         assert!(worst <= 2.0 * DENSE_TOLERANCE_MM, "worst {worst} mm (reported {reported})");
         assert!(reported <= DENSE_TOLERANCE_MM + 1e-6 && reported <= worst + 1e-6, "{reported} vs {worst}");
@@ -394,13 +397,7 @@ mod tests {
         }
         let (dense, report) = dense_with_report(&t, &g, 2000);
         eprintln!("{report:?}");
-        let exact = DenseTransform::new(&t, &g);
-        let worst = dense
-            .displacement
-            .iter()
-            .zip(&exact.displacement)
-            .map(|(a, b)| (0..3).map(|r| (a[r] - b[r]).abs()).fold(0f32, f32::max))
-            .fold(0f32, f32::max) as f64;
+        let worst = worst_voxel_difference(&dense, &DenseTransform::new(&t, &g));
         assert!(worst <= 2.0 * DENSE_TOLERANCE_MM, "worst {worst} mm ({report:?})");
         // Some cells needed the exact evaluation, and most did not.
         assert!(report.exact_cells > 0 && 4 * report.exact_cells < report.cells, "{report:?}");

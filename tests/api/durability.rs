@@ -8,38 +8,10 @@ use serde_json::json;
 
 use crate::helpers::*;
 use atlasmorph::service::store::sql::SqlRepo;
-use atlasmorph::service::store::{Finish, JobRecord, JobSpec, JobState, Priority, Progress, Repo};
+use atlasmorph::service::store::{Finish, JobRecord, JobState, Priority, Repo};
 
 fn queued_job(id: &str) -> JobRecord {
-    JobRecord {
-        id: id.into(),
-        tenant: "t".into(),
-        state: JobState::Queued,
-        priority: Priority::Interactive,
-        spec: JobSpec {
-            atlas_id: "a".into(),
-            subject_volume_id: "v".into(),
-            subject_mask_volume_id: None,
-            preset: atlasmorph::registration::params::Preset::Tongue,
-            params: atlasmorph::registration::params::RegistrationParams::tongue(),
-            callback_url: None,
-            label: None,
-        },
-        idempotency_key: None,
-        request_hash: String::new(),
-        attempts: 0,
-        max_attempts: 3,
-        lease_owner: None,
-        lease_until_ms: None,
-        not_before_ms: 0,
-        cancel_requested: false,
-        progress: Progress::default(),
-        summary: None,
-        error: None,
-        created_ms: 1000,
-        started_ms: None,
-        finished_ms: None,
-    }
+    queued_record(id, "t", Priority::Interactive, 1000)
 }
 
 #[tokio::test]

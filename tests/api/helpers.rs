@@ -261,3 +261,44 @@ pub async fn wait_callbacks(app: &TestApp, outcome: &str, n: usize) {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }
+
+/// A queued job record for the store tests: tenant `tenant`, the tongue preset, created at
+/// `created_ms`.
+pub fn queued_record(
+    id: &str,
+    tenant: &str,
+    priority: atlasmorph::service::store::Priority,
+    created_ms: i64,
+) -> atlasmorph::service::store::JobRecord {
+    use atlasmorph::registration::params::{Preset, RegistrationParams};
+    use atlasmorph::service::store::{JobRecord, JobSpec, JobState, Progress};
+    JobRecord {
+        id: id.into(),
+        tenant: tenant.into(),
+        state: JobState::Queued,
+        priority,
+        spec: JobSpec {
+            atlas_id: "a".into(),
+            subject_volume_id: "v".into(),
+            subject_mask_volume_id: None,
+            preset: Preset::Tongue,
+            params: RegistrationParams::tongue(),
+            callback_url: None,
+            label: None,
+        },
+        idempotency_key: None,
+        request_hash: String::new(),
+        attempts: 0,
+        max_attempts: 3,
+        lease_owner: None,
+        lease_until_ms: None,
+        not_before_ms: 0,
+        cancel_requested: false,
+        progress: Progress::default(),
+        summary: None,
+        error: None,
+        created_ms,
+        started_ms: None,
+        finished_ms: None,
+    }
+}

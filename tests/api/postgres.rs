@@ -7,7 +7,7 @@ use serde_json::json;
 
 use crate::helpers::*;
 use atlasmorph::service::store::sql::SqlRepo;
-use atlasmorph::service::store::{JobRecord, JobSpec, JobState, Priority, Progress, Repo};
+use atlasmorph::service::store::{JobRecord, JobState, Priority, Repo};
 
 /// A fresh database; its URL.
 pub async fn fresh_database() -> String {
@@ -24,35 +24,8 @@ pub async fn fresh_database() -> String {
 }
 
 fn job(i: usize) -> JobRecord {
-    JobRecord {
-        id: format!("job_{i:04}"),
-        tenant: "t".into(),
-        state: JobState::Queued,
-        priority: if i % 2 == 0 { Priority::Batch } else { Priority::Interactive },
-        spec: JobSpec {
-            atlas_id: "a".into(),
-            subject_volume_id: "v".into(),
-            subject_mask_volume_id: None,
-            preset: atlasmorph::registration::params::Preset::Tongue,
-            params: atlasmorph::registration::params::RegistrationParams::tongue(),
-            callback_url: None,
-            label: None,
-        },
-        idempotency_key: None,
-        request_hash: String::new(),
-        attempts: 0,
-        max_attempts: 3,
-        lease_owner: None,
-        lease_until_ms: None,
-        not_before_ms: 0,
-        cancel_requested: false,
-        progress: Progress::default(),
-        summary: None,
-        error: None,
-        created_ms: 1000 + i as i64,
-        started_ms: None,
-        finished_ms: None,
-    }
+    let priority = if i % 2 == 0 { Priority::Batch } else { Priority::Interactive };
+    queued_record(&format!("job_{i:04}"), "t", priority, 1000 + i as i64)
 }
 
 async fn concurrent_claims(url: &str) {

@@ -9,40 +9,10 @@ use serde_json::{json, Value};
 use crate::helpers::*;
 use crate::postgres::fresh_database;
 use atlasmorph::service::store::sql::SqlRepo;
-use atlasmorph::service::store::{
-    Inserted, JobRecord, JobSpec, JobState, Priority, Progress, QueueLimits, Repo,
-};
+use atlasmorph::service::store::{Inserted, JobRecord, JobState, Priority, QueueLimits, Repo};
 
 fn queued_job(tenant: &str, i: usize) -> JobRecord {
-    JobRecord {
-        id: format!("job_{tenant}_{i:04}"),
-        tenant: tenant.into(),
-        state: JobState::Queued,
-        priority: Priority::Interactive,
-        spec: JobSpec {
-            atlas_id: "a".into(),
-            subject_volume_id: "v".into(),
-            subject_mask_volume_id: None,
-            preset: atlasmorph::registration::params::Preset::Tongue,
-            params: atlasmorph::registration::params::RegistrationParams::tongue(),
-            callback_url: None,
-            label: None,
-        },
-        idempotency_key: None,
-        request_hash: String::new(),
-        attempts: 0,
-        max_attempts: 3,
-        lease_owner: None,
-        lease_until_ms: None,
-        not_before_ms: 0,
-        cancel_requested: false,
-        progress: Progress::default(),
-        summary: None,
-        error: None,
-        created_ms: 1000 + i as i64,
-        started_ms: None,
-        finished_ms: None,
-    }
+    queued_record(&format!("job_{tenant}_{i:04}"), tenant, Priority::Interactive, 1000 + i as i64)
 }
 
 /// Insert `n` jobs of `tenant` at once; how many were created, refused as queue full and refused
