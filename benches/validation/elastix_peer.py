@@ -224,6 +224,21 @@ def invert_points(T, A, c, t, ys, tol=1e-4, fixed_point_steps=60, newton_steps=3
     return xs, res, max_it, n_newton
 
 
+
+def timed_call(reg, po, out_dir, what):
+    """Run one elastix registration call with parameter object `po`, logging to `out_dir`; its
+    seconds (the call alone)."""
+    reg.SetParameterObject(po)
+    reg.SetLogToConsole(False)
+    reg.SetLogToFile(True)
+    reg.SetOutputDirectory(out_dir)
+    t0 = time.perf_counter()
+    try:
+        reg.UpdateLargestPossibleRegion()
+    except Exception as e:  # noqa: BLE001
+        fail(f"{what} failed (see {out_dir}/elastix.log): {str(e).strip().splitlines()[-1]}", 1)
+    return time.perf_counter() - t0
+
 def main(argv):
     usage = "usage: elastix_peer.py CASE_DIR ATLAS_DIR OUT_DIR [--variant " + "|".join(VARIANTS) + "]"
     if len(argv) > 1 and argv[1] in ("-h", "--help"):
@@ -324,16 +339,7 @@ def main(argv):
         po0.AddParameterMap(pm_affine)
         reg0 = itk.ElastixRegistrationMethod.New(fixed, moving)
         reg0.SetMovingMask(mask_img)
-        reg0.SetParameterObject(po0)
-        reg0.SetLogToConsole(False)
-        reg0.SetLogToFile(True)
-        reg0.SetOutputDirectory(pre_dir)
-        t0 = time.perf_counter()
-        try:
-            reg0.UpdateLargestPossibleRegion()
-        except Exception as e:  # noqa: BLE001
-            fail(f"elastix (first, affine call) failed (see {pre_dir}/elastix.log): {str(e).strip().splitlines()[-1]}", 1)
-        first_call_s = time.perf_counter() - t0
+        first_call_s = timed_call(reg0, po0, pre_dir, "elastix (first, affine call)")
         A0, c0, t0_ = affine_of(reg0.GetTransformParameterObject().GetParameterMap(0))
         fm = subject_box_mask(fixed, A0, c0, t0_, lo, hi)
         fmask_img = itk.image_from_array(fm)
@@ -343,16 +349,7 @@ def main(argv):
         roi["fixed_mask_voxels"] = int(fm.sum())
         roi["fixed_mask_fraction_of_subject"] = float(fm.mean())
         roi["first_call_s"] = first_call_s
-    reg.SetParameterObject(po)
-    reg.SetLogToConsole(False)
-    reg.SetLogToFile(True)
-    reg.SetOutputDirectory(out_dir)
-    t0 = time.perf_counter()
-    try:
-        reg.UpdateLargestPossibleRegion()
-    except Exception as e:  # noqa: BLE001
-        fail(f"elastix failed (see {out_dir}/elastix.log): {str(e).strip().splitlines()[-1]}", 1)
-    registration_s = time.perf_counter() - t0 + first_call_s
+    registration_s = timed_call(reg, po, out_dir, "elastix") + first_call_s
 
     tpo = reg.GetTransformParameterObject()  # elastix wrote TransformParameters.{0,1}.txt into out_dir
     T = reg.GetCombinationTransform()

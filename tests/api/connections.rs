@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use serde_json::{json, Value};
+use serde_json::Value;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
@@ -201,11 +201,7 @@ async fn event_streams_are_capped_per_tenant_and_end_for_a_job_that_stays_queued
     )
     .await;
     let subject = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
-    let (status, job) = app
-        .create_job(
-            &json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params()}),
-        )
-        .await;
+    let (status, job) = app.create_job(&demo_job(&subject)).await;
     assert_eq!(status, 202, "{job}");
     let path = format!("/v1/jobs/{}/events", job["id"].as_str().unwrap());
 

@@ -53,11 +53,7 @@ async fn a_worker_that_lost_its_lease_leaves_the_new_owners_results_alone() {
     )
     .await;
     let subject = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
-    let (status, job) = app
-        .create_job(
-            &json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params()}),
-        )
-        .await;
+    let (status, job) = app.create_job(&demo_job(&subject)).await;
     assert_eq!(status, 202, "{job}");
     let id = job["id"].as_str().unwrap().to_string();
     let done = app.wait_state(&id, &["succeeded", "failed", "cancelled"], Duration::from_secs(300)).await;

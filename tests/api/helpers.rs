@@ -32,6 +32,11 @@ pub fn demo_inputs() -> PathBuf {
 }
 
 /// Parameters that keep test jobs short: one FFD level of few cycles.
+/// A job of the built-in demo atlas on `subject` (a volume's JSON) with [`quick_params`].
+pub fn demo_job(subject: &Value) -> Value {
+    json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params()})
+}
+
 pub fn quick_params() -> Value {
     json!({"stages": [{"levels": 2, "cycles": 2}]})
 }

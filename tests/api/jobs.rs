@@ -11,10 +11,6 @@ async fn subject(app: &TestApp) -> Value {
     app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await
 }
 
-fn demo_job(subject: &Value) -> Value {
-    json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params()})
-}
-
 #[tokio::test]
 async fn cancelling_a_running_job_stops_it_and_a_queued_one_at_once() {
     let dir = fresh_dir("cancel");

@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use crate::helpers::*;
 use crate::postgres::fresh_database;
@@ -84,8 +84,7 @@ async fn parallel_posts_stop_at_the_bound(dir: &std::path::Path, database_url: O
     }
     let app = spawn_app_with(dir, &env).await;
     let subject = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
-    let body =
-        json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params()});
+    let body = demo_job(&subject);
     let tasks: Vec<_> = (0..REQUESTS)
         .map(|_| {
             let (client, url, body) = (app.client.clone(), app.url("/v1/jobs"), body.clone());
@@ -135,14 +134,13 @@ async fn a_tenant_at_its_quota_gets_429_naming_the_limit_and_others_still_queue(
         ],
     )
     .await;
-    let job_of = |subject: &Value| json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params()});
     app.token = Some(ta);
     let sa = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
     for _ in 0..2 {
-        let (status, body) = app.create_job(&job_of(&sa)).await;
+        let (status, body) = app.create_job(&demo_job(&sa)).await;
         assert_eq!(status, 202, "{body}");
     }
-    let r = app.post_json("/v1/jobs", &job_of(&sa)).await;
+    let r = app.post_json("/v1/jobs", &demo_job(&sa)).await;
     assert_eq!(r.headers().get("retry-after").and_then(|v| v.to_str().ok()), Some("30"));
     let ct = r.headers().get("content-type").and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
     let body: Value = r.json().await.unwrap();
@@ -152,6 +150,6 @@ async fn a_tenant_at_its_quota_gets_429_naming_the_limit_and_others_still_queue(
 
     app.token = Some(tb);
     let sb = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
-    let (status, body) = app.create_job(&job_of(&sb)).await;
+    let (status, body) = app.create_job(&demo_job(&sb)).await;
     assert_eq!(status, 202, "another tenant was refused: {body}");
 }
