@@ -89,6 +89,8 @@ pub struct JobSummary {
     pub worst_inversion_residual_mm: f64,
     /// Largest difference between the dense outputs and the exact transform at sampled voxels (mm).
     pub dense_field_error_mm: f64,
+    /// How the dense outputs were made (lattice, cells evaluated exactly).
+    pub dense_field: crate::registration::dense::DenseReport,
     /// Repair of the morphed mesh.
     pub repair: Option<RepairReport>,
     /// Irregular elements before repair.
@@ -158,16 +160,20 @@ pub fn run_job(
     // Dense outputs on the subject grid.
     let t = Instant::now();
     let g = &inputs.subject_image.geometry;
-    let (dense, dense_err) = reg.dense_on(g, 4000);
+    let (dense, dense_report) = reg.dense_on(g, 4000);
+    timings.push(("dense_field".into(), t.elapsed().as_secs_f64()));
+    let t = Instant::now();
     let jac = dense.jacobian_stats();
+    timings.push(("dense_jacobian".into(), t.elapsed().as_secs_f64()));
+    let t = Instant::now();
     let warped = dense.warp(inputs.atlas_image, Interpolation::Linear);
-    timings.push(("dense_outputs".into(), t.elapsed().as_secs_f64()));
+    let warped_mask = inputs.atlas_mask.map(|am| dense.warp(am, Interpolation::Nearest));
+    timings.push(("warp".into(), t.elapsed().as_secs_f64()));
     let t = Instant::now();
     write_volume(&out.join("warped_atlas.nii.gz"), &warped, NiftiDtype::Float32)?;
     write_displacement(&out.join("displacement.nii.gz"), g, &dense.displacement)?;
-    let overlap_report = match (inputs.atlas_mask, inputs.subject_mask) {
-        (Some(am), sm) => {
-            let wm = dense.warp(am, Interpolation::Nearest);
+    let overlap_report = match (warped_mask, inputs.subject_mask) {
+        (Some(wm), sm) => {
             write_volume(&out.join("warped_atlas_mask.nii.gz"), &wm, NiftiDtype::UInt8)?;
             match sm {
                 Some(sm) => {
@@ -198,7 +204,8 @@ pub fn run_job(
         final_similarity: sim,
         jacobian: json!({"min": jac.min, "max": jac.max, "non_positive_voxels": jac.non_positive, "voxels": jac.count}),
         worst_inversion_residual_mm: worst_residual,
-        dense_field_error_mm: dense_err,
+        dense_field_error_mm: dense_report.error_mm,
+        dense_field: dense_report,
         irregular_before_repair: before.irregular,
         repair: repair_report,
         quality,

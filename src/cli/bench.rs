@@ -66,7 +66,8 @@ pub fn run(args: BenchArgs) -> Result<(), CliError> {
         err / n.max(1) as f64
     );
     let t = Instant::now();
-    let (dense, check_err) = reg.dense_on(&pair.subject.geometry, 2000);
+    let (dense, check) = reg.dense_on(&pair.subject.geometry, 2000);
+    let check_err = check.error_mm;
     let dense_s = t.elapsed().as_secs_f64();
     let j = dense.jacobian_stats();
     let te = Instant::now();
@@ -113,7 +114,8 @@ fn lung_pair(cycles: bool) -> Result<(), CliError> {
     let total = t.elapsed().as_secs_f64();
     print_registration("lung CT pair (115×157×129 @ 1.37×1.37×2.5 mm)", &reg, total, cycles);
     let t = Instant::now();
-    let (dense, err) = reg.dense_on(&fixed.geometry, 2000);
+    let (dense, check) = reg.dense_on(&fixed.geometry, 2000);
+    let err = check.error_mm;
     let warped = dense.warp(&mm, crate::volume::Interpolation::Nearest);
     let o = crate::mesh::overlap::overlap(&warped, &fm, crate::mesh::overlap::MaskRule::Threshold)
         .map_err(CliError::internal)?;

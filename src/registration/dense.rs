@@ -10,9 +10,10 @@
 //! the scale of the finest δ). The affine is applied exactly per voxel.
 //!
 //! Each lattice cell's interpolation error is estimated from the lattice itself (the third differences
-//! of its taps, which bound the Catmull–Rom error to third order), and the cells whose estimate
-//! exceeds [`CELL_TOLERANCE_MM`] are evaluated exactly at every voxel (where a composition of grids
-//! ends the field is steep on the scale of the lattice). The result is then checked against the exact
+//! of its taps and of the windows beside them, which bound the Catmull–Rom error to third order
+//! where the third derivative jumps at knots), and the cells whose estimate exceeds
+//! [`CELL_TOLERANCE_MM`] are evaluated exactly at every voxel. Exact evaluation goes through
+//! [`PackedNonrigid`] (the same B-splines, `f32` sums). The result is then checked against the exact
 //! `T` at up to `checks` voxels spread over the grid; while the largest difference exceeds
 //! [`DENSE_TOLERANCE_MM`], the cells with the next-largest estimates follow ([`CELL_REFINEMENTS`]
 //! times), and then every voxel is evaluated exactly. So the written displacement is within the tolerance of
@@ -20,6 +21,7 @@
 
 use rayon::prelude::*;
 
+use super::packed::PackedNonrigid;
 use super::transform::{DenseTransform, Transform};
 use crate::volume::Geometry;
 
@@ -28,10 +30,10 @@ use crate::volume::Geometry;
 pub const DENSE_TOLERANCE_MM: f64 = 0.005;
 
 /// Lattice spacing as a fraction of the finest control spacing. On the 512×512×72 validation case
-/// (δ = 5 mm, decaying grids) δ/2 flagged 41 % of the cells and the spread checks still missed;
-/// δ/4 flagged 4 %, 17 % after one refinement, and passed. The composed field is smooth except where
-/// the grids end (kinks of clamped grids, steep falls of decaying ones); the cells there have large
-/// third differences and are evaluated exactly.
+/// (0.45×0.45×2 mm voxels, δ = 5 mm, extended grids: strides 2×2×1) δ/4 flagged 4.3 % of the cells
+/// and passed the checks at once (dense field 16.8 s on a loaded machine); δ·0.35 (3×3×1) flagged
+/// 19 % (19.7 s), δ/2 (5×5×1) 63 % (37.9 s). With clamped grids the kinks where the grids end took
+/// δ/4 to 36 % of the cells over three refinements (28 s, unloaded).
 const LATTICE_FRACTION: f64 = 0.25;
 
 /// A lattice cell is interpolated when its estimated error is within this (mm): half of
@@ -59,56 +61,72 @@ pub fn dense_transform(t: &Transform, g: &Geometry, checks: usize) -> (DenseTran
     (dense, report.error_mm)
 }
 
-/// How a dense field was made.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct DenseReport {
+/// How a dense field was made (written into a job's `registration.json`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct DenseReport {
     /// Largest difference (mm) from the exact transform at the checked voxels.
-    error_mm: f64,
+    pub error_mm: f64,
+    /// Voxels between lattice nodes along each axis (`[1, 1, 1]`: every voxel evaluated exactly).
+    pub lattice_stride: [usize; 3],
     /// Lattice cells, and how many of them were evaluated exactly at every voxel.
-    cells: usize,
-    exact_cells: usize,
+    pub cells: usize,
+    pub exact_cells: usize,
+    /// Whether the checks failed after every refinement and every voxel was evaluated exactly.
+    pub exact_everywhere: bool,
 }
 
-fn dense_with_report(t: &Transform, g: &Geometry, checks: usize) -> (DenseTransform, DenseReport) {
+/// [`dense_transform`] with its [`DenseReport`].
+pub fn dense_with_report(t: &Transform, g: &Geometry, checks: usize) -> (DenseTransform, DenseReport) {
     let finest = t.elementary.iter().map(|e| e.grid.spacing).fold(f64::INFINITY, f64::min);
     let stride = if finest.is_finite() {
         [0, 1, 2].map(|a| ((LATTICE_FRACTION * finest / g.spacing[a]).floor() as usize).max(1))
     } else {
         [1; 3]
     };
-    let (mut dense, estimates) = interpolated(t, g, stride);
+    let packed = PackedNonrigid::new(t);
+    let (mut dense, estimates) = interpolated(t, &packed, g, stride);
     let cells = estimates.len();
     // Cells whose estimate exceeds the threshold are evaluated exactly; when the spread checks still
     // miss, the threshold is lowered and the next cells follow (the estimate orders the cells by
     // their error, but its scale omits the higher-order terms).
     let mut threshold = CELL_TOLERANCE_MM;
-    let mut exact_cells = exact_where_needed(t, &mut dense, stride, &estimates, threshold, f64::INFINITY);
+    let mut exact_cells =
+        exact_where_needed(t, &packed, &mut dense, stride, &estimates, threshold, f64::INFINITY);
     let mut error_mm = worst_difference(t, &dense, checks);
     for _ in 0..CELL_REFINEMENTS {
         if error_mm <= DENSE_TOLERANCE_MM || stride == [1; 3] {
-            return (dense, DenseReport { error_mm, cells, exact_cells });
+            return (
+                dense,
+                DenseReport { error_mm, lattice_stride: stride, cells, exact_cells, exact_everywhere: false },
+            );
         }
         let lower = threshold / CELL_REFINEMENT_FACTOR;
-        exact_cells += exact_where_needed(t, &mut dense, stride, &estimates, lower, threshold);
+        exact_cells += exact_where_needed(t, &packed, &mut dense, stride, &estimates, lower, threshold);
         threshold = lower;
         error_mm = worst_difference(t, &dense, checks);
     }
     if error_mm <= DENSE_TOLERANCE_MM || stride == [1; 3] {
-        return (dense, DenseReport { error_mm, cells, exact_cells });
+        return (
+            dense,
+            DenseReport { error_mm, lattice_stride: stride, cells, exact_cells, exact_everywhere: false },
+        );
     }
     // The estimates missed detail that the spread checks found: evaluate every voxel exactly (the
     // rejected field freed first).
     drop(dense);
-    let exact = DenseTransform::new(t, g);
+    let exact = DenseTransform::from_packed(t, &packed, g);
     let error_mm = worst_difference(t, &exact, checks);
-    (exact, DenseReport { error_mm, cells, exact_cells: cells })
+    (
+        exact,
+        DenseReport { error_mm, lattice_stride: stride, cells, exact_cells: cells, exact_everywhere: true },
+    )
 }
 
 /// The exact `T(x) − x` (mm) at voxel `(i, j, k)`.
 #[inline]
-fn exact_at(t: &Transform, g: &Geometry, i: usize, j: usize, k: usize) -> [f32; 3] {
+fn exact_at(t: &Transform, packed: &PackedNonrigid, g: &Geometry, i: usize, j: usize, k: usize) -> [f32; 3] {
     let x = g.index_to_world([i as f64, j as f64, k as f64]);
-    let y = t.apply(x);
+    let y = t.apply_affine(packed.apply(x));
     [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32]
 }
 
@@ -117,6 +135,7 @@ fn exact_at(t: &Transform, g: &Geometry, i: usize, j: usize, k: usize) -> [f32; 
 /// many.
 fn exact_where_needed(
     t: &Transform,
+    packed: &PackedNonrigid,
     dense: &mut DenseTransform,
     m: [usize; 3],
     estimates: &[f32],
@@ -146,7 +165,7 @@ fn exact_where_needed(
                     for k in k0..k1 {
                         for j in cj * m[1]..((cj + 1) * m[1]).min(ny) {
                             for i in ci * m[0]..((ci + 1) * m[0]).min(nx) {
-                                slab[i + nx * (j + ny * (k - k0))] = exact_at(t, &g, i, j, k);
+                                slab[i + nx * (j + ny * (k - k0))] = exact_at(t, packed, &g, i, j, k);
                             }
                         }
                     }
@@ -198,10 +217,15 @@ impl LatticeAxis {
 /// The non-rigid displacement exactly on a lattice of stride `m`, interpolated separably, then the
 /// affine applied exactly; and each lattice cell's error estimate (mm, [`cell_estimates`]; none
 /// when every voxel was evaluated exactly).
-fn interpolated(t: &Transform, g: &Geometry, m: [usize; 3]) -> (DenseTransform, Vec<f32>) {
+fn interpolated(
+    t: &Transform,
+    packed: &PackedNonrigid,
+    g: &Geometry,
+    m: [usize; 3],
+) -> (DenseTransform, Vec<f32>) {
     let [nx, ny, nz] = g.shape;
     if m == [1; 3] || t.elementary.is_empty() {
-        return (DenseTransform::new(t, g), Vec::new());
+        return (DenseTransform::from_packed(t, packed, g), Vec::new());
     }
     let ax = [0, 1, 2].map(|a| LatticeAxis::new(g.shape[a], m[a]));
     let [lx, ly, lz] = [ax[0].nodes, ax[1].nodes, ax[2].nodes];
@@ -211,7 +235,7 @@ fn interpolated(t: &Transform, g: &Geometry, m: [usize; 3]) -> (DenseTransform, 
         for b in 0..ly {
             for a in 0..lx {
                 let x = g.index_to_world([ax[0].voxel(a), ax[1].voxel(b), ax[2].voxel(c)]);
-                let y = t.apply_nonrigid(x);
+                let y = packed.apply(x);
                 s[a + lx * b] = [y[0] - x[0], y[1] - x[1], y[2] - x[2]];
             }
         }
@@ -244,44 +268,71 @@ fn interpolated(t: &Transform, g: &Geometry, m: [usize; 3]) -> (DenseTransform, 
     (DenseTransform { geometry: g.clone(), displacement }, estimates)
 }
 
-/// Per lattice cell (index `ci + cx·(cj + cy·ck)`), an estimate of its Catmull–Rom error (mm). Along an interpolated axis the error is at most
-/// [`CATMULL_ROM_CUBIC_ERROR`] times the third difference of the four taps (to third order), and
-/// the other axes' interpolation scales it by at most [`CATMULL_ROM_WEIGHT_SUM`] each; the estimate
-/// is the sum over the axes of the largest third difference among the cell's 4×4×4 taps.
+/// Per lattice cell (index `ci + cx·(cj + cy·ck)`), an estimate of its Catmull–Rom error (mm). Along an
+/// interpolated axis the error is at most [`CATMULL_ROM_CUBIC_ERROR`] times the third difference of
+/// the four taps (to third order), and the other axes' interpolation scales it by at most
+/// [`CATMULL_ROM_WEIGHT_SUM`] each. The field is a composition of cubic B-splines, whose third
+/// derivative jumps at every knot: a window of taps that straddles a knot averages the jump away
+/// (on the 512×512×72 validation case the cell's own window underestimated the error up to 18×).
+/// So per axis the estimate takes the largest third difference of the cell's window and of the two
+/// windows beside it along that axis, over the cell's 4×4 rows of taps; the estimate is the sum
+/// over the axes. Computed as separable running maxima over the lattice.
 fn cell_estimates(lattice: &[[f64; 3]], ax: &[LatticeAxis; 3], shape: [usize; 3]) -> Vec<f32> {
-    let [lx, ly, _] = [ax[0].nodes, ax[1].nodes, ax[2].nodes];
+    let n = [ax[0].nodes, ax[1].nodes, ax[2].nodes];
     let c = [0, 1, 2].map(|a| shape[a].div_ceil(ax[a].m));
-    let node = |p: [usize; 3]| lattice[p[0] + lx * (p[1] + ly * p[2])];
     let interpolated_axes = ax.iter().filter(|a| a.m > 1).count() as i32;
     let gain = CATMULL_ROM_CUBIC_ERROR * CATMULL_ROM_WEIGHT_SUM.powi(interpolated_axes - 1);
-    (0..c[0] * c[1] * c[2])
-        .into_par_iter()
-        .map(|cell| {
-            // Cell (ci, cj, ck) interpolates from storage nodes ci … ci + 3 along each axis.
-            let first = [cell % c[0], (cell / c[0]) % c[1], cell / (c[0] * c[1])];
-            let mut estimate = 0.0;
-            for a in (0..3).filter(|&a| ax[a].m > 1) {
-                let (b, d) = ((a + 1) % 3, (a + 2) % 3);
-                let mut worst = 0f64;
-                for q in 0..4 {
-                    for r in 0..4 {
-                        let at = |s: usize| {
-                            let mut p = first;
-                            p[a] += s;
-                            p[b] += q;
-                            p[d] += r;
-                            node(p)
-                        };
-                        let (f0, f1, f2, f3) = (at(0), at(1), at(2), at(3));
-                        for comp in 0..3 {
-                            let third = f3[comp] - 3.0 * f2[comp] + 3.0 * f1[comp] - f0[comp];
-                            worst = worst.max(third.abs());
-                        }
-                    }
+    let mut estimate = vec![0f32; c[0] * c[1] * c[2]];
+    for a in (0..3).filter(|&a| ax[a].m > 1) {
+        let (b, d) = ((a + 1) % 3, (a + 2) % 3);
+        // Largest component of the third difference of the window starting at each node along a.
+        let third: Vec<f32> = (0..lattice.len())
+            .into_par_iter()
+            .map(|o| {
+                let p = unflatten(o, n);
+                if p[a] + 3 >= n[a] {
+                    return 0.0;
                 }
-                estimate += gain * worst;
-            }
-            estimate as f32
+                let at = |s: usize| lattice[o + s * stride_of(a, n)];
+                let (f0, f1, f2, f3) = (at(0), at(1), at(2), at(3));
+                (0..3).map(|r| (f3[r] - 3.0 * f2[r] + 3.0 * f1[r] - f0[r]).abs()).fold(0.0, f64::max) as f32
+            })
+            .collect();
+        // Windows first − 1 … first + 1 along a, then taps first … first + 3 along b and d.
+        let m = running_max(&third, n, a, -1, 3);
+        let m = running_max(&m, n, b, 0, 4);
+        let m = running_max(&m, n, d, 0, 4);
+        estimate.par_iter_mut().enumerate().for_each(|(cell, e)| {
+            let q = unflatten(cell, c);
+            *e += (gain * m[q[0] + n[0] * (q[1] + n[1] * q[2])] as f64) as f32;
+        });
+    }
+    estimate
+}
+
+/// `(i, j, k)` of linear index `o` in an array of shape `n` (i fastest).
+#[inline]
+fn unflatten(o: usize, n: [usize; 3]) -> [usize; 3] {
+    [o % n[0], (o / n[0]) % n[1], o / (n[0] * n[1])]
+}
+
+/// Linear-index step along axis `a` of an array of shape `n`.
+#[inline]
+fn stride_of(a: usize, n: [usize; 3]) -> usize {
+    [1, n[0], n[0] * n[1]][a]
+}
+
+/// `out[p] = max of v over p + from … p + from + len − 1 along axis a` (the part inside the array).
+fn running_max(v: &[f32], n: [usize; 3], a: usize, from: isize, len: usize) -> Vec<f32> {
+    let step = stride_of(a, n);
+    (0..v.len())
+        .into_par_iter()
+        .map(|o| {
+            let pa = unflatten(o, n)[a] as isize;
+            (from..from + len as isize)
+                .filter(|s| (0..n[a] as isize).contains(&(pa + s)))
+                .map(|s| v[(o as isize + s * step as isize) as usize])
+                .fold(0f32, f32::max)
         })
         .collect()
 }
@@ -367,7 +418,7 @@ mod tests {
     }
 
     #[test]
-    fn steep_edges_of_a_region_are_evaluated_exactly_and_the_rest_interpolated() {
+    fn the_edges_of_a_region_are_evaluated_exactly_and_the_rest_interpolated() {
         // Decaying grids on the middle of the subject only (a region of interest), each near the
         // 0.4·δ bound and smooth inside (wavelengths 57–125 mm): beyond the region the composed
         // field falls steeply to zero.
@@ -382,24 +433,29 @@ mod tests {
             dir,
         )
         .unwrap();
-        let mut t = Transform::identity();
-        for c in 0..6 {
-            let delta = if c < 3 { 10.0 } else { 5.0 };
-            let mut e = crate::registration::transform::tests::wavy_with(
-                &roi,
-                delta,
-                0.38 * delta,
-                c as f64,
-                [0.11, 0.07, 0.05, 0.09],
-            );
-            e.grid = e.grid.with_beyond(crate::registration::ffd::Beyond::Decay);
-            t.elementary.push(e);
+        use crate::registration::ffd::Beyond;
+        let mut exact_fraction = Vec::new();
+        for beyond in [Beyond::Decay, Beyond::Extend] {
+            let mut t = Transform::identity();
+            for c in 0..6 {
+                let delta = if c < 3 { 10.0 } else { 5.0 };
+                let mut e = crate::registration::transform::tests::wavy_with(
+                    &roi,
+                    delta,
+                    0.38 * delta,
+                    c as f64,
+                    [0.11, 0.07, 0.05, 0.09],
+                );
+                e.grid = e.grid.with_beyond(beyond);
+                t.elementary.push(e);
+            }
+            let (dense, report) = dense_with_report(&t, &g, 2000);
+            let worst = worst_voxel_difference(&dense, &DenseTransform::new(&t, &g));
+            assert!(worst <= 2.0 * DENSE_TOLERANCE_MM, "{beyond:?}: worst {worst} mm ({report:?})");
+            assert!(!report.exact_everywhere && report.exact_cells < report.cells, "{beyond:?}: {report:?}");
+            exact_fraction.push(report.exact_cells as f64 / report.cells as f64);
         }
-        let (dense, report) = dense_with_report(&t, &g, 2000);
-        eprintln!("{report:?}");
-        let worst = worst_voxel_difference(&dense, &DenseTransform::new(&t, &g));
-        assert!(worst <= 2.0 * DENSE_TOLERANCE_MM, "worst {worst} mm ({report:?})");
-        // Some cells needed the exact evaluation, and most did not.
-        assert!(report.exact_cells > 0 && 4 * report.exact_cells < report.cells, "{report:?}");
+        // Extended grids have no steep fall where they end: fewer cells need the exact evaluation.
+        assert!(exact_fraction[1] < exact_fraction[0], "{exact_fraction:?}");
     }
 }

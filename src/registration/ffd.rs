@@ -6,11 +6,12 @@
 //! displacement per control point; `D(x) = Σ B_l(u) B_m(v) B_n(w) d_{i+l-1, j+m-1, k+n-1}` and the
 //! elementary transform is `E(x) = x + D(x)`.
 //!
-//! Beyond the grid's support `E` is still defined, by the grid's [`Beyond`] rule: the coordinates
-//! clamped to the support (the displacement extended constantly along each axis, with a kink at the
-//! support's faces), or the control points beyond the grid taken as zero (the displacement decays
-//! to zero within three control spacings and is C² everywhere). Inside the support both are the
-//! exact cubic B-spline.
+//! Beyond the grid's support `E` is still defined, by the grid's [`Beyond`] rule: the border control
+//! points replicated outwards (the displacement C² everywhere, constant along an axis two control
+//! spacings beyond the support), the coordinates clamped to the support (constant along each axis,
+//! with a kink at the support's faces), or the control points beyond the grid taken as zero (the
+//! displacement decays to zero within three control spacings). Inside the support all three are the
+//! same cubic B-spline.
 
 use serde::{Deserialize, Serialize};
 
@@ -43,9 +44,9 @@ pub fn bspline_derivatives(t: f64) -> [f64; 4] {
 pub enum Beyond {
     /// The coordinates clamped to the support: constant along each axis beyond it (points outside
     /// the grid move as its border does). A kink at the support's faces, which a composition of
-    /// transforms can carry inside the subject; the dense outputs evaluate the cells around it
-    /// exactly. [`ControlGrid::covering`] makes such grids, and transforms written before
-    /// [`ControlGrid::beyond`] existed have them.
+    /// transforms carries into the subject as thin sheets that a lattice cannot interpolate: on the
+    /// 512×512×72 validation case 36 % of the dense outputs' lattice cells had to be evaluated
+    /// exactly. Transforms written before [`ControlGrid::beyond`] existed have such grids.
     #[default]
     Clamp,
     /// The control points beyond the grid are zero: the displacement decays smoothly to zero within
@@ -54,12 +55,18 @@ pub enum Beyond {
     /// adopted: as accurate and no faster (a repaired mesh of the validation set kept one
     /// irregular element it did not keep with clamped grids).
     Decay,
+    /// The border control points replicated beyond the grid (every control index clamped to the
+    /// grid): the same B-spline inside the support, C² everywhere, and constant along an axis from
+    /// two control spacings beyond the support on. The replicated coefficients keep the 0.4·δ
+    /// bound, so each elementary transform stays a diffeomorphism of the whole space.
+    /// [`ControlGrid::covering`] makes such grids.
+    Extend,
 }
 
 /// A shift of 4 or more moves every weight out of the window: the point is beyond all support.
 const NO_SUPPORT: isize = 4;
 
-/// Weights of the taps `first + q` when the 4 taps really start at `first − shift` (taps outside the
+/// Weights of the taps `first + q` when the 4 taps really start at `first + shift` (taps outside the
 /// grid carry zero coefficients, so their weights are dropped).
 #[inline]
 fn shifted(w: [f64; 4], shift: isize) -> [f64; 4] {
@@ -72,6 +79,22 @@ fn shifted(w: [f64; 4], shift: isize) -> [f64; 4] {
         if (0..4).contains(&slot) {
             out[slot as usize] = *wq;
         }
+    }
+    out
+}
+
+/// Weights of the taps `first + q` when the 4 taps really start at `first + shift` on an axis of `n`
+/// control points and every tap beyond the axis is the nearest control point (its weight added to
+/// that point's).
+#[inline]
+fn folded(w: [f64; 4], first: usize, shift: isize, n: usize) -> [f64; 4] {
+    if shift == 0 {
+        return w;
+    }
+    let mut out = [0.0; 4];
+    for (q, wq) in w.iter().enumerate() {
+        let index = (first as isize + shift + q as isize).clamp(0, n as isize - 1) as usize;
+        out[index - first] += *wq;
     }
     out
 }
@@ -94,7 +117,7 @@ pub struct ControlGrid {
 
 impl ControlGrid {
     /// The grid with spacing `delta` mm covering `image`: one control point before voxel 0 and two
-    /// past the last voxel along each axis (the cubic support); clamped beyond ([`Beyond::Clamp`]).
+    /// past the last voxel along each axis (the cubic support); extended beyond ([`Beyond::Extend`]).
     pub fn covering(image: &Geometry, delta: f64) -> Self {
         let mut dims = [0usize; 3];
         for (a, d) in dims.iter_mut().enumerate() {
@@ -107,7 +130,7 @@ impl ControlGrid {
         for (r, o) in origin.iter_mut().enumerate() {
             *o -= delta * (dir[r][0] + dir[r][1] + dir[r][2]);
         }
-        Self { dims, spacing: delta, origin, direction: dir, beyond: Beyond::Clamp }
+        Self { dims, spacing: delta, origin, direction: dir, beyond: Beyond::Extend }
     }
 
     /// Number of control points.
@@ -187,13 +210,19 @@ impl ControlGrid {
     fn locate(&self, u: f64, axis: usize) -> (usize, f64, isize) {
         // Image points have u in [1, tiles + 1]; tile starts are 1..=tiles, tiles = dims - 3.
         let tiles = (self.dims[axis] - 3) as f64;
+        // Inside the support (nearly every evaluation) every rule is the plain B-spline; the cast
+        // truncates, which is the floor of a positive u (and avoids a libm call).
+        if u >= 1.0 && u < tiles + 1.0 {
+            let i = u as usize;
+            return (i - 1, u - i as f64, 0);
+        }
         match self.beyond {
             Beyond::Clamp => {
                 let u = if u.is_finite() { u.clamp(1.0, tiles + 1.0) } else { 1.0 };
                 let i = u.floor().min(tiles);
                 ((i as usize) - 1, u - i, 0)
             }
-            Beyond::Decay => {
+            Beyond::Decay | Beyond::Extend => {
                 if !u.is_finite() {
                     return (0, 0.0, NO_SUPPORT);
                 }
@@ -208,13 +237,13 @@ impl ControlGrid {
         }
     }
 
-    /// Whether any control point supports grid coordinates `u` (always, for a clamped grid); beyond
+    /// Whether any control point supports grid coordinates `u` (always, for a clamped or extended grid); beyond
     /// that a decaying grid's displacement is zero, and evaluating it can stop at once (most of a
     /// subject lies there when the grid covers only the region of interest).
     #[inline]
     pub(crate) fn supports(&self, u: [f64; 3]) -> bool {
         match self.beyond {
-            Beyond::Clamp => true,
+            Beyond::Clamp | Beyond::Extend => true,
             // Taps i−1 … i+2 of tile i = ⌊u⌋ reach the grid's indices 0 … dims−1.
             Beyond::Decay => (0..3).all(|a| u[a] > -2.0 && u[a] < self.dims[a] as f64 + 1.0),
         }
@@ -224,14 +253,24 @@ impl ControlGrid {
     #[inline]
     pub(crate) fn weights(&self, u: f64, axis: usize) -> (usize, [f64; 4]) {
         let (first, t, shift) = self.locate(u, axis);
-        (first, shifted(bspline_weights(t), shift))
+        (first, self.beyond_rule(bspline_weights(t), first, shift, axis))
+    }
+
+    /// The weights of the window at `first` for taps that really start at `first + shift`.
+    #[inline]
+    fn beyond_rule(&self, w: [f64; 4], first: usize, shift: isize, axis: usize) -> [f64; 4] {
+        match self.beyond {
+            Beyond::Extend => folded(w, first, shift, self.dims[axis]),
+            Beyond::Clamp | Beyond::Decay => shifted(w, shift),
+        }
     }
 
     /// [`Self::weights`] and the weights' derivatives along the axis (per grid unit).
     #[inline]
     pub(crate) fn weights_and_derivatives(&self, u: f64, axis: usize) -> (usize, [f64; 4], [f64; 4]) {
         let (first, t, shift) = self.locate(u, axis);
-        (first, shifted(bspline_weights(t), shift), shifted(bspline_derivatives(t), shift))
+        let rule = |w| self.beyond_rule(w, first, shift, axis);
+        (first, rule(bspline_weights(t)), rule(bspline_derivatives(t)))
     }
 }
 
@@ -556,11 +595,47 @@ mod tests {
     }
 
     #[test]
-    fn a_decaying_grid_is_smooth_across_its_support_faces() {
+    fn an_extended_grid_equals_the_clamped_one_inside_and_is_constant_two_spacings_beyond() {
+        let (g, cg) = grid();
+        let clamp = random_ffd(cg.clone().with_beyond(Beyond::Clamp), 2.0);
+        let extend = BSplineFfd { grid: cg.with_beyond(Beyond::Extend), ..clamp.clone() };
+        for p in
+            [g.origin, g.center(), g.index_to_world([19.0, 15.0, 5.0]), g.index_to_world([3.3, 9.1, 0.4])]
+        {
+            let (a, b) = (clamp.displacement_and_gradient(p), extend.displacement_and_gradient(p));
+            for r in 0..3 {
+                assert!((a.0[r] - b.0[r]).abs() < 1e-12);
+                for c in 0..3 {
+                    assert!((a.1[r][c] - b.1[r][c]).abs() < 1e-12);
+                }
+            }
+        }
+        // δ = 8 mm, the support starts at voxel 0 (u = 1): from u < −1 (16 mm before) every tap is
+        // the border control point, so the displacement is constant along the axis there and the
+        // gradient along it zero; between the two it still changes.
+        let (q1, q2) = (g.index_to_world([-20.0, 7.0, 2.0]), g.index_to_world([-60.0, 7.0, 2.0]));
+        let (d1, d2) = (extend.displacement(q1), extend.displacement(q2));
+        assert_eq!(d1, d2);
+        assert!(extend.displacement_and_gradient(q1).1.iter().all(|row| row[0].abs() < 1e-12));
+        assert_ne!(extend.displacement(g.index_to_world([-6.0, 7.0, 2.0])), d1);
+        // Far beyond a corner: the corner control point's displacement (within the 0.4·δ bound).
+        let far = extend.displacement(g.index_to_world([-1e6, -1e6, -1e6]));
+        let corner = extend.coefficients[0];
+        assert!((0..3).all(|r| (far[r] - corner[r]).abs() < 1e-12), "{far:?} vs {corner:?}");
+    }
+
+    #[test]
+    fn decaying_and_extended_grids_are_smooth_across_their_support_faces() {
+        for beyond in [Beyond::Decay, Beyond::Extend] {
+            smooth_across_the_support_faces(beyond);
+        }
+    }
+
+    fn smooth_across_the_support_faces(beyond: Beyond) {
         // Finite differences of the displacement match the analytic gradient everywhere along a
         // line that leaves the grid on both sides (no kink), and the dense evaluation agrees.
         let (g, cg) = grid();
-        let ffd = BSplineFfd { grid: cg.clone().with_beyond(Beyond::Decay), ..random_ffd(cg, 2.0) };
+        let ffd = BSplineFfd { grid: cg.clone().with_beyond(beyond), ..random_ffd(cg, 2.0) };
         let h = 1e-5;
         for s in 0..=60 {
             let p = g.index_to_world([-30.0 + s as f64 * 1.3, 7.3, 2.2]);
@@ -571,7 +646,7 @@ mod tests {
             let (dp, dm) = (ffd.displacement(pp), ffd.displacement(pm));
             for r in 0..3 {
                 let fd = (dp[r] - dm[r]) / (2.0 * h);
-                assert!((fd - grad[r][0]).abs() < 1e-6, "at {s}: {fd} vs {}", grad[r][0]);
+                assert!((fd - grad[r][0]).abs() < 1e-6, "{beyond:?} at {s}: {fd} vs {}", grad[r][0]);
             }
         }
         let wide = Geometry::new([60, 40, 12], [1.0, 1.0, 5.0], [-30.0, -8.0, -18.0]).unwrap();

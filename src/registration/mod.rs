@@ -9,6 +9,7 @@ pub mod dense;
 pub mod ffd;
 pub mod labels;
 pub mod mrf;
+pub mod packed;
 pub mod pairwise;
 pub mod params;
 pub mod pipeline;

@@ -153,8 +153,8 @@ pub struct Registration {
 impl Registration {
     /// `T` on every voxel of `g` from the exact transform (see [`super::dense`]), and the largest
     /// difference (mm) from the exact `T` at up to `checks` voxels spread over the grid.
-    pub fn dense_on(&self, g: &Geometry, checks: usize) -> (DenseTransform, f64) {
-        super::dense::dense_transform(&self.transform, g, checks)
+    pub fn dense_on(&self, g: &Geometry, checks: usize) -> (DenseTransform, super::dense::DenseReport) {
+        super::dense::dense_with_report(&self.transform, g, checks)
     }
 }
 

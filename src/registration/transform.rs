@@ -314,17 +314,22 @@ pub struct DenseTransform {
 impl DenseTransform {
     /// Evaluate `t` exactly at every voxel centre of `g` (parallel over slices).
     pub fn new(t: &Transform, g: &Geometry) -> Self {
-        let pts = t.dense_atlas_points(g);
-        let [nx, ny, _] = g.shape;
-        let displacement = pts
-            .par_iter()
-            .enumerate()
-            .map(|(o, y)| {
-                let (i, j, k) = (o % nx, (o / nx) % ny, o / (nx * ny));
-                let x = g.index_to_world([i as f64, j as f64, k as f64]);
-                [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32]
-            })
-            .collect();
+        Self::from_packed(t, &super::packed::PackedNonrigid::new(t), g)
+    }
+
+    /// [`Self::new`] with `t`'s non-rigid part already packed.
+    pub(crate) fn from_packed(t: &Transform, packed: &super::packed::PackedNonrigid, g: &Geometry) -> Self {
+        let [nx, ny, nz] = g.shape;
+        let mut displacement = vec![[0f32; 3]; nx * ny * nz];
+        displacement.par_chunks_mut(nx * ny).enumerate().for_each(|(k, slice)| {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let x = g.index_to_world([i as f64, j as f64, k as f64]);
+                    let y = t.apply_affine(packed.apply(x));
+                    slice[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
+                }
+            }
+        });
         Self { geometry: g.clone(), displacement }
     }
 

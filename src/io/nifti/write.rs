@@ -28,6 +28,11 @@ const UNITS_MM: u8 = 2;
 /// gzip level: 1 writes a 226 MB float field ~1.7× faster than 3 for ~25 % larger files (results are
 /// written once and read rarely; level 6 would cost ~2× the time of 3 for a few %).
 const GZIP_LEVEL: u32 = 1;
+/// A member that deflate shrinks by less than this fraction is not worth compressing: the rest of the
+/// stream is written as stored deflate blocks (still gzip, CRC-checked, read by every reader). A
+/// float displacement field is such data: at level 1 its 226 MB became 238 MB (level 1 is a quick
+/// strategy with fixed Huffman codes, which expands data it cannot match).
+const GZIP_MIN_SAVING: f64 = 0.1;
 
 /// What goes into a header besides the geometry.
 pub(crate) struct HeaderSpec {
@@ -94,16 +99,26 @@ const GZIP_MEMBER_BYTES: usize = 4 << 20;
 fn write_gzip_members(out: &mut impl Write, bytes: &[u8]) -> std::io::Result<()> {
     use rayon::prelude::*;
     let chunks: Vec<&[u8]> = bytes.chunks(GZIP_MEMBER_BYTES).collect();
+    let member = |c: &[u8], level: Compression| {
+        let mut enc = GzEncoder::new(Vec::with_capacity(c.len() / 2), level);
+        enc.write_all(c)?;
+        enc.finish()
+    };
+    // The first member decides whether the data compresses at all.
+    let mut level = Compression::new(GZIP_LEVEL);
+    let mut rest = &chunks[..];
+    if let Some((first, others)) = chunks.split_first() {
+        let mut m = member(first, level)?;
+        if (m.len() as f64) > (1.0 - GZIP_MIN_SAVING) * first.len() as f64 {
+            level = Compression::none();
+            m = member(first, level)?;
+        }
+        out.write_all(&m)?;
+        rest = others;
+    }
     let batch = 2 * rayon::current_num_threads().max(1);
-    for group in chunks.chunks(batch) {
-        let members: Vec<std::io::Result<Vec<u8>>> = group
-            .par_iter()
-            .map(|c| {
-                let mut enc = GzEncoder::new(Vec::with_capacity(c.len() / 2), Compression::new(GZIP_LEVEL));
-                enc.write_all(c)?;
-                enc.finish()
-            })
-            .collect();
+    for group in rest.chunks(batch) {
+        let members: Vec<std::io::Result<Vec<u8>>> = group.par_iter().map(|c| member(c, level)).collect();
         for m in members {
             out.write_all(&m?)?;
         }
@@ -274,6 +289,30 @@ mod tests {
         // Three members: the gzip magic at the start of each.
         let starts = gz.windows(3).filter(|w| w == &[0x1f, 0x8b, 0x08]).count();
         assert!(starts >= 3, "{starts} members");
+    }
+
+    #[test]
+    fn data_that_does_not_compress_is_stored_not_inflated() {
+        use std::io::Read;
+        // Pseudo-random bytes (a float field's mantissas look like this), 2.5 members.
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let bytes: Vec<u8> = (0..GZIP_MEMBER_BYTES * 5 / 2)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                (x >> 32) as u8
+            })
+            .collect();
+        let mut gz = Vec::new();
+        write_gzip_members(&mut gz, &bytes).unwrap();
+        let mut back = Vec::new();
+        flate2::read::MultiGzDecoder::new(&gz[..]).read_to_end(&mut back).unwrap();
+        assert_eq!(back, bytes);
+        // Stored blocks: a few bytes per 64 KiB block and 18 per member over the data (level 1's
+        // quick strategy emits fixed-Huffman blocks, which expand such data).
+        let overhead = gz.len() as f64 / bytes.len() as f64 - 1.0;
+        assert!(overhead < 0.005, "{overhead}");
     }
 
     #[test]
