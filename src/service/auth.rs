@@ -35,31 +35,43 @@ pub fn new_token() -> String {
 impl FromRequestParts<AppState> for Tenant {
     type Rejection = ApiError;
 
+    /// The tenant of the request's token, after its request is counted against the tenant's rate
+    /// limit (429 `rate_limited` when over it).
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Self::Rejection> {
-        let header = parts.headers.get(axum::http::header::AUTHORIZATION);
-        match header {
-            Some(v) => {
-                let text = v.to_str().unwrap_or("").trim();
-                // The scheme is case-insensitive (RFC 9110 §11.1).
-                let token = match text.split_once(' ') {
-                    Some((scheme, token)) if scheme.eq_ignore_ascii_case("bearer") => token,
-                    _ => {
-                        return Err(ApiError::Unauthorized(
-                            "the Authorization header must be 'Bearer <token>'".into(),
-                        ))
-                    }
-                };
-                match state.repo.tenant_for_token(&token_hash(token.trim())).await? {
-                    Some(t) => Ok(Tenant(t)),
-                    None => Err(ApiError::Unauthorized("unknown API token".into())),
-                }
-            }
-            None if state.require_auth => Err(ApiError::Unauthorized(
+        let tenant = authenticate(parts, state).await?;
+        if let Err(l) = state.rate_limiter.check(&tenant.0) {
+            let limit = state.rate_limiter.limit();
+            metrics::counter!("atlasmorph_rate_limited_total").increment(1);
+            return Err(ApiError::RateLimited {
+                per_second: limit.per_second,
+                burst: limit.burst,
+                retry_after_s: l.retry_after_s,
+            });
+        }
+        Ok(tenant)
+    }
+}
+
+/// The tenant of the request's token (or `local`), without the rate limit.
+async fn authenticate(parts: &Parts, state: &AppState) -> Result<Tenant, ApiError> {
+    let Some(v) = parts.headers.get(axum::http::header::AUTHORIZATION) else {
+        if state.require_auth {
+            return Err(ApiError::Unauthorized(
                 "this server requires an API token: send 'Authorization: Bearer <token>' (create one with \
                  'atlasmorph token create')"
                     .into(),
-            )),
-            None => Ok(Tenant(LOCAL_TENANT.into())),
+            ));
         }
+        return Ok(Tenant(LOCAL_TENANT.into()));
+    };
+    let text = v.to_str().unwrap_or("").trim();
+    // The scheme is case-insensitive (RFC 9110 §11.1).
+    let token = match text.split_once(' ') {
+        Some((scheme, token)) if scheme.eq_ignore_ascii_case("bearer") => token,
+        _ => return Err(ApiError::Unauthorized("the Authorization header must be 'Bearer <token>'".into())),
+    };
+    match state.repo.tenant_for_token(&token_hash(token.trim())).await? {
+        Some(t) => Ok(Tenant(t)),
+        None => Err(ApiError::Unauthorized("unknown API token".into())),
     }
 }

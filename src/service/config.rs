@@ -99,6 +99,11 @@ pub struct Config {
     /// Milliseconds between an event stream's store reads when nothing was announced in this
     /// process (changes made by separate `worker` processes show within this time).
     pub sse_poll_ms: u64,
+    /// Requests per second one tenant may make, sustained (a token bucket per tenant and API
+    /// process); beyond it 429 `rate_limited` with `Retry-After`. 0 turns the limit off.
+    pub tenant_requests_per_second: f64,
+    /// Requests one tenant may make at once after being idle (the bucket's size).
+    pub tenant_request_burst: u64,
     /// Log as JSON lines instead of text.
     pub log_json: bool,
 }
@@ -143,6 +148,8 @@ impl Default for Config {
             sse_max_seconds: 3600,
             sse_not_running_seconds: 300,
             sse_poll_ms: 2000,
+            tenant_requests_per_second: 50.0,
+            tenant_request_burst: 500,
             log_json: false,
         }
     }
@@ -236,6 +243,12 @@ impl Config {
             if value == 0 {
                 return Err(ConfigError::Invalid(format!("{key} must be at least 1")));
             }
+        }
+        if !(self.tenant_requests_per_second >= 0.0 && self.tenant_requests_per_second.is_finite()) {
+            return bad("tenant_requests_per_second must be 0 (off) or a positive number");
+        }
+        if self.tenant_requests_per_second > 0.0 && self.tenant_request_burst == 0 {
+            return bad("tenant_request_burst must be at least 1 while tenant_requests_per_second is set");
         }
         if self.sse_poll_ms < 50 {
             return bad("sse_poll_ms must be at least 50");

@@ -107,6 +107,12 @@ pub enum ApiError {
          some have started"
     )]
     TenantQuota { limit: u64, retry_after_s: u64 },
+    /// The tenant sent requests faster than its rate limit.
+    #[error(
+        "this tenant is over its request rate (tenant_requests_per_second = {per_second}, \
+         tenant_request_burst = {burst}); retry after {retry_after_s} s"
+    )]
+    RateLimited { per_second: f64, burst: u64, retry_after_s: u64 },
     /// The queue is full.
     #[error("the job queue is full ({limit} jobs waiting); retry later")]
     QueueFull { limit: u64, retry_after_s: u64 },
@@ -152,6 +158,7 @@ impl ApiError {
             TooManyStreams { .. } => ("too_many_streams", StatusCode::TOO_MANY_REQUESTS),
             QueueFull { .. } => ("queue_full", StatusCode::TOO_MANY_REQUESTS),
             TenantQuota { .. } => ("tenant_quota", StatusCode::TOO_MANY_REQUESTS),
+            RateLimited { .. } => ("rate_limited", StatusCode::TOO_MANY_REQUESTS),
             UnknownHost(_) => ("unknown_host", StatusCode::MISDIRECTED_REQUEST),
             CrossOrigin(_) => ("cross_origin", StatusCode::FORBIDDEN),
             Unavailable(_) => ("unavailable", StatusCode::SERVICE_UNAVAILABLE),
@@ -208,7 +215,9 @@ impl IntoResponse for ApiError {
         let mut resp = (status, axum::Json(body)).into_response();
         resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
         match &self {
-            ApiError::QueueFull { retry_after_s, .. } | ApiError::TenantQuota { retry_after_s, .. } => {
+            ApiError::QueueFull { retry_after_s, .. }
+            | ApiError::TenantQuota { retry_after_s, .. }
+            | ApiError::RateLimited { retry_after_s, .. } => {
                 if let Ok(v) = HeaderValue::from_str(&retry_after_s.to_string()) {
                     resp.headers_mut().insert(header::RETRY_AFTER, v);
                 }

@@ -19,6 +19,7 @@ pub mod job_limits;
 pub mod jobs;
 pub mod openapi;
 pub mod priority;
+pub mod rate_limit;
 pub mod routes;
 pub mod store;
 pub mod upload;
@@ -60,6 +61,8 @@ pub struct AppState {
     pub ingest_budget: budget::MemoryBudget,
     /// Open job event streams per tenant (`max_sse_streams_per_tenant`).
     pub sse_slots: Arc<events::StreamSlots>,
+    /// Requests per tenant (`tenant_requests_per_second`, `tenant_request_burst`).
+    pub rate_limiter: Arc<rate_limit::TenantRateLimiter>,
 }
 
 impl AppState {
@@ -140,6 +143,10 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     let config_cache_ms = config.job_cache_ms;
     let ingest_budget = budget::MemoryBudget::new(config.max_ingest_memory_bytes);
     let sse_slots = Arc::new(events::StreamSlots::new(config.max_sse_streams_per_tenant));
+    let rate_limiter = Arc::new(rate_limit::TenantRateLimiter::new(rate_limit::RateLimit {
+        per_second: config.tenant_requests_per_second,
+        burst: config.tenant_request_burst,
+    }));
     Ok(AppState {
         config: Arc::new(config),
         repo: Arc::new(repo),
@@ -152,6 +159,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         job_cache: Arc::new(cache::JobCache::new(config_cache_ms)),
         ingest_budget,
         sse_slots,
+        rate_limiter,
     })
 }
 

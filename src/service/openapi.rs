@@ -50,7 +50,7 @@ pub enum PresetName {
         atlases::MeshFrame, jobs::CreateJob, PresetName, jobs::JobView, jobs::JobList, jobs::JobTimings, jobs::JobLinks,
         JobState, Priority, Progress, JobFailure, results::MeshDownload, ops::Health,
     )),
-    modifiers(&BearerAuth),
+    modifiers(&BearerAuth, &RateLimited),
     security(("bearer" = [])),
     tags(
         (name = "volumes", description = "Subject images and masks (NIfTI, DICOM)"),
@@ -80,6 +80,47 @@ impl utoipa::Modify for BearerAuth {
                     .build(),
             ),
         );
+    }
+}
+
+/// Every operation that takes a token counts against the tenant's request rate: a 429
+/// `rate_limited` response on each, added here rather than in every handler's annotation.
+struct RateLimited;
+
+/// What a 429 of the rate limit says.
+const RATE_LIMITED: &str = "Over the tenant's request rate (`rate_limited`, `tenant_requests_per_second`, \
+    `tenant_request_burst`); see Retry-After";
+
+impl utoipa::Modify for RateLimited {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::{RefOr, Response};
+        let problem = || {
+            utoipa::openapi::ContentBuilder::new()
+                .schema(Some(utoipa::openapi::Ref::from_schema_name("Problem")))
+                .build()
+        };
+        for item in openapi.paths.paths.values_mut() {
+            for op in [&mut item.get, &mut item.post, &mut item.put, &mut item.delete, &mut item.patch]
+                .into_iter()
+                .flatten()
+            {
+                let responses = &mut op.responses.responses;
+                if !responses.contains_key("401") {
+                    continue;
+                }
+                match responses.get_mut("429") {
+                    Some(RefOr::T(r)) => r.description = format!("{}; or {}", r.description, RATE_LIMITED),
+                    Some(RefOr::Ref(_)) => {}
+                    None => {
+                        let r = utoipa::openapi::ResponseBuilder::new()
+                            .description(RATE_LIMITED)
+                            .content("application/problem+json", problem())
+                            .build();
+                        responses.insert("429".to_string(), RefOr::T::<Response>(r));
+                    }
+                }
+            }
+        }
     }
 }
 

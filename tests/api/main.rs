@@ -14,5 +14,6 @@ mod limits;
 mod memory;
 mod postgres;
 mod queue_bound;
+mod rate_limit;
 mod tenants;
 mod uploads;
