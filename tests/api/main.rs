@@ -8,6 +8,7 @@ mod connections;
 mod durability;
 mod edges;
 mod errors;
+mod fairness;
 mod flow;
 mod jobs;
 mod limits;

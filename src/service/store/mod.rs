@@ -138,8 +138,10 @@ pub trait Repo: Send + Sync {
         id: &str,
         now_ms: i64,
     ) -> Result<Option<JobRecord>, StoreError>;
-    /// Take the next job: queued (interactive first, oldest first) or running with an expired lease
-    /// and attempts left. Jobs whose lease expired with no attempts left are failed first.
+    /// Take the next job: queued or running with an expired lease and attempts left; interactive
+    /// before batch, and within a priority round-robin across tenants (the tenant whose last claim
+    /// is oldest first), then oldest first. Jobs whose lease expired with no attempts left are
+    /// failed first.
     async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError>;
     /// Extend a lease.
     async fn heartbeat(&self, id: &str, worker: &str, until_ms: i64) -> Result<Heartbeat, StoreError>;

@@ -367,12 +367,15 @@ impl Repo for SqlRepo {
         .bind(to_json(&abandoned))
         .execute(&self.pool)
         .await?;
-        let lock = if self.postgres { "FOR UPDATE SKIP LOCKED" } else { "" };
+        // Within a priority, the tenant whose last claim is oldest (or who never had one) goes
+        // first, so one tenant's backlog cannot starve another's job; then oldest first.
+        let lock = if self.postgres { "FOR UPDATE OF j SKIP LOCKED" } else { "" };
         let q = format!(
             "UPDATE jobs SET state = 'running', lease_owner = $1, lease_until = $2, attempts = attempts + 1, \
-             started_at = $3 WHERE id = (SELECT id FROM jobs WHERE cancel_requested = 0 AND \
-             ((state = 'queued' AND not_before <= $3) OR (state = 'running' AND lease_until < $3 AND \
-             attempts < max_attempts)) ORDER BY priority, created_at, id LIMIT 1 {lock}) \
+             started_at = $3 WHERE id = (SELECT j.id FROM jobs j LEFT JOIN tenant_turns t ON t.tenant = j.tenant \
+             WHERE j.cancel_requested = 0 AND ((j.state = 'queued' AND j.not_before <= $3) OR \
+             (j.state = 'running' AND j.lease_until < $3 AND j.attempts < j.max_attempts)) \
+             ORDER BY j.priority, COALESCE(t.last_claim, 0), j.created_at, j.id LIMIT 1 {lock}) \
              RETURNING {JOB_COLUMNS}"
         );
         let row = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -464,7 +467,20 @@ impl SqlRepo {
         let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE tenant = $1 AND idempotency_key = $2");
         let row =
             sqlx::query(sqlx::AssertSqlSafe(q)).bind(tenant).bind(key).fetch_optional(&self.pool).await?;
-        row.as_ref().map(Self::job_from_row).transpose()
+        let job = row.as_ref().map(Self::job_from_row).transpose()?;
+        if let Some(j) = &job {
+            // The tenant's turn. Not in the claim's transaction: a crash between the two costs one
+            // turn of fairness, never a job.
+            sqlx::query(
+                "INSERT INTO tenant_turns (tenant, last_claim) VALUES ($1, $2) \
+                 ON CONFLICT (tenant) DO UPDATE SET last_claim = excluded.last_claim",
+            )
+            .bind(&j.tenant)
+            .bind(now)
+            .execute(&self.pool)
+            .await?;
+        }
+        Ok(job)
     }
 }
 
