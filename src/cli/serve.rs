@@ -1,4 +1,4 @@
-//! `atlasmorph serve`, `atlasmorph worker`, `atlasmorph token create`, `atlasmorph openapi`.
+//! `atlasmorph serve`, `atlasmorph worker`, `atlasmorph token create|revoke`, `atlasmorph openapi`.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use clap::{Args, Subcommand};
 
 use super::CliError;
+use crate::service::auth::{TokenLifetime, TokenText};
 use crate::service::config::Config;
+use crate::service::store::{now_ms, TokenSelector};
 
 /// Flags shared by `serve` and `worker` (each overrides the key of the same name).
 #[derive(Debug, Args)]
@@ -64,9 +66,29 @@ pub enum TokenCommand {
         /// Tenant the token acts for.
         #[arg(long)]
         tenant: String,
-        /// A name to recognise the token by.
+        /// A name to recognise the token by (and to revoke it by).
         #[arg(long, default_value = "")]
         name: String,
+        /// How long the token works: a number and s, m, h or d (`90d`); default: until revoked.
+        #[arg(long)]
+        expires_in: Option<TokenLifetime>,
+        /// Store flags.
+        #[command(flatten)]
+        service: ServiceArgs,
+    },
+    /// Revoke tokens: the one given, or every token of a tenant (or those with a name); requests
+    /// with them get 401 from then on.
+    #[command(group(clap::ArgGroup::new("which").required(true).args(["token", "tenant"])))]
+    Revoke {
+        /// The token to revoke.
+        #[arg(long)]
+        token: Option<TokenText>,
+        /// Revoke every live token of this tenant.
+        #[arg(long)]
+        tenant: Option<String>,
+        /// With --tenant: only the tokens created with this name.
+        #[arg(long, requires = "tenant")]
+        name: Option<String>,
         /// Store flags.
         #[command(flatten)]
         service: ServiceArgs,
@@ -122,24 +144,55 @@ pub fn worker(args: ServiceArgs) -> Result<(), CliError> {
     runtime()?.block_on(async move { crate::service::run_workers(config).await.map_err(CliError::internal) })
 }
 
-/// `token create`.
+/// `token create` and `token revoke`.
 pub fn token(cmd: TokenCommand) -> Result<(), CliError> {
-    let TokenCommand::Create { tenant, name, service } = cmd;
+    match cmd {
+        TokenCommand::Create { tenant, name, expires_in, service } => {
+            check_tenant(&tenant)?;
+            let config = service.resolve()?;
+            runtime()?.block_on(async move {
+                let state = crate::service::open_state(config).await.map_err(CliError::internal)?;
+                let token = crate::service::auth::new_token();
+                let expires_ms = expires_in.map(|l| now_ms().saturating_add(l.duration().as_millis() as i64));
+                state
+                    .repo
+                    .add_token(&crate::service::auth::token_hash(&token), &tenant, &name, expires_ms)
+                    .await
+                    .map_err(CliError::internal)?;
+                println!("{token}");
+                Ok(())
+            })
+        }
+        TokenCommand::Revoke { token, tenant, name, service } => {
+            let which = match (token, tenant) {
+                (Some(t), _) => TokenSelector::Hash(t.hash()),
+                (None, Some(tenant)) => {
+                    check_tenant(&tenant)?;
+                    TokenSelector::Tenant { tenant, name }
+                }
+                (None, None) => return Err(CliError::input("give --token TOKEN or --tenant NAME")),
+            };
+            let config = service.resolve()?;
+            runtime()?.block_on(async move {
+                let state = crate::service::open_state(config).await.map_err(CliError::internal)?;
+                let n = state.repo.revoke_tokens(&which, now_ms()).await.map_err(CliError::internal)?;
+                if n == 0 {
+                    return Err(CliError::input(
+                        "no live token matches (unknown, already revoked or expired)",
+                    ));
+                }
+                println!("revoked {n} token{}", if n == 1 { "" } else { "s" });
+                Ok(())
+            })
+        }
+    }
+}
+
+fn check_tenant(tenant: &str) -> Result<(), CliError> {
     if tenant.is_empty() || tenant.len() > 100 || tenant == "*" {
         return Err(CliError::input("--tenant must be 1 to 100 characters and not '*'"));
     }
-    let config = service.resolve()?;
-    runtime()?.block_on(async move {
-        let state = crate::service::open_state(config).await.map_err(CliError::internal)?;
-        let token = crate::service::auth::new_token();
-        state
-            .repo
-            .add_token(&crate::service::auth::token_hash(&token), &tenant, &name)
-            .await
-            .map_err(CliError::internal)?;
-        println!("{token}");
-        Ok(())
-    })
+    Ok(())
 }
 
 /// `openapi`: print the OpenAPI document.

@@ -47,9 +47,10 @@ pub async fn ensure_demo_atlas(state: &AppState) -> ApiResult<()> {
         None,
         true,
     );
-    let record = AtlasRecord { info, tenant: "*".into() };
+    let record = AtlasRecord { info, tenant: "*".into(), stored_bytes: prepared.bytes() };
     prepared.store(state, &record).await?;
-    state.repo.upsert_atlas(&record).await?;
+    // Built in: under no tenant's quota.
+    state.repo.upsert_atlas(&record, u64::MAX).await?;
     state.ready.store(true, Ordering::Relaxed);
     tracing::info!("built-in atlas demo-tongue prepared");
     Ok(())

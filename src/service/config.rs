@@ -99,6 +99,9 @@ pub struct Config {
     /// Milliseconds between an event stream's store reads when nothing was announced in this
     /// process (changes made by separate `worker` processes show within this time).
     pub sse_poll_ms: u64,
+    /// Bytes one tenant's volumes and atlases may hold in the blob store; an upload that would pass
+    /// it gets 413 `storage_quota` (delete volumes to make room).
+    pub max_stored_bytes_per_tenant: u64,
     /// Requests per second one tenant may make, sustained (a token bucket per tenant and API
     /// process); beyond it 429 `rate_limited` with `Retry-After`. 0 turns the limit off.
     pub tenant_requests_per_second: f64,
@@ -148,6 +151,7 @@ impl Default for Config {
             sse_max_seconds: 3600,
             sse_not_running_seconds: 300,
             sse_poll_ms: 2000,
+            max_stored_bytes_per_tenant: 100 << 30,
             tenant_requests_per_second: 50.0,
             tenant_request_burst: 500,
             log_json: false,
@@ -232,6 +236,7 @@ impl Config {
         for (key, value) in [
             ("max_connections", self.max_connections),
             ("max_queued_jobs_per_tenant", self.max_queued_jobs_per_tenant),
+            ("max_stored_bytes_per_tenant", self.max_stored_bytes_per_tenant),
             ("header_read_timeout_seconds", self.header_read_timeout_seconds),
             ("idle_timeout_seconds", self.idle_timeout_seconds),
             ("body_deadline_seconds", self.body_deadline_seconds),

@@ -107,6 +107,12 @@ pub enum ApiError {
          some have started"
     )]
     TenantQuota { limit: u64, retry_after_s: u64 },
+    /// Storing an upload would take the tenant past its quota of stored bytes.
+    #[error(
+        "this tenant stores {used} bytes of volumes and atlases; with this upload ({need} bytes) it would \
+         pass max_stored_bytes_per_tenant = {limit}; delete volumes to make room"
+    )]
+    StorageQuota { used: u64, need: u64, limit: u64 },
     /// The tenant sent requests faster than its rate limit.
     #[error(
         "this tenant is over its request rate (tenant_requests_per_second = {per_second}, \
@@ -159,6 +165,7 @@ impl ApiError {
             QueueFull { .. } => ("queue_full", StatusCode::TOO_MANY_REQUESTS),
             TenantQuota { .. } => ("tenant_quota", StatusCode::TOO_MANY_REQUESTS),
             RateLimited { .. } => ("rate_limited", StatusCode::TOO_MANY_REQUESTS),
+            StorageQuota { .. } => ("storage_quota", StatusCode::PAYLOAD_TOO_LARGE),
             UnknownHost(_) => ("unknown_host", StatusCode::MISDIRECTED_REQUEST),
             CrossOrigin(_) => ("cross_origin", StatusCode::FORBIDDEN),
             Unavailable(_) => ("unavailable", StatusCode::SERVICE_UNAVAILABLE),

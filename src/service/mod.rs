@@ -175,7 +175,7 @@ impl Application {
     pub async fn build(config: Config) -> Result<Self, ServiceError> {
         let workers = config.workers;
         let state = open_state(config).await?;
-        if !state.config.is_loopback() && !state.repo.has_tokens().await? {
+        if !state.config.is_loopback() && !state.repo.has_tokens(store::now_ms()).await? {
             return Err(ServiceError::Insecure(format!(
                 "listening on {} (not loopback) requires API tokens; create one with \
                  'atlasmorph token create --tenant NAME' first",

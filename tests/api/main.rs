@@ -16,5 +16,7 @@ mod memory;
 mod postgres;
 mod queue_bound;
 mod rate_limit;
+mod storage_quota;
 mod tenants;
+mod tokens;
 mod uploads;

@@ -9,7 +9,7 @@ use axum::Json;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::volumes::{blocking, multipart};
+use super::volumes::{blocking, check_room, multipart};
 use crate::io::mesh_formats::{read_mesh_bytes, write_mesh, MeshFormat, MeshFormatError, ReadOptions};
 use crate::io::nifti::{read_nifti, write_volume, NiftiDtype};
 use crate::mesh::Mesh;
@@ -19,7 +19,7 @@ use crate::service::budget::{MemoryBudget, Reservation};
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::ingest::{self, Limits};
 use crate::service::openapi::PresetName;
-use crate::service::store::{now_ms, rfc3339, AtlasInfo, AtlasRecord};
+use crate::service::store::{now_ms, rfc3339, AtlasInfo, AtlasRecord, Stored};
 use crate::service::upload::{check_content_length, media_type, spool, Budget, ScratchDir};
 use crate::service::AppState;
 use crate::volume::Volume;
@@ -90,7 +90,7 @@ pub struct AtlasList {
         (status = 201, description = "Stored", body = AtlasInfo),
         (status = 400, description = "Malformed request or missing part", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Over a size limit", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Over a size limit, or the tenant's stored bytes would pass `max_stored_bytes_per_tenant` (`storage_quota`)", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not multipart/form-data", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "An invalid image, mesh or parameters (`invalid_nifti`, `invalid_mesh`, `mesh_too_large`, `invalid_params`, …)", body = Problem, content_type = "application/problem+json"),
     ))]
@@ -105,6 +105,7 @@ pub async fn upload(
     if mt != "multipart/form-data" {
         return Err(ApiError::UnsupportedMediaType { got: mt, expected: "multipart/form-data" });
     }
+    check_room(&state, &tenant).await?;
     let scratch = ScratchDir::new(&state.blobs.scratch())?;
     let mut mp = multipart(request).await?;
     let mut budget = Budget { limit, used: 0 };
@@ -190,9 +191,13 @@ pub async fn upload(
         meta.params,
         false,
     );
-    let record = AtlasRecord { info, tenant: tenant.0.clone() };
+    let record = AtlasRecord { info, tenant: tenant.0.clone(), stored_bytes: prepared.bytes() };
     prepared.store(&state, &record).await?;
-    state.repo.upsert_atlas(&record).await?;
+    let quota = state.config.max_stored_bytes_per_tenant;
+    if let Stored::OverQuota { used } = state.repo.upsert_atlas(&record, quota).await? {
+        state.blobs.delete_prefix(&record.prefix()).await?;
+        return Err(ApiError::StorageQuota { used, need: record.stored_bytes, limit: quota });
+    }
     Ok((StatusCode::CREATED, Json(record.info)))
 }
 
@@ -355,6 +360,15 @@ impl Prepared {
             builtin,
             created_at: rfc3339(now_ms()),
         }
+    }
+
+    /// Bytes of the files [`Prepared::store`] puts.
+    pub fn bytes(&self) -> u64 {
+        [Some(&self.image), Some(&self.mesh), self.mask.as_ref()]
+            .into_iter()
+            .flatten()
+            .map(|p| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
+            .sum()
     }
 
     /// Put the files into the blob store under the record's keys.

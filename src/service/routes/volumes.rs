@@ -10,7 +10,7 @@ use crate::service::auth::Tenant;
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::ingest::{self, Ingested};
 use crate::service::openapi::Binary;
-use crate::service::store::{now_ms, rfc3339, VolumeInfo, VolumeRecord};
+use crate::service::store::{now_ms, rfc3339, Stored, VolumeInfo, VolumeRecord};
 use crate::service::upload::{
     check_content_length, media_type, spool, spool_body, Budget, ScratchDir, Spooled,
 };
@@ -55,7 +55,7 @@ const ACCEPTED: &str =
         (status = 201, description = "Stored", body = VolumeList),
         (status = 400, description = "Malformed request", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body or decompressed size over the limit (`body_too_large`, `decompressed_too_large`)", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body or decompressed size over the limit (`body_too_large`, `decompressed_too_large`), or the tenant's stored bytes would pass `max_stored_bytes_per_tenant` (`storage_quota`)", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Unsupported content type", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Not a valid image (`invalid_nifti`, `invalid_dicom`, `too_many_voxels`, `unsafe_zip_entry`)", body = Problem, content_type = "application/problem+json"),
     ))]
@@ -67,6 +67,7 @@ pub async fn upload(
     let headers = request.headers().clone();
     let limit = state.config.max_body_bytes;
     check_content_length(&headers, limit)?;
+    check_room(&state, &tenant).await?;
     let scratch = ScratchDir::new(&state.blobs.scratch())?;
     let mt = media_type(&headers);
     let limits = state.limits();
@@ -116,9 +117,19 @@ pub async fn upload(
             })
         }
     };
-    let mut volumes = Vec::with_capacity(ingested.len());
+    let mut volumes: Vec<VolumeInfo> = Vec::with_capacity(ingested.len());
     for item in ingested {
-        volumes.push(store_volume(&state, &tenant, item, &upload).await?);
+        match store_volume(&state, &tenant, item, &upload).await {
+            Ok(v) => volumes.push(v),
+            Err(e) => {
+                // One upload is stored whole or not at all: the series stored before this one go too.
+                for v in &volumes {
+                    state.repo.delete_volume(&tenant.0, &v.id).await?;
+                    state.blobs.delete_prefix(&format!("volumes/{}", v.id)).await?;
+                }
+                return Err(e);
+            }
+        }
     }
     tracing::info!(count = volumes.len(), bytes = upload.bytes, "volumes stored");
     Ok((StatusCode::CREATED, Json(VolumeList { volumes })))
@@ -213,6 +224,7 @@ async fn store_volume(
 ) -> ApiResult<VolumeInfo> {
     let id = format!("vol_{}", uuid::Uuid::new_v4().simple());
     let key = format!("volumes/{id}/image.nii{}", if item.gzip { ".gz" } else { "" });
+    let stored_bytes = tokio::fs::metadata(&item.file).await.map(|m| m.len()).unwrap_or(0);
     state.blobs.put_file(&key, &item.file).await?;
     let g = &item.geometry;
     let info = VolumeInfo {
@@ -227,11 +239,24 @@ async fn store_volume(
         bytes: upload.bytes,
         created_at: rfc3339(now_ms()),
     };
-    state
-        .repo
-        .insert_volume(&VolumeRecord { info: info.clone(), tenant: tenant.0.clone(), blob_key: key })
-        .await?;
+    let record = VolumeRecord { info: info.clone(), tenant: tenant.0.clone(), blob_key: key, stored_bytes };
+    let quota = state.config.max_stored_bytes_per_tenant;
+    if let Stored::OverQuota { used } = state.repo.insert_volume(&record, quota).await? {
+        state.blobs.delete_prefix(&format!("volumes/{id}")).await?;
+        return Err(ApiError::StorageQuota { used, need: stored_bytes, limit: quota });
+    }
     Ok(info)
+}
+
+/// Refuse an upload before reading it when the tenant already stores its whole quota (the exact
+/// check, with the upload's size, is made atomically with the row's insert).
+pub async fn check_room(state: &AppState, tenant: &Tenant) -> ApiResult<()> {
+    let quota = state.config.max_stored_bytes_per_tenant;
+    let used = state.repo.stored_bytes(&tenant.0).await?;
+    if used >= quota {
+        return Err(ApiError::StorageQuota { used, need: 0, limit: quota });
+    }
+    Ok(())
 }
 
 /// Describe a volume.

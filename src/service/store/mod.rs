@@ -86,15 +86,26 @@ pub enum Finish {
 pub trait Repo: Send + Sync {
     /// Whether the store answers.
     async fn ping(&self) -> Result<(), StoreError>;
-    /// The tenant of a token hash (hex SHA-256 of the token).
-    async fn tenant_for_token(&self, hash: &str) -> Result<Option<String>, StoreError>;
-    /// Record a token hash for a tenant.
-    async fn add_token(&self, hash: &str, tenant: &str, name: &str) -> Result<(), StoreError>;
-    /// Whether any token exists.
-    async fn has_tokens(&self) -> Result<bool, StoreError>;
+    /// The token with a hash (hex SHA-256 of the token), revoked and expired ones included.
+    async fn token(&self, hash: &str) -> Result<Option<TokenRecord>, StoreError>;
+    /// Record a token hash for a tenant, valid until `expires_ms` (Unix ms; `None`: no end).
+    async fn add_token(
+        &self,
+        hash: &str,
+        tenant: &str,
+        name: &str,
+        expires_ms: Option<i64>,
+    ) -> Result<(), StoreError>;
+    /// Revoke the live (not revoked, not expired) tokens a selector names; how many.
+    async fn revoke_tokens(&self, which: &TokenSelector, now_ms: i64) -> Result<u64, StoreError>;
+    /// Whether any live token exists at `now_ms`.
+    async fn has_tokens(&self, now_ms: i64) -> Result<bool, StoreError>;
 
-    /// Record a volume.
-    async fn insert_volume(&self, v: &VolumeRecord) -> Result<(), StoreError>;
+    /// Bytes a tenant's volumes and atlases hold in the blob store.
+    async fn stored_bytes(&self, tenant: &str) -> Result<u64, StoreError>;
+    /// Record a volume, unless the tenant's stored bytes plus this one's would pass
+    /// `max_tenant_bytes` (checked in the same statement or locked transaction as the insert).
+    async fn insert_volume(&self, v: &VolumeRecord, max_tenant_bytes: u64) -> Result<Stored, StoreError>;
     /// A tenant's volume.
     async fn volume(&self, tenant: &str, id: &str) -> Result<Option<VolumeRecord>, StoreError>;
     /// Delete a tenant's volume record; `false` when it did not exist.
@@ -102,8 +113,9 @@ pub trait Repo: Send + Sync {
     /// Whether a queued or running job uses the volume.
     async fn volume_in_use(&self, id: &str) -> Result<bool, StoreError>;
 
-    /// Record an atlas (replacing one with the same id and tenant, for the built-in atlas).
-    async fn upsert_atlas(&self, a: &AtlasRecord) -> Result<(), StoreError>;
+    /// Record an atlas (replacing one with the same id and tenant, for the built-in atlas), unless
+    /// the tenant's other stored bytes plus this one's would pass `max_tenant_bytes`.
+    async fn upsert_atlas(&self, a: &AtlasRecord, max_tenant_bytes: u64) -> Result<Stored, StoreError>;
     /// A tenant's atlas, or a built-in one.
     async fn atlas(&self, tenant: &str, id: &str) -> Result<Option<AtlasRecord>, StoreError>;
     /// A tenant's atlases and the built-in ones.

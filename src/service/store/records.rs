@@ -149,6 +149,8 @@ pub struct VolumeRecord {
     pub tenant: String,
     /// Blob key of the image (a NIfTI file).
     pub blob_key: String,
+    /// Bytes the image holds in the blob store (counted against the tenant's quota).
+    pub stored_bytes: u64,
 }
 
 /// An atlas as the API shows it.
@@ -193,6 +195,8 @@ pub struct AtlasRecord {
     pub info: AtlasInfo,
     /// Owner (`*` for built-in atlases).
     pub tenant: String,
+    /// Bytes the atlas's files hold in the blob store (counted against the tenant's quota).
+    pub stored_bytes: u64,
 }
 
 impl AtlasRecord {
@@ -208,6 +212,10 @@ impl AtlasRecord {
     pub fn mask_key(&self) -> String {
         format!("atlases/{}/{}/mask.nii", self.tenant_dir(), self.info.id)
     }
+    /// The folder of the atlas's blobs (`atlases/{tenant}/{id}`).
+    pub fn prefix(&self) -> String {
+        format!("atlases/{}/{}", self.tenant_dir(), self.info.id)
+    }
     fn tenant_dir(&self) -> String {
         if self.tenant == "*" {
             "builtin".into()
@@ -215,6 +223,45 @@ impl AtlasRecord {
             super::blob::key_safe(&self.tenant)
         }
     }
+}
+
+/// An API token as stored (its SHA-256, never the token).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TokenRecord {
+    /// The tenant it acts for.
+    pub tenant: String,
+    /// The name it was created with.
+    pub name: String,
+    /// When it stops working (Unix ms); `None`: never.
+    pub expires_ms: Option<i64>,
+    /// When it was revoked (Unix ms); `None`: not revoked.
+    pub revoked_ms: Option<i64>,
+}
+
+/// Which tokens `atlasmorph token revoke` ends.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TokenSelector {
+    /// The one token with this hash.
+    Hash(String),
+    /// Every token of a tenant, or only those with a name.
+    Tenant {
+        /// The tenant.
+        tenant: String,
+        /// Only tokens created with this name.
+        name: Option<String>,
+    },
+}
+
+/// What storing a volume or atlas row under the tenant's byte quota did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stored {
+    /// The row was recorded.
+    Recorded,
+    /// The tenant's stored bytes plus this one's would pass the quota (nothing changed).
+    OverQuota {
+        /// Bytes the tenant stores already.
+        used: u64,
+    },
 }
 
 /// What a client asked for, resolved and validated (stored with the job).

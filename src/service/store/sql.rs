@@ -80,6 +80,15 @@ impl SqlRepo {
 /// The PostgreSQL advisory lock that serialises inserts into the queue ("atlasmor").
 const QUEUE_LOCK_KEY: i64 = 0x6174_6c61_736d_6f72;
 
+/// The PostgreSQL advisory lock that serialises volume and atlas inserts under the byte quota
+/// ("atlasbyt").
+const STORED_BYTES_LOCK_KEY: i64 = 0x6174_6c61_7362_7974;
+
+/// The bytes tenant `$1` stores (volumes and atlases), as one BIGINT expression.
+const STORED_BY_TENANT: &str =
+    "(CAST((SELECT COALESCE(SUM(stored_bytes), 0) FROM volumes WHERE tenant = $1) \
+    AS BIGINT) + CAST((SELECT COALESCE(SUM(stored_bytes), 0) FROM atlases WHERE tenant = $1) AS BIGINT))";
+
 /// A count bound as an SQL integer (`u64::MAX`: no bound).
 fn clamp_i64(n: u64) -> i64 {
     i64::try_from(n).unwrap_or(i64::MAX)
@@ -96,56 +105,121 @@ impl Repo for SqlRepo {
         Ok(())
     }
 
-    async fn tenant_for_token(&self, hash: &str) -> Result<Option<String>, StoreError> {
-        let row = sqlx::query("SELECT tenant FROM tokens WHERE hash = $1")
+    async fn token(&self, hash: &str) -> Result<Option<TokenRecord>, StoreError> {
+        let row = sqlx::query("SELECT tenant, name, expires_at, revoked_at FROM tokens WHERE hash = $1")
             .bind(hash)
             .fetch_optional(&self.pool)
             .await?;
-        Ok(row.map(|r| r.try_get("tenant")).transpose()?)
+        row.map(|r| {
+            Ok(TokenRecord {
+                tenant: r.try_get("tenant")?,
+                name: r.try_get("name")?,
+                expires_ms: r.try_get("expires_at")?,
+                revoked_ms: r.try_get("revoked_at")?,
+            })
+        })
+        .transpose()
     }
 
-    async fn add_token(&self, hash: &str, tenant: &str, name: &str) -> Result<(), StoreError> {
-        sqlx::query("INSERT INTO tokens (hash, tenant, name, created_at) VALUES ($1, $2, $3, $4)")
-            .bind(hash)
-            .bind(tenant)
-            .bind(name)
-            .bind(now_ms())
-            .execute(&self.pool)
-            .await?;
-        Ok(())
-    }
-
-    async fn has_tokens(&self) -> Result<bool, StoreError> {
-        let row = sqlx::query("SELECT COUNT(*) AS n FROM tokens").fetch_one(&self.pool).await?;
-        Ok(row.try_get::<i64, _>("n")? > 0)
-    }
-
-    async fn insert_volume(&self, v: &VolumeRecord) -> Result<(), StoreError> {
+    async fn add_token(
+        &self,
+        hash: &str,
+        tenant: &str,
+        name: &str,
+        expires_ms: Option<i64>,
+    ) -> Result<(), StoreError> {
         sqlx::query(
-            "INSERT INTO volumes (id, tenant, info, blob_key, created_at) VALUES ($1, $2, $3, $4, $5)",
+            "INSERT INTO tokens (hash, tenant, name, created_at, expires_at) VALUES ($1, $2, $3, $4, $5)",
         )
-        .bind(&v.info.id)
-        .bind(&v.tenant)
-        .bind(to_json(&v.info))
-        .bind(&v.blob_key)
+        .bind(hash)
+        .bind(tenant)
+        .bind(name)
         .bind(now_ms())
+        .bind(expires_ms)
         .execute(&self.pool)
         .await?;
         Ok(())
     }
 
-    async fn volume(&self, tenant: &str, id: &str) -> Result<Option<VolumeRecord>, StoreError> {
-        let row = sqlx::query("SELECT tenant, info, blob_key FROM volumes WHERE id = $1 AND tenant = $2")
-            .bind(id)
-            .bind(tenant)
-            .fetch_optional(&self.pool)
+    async fn revoke_tokens(&self, which: &TokenSelector, now: i64) -> Result<u64, StoreError> {
+        const LIVE: &str = "revoked_at IS NULL AND (expires_at IS NULL OR expires_at > $1)";
+        let r = match which {
+            TokenSelector::Hash(hash) => {
+                let q = format!("UPDATE tokens SET revoked_at = $1 WHERE {LIVE} AND hash = $2");
+                sqlx::query(sqlx::AssertSqlSafe(q)).bind(now).bind(hash).execute(&self.pool).await?
+            }
+            TokenSelector::Tenant { tenant, name } => {
+                let q = format!(
+                    "UPDATE tokens SET revoked_at = $1 WHERE {LIVE} AND tenant = $2 AND ($3 = '' OR name = $3)"
+                );
+                sqlx::query(sqlx::AssertSqlSafe(q))
+                    .bind(now)
+                    .bind(tenant)
+                    .bind(name.as_deref().unwrap_or(""))
+                    .execute(&self.pool)
+                    .await?
+            }
+        };
+        Ok(r.rows_affected())
+    }
+
+    async fn has_tokens(&self, now: i64) -> Result<bool, StoreError> {
+        let row = sqlx::query(
+            "SELECT COUNT(*) AS n FROM tokens WHERE revoked_at IS NULL AND (expires_at IS NULL OR expires_at > $1)",
+        )
+        .bind(now)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(row.try_get::<i64, _>("n")? > 0)
+    }
+
+    async fn stored_bytes(&self, tenant: &str) -> Result<u64, StoreError> {
+        let q = format!("SELECT {STORED_BY_TENANT} AS n");
+        let row = sqlx::query(sqlx::AssertSqlSafe(q)).bind(tenant).fetch_one(&self.pool).await?;
+        Ok(row.try_get::<i64, _>("n")?.max(0) as u64)
+    }
+
+    async fn insert_volume(&self, v: &VolumeRecord, max_tenant_bytes: u64) -> Result<Stored, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        if self.postgres {
+            // As for the queue bound: one lock, so two uploads cannot both see room for one more.
+            sqlx::query("SELECT 1 AS locked FROM (SELECT pg_advisory_xact_lock($1)) AS l")
+                .bind(STORED_BYTES_LOCK_KEY)
+                .execute(&mut *tx)
+                .await?;
+        }
+        let q = format!(
+            "INSERT INTO volumes (id, tenant, info, blob_key, created_at, stored_bytes) \
+             SELECT $3, $1, $4, $5, $6, $7 WHERE {STORED_BY_TENANT} + $7 <= $2"
+        );
+        let r = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(&v.tenant)
+            .bind(clamp_i64(max_tenant_bytes))
+            .bind(&v.info.id)
+            .bind(to_json(&v.info))
+            .bind(&v.blob_key)
+            .bind(now_ms())
+            .bind(clamp_i64(v.stored_bytes))
+            .execute(&mut *tx)
             .await?;
+        self.end_quota_insert(tx, &v.tenant, r.rows_affected()).await
+    }
+
+    async fn volume(&self, tenant: &str, id: &str) -> Result<Option<VolumeRecord>, StoreError> {
+        let row = sqlx::query(
+            "SELECT tenant, info, blob_key, stored_bytes FROM volumes WHERE id = $1 AND tenant = $2",
+        )
+        .bind(id)
+        .bind(tenant)
+        .fetch_optional(&self.pool)
+        .await?;
         row.map(|r| {
             Ok(VolumeRecord {
                 info: serde_json::from_str(&r.try_get::<String, _>("info")?)
                     .map_err(|e| StoreError::Corrupt(format!("volume {id}"), e.to_string()))?,
                 tenant: r.try_get("tenant")?,
                 blob_key: r.try_get("blob_key")?,
+                stored_bytes: r.try_get::<i64, _>("stored_bytes")?.max(0) as u64,
             })
         })
         .transpose()
@@ -171,37 +245,51 @@ impl Repo for SqlRepo {
         Ok(row.try_get::<i64, _>("n")? > 0)
     }
 
-    async fn upsert_atlas(&self, a: &AtlasRecord) -> Result<(), StoreError> {
+    async fn upsert_atlas(&self, a: &AtlasRecord, max_tenant_bytes: u64) -> Result<Stored, StoreError> {
         let mut tx = self.pool.begin().await?;
+        if self.postgres {
+            sqlx::query("SELECT 1 AS locked FROM (SELECT pg_advisory_xact_lock($1)) AS l")
+                .bind(STORED_BYTES_LOCK_KEY)
+                .execute(&mut *tx)
+                .await?;
+        }
+        // The row it replaces no longer counts; a refusal rolls the delete back.
         sqlx::query("DELETE FROM atlases WHERE id = $1 AND tenant = $2")
             .bind(&a.info.id)
             .bind(&a.tenant)
             .execute(&mut *tx)
             .await?;
-        sqlx::query("INSERT INTO atlases (id, tenant, info, created_at) VALUES ($1, $2, $3, $4)")
-            .bind(&a.info.id)
+        let q = format!(
+            "INSERT INTO atlases (id, tenant, info, created_at, stored_bytes) \
+             SELECT $3, $1, $4, $5, $6 WHERE {STORED_BY_TENANT} + $6 <= $2"
+        );
+        let r = sqlx::query(sqlx::AssertSqlSafe(q))
             .bind(&a.tenant)
+            .bind(clamp_i64(max_tenant_bytes))
+            .bind(&a.info.id)
             .bind(to_json(&a.info))
             .bind(now_ms())
+            .bind(clamp_i64(a.stored_bytes))
             .execute(&mut *tx)
             .await?;
-        tx.commit().await?;
-        Ok(())
+        self.end_quota_insert(tx, &a.tenant, r.rows_affected()).await
     }
 
     async fn atlas(&self, tenant: &str, id: &str) -> Result<Option<AtlasRecord>, StoreError> {
-        let rows =
-            sqlx::query("SELECT tenant, info FROM atlases WHERE id = $1 AND (tenant = $2 OR tenant = '*')")
-                .bind(id)
-                .bind(tenant)
-                .fetch_all(&self.pool)
-                .await?;
+        let rows = sqlx::query(
+            "SELECT tenant, info, stored_bytes FROM atlases WHERE id = $1 AND (tenant = $2 OR tenant = '*')",
+        )
+        .bind(id)
+        .bind(tenant)
+        .fetch_all(&self.pool)
+        .await?;
         rows.iter().map(atlas_from_row).next().transpose()
     }
 
     async fn atlases(&self, tenant: &str) -> Result<Vec<AtlasRecord>, StoreError> {
         let rows = sqlx::query(
-            "SELECT tenant, info FROM atlases WHERE tenant = $1 OR tenant = '*' ORDER BY created_at, id",
+            "SELECT tenant, info, stored_bytes FROM atlases WHERE tenant = $1 OR tenant = '*' \
+             ORDER BY created_at, id",
         )
         .bind(tenant)
         .fetch_all(&self.pool)
@@ -384,7 +472,20 @@ impl Repo for SqlRepo {
             .bind(now)
             .fetch_optional(&self.pool)
             .await?;
-        row.as_ref().map(Self::job_from_row).transpose()
+        let job = row.as_ref().map(Self::job_from_row).transpose()?;
+        if let Some(j) = &job {
+            // The tenant's turn. Not in the claim's transaction: a crash between the two costs one
+            // turn of fairness, never a job.
+            sqlx::query(
+                "INSERT INTO tenant_turns (tenant, last_claim) VALUES ($1, $2) \
+                 ON CONFLICT (tenant) DO UPDATE SET last_claim = excluded.last_claim",
+            )
+            .bind(&j.tenant)
+            .bind(now)
+            .execute(&self.pool)
+            .await?;
+        }
+        Ok(job)
     }
 
     async fn heartbeat(&self, id: &str, worker: &str, until: i64) -> Result<Heartbeat, StoreError> {
@@ -463,24 +564,30 @@ impl Repo for SqlRepo {
 }
 
 impl SqlRepo {
+    /// Commit a quota-checked insert that wrote `inserted` rows, or roll it back and say how much the
+    /// tenant stores.
+    async fn end_quota_insert(
+        &self,
+        mut tx: sqlx::Transaction<'static, sqlx::Any>,
+        tenant: &str,
+        inserted: u64,
+    ) -> Result<Stored, StoreError> {
+        if inserted == 1 {
+            tx.commit().await?;
+            return Ok(Stored::Recorded);
+        }
+        let q = format!("SELECT {STORED_BY_TENANT} AS n");
+        let row = sqlx::query(sqlx::AssertSqlSafe(q)).bind(tenant).fetch_one(&mut *tx).await?;
+        let used = row.try_get::<i64, _>("n")?.max(0) as u64;
+        tx.rollback().await?;
+        Ok(Stored::OverQuota { used })
+    }
+
     async fn job_by_key(&self, tenant: &str, key: &str) -> Result<Option<JobRecord>, StoreError> {
         let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE tenant = $1 AND idempotency_key = $2");
         let row =
             sqlx::query(sqlx::AssertSqlSafe(q)).bind(tenant).bind(key).fetch_optional(&self.pool).await?;
-        let job = row.as_ref().map(Self::job_from_row).transpose()?;
-        if let Some(j) = &job {
-            // The tenant's turn. Not in the claim's transaction: a crash between the two costs one
-            // turn of fairness, never a job.
-            sqlx::query(
-                "INSERT INTO tenant_turns (tenant, last_claim) VALUES ($1, $2) \
-                 ON CONFLICT (tenant) DO UPDATE SET last_claim = excluded.last_claim",
-            )
-            .bind(&j.tenant)
-            .bind(now)
-            .execute(&self.pool)
-            .await?;
-        }
-        Ok(job)
+        row.as_ref().map(Self::job_from_row).transpose()
     }
 }
 
@@ -489,5 +596,6 @@ fn atlas_from_row(r: &AnyRow) -> Result<AtlasRecord, StoreError> {
         tenant: r.try_get("tenant")?,
         info: serde_json::from_str(&r.try_get::<String, _>("info")?)
             .map_err(|e| StoreError::Corrupt("atlas".into(), e.to_string()))?,
+        stored_bytes: r.try_get::<i64, _>("stored_bytes")?.max(0) as u64,
     })
 }
