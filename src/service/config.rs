@@ -107,6 +107,11 @@ pub struct Config {
     pub tenant_requests_per_second: f64,
     /// Requests one tenant may make at once after being idle (the bucket's size).
     pub tenant_request_burst: u64,
+    /// At start-up, remove scratch entries and blobs no row points at (crash leftovers).
+    pub startup_sweep: bool,
+    /// The start-up sweep removes only what was last changed this many seconds before the process
+    /// started, so work of other processes sharing the folders is left alone.
+    pub sweep_min_age_seconds: u64,
     /// Log as JSON lines instead of text.
     pub log_json: bool,
 }
@@ -154,6 +159,8 @@ impl Default for Config {
             max_stored_bytes_per_tenant: 100 << 30,
             tenant_requests_per_second: 50.0,
             tenant_request_burst: 500,
+            startup_sweep: true,
+            sweep_min_age_seconds: 600,
             log_json: false,
         }
     }

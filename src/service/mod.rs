@@ -13,6 +13,7 @@ pub mod cache;
 pub mod config;
 pub mod error;
 pub mod events;
+pub mod failpoint;
 pub mod http;
 pub mod ingest;
 pub mod job_limits;
@@ -22,6 +23,7 @@ pub mod priority;
 pub mod rate_limit;
 pub mod routes;
 pub mod store;
+pub mod sweep;
 pub mod upload;
 
 use std::collections::HashMap;
@@ -173,8 +175,10 @@ pub struct Application {
 impl Application {
     /// Open the stores, bind the address (port 0 picks one) and check the security rule.
     pub async fn build(config: Config) -> Result<Self, ServiceError> {
+        let started = std::time::SystemTime::now();
         let workers = config.workers;
         let state = open_state(config).await?;
+        sweep_at_start(&state, started).await;
         if !state.config.is_loopback() && !state.repo.has_tokens(store::now_ms()).await? {
             return Err(ServiceError::Insecure(format!(
                 "listening on {} (not loopback) requires API tokens; create one with \
@@ -221,8 +225,10 @@ impl Application {
 
 /// Run workers only (no HTTP), e.g. one `atlasmorph worker` per Kubernetes pod beside the API.
 pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
+    let started = std::time::SystemTime::now();
     let n = config.workers.max(1);
     let state = open_state(config).await?;
+    sweep_at_start(&state, started).await;
     state.ready.store(true, Ordering::Relaxed);
     let (tx, rx) = watch::channel(false);
     let handles = jobs::spawn_workers(&state, n, rx);
@@ -232,6 +238,16 @@ pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
         let _ = h.await;
     }
     Ok(())
+}
+
+/// The start-up sweep ([`sweep::startup_sweep`]), unless `startup_sweep` is off; a failure is
+/// logged, not fatal (what it would remove is harmless, only unreachable).
+async fn sweep_at_start(state: &AppState, started: std::time::SystemTime) {
+    if state.config.startup_sweep {
+        if let Err(e) = sweep::startup_sweep(state, started).await {
+            tracing::warn!(error = %e, "start-up sweep failed");
+        }
+    }
 }
 
 async fn shutdown_signal() {

@@ -5,6 +5,7 @@ mod helpers;
 
 mod callbacks;
 mod connections;
+mod crash;
 mod durability;
 mod edges;
 mod errors;
@@ -17,6 +18,7 @@ mod postgres;
 mod queue_bound;
 mod rate_limit;
 mod storage_quota;
+mod sweep;
 mod tenants;
 mod tokens;
 mod uploads;

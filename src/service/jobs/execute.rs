@@ -13,6 +13,7 @@ use crate::io::mesh_formats::{read_mesh, ReadOptions};
 use crate::io::open_image;
 use crate::preview::{preview_png, Plane};
 use crate::registration::pipeline::{ProgressStep, RegistrationError};
+use crate::service::failpoint::stall_at;
 use crate::service::store::{Finish, JobRecord, Progress};
 use crate::service::AppState;
 use crate::workflow::{run_job, JobError, JobInputs, JobOptions};
@@ -89,16 +90,9 @@ async fn blob(state: &AppState, job: &JobRecord, key: &str) -> Result<PathBuf, F
     }
 }
 
-/// Named failure points for tests (honoured only in builds with debug assertions):
-/// `ATLASMORPH_FAILPOINT=panic` panics inside the job; `delay_ms:N` waits N ms (cancellable)
-/// before computing; `transient_once` fails the first attempt with a transient error; `lose_lease`
-/// makes attempt 1 send no heartbeats and wait 4 s, so another worker takes the job over.
+/// The test failure point of this process ([`crate::service::failpoint`]).
 fn failpoint() -> Option<String> {
-    if cfg!(debug_assertions) {
-        std::env::var("ATLASMORPH_FAILPOINT").ok()
-    } else {
-        None
-    }
+    crate::service::failpoint::active()
 }
 
 /// Whether this attempt is to stop sending heartbeats (test failpoint `lose_lease`: attempt 1 runs
@@ -256,6 +250,7 @@ fn compute(
 
 async fn store_results(state: &AppState, job: &JobRecord, work: &Path, summary: serde_json::Value) -> Finish {
     let prefix = result_prefix(&job.id, job.attempts);
+    stall_at(&format!("{prefix}:begin")).await;
     if let Err(e) = state.blobs.delete_prefix(&prefix).await {
         return fail(job, JobFailureCode::StoreUnavailable, e);
     }
@@ -268,5 +263,6 @@ async fn store_results(state: &AppState, job: &JobRecord, work: &Path, summary: 
             return fail(job, JobFailureCode::StoreUnavailable, e);
         }
     }
+    stall_at(&format!("{prefix}:stored")).await;
     Finish::Succeeded(summary)
 }

@@ -11,7 +11,7 @@ pub mod callback_url;
 mod execute;
 pub mod failure;
 
-pub use execute::result_prefix;
+pub use execute::{result_prefix, RESULT_FILES};
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -151,6 +151,13 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
     state.job_cache.invalidate(&id);
     match ended {
         Ok(true) => {
+            if matches!(finish, Finish::Succeeded(_)) {
+                crate::service::failpoint::stall_at(&format!(
+                    "{}:finished",
+                    execute::result_prefix(&id, job.attempts)
+                ))
+                .await;
+            }
             let name = match &finish {
                 Finish::Succeeded(_) => "succeeded",
                 Finish::Failed(_) => "failed",

@@ -2,20 +2,30 @@
 //! is either absent or complete.
 //!
 //! Durability order of [`LocalBlobs::put_file`] (every blob: uploads, atlases, results):
-//! 1. the source file's data is fsynced (`sync_all`);
-//! 2. it is renamed into place (or copied beside the target, fsynced, and renamed);
+//! 1. the source file's modification time is set to now (the start-up sweep,
+//!    [`crate::service::sweep`], keeps blobs put after its cut-off even before their row commits)
+//!    and its data is fsynced (`sync_all`) — step `{key}:synced`;
+//! 2. it is renamed into place (or copied beside the target, fsynced, and renamed) —
+//!    `{key}:renamed`;
 //! 3. the target's folder is fsynced, and so is every folder up to `blobs/` that the put created,
-//!    so the new names survive a power loss.
+//!    so the new names survive a power loss — `{key}:done`.
 //!
 //! Only then does `put_file` return, and only then do callers commit the row that points at the
-//! blob (`insert_volume`, `upsert_atlas`, the conditional `succeeded` update of the job). A crash
-//! at any step leaves at most an unreferenced file, never a row pointing at a missing or short one.
+//! blob (`insert_volume`, `upsert_atlas`, the conditional `succeeded` update of the job). For a
+//! job's results ([`crate::service::jobs`]) the steps are: `results/{job}/a{n}:begin` (the
+//! attempt's folder is cleared), each file's three steps above in
+//! [`crate::service::jobs::RESULT_FILES`] order, `…:stored` (every file is in place), the
+//! `succeeded` update (SQLite `synchronous = FULL`: durable at commit), `…:finished`. A crash at
+//! any step leaves at most unreferenced files (removed by the next start-up sweep), never a row
+//! pointing at a missing or short one; `tests/api/crash.rs` kills the process (`kill -9`) at each
+//! named step through the `stall_at` failpoint ([`crate::service::failpoint`]).
 
 use std::path::{Component, Path, PathBuf};
 
 use async_trait::async_trait;
 
-use super::{BlobReader, BlobStore, StoreError};
+use super::{BlobEntry, BlobReader, BlobStore, StoreError};
+use crate::service::failpoint::stall_at;
 
 /// Blobs in a local folder.
 pub struct LocalBlobs {
@@ -48,6 +58,53 @@ impl LocalBlobs {
 /// Flush a file's data and metadata to the device.
 async fn sync_file(path: &Path) -> std::io::Result<()> {
     tokio::fs::File::open(path).await?.sync_all().await
+}
+
+/// Set a file's modification time to now, then flush its data and metadata to the device.
+async fn stamp_and_sync(path: &Path) -> std::io::Result<()> {
+    let path = path.to_path_buf();
+    tokio::task::spawn_blocking(move || {
+        let f = std::fs::OpenOptions::new().write(true).open(&path)?;
+        f.set_modified(std::time::SystemTime::now())?;
+        f.sync_all()
+    })
+    .await
+    .map_err(std::io::Error::other)?
+}
+
+/// Remove the empty folders under `dir` (not `root` itself), deepest first, that were last changed
+/// before `before` (a folder a put has just created is newer); how many.
+fn prune(root: &Path, dir: &Path, before: std::time::SystemTime) -> std::io::Result<u64> {
+    let mut removed = 0;
+    for e in std::fs::read_dir(dir)? {
+        let path = e?.path();
+        if path.is_dir() {
+            removed += prune(root, &path, before)?;
+            let empty = std::fs::read_dir(&path)?.next().is_none();
+            let old = std::fs::metadata(&path)?.modified()? < before;
+            if empty && old && path != root && std::fs::remove_dir(&path).is_ok() {
+                removed += 1;
+            }
+        }
+    }
+    Ok(removed)
+}
+
+/// Every file under `dir` as (key relative to `root`, length, modification time).
+fn walk(root: &Path, dir: &Path, out: &mut Vec<BlobEntry>) -> std::io::Result<()> {
+    for e in std::fs::read_dir(dir)? {
+        let e = e?;
+        let meta = e.metadata()?;
+        let path = e.path();
+        if meta.is_dir() {
+            walk(root, &path, out)?;
+        } else if let Ok(rel) = path.strip_prefix(root) {
+            let key: Vec<String> =
+                rel.components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+            out.push(BlobEntry { key: key.join("/"), len: meta.len(), modified: meta.modified()? });
+        }
+    }
+    Ok(())
 }
 
 /// Flush a folder's entries (names created or renamed in it) to the device.
@@ -84,7 +141,8 @@ impl BlobStore for LocalBlobs {
             }
         }
         tokio::fs::create_dir_all(&parent).await.map_err(err)?;
-        sync_file(src).await.map_err(err)?;
+        stamp_and_sync(src).await.map_err(err)?;
+        stall_at(&format!("{key}:synced")).await;
         if tokio::fs::rename(src, &dst).await.is_err() {
             // Another file system: copy beside the target, sync it, then rename.
             let part = dst.with_extension("part");
@@ -93,6 +151,7 @@ impl BlobStore for LocalBlobs {
             tokio::fs::rename(&part, &dst).await.map_err(err)?;
             let _ = tokio::fs::remove_file(src).await;
         }
+        stall_at(&format!("{key}:renamed")).await;
         // The target's folder, then each newly created folder's parent, up to the first that existed.
         let mut dir = parent.as_path();
         loop {
@@ -105,6 +164,7 @@ impl BlobStore for LocalBlobs {
                 None => break,
             }
         }
+        stall_at(&format!("{key}:done")).await;
         Ok(())
     }
 
@@ -133,6 +193,43 @@ impl BlobStore for LocalBlobs {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
             Err(source) => Err(StoreError::Blob { key: prefix.into(), source }),
         }
+    }
+
+    async fn list(&self) -> Result<Vec<BlobEntry>, StoreError> {
+        let root = self.root.clone();
+        tokio::task::spawn_blocking(move || {
+            let mut out = Vec::new();
+            walk(&root, &root, &mut out).map(|()| out)
+        })
+        .await
+        .map_err(|e| StoreError::Blob { key: String::new(), source: std::io::Error::other(e) })?
+        .map_err(|source| StoreError::Blob { key: String::new(), source })
+    }
+
+    async fn delete(&self, key: &str) -> Result<(), StoreError> {
+        let p = self.path(key)?;
+        match tokio::fs::remove_file(&p).await {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+            Err(source) => return Err(StoreError::Blob { key: key.into(), source }),
+        }
+        // Folders left empty go too (a failing remove means not empty, or in use).
+        let mut dir = p.parent();
+        while let Some(d) = dir {
+            if d == self.root || tokio::fs::remove_dir(d).await.is_err() {
+                break;
+            }
+            dir = d.parent();
+        }
+        Ok(())
+    }
+
+    async fn prune_empty_folders(&self, before: std::time::SystemTime) -> Result<u64, StoreError> {
+        let root = self.root.clone();
+        tokio::task::spawn_blocking(move || prune(&root, &root, before))
+            .await
+            .map_err(|e| StoreError::Blob { key: String::new(), source: std::io::Error::other(e) })?
+            .map_err(|source| StoreError::Blob { key: String::new(), source })
     }
 
     fn scratch(&self) -> PathBuf {

@@ -6,8 +6,10 @@ pub mod blob;
 pub mod records;
 pub mod sql;
 
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
+use std::time::SystemTime;
 
 use async_trait::async_trait;
 use tokio::io::AsyncRead;
@@ -54,6 +56,28 @@ pub struct QueueLimits {
     pub max_queued: u64,
     /// Queued jobs of one tenant.
     pub max_queued_per_tenant: u64,
+}
+
+/// What the rows point at in the blob store (for the start-up sweep, [`crate::service::sweep`]).
+#[derive(Debug, Clone, Default)]
+pub struct BlobReferences {
+    /// Every volume's blob key.
+    pub volume_keys: HashSet<String>,
+    /// Every atlas's blob folder (`atlases/{tenant}/{id}`).
+    pub atlas_prefixes: HashSet<String>,
+    /// Every job's state and attempts.
+    pub jobs: HashMap<String, (JobState, u64)>,
+}
+
+/// A stored blob, as a listing shows it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BlobEntry {
+    /// Its key.
+    pub key: String,
+    /// Its length (bytes).
+    pub len: u64,
+    /// When it was last written (a put stamps the time of the put).
+    pub modified: SystemTime,
 }
 
 /// What a heartbeat found.
@@ -163,6 +187,8 @@ pub trait Repo: Send + Sync {
     async fn finish(&self, id: &str, worker: &str, how: &Finish, now_ms: i64) -> Result<bool, StoreError>;
     /// Count of jobs per state.
     async fn job_counts(&self) -> Result<Vec<(JobState, u64)>, StoreError>;
+    /// Every blob key and folder the rows point at, and every job's state.
+    async fn blob_references(&self) -> Result<BlobReferences, StoreError>;
 }
 
 /// A readable blob.
@@ -179,6 +205,15 @@ pub trait BlobStore: Send + Sync {
     async fn open(&self, key: &str) -> Result<Option<(u64, BlobReader)>, StoreError>;
     /// Delete every blob whose key starts with `prefix/`.
     async fn delete_prefix(&self, prefix: &str) -> Result<(), StoreError>;
+    /// Every blob.
+    async fn list(&self) -> Result<Vec<BlobEntry>, StoreError>;
+    /// Delete one blob (absent: nothing to do).
+    async fn delete(&self, key: &str) -> Result<(), StoreError>;
+    /// Remove empty folders last changed before `before` (stores without folders: nothing to do);
+    /// how many.
+    async fn prune_empty_folders(&self, _before: SystemTime) -> Result<u64, StoreError> {
+        Ok(0)
+    }
     /// A scratch folder on local disk for uploads and job work (same file system as the store when
     /// local, so puts are renames).
     fn scratch(&self) -> PathBuf;

@@ -547,6 +547,24 @@ impl Repo for SqlRepo {
         Ok(r.rows_affected() == 1)
     }
 
+    async fn blob_references(&self) -> Result<BlobReferences, StoreError> {
+        let mut refs = BlobReferences::default();
+        for r in sqlx::query("SELECT blob_key FROM volumes").fetch_all(&self.pool).await? {
+            refs.volume_keys.insert(r.try_get("blob_key")?);
+        }
+        for r in sqlx::query("SELECT tenant, info, stored_bytes FROM atlases").fetch_all(&self.pool).await? {
+            refs.atlas_prefixes.insert(atlas_from_row(&r)?.prefix());
+        }
+        for r in sqlx::query("SELECT id, state, attempts FROM jobs").fetch_all(&self.pool).await? {
+            let id: String = r.try_get("id")?;
+            let state: String = r.try_get("state")?;
+            let state = JobState::parse(&state)
+                .ok_or_else(|| StoreError::Corrupt(format!("job {id}"), "state".into()))?;
+            refs.jobs.insert(id, (state, r.try_get::<i64, _>("attempts")?.max(0) as u64));
+        }
+        Ok(refs)
+    }
+
     async fn job_counts(&self) -> Result<Vec<(JobState, u64)>, StoreError> {
         let rows =
             sqlx::query("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state").fetch_all(&self.pool).await?;
