@@ -99,6 +99,19 @@ pub struct Config {
     /// Milliseconds between an event stream's store reads when nothing was announced in this
     /// process (changes made by separate `worker` processes show within this time).
     pub sse_poll_ms: u64,
+    /// Bytes one tenant's volumes and atlases may hold in the blob store; an upload that would pass
+    /// it gets 413 `storage_quota` (delete volumes to make room).
+    pub max_stored_bytes_per_tenant: u64,
+    /// Requests per second one tenant may make, sustained (a token bucket per tenant and API
+    /// process); beyond it 429 `rate_limited` with `Retry-After`. 0 turns the limit off.
+    pub tenant_requests_per_second: f64,
+    /// Requests one tenant may make at once after being idle (the bucket's size).
+    pub tenant_request_burst: u64,
+    /// At start-up, remove scratch entries and blobs no row points at (crash leftovers).
+    pub startup_sweep: bool,
+    /// The start-up sweep removes only what was last changed this many seconds before the process
+    /// started, so work of other processes sharing the folders is left alone.
+    pub sweep_min_age_seconds: u64,
     /// Log as JSON lines instead of text.
     pub log_json: bool,
 }
@@ -143,6 +156,11 @@ impl Default for Config {
             sse_max_seconds: 3600,
             sse_not_running_seconds: 300,
             sse_poll_ms: 2000,
+            max_stored_bytes_per_tenant: 100 << 30,
+            tenant_requests_per_second: 50.0,
+            tenant_request_burst: 500,
+            startup_sweep: true,
+            sweep_min_age_seconds: 600,
             log_json: false,
         }
     }
@@ -225,6 +243,7 @@ impl Config {
         for (key, value) in [
             ("max_connections", self.max_connections),
             ("max_queued_jobs_per_tenant", self.max_queued_jobs_per_tenant),
+            ("max_stored_bytes_per_tenant", self.max_stored_bytes_per_tenant),
             ("header_read_timeout_seconds", self.header_read_timeout_seconds),
             ("idle_timeout_seconds", self.idle_timeout_seconds),
             ("body_deadline_seconds", self.body_deadline_seconds),
@@ -236,6 +255,12 @@ impl Config {
             if value == 0 {
                 return Err(ConfigError::Invalid(format!("{key} must be at least 1")));
             }
+        }
+        if !(self.tenant_requests_per_second >= 0.0 && self.tenant_requests_per_second.is_finite()) {
+            return bad("tenant_requests_per_second must be 0 (off) or a positive number");
+        }
+        if self.tenant_requests_per_second > 0.0 && self.tenant_request_burst == 0 {
+            return bad("tenant_request_burst must be at least 1 while tenant_requests_per_second is set");
         }
         if self.sse_poll_ms < 50 {
             return bad("sse_poll_ms must be at least 50");

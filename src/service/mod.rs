@@ -13,14 +13,17 @@ pub mod cache;
 pub mod config;
 pub mod error;
 pub mod events;
+pub mod failpoint;
 pub mod http;
 pub mod ingest;
 pub mod job_limits;
 pub mod jobs;
 pub mod openapi;
 pub mod priority;
+pub mod rate_limit;
 pub mod routes;
 pub mod store;
+pub mod sweep;
 pub mod upload;
 
 use std::collections::HashMap;
@@ -60,6 +63,8 @@ pub struct AppState {
     pub ingest_budget: budget::MemoryBudget,
     /// Open job event streams per tenant (`max_sse_streams_per_tenant`).
     pub sse_slots: Arc<events::StreamSlots>,
+    /// Requests per tenant (`tenant_requests_per_second`, `tenant_request_burst`).
+    pub rate_limiter: Arc<rate_limit::TenantRateLimiter>,
 }
 
 impl AppState {
@@ -140,6 +145,10 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     let config_cache_ms = config.job_cache_ms;
     let ingest_budget = budget::MemoryBudget::new(config.max_ingest_memory_bytes);
     let sse_slots = Arc::new(events::StreamSlots::new(config.max_sse_streams_per_tenant));
+    let rate_limiter = Arc::new(rate_limit::TenantRateLimiter::new(rate_limit::RateLimit {
+        per_second: config.tenant_requests_per_second,
+        burst: config.tenant_request_burst,
+    }));
     Ok(AppState {
         config: Arc::new(config),
         repo: Arc::new(repo),
@@ -152,6 +161,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         job_cache: Arc::new(cache::JobCache::new(config_cache_ms)),
         ingest_budget,
         sse_slots,
+        rate_limiter,
     })
 }
 
@@ -165,9 +175,11 @@ pub struct Application {
 impl Application {
     /// Open the stores, bind the address (port 0 picks one) and check the security rule.
     pub async fn build(config: Config) -> Result<Self, ServiceError> {
+        let started = std::time::SystemTime::now();
         let workers = config.workers;
         let state = open_state(config).await?;
-        if !state.config.is_loopback() && !state.repo.has_tokens().await? {
+        sweep_at_start(&state, started).await;
+        if !state.config.is_loopback() && !state.repo.has_tokens(store::now_ms()).await? {
             return Err(ServiceError::Insecure(format!(
                 "listening on {} (not loopback) requires API tokens; create one with \
                  'atlasmorph token create --tenant NAME' first",
@@ -213,8 +225,10 @@ impl Application {
 
 /// Run workers only (no HTTP), e.g. one `atlasmorph worker` per Kubernetes pod beside the API.
 pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
+    let started = std::time::SystemTime::now();
     let n = config.workers.max(1);
     let state = open_state(config).await?;
+    sweep_at_start(&state, started).await;
     state.ready.store(true, Ordering::Relaxed);
     let (tx, rx) = watch::channel(false);
     let handles = jobs::spawn_workers(&state, n, rx);
@@ -224,6 +238,16 @@ pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
         let _ = h.await;
     }
     Ok(())
+}
+
+/// The start-up sweep ([`sweep::startup_sweep`]), unless `startup_sweep` is off; a failure is
+/// logged, not fatal (what it would remove is harmless, only unreachable).
+async fn sweep_at_start(state: &AppState, started: std::time::SystemTime) {
+    if state.config.startup_sweep {
+        if let Err(e) = sweep::startup_sweep(state, started).await {
+            tracing::warn!(error = %e, "start-up sweep failed");
+        }
+    }
 }
 
 async fn shutdown_signal() {

@@ -6,8 +6,10 @@ pub mod blob;
 pub mod records;
 pub mod sql;
 
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
+use std::time::SystemTime;
 
 use async_trait::async_trait;
 use tokio::io::AsyncRead;
@@ -56,6 +58,28 @@ pub struct QueueLimits {
     pub max_queued_per_tenant: u64,
 }
 
+/// What the rows point at in the blob store (for the start-up sweep, [`crate::service::sweep`]).
+#[derive(Debug, Clone, Default)]
+pub struct BlobReferences {
+    /// Every volume's blob key.
+    pub volume_keys: HashSet<String>,
+    /// Every atlas's blob folder (`atlases/{tenant}/{id}`).
+    pub atlas_prefixes: HashSet<String>,
+    /// Every job's state and attempts.
+    pub jobs: HashMap<String, (JobState, u64)>,
+}
+
+/// A stored blob, as a listing shows it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BlobEntry {
+    /// Its key.
+    pub key: String,
+    /// Its length (bytes).
+    pub len: u64,
+    /// When it was last written (a put stamps the time of the put).
+    pub modified: SystemTime,
+}
+
 /// What a heartbeat found.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Heartbeat {
@@ -86,15 +110,26 @@ pub enum Finish {
 pub trait Repo: Send + Sync {
     /// Whether the store answers.
     async fn ping(&self) -> Result<(), StoreError>;
-    /// The tenant of a token hash (hex SHA-256 of the token).
-    async fn tenant_for_token(&self, hash: &str) -> Result<Option<String>, StoreError>;
-    /// Record a token hash for a tenant.
-    async fn add_token(&self, hash: &str, tenant: &str, name: &str) -> Result<(), StoreError>;
-    /// Whether any token exists.
-    async fn has_tokens(&self) -> Result<bool, StoreError>;
+    /// The token with a hash (hex SHA-256 of the token), revoked and expired ones included.
+    async fn token(&self, hash: &str) -> Result<Option<TokenRecord>, StoreError>;
+    /// Record a token hash for a tenant, valid until `expires_ms` (Unix ms; `None`: no end).
+    async fn add_token(
+        &self,
+        hash: &str,
+        tenant: &str,
+        name: &str,
+        expires_ms: Option<i64>,
+    ) -> Result<(), StoreError>;
+    /// Revoke the live (not revoked, not expired) tokens a selector names; how many.
+    async fn revoke_tokens(&self, which: &TokenSelector, now_ms: i64) -> Result<u64, StoreError>;
+    /// Whether any live token exists at `now_ms`.
+    async fn has_tokens(&self, now_ms: i64) -> Result<bool, StoreError>;
 
-    /// Record a volume.
-    async fn insert_volume(&self, v: &VolumeRecord) -> Result<(), StoreError>;
+    /// Bytes a tenant's volumes and atlases hold in the blob store.
+    async fn stored_bytes(&self, tenant: &str) -> Result<u64, StoreError>;
+    /// Record a volume, unless the tenant's stored bytes plus this one's would pass
+    /// `max_tenant_bytes` (checked in the same statement or locked transaction as the insert).
+    async fn insert_volume(&self, v: &VolumeRecord, max_tenant_bytes: u64) -> Result<Stored, StoreError>;
     /// A tenant's volume.
     async fn volume(&self, tenant: &str, id: &str) -> Result<Option<VolumeRecord>, StoreError>;
     /// Delete a tenant's volume record; `false` when it did not exist.
@@ -102,8 +137,9 @@ pub trait Repo: Send + Sync {
     /// Whether a queued or running job uses the volume.
     async fn volume_in_use(&self, id: &str) -> Result<bool, StoreError>;
 
-    /// Record an atlas (replacing one with the same id and tenant, for the built-in atlas).
-    async fn upsert_atlas(&self, a: &AtlasRecord) -> Result<(), StoreError>;
+    /// Record an atlas (replacing one with the same id and tenant, for the built-in atlas), unless
+    /// the tenant's other stored bytes plus this one's would pass `max_tenant_bytes`.
+    async fn upsert_atlas(&self, a: &AtlasRecord, max_tenant_bytes: u64) -> Result<Stored, StoreError>;
     /// A tenant's atlas, or a built-in one.
     async fn atlas(&self, tenant: &str, id: &str) -> Result<Option<AtlasRecord>, StoreError>;
     /// A tenant's atlases and the built-in ones.
@@ -138,8 +174,10 @@ pub trait Repo: Send + Sync {
         id: &str,
         now_ms: i64,
     ) -> Result<Option<JobRecord>, StoreError>;
-    /// Take the next job: queued (interactive first, oldest first) or running with an expired lease
-    /// and attempts left. Jobs whose lease expired with no attempts left are failed first.
+    /// Take the next job: queued or running with an expired lease and attempts left; interactive
+    /// before batch, and within a priority round-robin across tenants (the tenant whose last claim
+    /// is oldest first), then oldest first. Jobs whose lease expired with no attempts left are
+    /// failed first.
     async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError>;
     /// Extend a lease.
     async fn heartbeat(&self, id: &str, worker: &str, until_ms: i64) -> Result<Heartbeat, StoreError>;
@@ -149,6 +187,8 @@ pub trait Repo: Send + Sync {
     async fn finish(&self, id: &str, worker: &str, how: &Finish, now_ms: i64) -> Result<bool, StoreError>;
     /// Count of jobs per state.
     async fn job_counts(&self) -> Result<Vec<(JobState, u64)>, StoreError>;
+    /// Every blob key and folder the rows point at, and every job's state.
+    async fn blob_references(&self) -> Result<BlobReferences, StoreError>;
 }
 
 /// A readable blob.
@@ -165,6 +205,15 @@ pub trait BlobStore: Send + Sync {
     async fn open(&self, key: &str) -> Result<Option<(u64, BlobReader)>, StoreError>;
     /// Delete every blob whose key starts with `prefix/`.
     async fn delete_prefix(&self, prefix: &str) -> Result<(), StoreError>;
+    /// Every blob.
+    async fn list(&self) -> Result<Vec<BlobEntry>, StoreError>;
+    /// Delete one blob (absent: nothing to do).
+    async fn delete(&self, key: &str) -> Result<(), StoreError>;
+    /// Remove empty folders last changed before `before` (stores without folders: nothing to do);
+    /// how many.
+    async fn prune_empty_folders(&self, _before: SystemTime) -> Result<u64, StoreError> {
+        Ok(0)
+    }
     /// A scratch folder on local disk for uploads and job work (same file system as the store when
     /// local, so puts are renames).
     fn scratch(&self) -> PathBuf;
