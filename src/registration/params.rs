@@ -103,8 +103,9 @@ pub struct RegistrationParams {
     /// Margin (mm) of the region of interest around the atlas mesh: when the atlas' region (its
     /// mesh's bounding box) is known, the non-rigid stages run on the part of the subject that the
     /// region, widened by this margin, covers after the affine stage. `null`: the whole subject.
-    /// The transform is still defined everywhere (beyond the region each control grid's displacement
-    /// is extended constantly, [`super::ffd::Beyond::Clamp`]); only the mesh's neighbourhood drives it.
+    /// The transform is still defined everywhere (beyond the region each control grid's border
+    /// control points are replicated, [`super::ffd::Beyond::Extend`]); only the mesh's neighbourhood
+    /// drives it.
     pub roi_margin_mm: Option<f64>,
 }
 
