@@ -180,14 +180,7 @@ impl Repo for SqlRepo {
     }
 
     async fn insert_volume(&self, v: &VolumeRecord, max_tenant_bytes: u64) -> Result<Stored, StoreError> {
-        let mut tx = self.pool.begin().await?;
-        if self.postgres {
-            // As for the queue bound: one lock, so two uploads cannot both see room for one more.
-            sqlx::query("SELECT 1 AS locked FROM (SELECT pg_advisory_xact_lock($1)) AS l")
-                .bind(STORED_BYTES_LOCK_KEY)
-                .execute(&mut *tx)
-                .await?;
-        }
+        let mut tx = self.begin_quota_insert().await?;
         let q = format!(
             "INSERT INTO volumes (id, tenant, info, blob_key, created_at, stored_bytes) \
              SELECT $3, $1, $4, $5, $6, $7 WHERE {STORED_BY_TENANT} + $7 <= $2"
@@ -246,13 +239,7 @@ impl Repo for SqlRepo {
     }
 
     async fn upsert_atlas(&self, a: &AtlasRecord, max_tenant_bytes: u64) -> Result<Stored, StoreError> {
-        let mut tx = self.pool.begin().await?;
-        if self.postgres {
-            sqlx::query("SELECT 1 AS locked FROM (SELECT pg_advisory_xact_lock($1)) AS l")
-                .bind(STORED_BYTES_LOCK_KEY)
-                .execute(&mut *tx)
-                .await?;
-        }
+        let mut tx = self.begin_quota_insert().await?;
         // The row it replaces no longer counts; a refusal rolls the delete back.
         sqlx::query("DELETE FROM atlases WHERE id = $1 AND tenant = $2")
             .bind(&a.info.id)
@@ -582,6 +569,19 @@ impl Repo for SqlRepo {
 }
 
 impl SqlRepo {
+    /// Begin a quota-checked insert. On PostgreSQL it holds the stored-bytes lock (as for the queue
+    /// bound: one lock, so two uploads cannot both see room for one more); SQLite serialises writes.
+    async fn begin_quota_insert(&self) -> Result<sqlx::Transaction<'static, sqlx::Any>, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        if self.postgres {
+            sqlx::query("SELECT 1 AS locked FROM (SELECT pg_advisory_xact_lock($1)) AS l")
+                .bind(STORED_BYTES_LOCK_KEY)
+                .execute(&mut *tx)
+                .await?;
+        }
+        Ok(tx)
+    }
+
     /// Commit a quota-checked insert that wrote `inserted` rows, or roll it back and say how much the
     /// tenant stores.
     async fn end_quota_insert(
