@@ -103,20 +103,6 @@ impl Transform {
         Some(InverseResult { point: x, residual_mm: r })
     }
 
-    /// `T(x)` at every voxel centre of `g` (i-fastest), exactly (parallel over slices).
-    pub fn dense_atlas_points(&self, g: &Geometry) -> Vec<[f64; 3]> {
-        let [nx, ny, nz] = g.shape;
-        let mut out = vec![[0.0; 3]; nx * ny * nz];
-        out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, slice)| {
-            for j in 0..ny {
-                for i in 0..nx {
-                    slice[i + nx * j] = self.apply(g.index_to_world([i as f64, j as f64, k as f64]));
-                }
-            }
-        });
-        out
-    }
-
     /// Min and max of `det ∇T` over the voxel centres of `g`, and how many are ≤ 0.
     pub fn jacobian_stats(&self, g: &Geometry) -> JacobianStats {
         JacobianStats::over_grid(g.shape, |i, j, k| {
