@@ -33,7 +33,9 @@ pub const DENSE_TOLERANCE_MM: f64 = 0.005;
 /// (0.45×0.45×2 mm voxels, δ = 5 mm, extended grids: strides 2×2×1) δ/4 flagged 4.3 % of the cells
 /// and passed the checks at once (dense field 16.8 s on a loaded machine); δ·0.35 (3×3×1) flagged
 /// 19 % (19.7 s), δ/2 (5×5×1) 63 % (37.9 s). With clamped grids the kinks where the grids end took
-/// δ/4 to 36 % of the cells over three refinements (28 s, unloaded).
+/// δ/4 to 36 % of the cells over three refinements (28 s, unloaded). On the brain pair (1 mm
+/// voxels, δ = 5 mm) δ/4 is the voxel grid itself, and a δ/2 lattice flagged 87 % of its cells: its
+/// nodes and those cells cost more exact evaluations than every voxel, so it is not tried.
 const LATTICE_FRACTION: f64 = 0.25;
 
 /// A lattice cell is interpolated when its estimated error is within this (mm): half of
@@ -77,13 +79,8 @@ pub struct DenseReport {
 
 /// [`dense_transform`] with its [`DenseReport`].
 pub fn dense_with_report(t: &Transform, g: &Geometry, checks: usize) -> (DenseTransform, DenseReport) {
-    let finest = t.elementary.iter().map(|e| e.grid.spacing).fold(f64::INFINITY, f64::min);
-    let stride = if finest.is_finite() {
-        [0, 1, 2].map(|a| ((LATTICE_FRACTION * finest / g.spacing[a]).floor() as usize).max(1))
-    } else {
-        [1; 3]
-    };
     let packed = PackedNonrigid::new(t);
+    let stride = lattice_stride(t, g, LATTICE_FRACTION);
     let (mut dense, estimates) = interpolated(t, &packed, g, stride);
     let cells = estimates.len();
     // Cells whose estimate exceeds the threshold are evaluated exactly; when the spread checks still
@@ -120,6 +117,16 @@ pub fn dense_with_report(t: &Transform, g: &Geometry, checks: usize) -> (DenseTr
         exact,
         DenseReport { error_mm, lattice_stride: stride, cells, exact_cells: cells, exact_everywhere: true },
     )
+}
+
+/// Voxels between lattice nodes along each axis for a lattice spacing of `fraction` of the finest
+/// control spacing (at least one voxel).
+fn lattice_stride(t: &Transform, g: &Geometry, fraction: f64) -> [usize; 3] {
+    let finest = t.elementary.iter().map(|e| e.grid.spacing).fold(f64::INFINITY, f64::min);
+    if !finest.is_finite() {
+        return [1; 3];
+    }
+    [0, 1, 2].map(|a| ((fraction * finest / g.spacing[a]).floor() as usize).max(1))
 }
 
 /// The exact `T(x) − x` (mm) at voxel `(i, j, k)`.
@@ -242,12 +249,14 @@ fn interpolated(
     });
     let estimates = cell_estimates(&lattice, &ax, g.shape);
     // Along i: lattice rows (b, c) → voxel rows.
-    let mut rows = vec![[0f64; 3]; nx * ly * lz];
+    // (`f32`: rounding of 1e-6 mm on displacements of millimetres, and half the memory of the largest
+    // buffer here — 121 MB on a 512×512×72 subject.)
+    let mut rows = vec![[0f32; 3]; nx * ly * lz];
     rows.par_chunks_mut(nx).enumerate().for_each(|(bc, out)| {
         let src = &lattice[bc * lx..(bc + 1) * lx];
         for (i, o) in out.iter_mut().enumerate() {
             let (l, w) = ax[0].taps(i);
-            *o = combine(&w, |q| src[l + q]);
+            *o = combine(&w, |q| src[l + q]).map(|v| v as f32);
         }
     });
     drop(lattice);
@@ -258,7 +267,9 @@ fn interpolated(
         for j in 0..ny {
             let (lj, wj) = ax[1].taps(j);
             for i in 0..nx {
-                let d = combine(&wk, |r| combine(&wj, |q| rows[i + nx * ((lj + q) + ly * (lk + r))]));
+                let d = combine(&wk, |r| {
+                    combine(&wj, |q| rows[i + nx * ((lj + q) + ly * (lk + r))].map(f64::from))
+                });
                 let x = g.index_to_world([i as f64, j as f64, k as f64]);
                 let y = t.apply_affine([x[0] + d[0], x[1] + d[1], x[2] + d[2]]);
                 s[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];

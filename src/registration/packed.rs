@@ -18,6 +18,11 @@ struct PackedFfd {
     to_grid: [[f64; 3]; 3],
     offset: [f64; 3],
     coefficients: Vec<[f32; 4]>,
+    /// Tiles of the support along each axis (`dims − 3`): grid coordinates in `[1, tiles + 1)`
+    /// are inside it, where every beyond rule is the plain B-spline.
+    tiles: [f64; 3],
+    /// Linear-index steps along j and k.
+    steps: [usize; 2],
 }
 
 impl PackedFfd {
@@ -29,13 +34,61 @@ impl PackedFfd {
         let offset = [0, 1, 2].map(|a| -(0..3).map(|r| to_grid[a][r] * g.origin[r]).sum::<f64>());
         let coefficients =
             e.coefficients.iter().map(|c| [c[0] as f32, c[1] as f32, c[2] as f32, 0.0]).collect();
-        Self { grid: g.clone(), to_grid, offset, coefficients }
+        let tiles = [0, 1, 2].map(|a| (g.dims[a] - 3) as f64);
+        let steps = [g.dims[0], g.dims[0] * g.dims[1]];
+        Self { grid: g.clone(), to_grid, offset, coefficients, tiles, steps }
     }
 
     #[inline]
     fn displacement(&self, p: [f64; 3]) -> [f64; 3] {
-        let m = &self.to_grid;
-        let u = [0, 1, 2].map(|a| m[a][0] * p[0] + m[a][1] * p[1] + m[a][2] * p[2] + self.offset[a]);
+        let (m, o) = (&self.to_grid, &self.offset);
+        let u = [
+            m[0][0] * p[0] + m[0][1] * p[1] + m[0][2] * p[2] + o[0],
+            m[1][0] * p[0] + m[1][1] * p[1] + m[1][2] * p[2] + o[1],
+            m[2][0] * p[0] + m[2][1] * p[1] + m[2][2] * p[2] + o[2],
+        ];
+        let t = &self.tiles;
+        let inside = u[0] >= 1.0
+            && u[0] < t[0] + 1.0
+            && u[1] >= 1.0
+            && u[1] < t[1] + 1.0
+            && u[2] >= 1.0
+            && u[2] < t[2] + 1.0;
+        if inside {
+            self.inside(u)
+        } else {
+            self.beyond(u)
+        }
+    }
+
+    /// Inside the support: the plain B-spline, the weights in `f32`, one bounds check per row of
+    /// four control points.
+    #[inline]
+    fn inside(&self, u: [f64; 3]) -> [f64; 3] {
+        // The casts truncate, the floor of these positive coordinates.
+        let (i, j, k) = (u[0] as usize, u[1] as usize, u[2] as usize);
+        let wx = bspline_weights_f32((u[0] - i as f64) as f32);
+        let wy = bspline_weights_f32((u[1] - j as f64) as f32);
+        let wz = bspline_weights_f32((u[2] - k as f64) as f32);
+        let base = (i - 1) + self.steps[0] * (j - 1) + self.steps[1] * (k - 1);
+        let mut acc = [0f32; 4];
+        for (c, wzc) in wz.iter().enumerate() {
+            for (b, wyb) in wy.iter().enumerate() {
+                let row = base + b * self.steps[0] + c * self.steps[1];
+                let Some(r) = self.coefficients.get(row..row + 4) else { continue };
+                let mut s = [0f32; 4];
+                lanes_add(&mut s, wx[0], &r[0]);
+                lanes_add(&mut s, wx[1], &r[1]);
+                lanes_add(&mut s, wx[2], &r[2]);
+                lanes_add(&mut s, wx[3], &r[3]);
+                lanes_add(&mut acc, wzc * wyb, &s);
+            }
+        }
+        [acc[0] as f64, acc[1] as f64, acc[2] as f64]
+    }
+
+    /// Anywhere: the grid's own weights and beyond-support rule.
+    fn beyond(&self, u: [f64; 3]) -> [f64; 3] {
         if !self.grid.supports(u) {
             return [0.0; 3];
         }
@@ -62,6 +115,28 @@ impl PackedFfd {
         }
         [acc[0] as f64, acc[1] as f64, acc[2] as f64]
     }
+}
+
+/// `acc += w · r`, lane by lane (one short vector multiply-add).
+#[inline(always)]
+fn lanes_add(acc: &mut [f32; 4], w: f32, r: &[f32; 4]) {
+    for q in 0..4 {
+        acc[q] += w * r[q];
+    }
+}
+
+/// [`super::ffd::bspline_weights`] in `f32`.
+#[inline]
+fn bspline_weights_f32(t: f32) -> [f32; 4] {
+    let s = 1.0 - t;
+    let (t2, t3) = (t * t, t * t * t);
+    const SIXTH: f32 = 1.0 / 6.0;
+    [
+        s * s * s * SIXTH,
+        (3.0 * t3 - 6.0 * t2 + 4.0) * SIXTH,
+        (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) * SIXTH,
+        t3 * SIXTH,
+    ]
 }
 
 /// The non-rigid part `E_1 ∘ … ∘ E_N` of a transform, packed (see the module docs).

@@ -262,7 +262,7 @@ pub fn register_region(
             // The 6-neighbour control grid in the solvers' canonical order (so they can sweep lines).
             let edges =
                 super::mrf::grid_edges(grid.dims).ok_or(RegistrationError::GridTooLarge(grid.dims))?;
-            let mut disp = exact_displacement(&transform, &work);
+            let mut disp = level_cache(&transform, &work);
             for cycle in 0..stage.cycles {
                 if cancel.load(Ordering::Relaxed) {
                     return Err(RegistrationError::Cancelled);
@@ -445,23 +445,15 @@ fn normalized(v: &Volume, p: &NormalizeParams, role: ImageRole) -> Result<Volume
     Ok(out)
 }
 
-/// `N(x) − x` of the non-rigid part at every working voxel, exactly from the parts.
-fn exact_displacement(t: &Transform, g: &Geometry) -> Vec<[f32; 3]> {
-    let [nx, ny, nz] = g.shape;
-    let mut out = vec![[0f32; 3]; nx * ny * nz];
+/// `N(x) − x` of the non-rigid part at every working voxel, exactly from the parts (through
+/// [`super::packed`]). Not through the dense outputs' lattice: on the brain pair 60–99 % of its
+/// cells would need the exact evaluation at the levels' working spacings.
+fn level_cache(t: &Transform, g: &Geometry) -> Vec<[f32; 3]> {
     if t.elementary.is_empty() {
-        return out;
+        return vec![[0f32; 3]; g.len()];
     }
-    out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, s)| {
-        for j in 0..ny {
-            for i in 0..nx {
-                let x = g.index_to_world([i as f64, j as f64, k as f64]);
-                let y = t.apply_nonrigid(x);
-                s[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
-            }
-        }
-    });
-    out
+    let nonrigid = Transform { affine: Transform::identity().affine, elementary: t.elementary.clone() };
+    DenseTransform::new(&nonrigid, g).displacement
 }
 
 /// New cache after appending `E`: `disp'(x) = D_E(x) + disp(x + D_E(x))` (trilinear in `disp`).

@@ -38,6 +38,23 @@ pub enum Similarity {
 pub(crate) struct AxisTent {
     pub lo: Vec<u32>,
     pub f: Vec<f32>,
+    /// Runs of consecutive voxels with the same lower control index: `(control index, first voxel,
+    /// end voxel)`. A run's weighted sums are accumulated in registers, then added to its two
+    /// control columns once (instead of two read-modify-writes per voxel on the same columns).
+    pub runs: Vec<(usize, usize, usize)>,
+}
+
+impl AxisTent {
+    fn new(lo: Vec<u32>, f: Vec<f32>) -> Self {
+        let mut runs: Vec<(usize, usize, usize)> = Vec::new();
+        for (t, &c) in lo.iter().enumerate() {
+            match runs.last_mut() {
+                Some(r) if r.0 == c as usize => r.2 = t + 1,
+                _ => runs.push((c as usize, t, t + 1)),
+            }
+        }
+        Self { lo, f, runs }
+    }
 }
 
 /// Tent weights of the voxels of `g` on `grid` along all three axes.
@@ -63,7 +80,7 @@ impl Tents {
                 lo.push(c as u32);
                 f.push((u - c) as f32);
             }
-            AxisTent { lo, f }
+            AxisTent::new(lo, f)
         };
         Self { axes: [axis(0), axis(1), axis(2)], shape: g.shape, dims: grid.dims }
     }
@@ -76,7 +93,7 @@ impl Tents {
     {
         let [nx, ny, nz] = self.shape;
         let [dx, dy, dz] = self.dims;
-        let (lo_x, f_x) = (&self.axes[0].lo, &self.axes[0].f);
+        let (runs_x, f_x) = (&self.axes[0].runs, &self.axes[0].f);
         // Pass 1 (per slice k, parallel): rows → control columns, then along j → (cx, cy) plane.
         let planes: Vec<Vec<f64>> = (0..nz)
             .into_par_iter()
@@ -90,10 +107,15 @@ impl Tents {
                     for c in 0..m {
                         let r = &row[c * nx..(c + 1) * nx];
                         let a = &mut acc[c * dx..(c + 1) * dx];
-                        for i in 0..nx {
-                            let (cx, f, v) = (lo_x[i] as usize, f_x[i], r[i]);
-                            a[cx] += v - f * v;
-                            a[cx + 1] += f * v;
+                        for &(cx, from, to) in runs_x {
+                            let (mut lo, mut hi) = (0f32, 0f32);
+                            for (v, f) in r[from..to].iter().zip(&f_x[from..to]) {
+                                let fv = f * v;
+                                lo += v - fv;
+                                hi += fv;
+                            }
+                            a[cx] += lo;
+                            a[cx + 1] += hi;
                         }
                     }
                     let (cy, fy) = (self.axes[1].lo[j] as usize, self.axes[1].f[j] as f64);
@@ -254,10 +276,24 @@ fn shifted_row(w: &[f32], shape: [usize; 3], j: usize, k: usize, off: Offset, ou
     match off {
         Offset::Zero => out[..nx].copy_from_slice(row(j, k)),
         Offset::Axis { axis: 0, steps } => {
+            // One integer shift and one fraction for the whole row: `i + steps` lies in
+            // `[i + whole, i + whole + 1)`. Where both taps are inside the row (the middle) the loop
+            // has no clamps; near the ends the clamped form is used.
             let r = row(j, k);
+            let whole = steps.floor();
+            let f = (steps - whole) as f32;
+            let first = (-whole).max(0.0).min(nx as f64) as usize;
+            let last = (nx as f64 - 1.0 - whole).clamp(first as f64, nx as f64) as usize;
             for (i, o) in out[..nx].iter_mut().enumerate() {
-                let (lo, hi, f) = split(i as f64 + steps, nx);
-                *o = r[lo] + f * (r[hi] - r[lo]);
+                if i < first || i >= last {
+                    let (lo, hi, f) = split(i as f64 + steps, nx);
+                    *o = r[lo] + f * (r[hi] - r[lo]);
+                }
+            }
+            let w = whole as isize;
+            for i in first..last {
+                let lo = (i as isize + w) as usize;
+                out[i] = r[lo] + f * (r[lo + 1] - r[lo]);
             }
         }
         Offset::Axis { axis, steps } => {
@@ -418,6 +454,38 @@ impl PointwiseMi {
 mod tests {
     use super::*;
     use crate::volume::Volume;
+
+    #[test]
+    fn a_row_shifted_along_i_is_the_clamped_linear_interpolation_of_the_row() {
+        let shape = [13, 2, 2];
+        let w: Vec<f32> = (0..52).map(|o| ((o * 37) % 11) as f32 * 0.25 - 1.0).collect();
+        let row = &w[13 * 3..13 * 4]; // (j, k) = (1, 1)
+        for steps in [0.0, 0.4, 1.0, 2.75, -0.6, -3.0, -12.5, 12.2, 40.0, -40.0, 11.999] {
+            let mut out = vec![0f32; 13];
+            shifted_row(&w, shape, 1, 1, Offset::Axis { axis: 0, steps }, &mut out);
+            for (i, o) in out.iter().enumerate() {
+                let b = (i as f64 + steps).clamp(0.0, 12.0);
+                let (lo, t) = (b.floor() as usize, b - b.floor());
+                let want = row[lo] as f64 + t * (row[(lo + 1).min(12)] as f64 - row[lo] as f64);
+                assert!((*o as f64 - want).abs() < 1e-5, "steps {steps}, i {i}: {o} vs {want}");
+            }
+        }
+    }
+
+    #[test]
+    fn runs_of_a_tent_axis_cover_every_voxel_once_in_order() {
+        let (g, grid) = setup();
+        let tents = Tents::new(&g, &grid);
+        for a in &tents.axes {
+            let mut next = 0;
+            for &(c, from, to) in &a.runs {
+                assert_eq!(from, next);
+                assert!(to > from && a.lo[from..to].iter().all(|&l| l as usize == c));
+                next = to;
+            }
+            assert_eq!(next, a.lo.len());
+        }
+    }
 
     fn setup() -> (Geometry, ControlGrid) {
         let g = Geometry::new([32, 28, 10], [1.0, 1.0, 3.0], [0.0, 0.0, 0.0]).unwrap();
