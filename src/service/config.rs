@@ -75,6 +75,9 @@ pub struct Config {
     pub callback_allow_private_addresses: bool,
     /// Key of the `X-Atlasmorph-Signature` HMAC-SHA256 header on callbacks (empty: unsigned).
     pub callback_secret: String,
+    /// PEM file of CA certificates that `https://` callback receivers may be signed by, besides
+    /// the system's roots (an internal CA); empty: the system's roots only. Read at start-up.
+    pub callback_ca_file: PathBuf,
     /// Connections served at once; further clients wait in the listen backlog until one closes.
     pub max_connections: u64,
     /// Seconds from the first byte of a request to the end of its head before the connection is
@@ -147,6 +150,7 @@ impl Default for Config {
             callback_allowed_hosts: Vec::new(),
             callback_allow_private_addresses: false,
             callback_secret: String::new(),
+            callback_ca_file: PathBuf::new(),
             max_connections: 1024,
             header_read_timeout_seconds: 10,
             idle_timeout_seconds: 60,

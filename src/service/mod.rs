@@ -65,6 +65,8 @@ pub struct AppState {
     pub sse_slots: Arc<events::StreamSlots>,
     /// Requests per tenant (`tenant_requests_per_second`, `tenant_request_burst`).
     pub rate_limiter: Arc<rate_limit::TenantRateLimiter>,
+    /// CA certificates https callbacks trust besides the system's (`callback_ca_file`).
+    pub callback_roots: jobs::callback_tls::CallbackRoots,
 }
 
 impl AppState {
@@ -114,6 +116,9 @@ pub enum ServiceError {
     /// A non-loopback address without tokens.
     #[error("{0}")]
     Insecure(String),
+    /// `callback_ca_file` is unusable.
+    #[error(transparent)]
+    CallbackTls(#[from] jobs::callback_tls::CallbackTlsError),
 }
 
 fn prometheus() -> PrometheusHandle {
@@ -139,6 +144,7 @@ fn prometheus() -> PrometheusHandle {
 pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     std::fs::create_dir_all(&config.data_dir)
         .map_err(|e| store::StoreError::Blob { key: config.data_dir.display().to_string(), source: e })?;
+    let callback_roots = jobs::callback_tls::CallbackRoots::load(&config.callback_ca_file)?;
     let repo = SqlRepo::connect(&config.database_url()).await?;
     let blobs = LocalBlobs::open(&config.data_dir)?;
     let require_auth = config.require_auth || !config.is_loopback();
@@ -162,6 +168,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         ingest_budget,
         sse_slots,
         rate_limiter,
+        callback_roots,
     })
 }
 

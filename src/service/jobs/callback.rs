@@ -4,13 +4,15 @@
 //!
 //! Each attempt re-checks the URL against the current [`CallbackPolicy`], resolves its host and
 //! checks the addresses ([`CallbackUrl::resolve`]), then sends to the checked address with
-//! redirects off. With `callback_secret` set, the request carries
+//! redirects off. `https://` receivers are verified by rustls against the system's roots and
+//! those of `callback_ca_file` ([`CallbackRoots`]). With `callback_secret` set, the request carries
 //! `X-Atlasmorph-Signature: t=<unix seconds>,v1=<hex HMAC-SHA256(secret, "<t>.<body>")>`.
 
 use std::time::Duration;
 
 use sha2::{Digest, Sha256};
 
+use super::callback_tls::CallbackRoots;
 use super::callback_url::{CallbackPolicy, CallbackUrl};
 use crate::service::auth::hex;
 use crate::service::routes::jobs::JobView;
@@ -54,11 +56,12 @@ pub async fn after_end(state: &AppState, id: &str) {
     let (attempts, backoff) = (state.config.callback_attempts.max(1), state.config.callback_backoff_seconds);
     let policy = state.callback_policy();
     let secret = state.config.callback_secret.clone();
+    let roots = state.callback_roots.clone();
     let id = id.to_string();
     tokio::spawn(async move {
         let mut wait = backoff.max(0.0);
         for attempt in 1..=attempts {
-            match deliver(&url, &policy, &secret, &body).await {
+            match deliver(&url, &policy, &roots, &secret, &body).await {
                 Ok(status) if status.is_success() => {
                     tracing::info!(job = %id, attempt, "callback delivered");
                     metrics::counter!("atlasmorph_callbacks_total", "outcome" => "delivered").increment(1);
@@ -91,12 +94,14 @@ enum Refused {
 async fn deliver(
     url: &str,
     policy: &CallbackPolicy,
+    roots: &CallbackRoots,
     secret: &str,
     body: &[u8],
 ) -> Result<reqwest::StatusCode, Refused> {
     let url = CallbackUrl::parse(url, policy).map_err(Refused::Policy)?;
     let addr = url.resolve(policy).await.map_err(Refused::Policy)?;
-    let client = reqwest::Client::builder()
+    let client = roots
+        .apply(reqwest::Client::builder())
         .redirect(reqwest::redirect::Policy::none())
         .resolve(url.host(), addr)
         .timeout(Duration::from_secs(10))

@@ -1,4 +1,4 @@
-//! Where a job's callback may go: [`CallbackUrl`] is an `http://` URL whose host is in
+//! Where a job's callback may go: [`CallbackUrl`] is an `http://` or `https://` URL whose host is in
 //! `callback_allowed_hosts`, parsed once at `POST /v1/jobs`. Before each delivery its host is
 //! resolved and every address is checked against the loopback, link-local, private, shared
 //! (CGNAT), unspecified, multicast and broadcast ranges, unless `callback_allow_private_addresses`.
@@ -35,8 +35,8 @@ pub enum CallbackError {
     Disabled,
     /// Not a URL this server sends to.
     #[error(
-        "callback_url must be an http:// URL of at most 2000 characters without user or password \
-         (https is not built into this server; put a TLS proxy in front)"
+        "callback_url must be an http:// or https:// URL of at most 2000 characters without user or \
+         password"
     )]
     Malformed,
     /// The host is not allowed.
@@ -70,7 +70,7 @@ impl CallbackUrl {
             return Err(CallbackError::Malformed);
         }
         let url = reqwest::Url::parse(text).map_err(|_| CallbackError::Malformed)?;
-        if url.scheme() != "http" || !url.username().is_empty() || url.password().is_some() {
+        if !matches!(url.scheme(), "http" | "https") || !url.username().is_empty() || url.password().is_some() {
             return Err(CallbackError::Malformed);
         }
         let raw = url.host_str().ok_or(CallbackError::Malformed)?;
@@ -174,7 +174,12 @@ mod tests {
             CallbackUrl::parse("http://corp.example/", &p),
             Err(CallbackError::HostNotAllowed("corp.example".into()))
         );
-        assert_eq!(CallbackUrl::parse("https://hooks.example.org/", &p), Err(CallbackError::Malformed));
+        let https = CallbackUrl::parse("https://hooks.example.org/", &p).unwrap();
+        assert_eq!((https.host(), https.port), ("hooks.example.org", 443));
+        assert!(matches!(
+            CallbackUrl::parse("https://169.254.169.254/", &p),
+            Err(CallbackError::InternalAddress { .. })
+        ));
         assert_eq!(CallbackUrl::parse("http://u:pw@hooks.example.org/", &p), Err(CallbackError::Malformed));
         assert_eq!(CallbackUrl::parse("ftp://hooks.example.org/", &p), Err(CallbackError::Malformed));
         assert!(matches!(

@@ -7,6 +7,7 @@
 //! A worker that dies leaves its lease to expire; the next claim takes the job again.
 
 pub mod callback;
+pub mod callback_tls;
 pub mod callback_url;
 mod execute;
 pub mod failure;
