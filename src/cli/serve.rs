@@ -132,6 +132,10 @@ pub fn serve(args: ServiceArgs) -> Result<(), CliError> {
     runtime()?.block_on(async move {
         let app = crate::service::Application::build(config).await.map_err(CliError::input)?;
         let addr = app.local_addr().map_err(CliError::internal)?;
+        // Before the main line, which scripts and tests wait for.
+        if let Some(metrics) = app.metrics_addr() {
+            println!("atlasmorph metrics on http://{}/metrics", metrics.map_err(CliError::internal)?);
+        }
         println!("atlasmorph listening on http://{addr}");
         let _ = std::io::stdout().flush();
         app.run().await.map_err(CliError::internal)

@@ -12,6 +12,10 @@ use serde::{Deserialize, Serialize};
 pub struct Config {
     /// Address to listen on. A non-loopback address requires API tokens on every request.
     pub listen: String,
+    /// A separate address for `/metrics` alone (no token asked there: bind it where only the
+    /// scraper reaches, e.g. a pod-internal port). Set, `/metrics` is not served on `listen`.
+    /// Empty: `/metrics` is served on `listen` and takes the token like the API.
+    pub metrics_listen: String,
     /// Folder of the embedded store: `atlasmorph.db` (SQLite) and `blobs/`.
     pub data_dir: PathBuf,
     /// Job store URL: `sqlite://…` or `postgres://…`. Empty: `sqlite://DATA_DIR/atlasmorph.db`.
@@ -123,6 +127,7 @@ impl Default for Config {
     fn default() -> Self {
         Self {
             listen: "127.0.0.1:8080".into(),
+            metrics_listen: String::new(),
             data_dir: PathBuf::from("atlasmorph-data"),
             database_url: String::new(),
             workers: 1,
@@ -269,10 +274,25 @@ impl Config {
         if self.sse_poll_ms < 50 {
             return bad("sse_poll_ms must be at least 50");
         }
-        if self.listen.parse::<std::net::SocketAddr>().is_err() {
+        let Ok(listen) = self.listen.parse::<std::net::SocketAddr>() else {
             return bad("listen must be an address and port such as 127.0.0.1:8080");
+        };
+        if !self.metrics_listen.is_empty() {
+            let Ok(metrics) = self.metrics_listen.parse::<std::net::SocketAddr>() else {
+                return bad("metrics_listen must be empty or an address and port such as 127.0.0.1:9090");
+            };
+            if metrics.port() != 0 && metrics == listen {
+                return bad(
+                    "metrics_listen must differ from listen (leave it empty to serve /metrics there)",
+                );
+            }
         }
         Ok(())
+    }
+
+    /// The separate `/metrics` address, if one is set (checked by [`Config::load`]).
+    pub fn metrics_addr(&self) -> Option<std::net::SocketAddr> {
+        self.metrics_listen.parse().ok()
     }
 
     /// The job store URL.
@@ -365,5 +385,13 @@ mod tests {
         assert!(e.contains("not an integer"), "{e}");
         let e = Config::load(None, &[("lease_seconds", "1".into())]).unwrap_err().to_string();
         assert!(e.contains("at least 2"), "{e}");
+        let e = Config::load(None, &[("metrics_listen", "9090".into())]).unwrap_err().to_string();
+        assert!(e.contains("metrics_listen must be empty or an address"), "{e}");
+        let same = [("listen", "127.0.0.1:8080".into()), ("metrics_listen", "127.0.0.1:8080".into())];
+        let e = Config::load(None, &same).unwrap_err().to_string();
+        assert!(e.contains("metrics_listen must differ from listen"), "{e}");
+        let c = Config::load(None, &[("metrics_listen", "127.0.0.1:9090".into())]).unwrap();
+        assert_eq!(c.metrics_addr(), Some("127.0.0.1:9090".parse().unwrap()));
+        assert_eq!(Config::default().metrics_addr(), None);
     }
 }

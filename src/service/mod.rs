@@ -175,6 +175,8 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
 /// The API server with its workers, bound but not yet serving (tests read the port first).
 pub struct Application {
     listener: TcpListener,
+    /// The separate `/metrics` listener (`metrics_listen`).
+    metrics_listener: Option<TcpListener>,
     state: AppState,
     workers: usize,
 }
@@ -197,12 +199,25 @@ impl Application {
         let listener = TcpListener::bind(&addr)
             .await
             .map_err(|source| ServiceError::Bind { addr: addr.clone(), source })?;
-        Ok(Self { listener, state, workers })
+        let metrics_listener = match state.config.metrics_addr() {
+            Some(m) => Some(
+                TcpListener::bind(m)
+                    .await
+                    .map_err(|source| ServiceError::Bind { addr: m.to_string(), source })?,
+            ),
+            None => None,
+        };
+        Ok(Self { listener, metrics_listener, state, workers })
     }
 
     /// The bound address.
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
         self.listener.local_addr()
+    }
+
+    /// The bound address of the separate `/metrics` listener, if `metrics_listen` is set.
+    pub fn metrics_addr(&self) -> Option<std::io::Result<SocketAddr>> {
+        self.metrics_listener.as_ref().map(TcpListener::local_addr)
     }
 
     /// Serve until SIGINT / SIGTERM; running jobs are left to their leases.
@@ -214,9 +229,16 @@ impl Application {
                 tracing::error!(error = %e, "the built-in atlas could not be prepared");
             }
         });
+        let limits = http::ConnLimits::of(&self.state.config);
+        let metrics_server = self.metrics_listener.map(|l| {
+            let app = routes::metrics_router(self.state.clone());
+            let mut stop = rx.clone();
+            tokio::spawn(http::serve(l, app, limits, async move {
+                let _ = stop.wait_for(|stopping| *stopping).await;
+            }))
+        });
         let workers = jobs::spawn_workers(&self.state, self.workers, rx);
         let app = routes::router(self.state.clone());
-        let limits = http::ConnLimits::of(&self.state.config);
         http::serve(self.listener, app, limits, async move {
             shutdown_signal().await;
             let _ = tx.send(true);
@@ -225,6 +247,9 @@ impl Application {
         .map_err(ServiceError::Serve)?;
         for w in workers {
             w.abort();
+        }
+        if let Some(m) = metrics_server {
+            let _ = m.await;
         }
         Ok(())
     }
@@ -238,11 +263,27 @@ pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
     sweep_at_start(&state, started).await;
     state.ready.store(true, Ordering::Relaxed);
     let (tx, rx) = watch::channel(false);
+    // A worker's own metrics (jobs, stage times) are only visible through a `metrics_listen`.
+    let metrics_server = match state.config.metrics_addr() {
+        Some(m) => {
+            let l = TcpListener::bind(m).await.map_err(|source| ServiceError::Bind { addr: m.to_string(), source })?;
+            tracing::info!(addr = %l.local_addr().map_err(ServiceError::Serve)?, "metrics listening");
+            let (app, limits, mut stop) =
+                (routes::metrics_router(state.clone()), http::ConnLimits::of(&state.config), rx.clone());
+            Some(tokio::spawn(http::serve(l, app, limits, async move {
+                let _ = stop.wait_for(|stopping| *stopping).await;
+            })))
+        }
+        None => None,
+    };
     let handles = jobs::spawn_workers(&state, n, rx);
     shutdown_signal().await;
     let _ = tx.send(true);
     for h in handles {
         let _ = h.await;
+    }
+    if let Some(m) = metrics_server {
+        let _ = m.await;
     }
     Ok(())
 }

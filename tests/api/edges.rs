@@ -1,5 +1,5 @@
 //! Browser and network edges (issue 10, item 4): content types, DNS rebinding, cross-origin
-//! posts, `/metrics` behind the token, `Bearer` in any case.
+//! posts, `/metrics` behind the token or on its own `metrics_listen`, `Bearer` in any case.
 
 use reqwest::multipart::Form;
 use serde_json::json;
@@ -88,4 +88,59 @@ async fn metrics_need_the_token_with_require_auth_and_bearer_is_case_insensitive
     // Probes stay open.
     assert_eq!(app.get("/readyz").await.status(), 200);
     assert_eq!(app.get("/healthz").await.status(), 200);
+}
+
+#[tokio::test]
+async fn a_separate_metrics_listen_serves_metrics_without_a_token_and_the_api_port_does_not() {
+    let dir = fresh_dir("edges-metrics-listen");
+    let token = create_token(&dir, "clinic");
+    let mut app = spawn_app_with(
+        &dir,
+        &[("ATLASMORPH_REQUIRE_AUTH", "true"), ("ATLASMORPH_METRICS_LISTEN", "127.0.0.1:0")],
+    )
+    .await;
+    let metrics_url = app.metrics_url.clone().expect("the server names its metrics address");
+    assert!(metrics_url.starts_with("http://127.0.0.1:") && metrics_url.ends_with("/metrics"), "{metrics_url}");
+    assert_ne!(metrics_url, app.url("/metrics"));
+
+    // The API port: no /metrics, with or without the token; the API itself works with it.
+    assert_eq!(problem(app.get("/metrics").await).await, (404, "no_route".into()));
+    assert_eq!(problem(app.get("/v1/jobs").await).await, (401, "unauthorized".into()));
+    app.token = Some(token);
+    assert_eq!(problem(app.get("/metrics").await).await, (404, "no_route".into()));
+    assert_eq!(app.get("/v1/jobs").await.status(), 200);
+
+    // The metrics port: /metrics without a token, the API's request counted; nothing else.
+    let r = app.client.get(&metrics_url).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(r.headers()["content-type"].to_str().unwrap().starts_with("text/plain"));
+    let text = r.text().await.unwrap();
+    assert!(text.contains("atlasmorph_queue_depth 0\n"), "{text}");
+    assert!(
+        text.lines().any(|l| l.starts_with("atlasmorph_http_request_duration_seconds_count")
+            && l.contains("route=\"/v1/jobs\"")
+            && l.contains("status=\"200\"")),
+        "{text}"
+    );
+    let origin = metrics_url.trim_end_matches("/metrics");
+    for path in ["/v1/jobs", "/healthz", "/openapi.json"] {
+        let r = app.client.get(format!("{origin}{path}")).send().await.unwrap();
+        assert_eq!(problem(r).await, (404, "no_route".into()), "{path}");
+    }
+    // A rebound DNS name cannot read it either.
+    let r = app.client.get(&metrics_url).header("host", "evil.example").send().await.unwrap();
+    assert_eq!(problem(r).await, (421, "unknown_host".into()));
+
+    // A bad address, or the API's own, stops the start with one line.
+    for (value, want) in [("9090", "metrics_listen must be empty or an address"), ("127.0.0.1:18080", "must differ")] {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
+            .args(["serve", "--listen", "127.0.0.1:18080", "--data-dir"])
+            .arg(fresh_dir("edges-metrics-bad"))
+            .env("ATLASMORPH_METRICS_LISTEN", value)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{value}: {stderr}");
+        assert!(stderr.contains(want), "{value}: {stderr}");
+    }
 }

@@ -54,6 +54,8 @@ pub fn fresh_dir(name: &str) -> PathBuf {
 pub struct TestApp {
     /// `http://127.0.0.1:PORT`.
     pub base: String,
+    /// `http://127.0.0.1:PORT/metrics` of the separate metrics listener (`metrics_listen`).
+    pub metrics_url: Option<String>,
     /// Its data folder.
     pub dir: PathBuf,
     /// The process.
@@ -90,19 +92,38 @@ pub async fn spawn_app_with(dir: &Path, env: &[(&str, &str)]) -> TestApp {
     }
     let mut child = cmd.spawn().expect("start server");
     let stdout = child.stdout.take().unwrap();
-    let line = tokio::task::spawn_blocking(move || {
-        let mut line = String::new();
-        BufReader::new(stdout).read_line(&mut line).map(|_| line)
+    // `atlasmorph metrics on …` (with `metrics_listen`) comes before `atlasmorph listening on …`.
+    let lines = tokio::task::spawn_blocking(move || {
+        let mut reader = BufReader::new(stdout);
+        let mut lines = Vec::new();
+        loop {
+            let mut line = String::new();
+            if reader.read_line(&mut line)? == 0 || line.starts_with("atlasmorph listening on ") {
+                lines.push(line);
+                return Ok::<_, std::io::Error>(lines);
+            }
+            lines.push(line);
+        }
     })
     .await
     .unwrap()
     .unwrap();
+    let line = lines.last().cloned().unwrap_or_default();
     let base = line
         .trim()
         .strip_prefix("atlasmorph listening on ")
-        .unwrap_or_else(|| panic!("server said {line:?}"))
+        .unwrap_or_else(|| panic!("server said {lines:?}"))
         .to_string();
-    let app = TestApp { base, dir: dir.to_path_buf(), child, client: reqwest::Client::new(), token: None };
+    let metrics_url =
+        lines.iter().find_map(|l| l.trim().strip_prefix("atlasmorph metrics on ").map(String::from));
+    let app = TestApp {
+        base,
+        metrics_url,
+        dir: dir.to_path_buf(),
+        child,
+        client: reqwest::Client::new(),
+        token: None,
+    };
     app.wait_ready().await;
     app
 }

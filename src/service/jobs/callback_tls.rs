@@ -37,13 +37,15 @@ impl CallbackRoots {
             return Ok(Self::default());
         }
         let shown = path.display().to_string();
-        let pem = std::fs::read(path).map_err(|source| CallbackTlsError::Read { path: shown.clone(), source })?;
+        let pem =
+            std::fs::read(path).map_err(|source| CallbackTlsError::Read { path: shown.clone(), source })?;
         let mut anchors = rustls::RootCertStore::empty();
         let mut certs = Vec::new();
         for (index, der) in CertificateDer::pem_slice_iter(&pem).enumerate() {
             let der: CertificateDer<'static> =
                 der.map_err(|e| CallbackTlsError::Pem { path: shown.clone(), reason: e.to_string() })?;
-            let bad = |reason: String| CallbackTlsError::BadCertificate { path: shown.clone(), index, reason };
+            let bad =
+                |reason: String| CallbackTlsError::BadCertificate { path: shown.clone(), index, reason };
             anchors.add(der.clone()).map_err(|e| bad(e.to_string()))?;
             certs.push(reqwest::Certificate::from_der(&der).map_err(|e| bad(e.to_string()))?);
         }

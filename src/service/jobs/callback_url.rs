@@ -70,7 +70,8 @@ impl CallbackUrl {
             return Err(CallbackError::Malformed);
         }
         let url = reqwest::Url::parse(text).map_err(|_| CallbackError::Malformed)?;
-        if !matches!(url.scheme(), "http" | "https") || !url.username().is_empty() || url.password().is_some() {
+        if !matches!(url.scheme(), "http" | "https") || !url.username().is_empty() || url.password().is_some()
+        {
             return Err(CallbackError::Malformed);
         }
         let raw = url.host_str().ok_or(CallbackError::Malformed)?;

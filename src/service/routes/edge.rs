@@ -20,15 +20,29 @@ pub async fn guard(State(state): State<AppState>, req: Request, next: Next) -> R
     }
 }
 
-fn check(state: &AppState, req: &Request) -> Result<(), ApiError> {
-    let host = req
-        .headers()
+/// The middleware of the separate `metrics_listen` address: on loopback, the `Host` rule.
+pub async fn metrics_guard(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let host = host_of(&req);
+    let loopback = state.config.metrics_addr().is_some_and(|a| a.ip().is_loopback());
+    if loopback && !loopback_host_allowed(&host, &state.config.allowed_hosts) {
+        return ApiError::UnknownHost(host.chars().take(100).collect()).into_response();
+    }
+    next.run(req).await
+}
+
+/// The request's `Host` (or its URI's authority), lower case.
+fn host_of(req: &Request) -> String {
+    req.headers()
         .get(header::HOST)
         .and_then(|v| v.to_str().ok())
         .map(str::to_string)
         .or_else(|| req.uri().authority().map(|a| a.to_string()))
         .unwrap_or_default()
-        .to_ascii_lowercase();
+        .to_ascii_lowercase()
+}
+
+fn check(state: &AppState, req: &Request) -> Result<(), ApiError> {
+    let host = host_of(req);
     if state.config.is_loopback() && !loopback_host_allowed(&host, &state.config.allowed_hosts) {
         return Err(ApiError::UnknownHost(host.chars().take(100).collect()));
     }

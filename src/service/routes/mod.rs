@@ -45,8 +45,10 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}/preview.png", get(results::preview))
         .route("/healthz", get(ops::healthz))
         .route("/readyz", get(ops::readyz))
-        .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi));
+    // With `metrics_listen`, /metrics is served there alone ([`metrics_router`]), not here.
+    let api =
+        if state.config.metrics_listen.is_empty() { api.route("/metrics", get(ops::metrics)) } else { api };
     let docs =
         utoipa_swagger_ui::SwaggerUi::new("/docs").url("/docs/openapi.json", super::openapi::document());
     Router::new()
@@ -68,6 +70,19 @@ pub fn router(state: AppState) -> Router {
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
         .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(body_stall))
         .layer(tower_http::timeout::RequestBodyDeadlineLayer::new(body_deadline))
+}
+
+/// The router of the separate `metrics_listen` address: `/metrics` without a token, nothing else
+/// (404). On a loopback address the `Host` must name this machine, as on the API's.
+pub fn metrics_router(state: AppState) -> Router {
+    Router::new()
+        .route("/metrics", get(ops::metrics_open))
+        .fallback(|| async { ApiError::NoRoute })
+        .layer(axum::middleware::from_fn_with_state(state.clone(), edge::metrics_guard))
+        .with_state(state)
+        .layer(CatchPanicLayer::custom(|_| {
+            axum::response::IntoResponse::into_response(ApiError::Internal("handler panicked".into()))
+        }))
 }
 
 /// HTTP latency per route template and status.

@@ -46,12 +46,23 @@ pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
     Ok(Json(Health { status: "ok".into(), version: env!("CARGO_PKG_VERSION").into() }))
 }
 
-/// Prometheus metrics: queue depth, jobs by state, job and stage durations, HTTP latency.
+/// Prometheus metrics: queue depth, jobs by state, job and stage durations, HTTP latency. A
+/// server with `metrics_listen` serves them there (without a token) and answers 404 here.
 #[utoipa::path(get, path = "/metrics", operation_id = "metrics", tag = "operations",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String),
               (status = 401, description = "With `require_auth` (or a non-loopback listen): missing or unknown token", body = Problem, content_type = "application/problem+json"),
+              (status = 404, description = "The server serves `/metrics` on its separate `metrics_listen` address instead", body = Problem, content_type = "application/problem+json"),
               (status = 503, description = "The job store is unreachable", body = Problem, content_type = "application/problem+json")))]
 pub async fn metrics(State(state): State<AppState>, _tenant: Tenant) -> ApiResult<Response> {
+    render_metrics(&state).await
+}
+
+/// `/metrics` on the separate `metrics_listen` address: no token (the address is the boundary).
+pub async fn metrics_open(State(state): State<AppState>) -> ApiResult<Response> {
+    render_metrics(&state).await
+}
+
+async fn render_metrics(state: &AppState) -> ApiResult<Response> {
     let counts = state.repo.job_counts().await.map_err(|e| {
         tracing::warn!(error = %e, "metrics: job store unreachable");
         ApiError::Unavailable("the job store is unreachable".into())
