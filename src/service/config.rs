@@ -6,6 +6,12 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+/// Least `worker_poll_ms` (a busier poll is a load on the store, not a faster pick-up: queued jobs
+/// wake workers at once).
+pub const MIN_WORKER_POLL_MS: u64 = 100;
+/// Most `worker_poll_ms` (one hour).
+pub const MAX_WORKER_POLL_MS: u64 = 3_600_000;
+
 /// The resolved configuration of `serve` / `worker`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -60,6 +66,11 @@ pub struct Config {
     pub max_queued_jobs_per_tenant: u64,
     /// Seconds a worker's lease on a job lasts without a heartbeat.
     pub lease_seconds: u64,
+    /// Milliseconds an idle worker waits at most before looking for a job again. A fallback: a
+    /// queued job wakes workers at once (in-process, and across processes on PostgreSQL through
+    /// LISTEN/NOTIFY), retries and expired leases when they are due. Separate processes on one
+    /// SQLite file see each other's jobs within this time.
+    pub worker_poll_ms: u64,
     /// Most times a job is started (crashes and transient failures count).
     pub max_attempts: u64,
     /// Require an API token even on a loopback address (then `/metrics` needs one too).
@@ -147,6 +158,7 @@ impl Default for Config {
             max_queued_jobs: 1000,
             max_queued_jobs_per_tenant: 200,
             lease_seconds: 30,
+            worker_poll_ms: 2000,
             max_attempts: 3,
             require_auth: false,
             allowed_hosts: Vec::new(),
@@ -273,6 +285,11 @@ impl Config {
         }
         if self.sse_poll_ms < 50 {
             return bad("sse_poll_ms must be at least 50");
+        }
+        if !(MIN_WORKER_POLL_MS..=MAX_WORKER_POLL_MS).contains(&self.worker_poll_ms) {
+            return Err(ConfigError::Invalid(format!(
+                "worker_poll_ms must be {MIN_WORKER_POLL_MS} to {MAX_WORKER_POLL_MS}"
+            )));
         }
         let Ok(listen) = self.listen.parse::<std::net::SocketAddr>() else {
             return bad("listen must be an address and port such as 127.0.0.1:8080");

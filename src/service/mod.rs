@@ -25,6 +25,7 @@ pub mod routes;
 pub mod store;
 pub mod sweep;
 pub mod upload;
+pub mod wakeup;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -49,7 +50,8 @@ pub struct AppState {
     pub blobs: Arc<dyn BlobStore>,
     /// Cancel flags of the jobs running in this process.
     pub cancels: Arc<Mutex<HashMap<String, Arc<AtomicBool>>>>,
-    /// Wakes a waiting worker when a job is queued.
+    /// Wakes a waiting worker when a job is queued (in this process, or on PostgreSQL in any:
+    /// [`wakeup::listen`]).
     pub job_notify: Arc<Notify>,
     /// Metrics renderer.
     pub metrics: PrometheusHandle,
@@ -237,6 +239,10 @@ impl Application {
                 let _ = stop.wait_for(|stopping| *stopping).await;
             }))
         });
+        let listener = match self.workers {
+            0 => None,
+            _ => wakeup::listen(&self.state.config.database_url(), self.state.job_notify.clone()).await?,
+        };
         let workers = jobs::spawn_workers(&self.state, self.workers, rx);
         let app = routes::router(self.state.clone());
         http::serve(self.listener, app, limits, async move {
@@ -245,7 +251,7 @@ impl Application {
         })
         .await
         .map_err(ServiceError::Serve)?;
-        for w in workers {
+        for w in workers.into_iter().chain(listener) {
             w.abort();
         }
         if let Some(m) = metrics_server {
@@ -266,7 +272,9 @@ pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
     // A worker's own metrics (jobs, stage times) are only visible through a `metrics_listen`.
     let metrics_server = match state.config.metrics_addr() {
         Some(m) => {
-            let l = TcpListener::bind(m).await.map_err(|source| ServiceError::Bind { addr: m.to_string(), source })?;
+            let l = TcpListener::bind(m)
+                .await
+                .map_err(|source| ServiceError::Bind { addr: m.to_string(), source })?;
             tracing::info!(addr = %l.local_addr().map_err(ServiceError::Serve)?, "metrics listening");
             let (app, limits, mut stop) =
                 (routes::metrics_router(state.clone()), http::ConnLimits::of(&state.config), rx.clone());
@@ -276,11 +284,15 @@ pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
         }
         None => None,
     };
+    let listener = wakeup::listen(&state.config.database_url(), state.job_notify.clone()).await?;
     let handles = jobs::spawn_workers(&state, n, rx);
     shutdown_signal().await;
     let _ = tx.send(true);
     for h in handles {
         let _ = h.await;
+    }
+    if let Some(l) = listener {
+        l.abort();
     }
     if let Some(m) = metrics_server {
         let _ = m.await;

@@ -48,6 +48,8 @@ async fn a_worker_that_lost_its_lease_leaves_the_new_owners_results_alone() {
         &[
             ("ATLASMORPH_FAILPOINT", "lose_lease"),
             ("ATLASMORPH_LEASE_SECONDS", "2"),
+            // No polling to speak of: the second worker wakes when attempt 1's lease runs out.
+            ("ATLASMORPH_WORKER_POLL_MS", "60000"),
             ("ATLASMORPH_WORKERS", "2"),
         ],
     )

@@ -100,7 +100,10 @@ async fn a_separate_metrics_listen_serves_metrics_without_a_token_and_the_api_po
     )
     .await;
     let metrics_url = app.metrics_url.clone().expect("the server names its metrics address");
-    assert!(metrics_url.starts_with("http://127.0.0.1:") && metrics_url.ends_with("/metrics"), "{metrics_url}");
+    assert!(
+        metrics_url.starts_with("http://127.0.0.1:") && metrics_url.ends_with("/metrics"),
+        "{metrics_url}"
+    );
     assert_ne!(metrics_url, app.url("/metrics"));
 
     // The API port: no /metrics, with or without the token; the API itself works with it.
@@ -132,7 +135,9 @@ async fn a_separate_metrics_listen_serves_metrics_without_a_token_and_the_api_po
     assert_eq!(problem(r).await, (421, "unknown_host".into()));
 
     // A bad address, or the API's own, stops the start with one line.
-    for (value, want) in [("9090", "metrics_listen must be empty or an address"), ("127.0.0.1:18080", "must differ")] {
+    for (value, want) in
+        [("9090", "metrics_listen must be empty or an address"), ("127.0.0.1:18080", "must differ")]
+    {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
             .args(["serve", "--listen", "127.0.0.1:18080", "--data-dir"])
             .arg(fresh_dir("edges-metrics-bad"))

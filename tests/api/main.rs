@@ -22,3 +22,4 @@ mod sweep;
 mod tenants;
 mod tokens;
 mod uploads;
+mod wakeups;

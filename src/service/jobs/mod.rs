@@ -45,7 +45,9 @@ fn hostname() -> String {
 
 async fn worker_loop(state: AppState, worker: String, mut shutdown: watch::Receiver<bool>) {
     let lease_ms = state.config.lease_seconds as i64 * 1000;
+    let poll = Duration::from_millis(state.config.worker_poll_ms);
     tracing::info!(%worker, "worker started");
+    let mut idle = false;
     loop {
         if *shutdown.borrow() {
             break;
@@ -54,11 +56,27 @@ async fn worker_loop(state: AppState, worker: String, mut shutdown: watch::Recei
         // worker (a lease it lost) can never pass for the current one.
         let claimant = format!("{worker}/{}", uuid::Uuid::new_v4().simple());
         match state.repo.claim(&claimant, now_ms(), lease_ms).await {
-            Ok(Some(job)) => run_one(&state, &claimant, job).await,
+            Ok(Some(job)) => {
+                idle = false;
+                // Its lease is a new due time: an idle worker of this process wakes to note it.
+                state.job_notify.notify_one();
+                run_one(&state, &claimant, job).await
+            }
             Ok(None) => {
+                if !idle {
+                    tracing::info!(%worker, "worker idle, waiting for a job");
+                    idle = true;
+                }
+                // Announced jobs wake it at once (a notification sent after the claim above is
+                // kept by the `Notify`); time-due ones when they are due; the poll is a fallback.
+                let now = now_ms();
+                let due = state.repo.next_due(now).await.unwrap_or_else(|e| {
+                    tracing::warn!(error = %e, "reading the next due job failed");
+                    None
+                });
                 tokio::select! {
                     _ = state.job_notify.notified() => {}
-                    _ = tokio::time::sleep(Duration::from_millis(500)) => {}
+                    _ = tokio::time::sleep(super::wakeup::idle_wait(now, due, poll)) => {}
                     _ = shutdown.changed() => {}
                 }
             }

@@ -179,6 +179,10 @@ pub trait Repo: Send + Sync {
     /// is oldest first), then oldest first. Jobs whose lease expired with no attempts left are
     /// failed first.
     async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError>;
+    /// When the next job becomes claimable by time alone (Unix ms), after `now_ms`: the earliest
+    /// `not_before` of a queued job (a retry's back-off) or lease end of a running one. `None`:
+    /// nothing is due without a new event.
+    async fn next_due(&self, now_ms: i64) -> Result<Option<i64>, StoreError>;
     /// Extend a lease.
     async fn heartbeat(&self, id: &str, worker: &str, until_ms: i64) -> Result<Heartbeat, StoreError>;
     /// Record progress of a held job.

@@ -25,7 +25,7 @@ impl SqlRepo {
     /// Connect (creating a SQLite file if missing) and run the migrations.
     pub async fn connect(url: &str) -> Result<Self, StoreError> {
         sqlx::any::install_default_drivers();
-        let postgres = url.starts_with("postgres:") || url.starts_with("postgresql:");
+        let postgres = crate::service::wakeup::is_postgres(url);
         let pool = AnyPoolOptions::new()
             .max_connections(if postgres { 16 } else { 8 })
             .after_connect(move |conn, _| {
@@ -44,6 +44,12 @@ impl SqlRepo {
             .await?;
         MIGRATOR.run(&pool).await?;
         Ok(Self { pool, postgres })
+    }
+
+    /// `NOTIFY` the job channel (PostgreSQL), outside a transaction: delivered at once.
+    async fn notify_jobs(&self) -> Result<(), StoreError> {
+        sqlx::query(NOTIFY_JOBS).bind(crate::service::wakeup::JOBS_CHANNEL).execute(&self.pool).await?;
+        Ok(())
     }
 
     fn job_from_row(row: &AnyRow) -> Result<JobRecord, StoreError> {
@@ -76,6 +82,10 @@ impl SqlRepo {
         })
     }
 }
+
+/// `NOTIFY $1` as a statement the `Any` driver can run (`pg_notify` returns `void`, which it
+/// cannot decode).
+const NOTIFY_JOBS: &str = "SELECT 1 AS sent FROM (SELECT pg_notify($1, '')) AS n";
 
 /// The PostgreSQL advisory lock that serialises inserts into the queue ("atlasmor").
 const QUEUE_LOCK_KEY: i64 = 0x6174_6c61_736d_6f72;
@@ -327,6 +337,13 @@ impl Repo for SqlRepo {
         .await;
         match result {
             Ok(r) if r.rows_affected() == 1 => {
+                if self.postgres {
+                    // Delivered at commit to every listening process (service::wakeup).
+                    sqlx::query(NOTIFY_JOBS)
+                        .bind(crate::service::wakeup::JOBS_CHANNEL)
+                        .execute(&mut *tx)
+                        .await?;
+                }
                 tx.commit().await?;
                 Ok(Inserted::Created(job.clone()))
             }
@@ -471,8 +488,28 @@ impl Repo for SqlRepo {
             .bind(now)
             .execute(&self.pool)
             .await?;
+            if self.postgres {
+                // A new lease is a new due time: an idle worker elsewhere wakes to note it
+                // (service::wakeup), so a lease that runs out is taken without waiting for a poll.
+                self.notify_jobs().await?;
+            }
         }
         Ok(job)
+    }
+
+    async fn next_due(&self, now: i64) -> Result<Option<i64>, StoreError> {
+        // A lease is claimable once `lease_until < now`: one millisecond after it.
+        let row = sqlx::query(
+            "SELECT MIN(due) AS due FROM (\
+             SELECT not_before AS due FROM jobs WHERE state = 'queued' AND cancel_requested = 0 \
+             AND not_before > $1 \
+             UNION ALL SELECT lease_until + 1 AS due FROM jobs WHERE state = 'running' AND lease_until >= $1\
+             ) AS d",
+        )
+        .bind(now)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(row.try_get::<Option<i64>, _>("due")?)
     }
 
     async fn heartbeat(&self, id: &str, worker: &str, until: i64) -> Result<Heartbeat, StoreError> {
