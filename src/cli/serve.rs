@@ -1,4 +1,4 @@
-//! `atlasmorph serve`, `atlasmorph worker`, `atlasmorph token create|revoke`, `atlasmorph openapi`.
+//! `atlasmorph serve`, `atlasmorph worker`, `atlasmorph token create|list|revoke`, `atlasmorph openapi`.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -8,7 +8,10 @@ use clap::{Args, Subcommand};
 use super::CliError;
 use crate::service::auth::{TokenLifetime, TokenText};
 use crate::service::config::Config;
-use crate::service::store::{now_ms, TokenSelector};
+use crate::service::store::{now_ms, rfc3339, TokenSelector};
+
+/// Hex digits of a token's SHA-256 that `token list` shows as its id.
+const TOKEN_ID_HEX: usize = 12;
 
 /// Flags shared by `serve` and `worker` (each overrides the key of the same name).
 #[derive(Debug, Args)]
@@ -72,6 +75,16 @@ pub enum TokenCommand {
         /// How long the token works: a number and s, m, h or d (`90d`); default: until revoked.
         #[arg(long)]
         expires_in: Option<TokenLifetime>,
+        /// Store flags.
+        #[command(flatten)]
+        service: ServiceArgs,
+    },
+    /// List tokens (all, or a tenant's): tenant, name, id (the first 12 hex digits of the token's
+    /// SHA-256; the token itself is not stored), created, expires, state (live, expired, revoked).
+    List {
+        /// Only this tenant's tokens.
+        #[arg(long)]
+        tenant: Option<String>,
         /// Store flags.
         #[command(flatten)]
         service: ServiceArgs,
@@ -164,6 +177,31 @@ pub fn token(cmd: TokenCommand) -> Result<(), CliError> {
                     .await
                     .map_err(CliError::internal)?;
                 println!("{token}");
+                Ok(())
+            })
+        }
+        TokenCommand::List { tenant, service } => {
+            if let Some(t) = &tenant {
+                check_tenant(t)?;
+            }
+            let config = service.resolve()?;
+            runtime()?.block_on(async move {
+                let state = crate::service::open_state(config).await.map_err(CliError::internal)?;
+                let tokens = state.repo.list_tokens(tenant.as_deref()).await.map_err(CliError::internal)?;
+                let now = now_ms();
+                let mut out = String::from("tenant\tname\tid\tcreated\texpires\tstate\n");
+                for t in &tokens {
+                    let expires = t.expires_ms.map(rfc3339).unwrap_or_else(|| "never".into());
+                    let id = t.hash.get(..TOKEN_ID_HEX).unwrap_or(&t.hash);
+                    out.push_str(&format!(
+                        "{}\t{}\t{id}\t{}\t{expires}\t{}\n",
+                        t.tenant,
+                        if t.name.is_empty() { "-".into() } else { t.name.replace(['\t', '\n', '\r'], " ") },
+                        rfc3339(t.created_ms),
+                        t.state(now)
+                    ));
+                }
+                print!("{out}");
                 Ok(())
             })
         }

@@ -102,3 +102,42 @@ fn bad_token_command_lines_get_one_line_and_exit_code_2() {
     bad(&dir, &["create", "--tenant", "a", "--expires-in", "2 weeks"], "not a lifetime");
     bad(&dir, &["create", "--tenant", "a", "--expires-in", "3651d"], "at most 3650 days");
 }
+
+#[test]
+fn token_list_shows_each_tokens_tenant_name_lifetime_and_state_but_never_the_token() {
+    use sha2::{Digest, Sha256};
+    let dir = fresh_dir("token-list");
+    assert_eq!(ok(&dir, &["list"]), "tenant\tname\tid\tcreated\texpires\tstate", "an empty store");
+    let a = ok(&dir, &["create", "--tenant", "hospital-a", "--name", "pacs"]);
+    let b = ok(&dir, &["create", "--tenant", "hospital-a", "--expires-in", "1d"]);
+    let c = ok(&dir, &["create", "--tenant", "hospital-b", "--name", "planning"]);
+    assert_eq!(ok(&dir, &["revoke", "--token", &c]), "revoked 1 token");
+    let out = ok(&dir, &["list"]);
+    for t in [&a, &b, &c] {
+        assert!(!out.contains(t.as_str()), "the token itself is listed: {out}");
+    }
+    let rows: Vec<Vec<&str>> = out.lines().skip(1).map(|l| l.split('\t').collect()).collect();
+    let id = |t: &str| {
+        Sha256::digest(t.as_bytes()).iter().map(|b| format!("{b:02x}")).collect::<String>()[..12].to_string()
+    };
+    // By tenant, then age: a, b, c.
+    let summary: Vec<(&str, &str, String, &str)> =
+        rows.iter().map(|r| (r[0], r[1], r[2].to_string(), r[5])).collect();
+    assert_eq!(
+        summary,
+        [
+            ("hospital-a", "pacs", id(&a), "live"),
+            ("hospital-a", "-", id(&b), "live"),
+            ("hospital-b", "planning", id(&c), "revoked"),
+        ],
+        "{out}"
+    );
+    assert_eq!((rows[0][4], rows[2][4]), ("never", "never"));
+    assert!(rows[1][4].starts_with("20") && rows[1][4] > rows[1][3], "expires after created: {:?}", rows[1]);
+    assert!(rows.iter().all(|r| r[3].starts_with("20") && r[3].ends_with('Z')), "{out}");
+    // One tenant.
+    let only_b = ok(&dir, &["list", "--tenant", "hospital-b"]);
+    assert_eq!(only_b.lines().count(), 2, "{only_b}");
+    assert!(only_b.lines().nth(1).unwrap().starts_with("hospital-b\tplanning\t"), "{only_b}");
+    bad(&dir, &["list", "--tenant", "*"], "--tenant must be");
+}

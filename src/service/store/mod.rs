@@ -122,6 +122,9 @@ pub trait Repo: Send + Sync {
     ) -> Result<(), StoreError>;
     /// Revoke the live (not revoked, not expired) tokens a selector names; how many.
     async fn revoke_tokens(&self, which: &TokenSelector, now_ms: i64) -> Result<u64, StoreError>;
+    /// Every token (of one tenant, if given), revoked and expired ones included, by tenant then
+    /// age.
+    async fn list_tokens(&self, tenant: Option<&str>) -> Result<Vec<TokenEntry>, StoreError>;
     /// Whether any live token exists at `now_ms`.
     async fn has_tokens(&self, now_ms: i64) -> Result<bool, StoreError>;
 

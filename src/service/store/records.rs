@@ -238,6 +238,36 @@ pub struct TokenRecord {
     pub revoked_ms: Option<i64>,
 }
 
+/// A token as `atlasmorph token list` shows it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TokenEntry {
+    /// Its SHA-256 (hex); the token itself is never stored.
+    pub hash: String,
+    /// The tenant it acts for.
+    pub tenant: String,
+    /// The name it was created with.
+    pub name: String,
+    /// When it was created (Unix ms).
+    pub created_ms: i64,
+    /// When it stops working (Unix ms); `None`: never.
+    pub expires_ms: Option<i64>,
+    /// When it was revoked (Unix ms); `None`: not revoked.
+    pub revoked_ms: Option<i64>,
+}
+
+impl TokenEntry {
+    /// `live`, `expired` or `revoked` at `now_ms`.
+    pub fn state(&self, now_ms: i64) -> &'static str {
+        if self.revoked_ms.is_some() {
+            "revoked"
+        } else if self.expires_ms.is_some_and(|e| e <= now_ms) {
+            "expired"
+        } else {
+            "live"
+        }
+    }
+}
+
 /// Which tokens `atlasmorph token revoke` ends.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum TokenSelector {

@@ -173,6 +173,28 @@ impl Repo for SqlRepo {
         Ok(r.rows_affected())
     }
 
+    async fn list_tokens(&self, tenant: Option<&str>) -> Result<Vec<TokenEntry>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT hash, tenant, name, created_at, expires_at, revoked_at FROM tokens \
+             WHERE ($1 = '' OR tenant = $1) ORDER BY tenant, created_at, hash",
+        )
+        .bind(tenant.unwrap_or(""))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(TokenEntry {
+                    hash: r.try_get("hash")?,
+                    tenant: r.try_get("tenant")?,
+                    name: r.try_get("name")?,
+                    created_ms: r.try_get("created_at")?,
+                    expires_ms: r.try_get("expires_at")?,
+                    revoked_ms: r.try_get("revoked_at")?,
+                })
+            })
+            .collect()
+    }
+
     async fn has_tokens(&self, now: i64) -> Result<bool, StoreError> {
         let row = sqlx::query(
             "SELECT COUNT(*) AS n FROM tokens WHERE revoked_at IS NULL AND (expires_at IS NULL OR expires_at > $1)",
