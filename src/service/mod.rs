@@ -239,10 +239,12 @@ impl Application {
                 let _ = stop.wait_for(|stopping| *stopping).await;
             }))
         });
-        let listener = match self.workers {
-            0 => None,
-            _ => wakeup::listen(&self.state.config.database_url(), self.state.job_notify.clone()).await?,
-        };
+        let listener = wakeup::listen(
+            &self.state.config.database_url(),
+            self.state.job_notify.clone(),
+            self.state.job_cache.clone(),
+        )
+        .await?;
         let workers = jobs::spawn_workers(&self.state, self.workers, rx);
         let app = routes::router(self.state.clone());
         http::serve(self.listener, app, limits, async move {
@@ -284,7 +286,9 @@ pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
         }
         None => None,
     };
-    let listener = wakeup::listen(&state.config.database_url(), state.job_notify.clone()).await?;
+    let listener =
+        wakeup::listen(&state.config.database_url(), state.job_notify.clone(), state.job_cache.clone())
+            .await?;
     let handles = jobs::spawn_workers(&state, n, rx);
     shutdown_signal().await;
     let _ = tx.send(true);

@@ -11,6 +11,10 @@
 //! - the fallback poll, `worker_poll_ms`, for what neither covers: notifications lost while the
 //!   listener reconnects, and separate processes sharing one SQLite file (SQLite has no
 //!   notifications across processes).
+//!
+//! On PostgreSQL every change of a job (claim, progress, end, cancel request) is also announced
+//! on [`CHANGES_CHANNEL`], so job event streams and the job cache of an API process see a separate
+//! worker's changes at once; `sse_poll_ms` is their fallback.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -18,10 +22,14 @@ use std::time::Duration;
 use sqlx::postgres::PgListener;
 use tokio::sync::Notify;
 
+use super::cache::JobCache;
 use super::store::StoreError;
 
-/// The PostgreSQL notification channel of queued jobs.
+/// The PostgreSQL notification channel of queued jobs (and of claims: a new lease's end).
 pub const JOBS_CHANNEL: &str = "atlasmorph_jobs";
+/// The PostgreSQL notification channel of job changes (payload: the job id), so that a process's
+/// job cache and event streams see changes made by other processes at once.
+pub const CHANGES_CHANNEL: &str = "atlasmorph_job_changes";
 
 /// Shortest wait before a time-due claim (a due time already past is not a busy loop).
 pub const MIN_DUE_WAIT: Duration = Duration::from_millis(20);
@@ -34,30 +42,34 @@ pub fn is_postgres(url: &str) -> bool {
     url.starts_with("postgres:") || url.starts_with("postgresql:")
 }
 
-/// On PostgreSQL: LISTEN on [`JOBS_CHANNEL`] (returning once listening, so no job queued after
-/// this returns is missed) and notify `notify` once per notification, and once after each
-/// reconnection (notifications sent meanwhile are lost; a claim catches up). Other stores: `None`.
+/// On PostgreSQL: LISTEN on [`JOBS_CHANNEL`] and [`CHANGES_CHANNEL`] (returning once listening,
+/// so nothing sent after this returns is missed). Each queued-job notification wakes one worker
+/// through `jobs`; each change invalidates the job in `cache`, which wakes its event streams. After
+/// a reconnection (notifications sent meanwhile are lost) a worker is woken to claim what it
+/// missed. Other stores: `None`.
 pub async fn listen(
     database_url: &str,
-    notify: Arc<Notify>,
+    jobs: Arc<Notify>,
+    cache: Arc<JobCache>,
 ) -> Result<Option<tokio::task::JoinHandle<()>>, StoreError> {
     if !is_postgres(database_url) {
         return Ok(None);
     }
     let mut listener = PgListener::connect(database_url).await?;
-    listener.listen(JOBS_CHANNEL).await?;
-    tracing::info!(channel = JOBS_CHANNEL, "listening for queued jobs (PostgreSQL LISTEN)");
+    listener.listen_all([JOBS_CHANNEL, CHANGES_CHANNEL]).await?;
+    tracing::info!("listening for queued jobs and job changes (PostgreSQL LISTEN)");
     Ok(Some(tokio::spawn(async move {
         loop {
             match listener.try_recv().await {
-                Ok(Some(_)) => notify.notify_one(),
+                Ok(Some(n)) if n.channel() == CHANGES_CHANNEL => cache.invalidate(n.payload()),
+                Ok(Some(_)) => jobs.notify_one(),
                 Ok(None) => {
                     tracing::warn!("job notifications: the connection was lost and is re-established");
-                    notify.notify_one();
+                    jobs.notify_one();
                 }
                 Err(e) => {
-                    tracing::warn!(error = %e, "job notifications failed; workers fall back to polling until they return");
-                    notify.notify_one();
+                    tracing::warn!(error = %e, "job notifications failed; workers and event streams poll until they return");
+                    jobs.notify_one();
                     tokio::time::sleep(LISTEN_RETRY_PAUSE).await;
                 }
             }

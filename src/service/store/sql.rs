@@ -8,6 +8,7 @@ use sqlx::{AnyPool, Executor, Row};
 
 use super::*;
 use crate::service::jobs::failure::JobFailureCode;
+use crate::service::wakeup;
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -25,7 +26,7 @@ impl SqlRepo {
     /// Connect (creating a SQLite file if missing) and run the migrations.
     pub async fn connect(url: &str) -> Result<Self, StoreError> {
         sqlx::any::install_default_drivers();
-        let postgres = crate::service::wakeup::is_postgres(url);
+        let postgres = wakeup::is_postgres(url);
         let pool = AnyPoolOptions::new()
             .max_connections(if postgres { 16 } else { 8 })
             .after_connect(move |conn, _| {
@@ -46,9 +47,18 @@ impl SqlRepo {
         Ok(Self { pool, postgres })
     }
 
-    /// `NOTIFY` the job channel (PostgreSQL), outside a transaction: delivered at once.
+    /// `NOTIFY` the queued-jobs channel (PostgreSQL), outside a transaction: delivered at once.
     async fn notify_jobs(&self) -> Result<(), StoreError> {
-        sqlx::query(NOTIFY_JOBS).bind(crate::service::wakeup::JOBS_CHANNEL).execute(&self.pool).await?;
+        sqlx::query(NOTIFY).bind(wakeup::JOBS_CHANNEL).bind("").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Announce that job `id` changed to every process (PostgreSQL; other stores: nothing), for
+    /// their job caches and event streams.
+    async fn notify_change(&self, id: &str) -> Result<(), StoreError> {
+        if self.postgres {
+            sqlx::query(NOTIFY).bind(wakeup::CHANGES_CHANNEL).bind(id).execute(&self.pool).await?;
+        }
         Ok(())
     }
 
@@ -83,9 +93,9 @@ impl SqlRepo {
     }
 }
 
-/// `NOTIFY $1` as a statement the `Any` driver can run (`pg_notify` returns `void`, which it
-/// cannot decode).
-const NOTIFY_JOBS: &str = "SELECT 1 AS sent FROM (SELECT pg_notify($1, '')) AS n";
+/// `NOTIFY channel $1, payload $2` as a statement the `Any` driver can run (`pg_notify` returns
+/// `void`, which it cannot decode).
+const NOTIFY: &str = "SELECT 1 AS sent FROM (SELECT pg_notify($1, $2)) AS n";
 
 /// The PostgreSQL advisory lock that serialises inserts into the queue ("atlasmor").
 const QUEUE_LOCK_KEY: i64 = 0x6174_6c61_736d_6f72;
@@ -361,10 +371,7 @@ impl Repo for SqlRepo {
             Ok(r) if r.rows_affected() == 1 => {
                 if self.postgres {
                     // Delivered at commit to every listening process (service::wakeup).
-                    sqlx::query(NOTIFY_JOBS)
-                        .bind(crate::service::wakeup::JOBS_CHANNEL)
-                        .execute(&mut *tx)
-                        .await?;
+                    sqlx::query(NOTIFY).bind(wakeup::JOBS_CHANNEL).bind("").execute(&mut *tx).await?;
                 }
                 tx.commit().await?;
                 Ok(Inserted::Created(job.clone()))
@@ -459,6 +466,7 @@ impl Repo for SqlRepo {
         .bind(tenant)
         .execute(&self.pool)
         .await?;
+        self.notify_change(id).await?;
         self.job(tenant, id).await
     }
 
@@ -514,6 +522,7 @@ impl Repo for SqlRepo {
                 // A new lease is a new due time: an idle worker elsewhere wakes to note it
                 // (service::wakeup), so a lease that runs out is taken without waiting for a poll.
                 self.notify_jobs().await?;
+                self.notify_change(&j.id).await?;
             }
         }
         Ok(job)
@@ -551,12 +560,17 @@ impl Repo for SqlRepo {
     }
 
     async fn set_progress(&self, id: &str, worker: &str, p: &Progress) -> Result<(), StoreError> {
-        sqlx::query("UPDATE jobs SET progress = $3 WHERE id = $1 AND lease_owner = $2 AND state = 'running'")
-            .bind(id)
-            .bind(worker)
-            .bind(to_json(p))
-            .execute(&self.pool)
-            .await?;
+        let r = sqlx::query(
+            "UPDATE jobs SET progress = $3 WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
+        )
+        .bind(id)
+        .bind(worker)
+        .bind(to_json(p))
+        .execute(&self.pool)
+        .await?;
+        if r.rows_affected() == 1 {
+            self.notify_change(id).await?;
+        }
         Ok(())
     }
 
@@ -590,6 +604,9 @@ impl Repo for SqlRepo {
         .bind(progress)
         .execute(&self.pool)
         .await?;
+        if r.rows_affected() == 1 {
+            self.notify_change(id).await?;
+        }
         Ok(r.rows_affected() == 1)
     }
 
