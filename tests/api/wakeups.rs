@@ -1,7 +1,8 @@
 //! Waking idle workers (issue 10, item 5): a queued job is claimed at once, not at the next poll —
 //! in the same process on SQLite, in a separate `worker` process on PostgreSQL (LISTEN/NOTIFY) —
-//! and a retry is claimed when its back-off ends. Every server here polls every 60 s
-//! (`worker_poll_ms`) and every wait allows 20 s, so only a wake-up can meet it.
+//! and a retry is claimed when its back-off ends; on PostgreSQL an API process's event stream
+//! follows a separate worker's changes. Every process here polls every 60 s (`worker_poll_ms`,
+//! `sse_poll_ms`) and every wait allows 20 s, so only a wake-up can meet it.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -60,8 +61,15 @@ fn claimed(j: &Value) -> bool {
 async fn a_job_posted_to_the_api_wakes_a_separate_worker_process_on_postgres() {
     let url = fresh_database().await;
     let dir = fresh_dir("wake-pg");
-    let app =
-        spawn_app_with(&dir, &[("ATLASMORPH_DATABASE_URL", url.as_str()), ("ATLASMORPH_WORKERS", "0")]).await;
+    let app = spawn_app_with(
+        &dir,
+        &[
+            ("ATLASMORPH_DATABASE_URL", url.as_str()),
+            ("ATLASMORPH_WORKERS", "0"),
+            ("ATLASMORPH_SSE_POLL_MS", POLL_MS),
+        ],
+    )
+    .await;
     let s = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
     let log = dir.join("worker.log");
     let mut worker = std::process::Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
@@ -80,9 +88,27 @@ async fn a_job_posted_to_the_api_wakes_a_separate_worker_process_on_postgres() {
         let (status, job) = app.create_job(&demo_job(&s)).await;
         assert_eq!(status, 202, "{job}");
         let id = job["id"].as_str().unwrap();
+        let events = app.get(&format!("/v1/jobs/{id}/events")).await;
+        assert_eq!(events.status(), 200);
+        let events = tokio::spawn(events.text());
         wait_job(&app, id, CLAIM_WITHIN, "claimed", claimed).await;
         let done = app.wait_state(id, &["succeeded", "failed"], Duration::from_secs(300)).await;
         assert_eq!(done["state"], "succeeded", "{done}");
+        // The API's stream saw the worker's changes as they happened and ended with the job.
+        let text = tokio::time::timeout(CLAIM_WITHIN, events)
+            .await
+            .expect("the event stream did not end with its job")
+            .unwrap()
+            .unwrap();
+        let states: Vec<&str> = text
+            .lines()
+            .filter_map(|l| l.strip_prefix("data: "))
+            .filter_map(|d| d.split("\"state\":\"").nth(1)?.split('"').next())
+            .collect();
+        assert_eq!(states.first(), Some(&"queued"), "{text}");
+        assert_eq!(states.last(), Some(&"succeeded"), "{text}");
+        assert!(states.contains(&"running"), "no running event: {text}");
+        assert!(!text.contains("event: end"), "the stream ended early: {text}");
         let text = std::fs::read_to_string(&log).unwrap();
         assert!(
             text.lines().any(|l| l.contains("job started") && l.contains(id)),
