@@ -192,7 +192,7 @@ pub fn token(cmd: TokenCommand) -> Result<(), CliError> {
                 let mut out = String::from("tenant\tname\tid\tcreated\texpires\tstate\n");
                 for t in &tokens {
                     let expires = t.expires_ms.map(rfc3339).unwrap_or_else(|| "never".into());
-                    let id = t.hash.get(..TOKEN_ID_HEX).unwrap_or(&t.hash);
+                    let id = t.hash.get(..TOKEN_ID_HEX).unwrap_or(t.hash.as_str());
                     out.push_str(&format!(
                         "{}\t{}\t{id}\t{}\t{expires}\t{}\n",
                         t.tenant,
