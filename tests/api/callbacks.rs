@@ -101,7 +101,7 @@ fn test_pki(name: &str) -> TestPki {
 /// counts TLS handshakes that failed (a client that did not trust it).
 async fn tls_receiver(pki: &TestPki) -> (u16, Hits, Arc<std::sync::atomic::AtomicUsize>) {
     use hyper_util::rt::TokioIo;
-    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let provider = Arc::new(atlasmorph::service::jobs::callback_tls::ring_provider());
     let config = rustls::ServerConfig::builder_with_provider(provider)
         .with_safe_default_protocol_versions()
         .unwrap()

@@ -80,8 +80,16 @@ impl CallbackRoots {
 /// provider installed by someone else are left as they are.
 pub fn install_crypto_provider() {
     if rustls::crypto::CryptoProvider::get_default().is_none() {
-        let _ = rustls::crypto::ring::default_provider().install_default();
+        let _ = ring_provider().install_default();
     }
+}
+
+/// rustls's *ring* provider. rustls 0.23.48 deprecated it because *ring* has no post-quantum key
+/// exchange (X25519MLKEM768); its classical X25519 / ECDHE suites are what a callback receiver
+/// negotiates today, and the post-quantum provider (aws-lc-rs) needs cmake to build.
+#[allow(deprecated)]
+pub fn ring_provider() -> rustls::crypto::CryptoProvider {
+    rustls::crypto::ring::default_provider()
 }
 
 #[cfg(test)]
