@@ -317,6 +317,8 @@ fn status_kb(pid: u32, key: &str) -> Option<u64> {
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() {
     let a = args();
+    // reqwest is built with rustls and no provider of its own (`rustls-no-provider`).
+    atlasmorph::service::jobs::callback_tls::install_crypto_provider();
     let sh = Arc::new(Shared {
         base: a.base.trim_end_matches('/').to_string(),
         client: reqwest::Client::builder()

@@ -112,7 +112,7 @@ async fn busy_connection(app: &TestApp) -> TcpStream {
 }
 
 fn unpooled_client() -> reqwest::Client {
-    reqwest::Client::builder().pool_max_idle_per_host(0).build().unwrap()
+    http_client(reqwest::Client::builder().pool_max_idle_per_host(0))
 }
 
 #[tokio::test]

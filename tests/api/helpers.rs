@@ -41,6 +41,14 @@ pub fn quick_params() -> Value {
     json!({"stages": [{"levels": 2, "cycles": 2}]})
 }
 
+/// A client from `builder`. reqwest is built with rustls and no crypto provider of its own (the
+/// service installs *ring*, `callback_tls`), so every client needs the provider installed first,
+/// even for plain http.
+pub fn http_client(builder: reqwest::ClientBuilder) -> reqwest::Client {
+    atlasmorph::service::jobs::callback_tls::install_crypto_provider();
+    builder.build().unwrap()
+}
+
 /// A fresh data folder.
 pub fn fresh_dir(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
@@ -121,7 +129,7 @@ pub async fn spawn_app_with(dir: &Path, env: &[(&str, &str)]) -> TestApp {
         metrics_url,
         dir: dir.to_path_buf(),
         child,
-        client: reqwest::Client::new(),
+        client: http_client(reqwest::Client::builder()),
         token: None,
     };
     app.wait_ready().await;
