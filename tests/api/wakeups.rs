@@ -105,7 +105,9 @@ async fn a_job_posted_to_the_api_wakes_a_separate_worker_process_on_postgres() {
             .filter_map(|l| l.strip_prefix("data: "))
             .filter_map(|d| d.split("\"state\":\"").nth(1)?.split('"').next())
             .collect();
-        assert_eq!(states.first(), Some(&"queued"), "{text}");
+        // (The first event may already be `running`: the worker can claim before the stream's
+        // first read.)
+        assert!(matches!(states.first(), Some(&"queued" | &"running")), "{text}");
         assert_eq!(states.last(), Some(&"succeeded"), "{text}");
         assert!(states.contains(&"running"), "no running event: {text}");
         assert!(!text.contains("event: end"), "the stream ended early: {text}");
@@ -138,8 +140,8 @@ async fn a_queued_job_and_its_retry_wake_the_worker_on_sqlite() {
     let (status, job) = app.create_job(&demo_job(&s)).await;
     assert_eq!(status, 202, "{job}");
     let id = job["id"].as_str().unwrap();
-    let first = wait_job(&app, id, CLAIM_WITHIN, "claimed", claimed).await;
-    assert_eq!(first["attempts"], 1, "{first}");
+    // Attempt 1 runs for milliseconds: seen as its attempt count (queued again, with its error).
+    wait_job(&app, id, CLAIM_WITHIN, "claimed", |j| j["attempts"].as_u64() >= Some(1)).await;
     let second =
         wait_job(&app, id, CLAIM_WITHIN, "claimed again", |j| j["attempts"] == 2 && claimed(j)).await;
     assert_ne!(second["state"], "failed", "{second}");
