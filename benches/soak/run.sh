@@ -6,7 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 SECONDS_TO_RUN=${1:-600}
 CLIENTS=${2:-100}
-cargo build --release --bin atlasmorph --example soak >/dev/null
+# SOAK_SKIP_BUILD=1: use the binaries already in target/release.
+[ -n "${SOAK_SKIP_BUILD:-}" ] || cargo build --release --bin atlasmorph --example soak >/dev/null
 BIN=$PWD/target/release/atlasmorph
 SOAK=$PWD/target/release/examples/soak
 DIR=$(mktemp -d)
