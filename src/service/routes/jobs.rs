@@ -48,8 +48,9 @@ pub struct CreateJob {
     /// must be in the server's `callback_allowed_hosts` (empty: callbacks are refused with 422)
     /// and must not resolve to a loopback, link-local or private address unless the server allows
     /// it; an https receiver's certificate must chain to the system's roots or to the server's
-    /// `callback_ca_file`; redirects are not followed; with `callback_secret` set the request carries `X-Atlasmorph-Signature:
-    /// t=<unix seconds>,v1=<hex HMAC-SHA256(secret, "<t>.<body>")>`.
+    /// `callback_ca_file`; redirects are not followed; with `callback_secret` set the request
+    /// carries `X-Atlasmorph-Signature: t=<unix seconds>,v1=<hex HMAC-SHA256(secret,
+    /// "<t>.<body>")>`.
     pub callback_url: Option<String>,
     /// A free label (at most 200 characters).
     pub label: Option<String>,
