@@ -6,12 +6,22 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+/// Least `worker_poll_ms` (a busier poll is a load on the store, not a faster pick-up: queued jobs
+/// wake workers at once).
+pub const MIN_WORKER_POLL_MS: u64 = 100;
+/// Most `worker_poll_ms` (one hour).
+pub const MAX_WORKER_POLL_MS: u64 = 3_600_000;
+
 /// The resolved configuration of `serve` / `worker`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
     /// Address to listen on. A non-loopback address requires API tokens on every request.
     pub listen: String,
+    /// A separate address for `/metrics` alone (no token asked there: bind it where only the
+    /// scraper reaches, e.g. a pod-internal port). Set, `/metrics` is not served on `listen`.
+    /// Empty: `/metrics` is served on `listen` and takes the token like the API.
+    pub metrics_listen: String,
     /// Folder of the embedded store: `atlasmorph.db` (SQLite) and `blobs/`.
     pub data_dir: PathBuf,
     /// Job store URL: `sqlite://…` or `postgres://…`. Empty: `sqlite://DATA_DIR/atlasmorph.db`.
@@ -56,6 +66,11 @@ pub struct Config {
     pub max_queued_jobs_per_tenant: u64,
     /// Seconds a worker's lease on a job lasts without a heartbeat.
     pub lease_seconds: u64,
+    /// Milliseconds an idle worker waits at most before looking for a job again. A fallback: a
+    /// queued job wakes workers at once (in-process, and across processes on PostgreSQL through
+    /// LISTEN/NOTIFY), retries and expired leases when they are due. Separate processes on one
+    /// SQLite file see each other's jobs within this time.
+    pub worker_poll_ms: u64,
     /// Most times a job is started (crashes and transient failures count).
     pub max_attempts: u64,
     /// Require an API token even on a loopback address (then `/metrics` needs one too).
@@ -75,6 +90,9 @@ pub struct Config {
     pub callback_allow_private_addresses: bool,
     /// Key of the `X-Atlasmorph-Signature` HMAC-SHA256 header on callbacks (empty: unsigned).
     pub callback_secret: String,
+    /// PEM file of CA certificates that `https://` callback receivers may be signed by, besides
+    /// the system's roots (an internal CA); empty: the system's roots only. Read at start-up.
+    pub callback_ca_file: PathBuf,
     /// Connections served at once; further clients wait in the listen backlog until one closes.
     pub max_connections: u64,
     /// Seconds from the first byte of a request to the end of its head before the connection is
@@ -120,6 +138,7 @@ impl Default for Config {
     fn default() -> Self {
         Self {
             listen: "127.0.0.1:8080".into(),
+            metrics_listen: String::new(),
             data_dir: PathBuf::from("atlasmorph-data"),
             database_url: String::new(),
             workers: 1,
@@ -139,6 +158,7 @@ impl Default for Config {
             max_queued_jobs: 1000,
             max_queued_jobs_per_tenant: 200,
             lease_seconds: 30,
+            worker_poll_ms: 2000,
             max_attempts: 3,
             require_auth: false,
             allowed_hosts: Vec::new(),
@@ -147,6 +167,7 @@ impl Default for Config {
             callback_allowed_hosts: Vec::new(),
             callback_allow_private_addresses: false,
             callback_secret: String::new(),
+            callback_ca_file: PathBuf::new(),
             max_connections: 1024,
             header_read_timeout_seconds: 10,
             idle_timeout_seconds: 60,
@@ -265,10 +286,30 @@ impl Config {
         if self.sse_poll_ms < 50 {
             return bad("sse_poll_ms must be at least 50");
         }
-        if self.listen.parse::<std::net::SocketAddr>().is_err() {
+        if !(MIN_WORKER_POLL_MS..=MAX_WORKER_POLL_MS).contains(&self.worker_poll_ms) {
+            return Err(ConfigError::Invalid(format!(
+                "worker_poll_ms must be {MIN_WORKER_POLL_MS} to {MAX_WORKER_POLL_MS}"
+            )));
+        }
+        let Ok(listen) = self.listen.parse::<std::net::SocketAddr>() else {
             return bad("listen must be an address and port such as 127.0.0.1:8080");
+        };
+        if !self.metrics_listen.is_empty() {
+            let Ok(metrics) = self.metrics_listen.parse::<std::net::SocketAddr>() else {
+                return bad("metrics_listen must be empty or an address and port such as 127.0.0.1:9090");
+            };
+            if metrics.port() != 0 && metrics == listen {
+                return bad(
+                    "metrics_listen must differ from listen (leave it empty to serve /metrics there)",
+                );
+            }
         }
         Ok(())
+    }
+
+    /// The separate `/metrics` address, if one is set (checked by [`Config::load`]).
+    pub fn metrics_addr(&self) -> Option<std::net::SocketAddr> {
+        self.metrics_listen.parse().ok()
     }
 
     /// The job store URL.
@@ -361,5 +402,13 @@ mod tests {
         assert!(e.contains("not an integer"), "{e}");
         let e = Config::load(None, &[("lease_seconds", "1".into())]).unwrap_err().to_string();
         assert!(e.contains("at least 2"), "{e}");
+        let e = Config::load(None, &[("metrics_listen", "9090".into())]).unwrap_err().to_string();
+        assert!(e.contains("metrics_listen must be empty or an address"), "{e}");
+        let same = [("listen", "127.0.0.1:8080".into()), ("metrics_listen", "127.0.0.1:8080".into())];
+        let e = Config::load(None, &same).unwrap_err().to_string();
+        assert!(e.contains("metrics_listen must differ from listen"), "{e}");
+        let c = Config::load(None, &[("metrics_listen", "127.0.0.1:9090".into())]).unwrap();
+        assert_eq!(c.metrics_addr(), Some("127.0.0.1:9090".parse().unwrap()));
+        assert_eq!(Config::default().metrics_addr(), None);
     }
 }

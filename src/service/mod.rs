@@ -25,6 +25,7 @@ pub mod routes;
 pub mod store;
 pub mod sweep;
 pub mod upload;
+pub mod wakeup;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -49,7 +50,8 @@ pub struct AppState {
     pub blobs: Arc<dyn BlobStore>,
     /// Cancel flags of the jobs running in this process.
     pub cancels: Arc<Mutex<HashMap<String, Arc<AtomicBool>>>>,
-    /// Wakes a waiting worker when a job is queued.
+    /// Wakes a waiting worker when a job is queued (in this process, or on PostgreSQL in any:
+    /// [`wakeup::listen`]).
     pub job_notify: Arc<Notify>,
     /// Metrics renderer.
     pub metrics: PrometheusHandle,
@@ -65,6 +67,8 @@ pub struct AppState {
     pub sse_slots: Arc<events::StreamSlots>,
     /// Requests per tenant (`tenant_requests_per_second`, `tenant_request_burst`).
     pub rate_limiter: Arc<rate_limit::TenantRateLimiter>,
+    /// CA certificates https callbacks trust besides the system's (`callback_ca_file`).
+    pub callback_roots: jobs::callback_tls::CallbackRoots,
 }
 
 impl AppState {
@@ -114,6 +118,9 @@ pub enum ServiceError {
     /// A non-loopback address without tokens.
     #[error("{0}")]
     Insecure(String),
+    /// `callback_ca_file` is unusable.
+    #[error(transparent)]
+    CallbackTls(#[from] jobs::callback_tls::CallbackTlsError),
 }
 
 fn prometheus() -> PrometheusHandle {
@@ -139,6 +146,7 @@ fn prometheus() -> PrometheusHandle {
 pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     std::fs::create_dir_all(&config.data_dir)
         .map_err(|e| store::StoreError::Blob { key: config.data_dir.display().to_string(), source: e })?;
+    let callback_roots = jobs::callback_tls::CallbackRoots::load(&config.callback_ca_file)?;
     let repo = SqlRepo::connect(&config.database_url()).await?;
     let blobs = LocalBlobs::open(&config.data_dir)?;
     let require_auth = config.require_auth || !config.is_loopback();
@@ -162,12 +170,15 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         ingest_budget,
         sse_slots,
         rate_limiter,
+        callback_roots,
     })
 }
 
 /// The API server with its workers, bound but not yet serving (tests read the port first).
 pub struct Application {
     listener: TcpListener,
+    /// The separate `/metrics` listener (`metrics_listen`).
+    metrics_listener: Option<TcpListener>,
     state: AppState,
     workers: usize,
 }
@@ -190,12 +201,25 @@ impl Application {
         let listener = TcpListener::bind(&addr)
             .await
             .map_err(|source| ServiceError::Bind { addr: addr.clone(), source })?;
-        Ok(Self { listener, state, workers })
+        let metrics_listener = match state.config.metrics_addr() {
+            Some(m) => Some(
+                TcpListener::bind(m)
+                    .await
+                    .map_err(|source| ServiceError::Bind { addr: m.to_string(), source })?,
+            ),
+            None => None,
+        };
+        Ok(Self { listener, metrics_listener, state, workers })
     }
 
     /// The bound address.
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
         self.listener.local_addr()
+    }
+
+    /// The bound address of the separate `/metrics` listener, if `metrics_listen` is set.
+    pub fn metrics_addr(&self) -> Option<std::io::Result<SocketAddr>> {
+        self.metrics_listener.as_ref().map(TcpListener::local_addr)
     }
 
     /// Serve until SIGINT / SIGTERM; running jobs are left to their leases.
@@ -207,17 +231,33 @@ impl Application {
                 tracing::error!(error = %e, "the built-in atlas could not be prepared");
             }
         });
+        let limits = http::ConnLimits::of(&self.state.config);
+        let metrics_server = self.metrics_listener.map(|l| {
+            let app = routes::metrics_router(self.state.clone());
+            let mut stop = rx.clone();
+            tokio::spawn(http::serve(l, app, limits, async move {
+                let _ = stop.wait_for(|stopping| *stopping).await;
+            }))
+        });
+        let listener = wakeup::listen(
+            &self.state.config.database_url(),
+            self.state.job_notify.clone(),
+            self.state.job_cache.clone(),
+        )
+        .await?;
         let workers = jobs::spawn_workers(&self.state, self.workers, rx);
         let app = routes::router(self.state.clone());
-        let limits = http::ConnLimits::of(&self.state.config);
         http::serve(self.listener, app, limits, async move {
             shutdown_signal().await;
             let _ = tx.send(true);
         })
         .await
         .map_err(ServiceError::Serve)?;
-        for w in workers {
+        for w in workers.into_iter().chain(listener) {
             w.abort();
+        }
+        if let Some(m) = metrics_server {
+            let _ = m.await;
         }
         Ok(())
     }
@@ -231,11 +271,35 @@ pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
     sweep_at_start(&state, started).await;
     state.ready.store(true, Ordering::Relaxed);
     let (tx, rx) = watch::channel(false);
+    // A worker's own metrics (jobs, stage times) are only visible through a `metrics_listen`.
+    let metrics_server = match state.config.metrics_addr() {
+        Some(m) => {
+            let l = TcpListener::bind(m)
+                .await
+                .map_err(|source| ServiceError::Bind { addr: m.to_string(), source })?;
+            tracing::info!(addr = %l.local_addr().map_err(ServiceError::Serve)?, "metrics listening");
+            let (app, limits, mut stop) =
+                (routes::metrics_router(state.clone()), http::ConnLimits::of(&state.config), rx.clone());
+            Some(tokio::spawn(http::serve(l, app, limits, async move {
+                let _ = stop.wait_for(|stopping| *stopping).await;
+            })))
+        }
+        None => None,
+    };
+    let listener =
+        wakeup::listen(&state.config.database_url(), state.job_notify.clone(), state.job_cache.clone())
+            .await?;
     let handles = jobs::spawn_workers(&state, n, rx);
     shutdown_signal().await;
     let _ = tx.send(true);
     for h in handles {
         let _ = h.await;
+    }
+    if let Some(l) = listener {
+        l.abort();
+    }
+    if let Some(m) = metrics_server {
+        let _ = m.await;
     }
     Ok(())
 }

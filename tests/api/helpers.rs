@@ -41,6 +41,14 @@ pub fn quick_params() -> Value {
     json!({"stages": [{"levels": 2, "cycles": 2}]})
 }
 
+/// A client from `builder`. reqwest is built with rustls and no crypto provider of its own (the
+/// service installs *ring*, `callback_tls`), so every client needs the provider installed first,
+/// even for plain http.
+pub fn http_client(builder: reqwest::ClientBuilder) -> reqwest::Client {
+    atlasmorph::service::jobs::callback_tls::install_crypto_provider();
+    builder.build().unwrap()
+}
+
 /// A fresh data folder.
 pub fn fresh_dir(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
@@ -54,6 +62,8 @@ pub fn fresh_dir(name: &str) -> PathBuf {
 pub struct TestApp {
     /// `http://127.0.0.1:PORT`.
     pub base: String,
+    /// `http://127.0.0.1:PORT/metrics` of the separate metrics listener (`metrics_listen`).
+    pub metrics_url: Option<String>,
     /// Its data folder.
     pub dir: PathBuf,
     /// The process.
@@ -90,19 +100,38 @@ pub async fn spawn_app_with(dir: &Path, env: &[(&str, &str)]) -> TestApp {
     }
     let mut child = cmd.spawn().expect("start server");
     let stdout = child.stdout.take().unwrap();
-    let line = tokio::task::spawn_blocking(move || {
-        let mut line = String::new();
-        BufReader::new(stdout).read_line(&mut line).map(|_| line)
+    // `atlasmorph metrics on …` (with `metrics_listen`) comes before `atlasmorph listening on …`.
+    let lines = tokio::task::spawn_blocking(move || {
+        let mut reader = BufReader::new(stdout);
+        let mut lines = Vec::new();
+        loop {
+            let mut line = String::new();
+            if reader.read_line(&mut line)? == 0 || line.starts_with("atlasmorph listening on ") {
+                lines.push(line);
+                return Ok::<_, std::io::Error>(lines);
+            }
+            lines.push(line);
+        }
     })
     .await
     .unwrap()
     .unwrap();
+    let line = lines.last().cloned().unwrap_or_default();
     let base = line
         .trim()
         .strip_prefix("atlasmorph listening on ")
-        .unwrap_or_else(|| panic!("server said {line:?}"))
+        .unwrap_or_else(|| panic!("server said {lines:?}"))
         .to_string();
-    let app = TestApp { base, dir: dir.to_path_buf(), child, client: reqwest::Client::new(), token: None };
+    let metrics_url =
+        lines.iter().find_map(|l| l.trim().strip_prefix("atlasmorph metrics on ").map(String::from));
+    let app = TestApp {
+        base,
+        metrics_url,
+        dir: dir.to_path_buf(),
+        child,
+        client: http_client(reqwest::Client::builder()),
+        token: None,
+    };
     app.wait_ready().await;
     app
 }

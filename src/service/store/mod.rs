@@ -122,6 +122,9 @@ pub trait Repo: Send + Sync {
     ) -> Result<(), StoreError>;
     /// Revoke the live (not revoked, not expired) tokens a selector names; how many.
     async fn revoke_tokens(&self, which: &TokenSelector, now_ms: i64) -> Result<u64, StoreError>;
+    /// Every token (of one tenant, if given), revoked and expired ones included, by tenant then
+    /// age.
+    async fn list_tokens(&self, tenant: Option<&str>) -> Result<Vec<TokenEntry>, StoreError>;
     /// Whether any live token exists at `now_ms`.
     async fn has_tokens(&self, now_ms: i64) -> Result<bool, StoreError>;
 
@@ -179,6 +182,10 @@ pub trait Repo: Send + Sync {
     /// is oldest first), then oldest first. Jobs whose lease expired with no attempts left are
     /// failed first.
     async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError>;
+    /// When the next job becomes claimable by time alone (Unix ms), after `now_ms`: the earliest
+    /// `not_before` of a queued job (a retry's back-off) or lease end of a running one. `None`:
+    /// nothing is due without a new event.
+    async fn next_due(&self, now_ms: i64) -> Result<Option<i64>, StoreError>;
     /// Extend a lease.
     async fn heartbeat(&self, id: &str, worker: &str, until_ms: i64) -> Result<Heartbeat, StoreError>;
     /// Record progress of a held job.

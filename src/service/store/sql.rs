@@ -8,6 +8,7 @@ use sqlx::{AnyPool, Executor, Row};
 
 use super::*;
 use crate::service::jobs::failure::JobFailureCode;
+use crate::service::wakeup;
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -25,7 +26,7 @@ impl SqlRepo {
     /// Connect (creating a SQLite file if missing) and run the migrations.
     pub async fn connect(url: &str) -> Result<Self, StoreError> {
         sqlx::any::install_default_drivers();
-        let postgres = url.starts_with("postgres:") || url.starts_with("postgresql:");
+        let postgres = wakeup::is_postgres(url);
         let pool = AnyPoolOptions::new()
             .max_connections(if postgres { 16 } else { 8 })
             .after_connect(move |conn, _| {
@@ -44,6 +45,21 @@ impl SqlRepo {
             .await?;
         MIGRATOR.run(&pool).await?;
         Ok(Self { pool, postgres })
+    }
+
+    /// `NOTIFY` the queued-jobs channel (PostgreSQL), outside a transaction: delivered at once.
+    async fn notify_jobs(&self) -> Result<(), StoreError> {
+        sqlx::query(NOTIFY).bind(wakeup::JOBS_CHANNEL).bind("").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Announce that job `id` changed to every process (PostgreSQL; other stores: nothing), for
+    /// their job caches and event streams.
+    async fn notify_change(&self, id: &str) -> Result<(), StoreError> {
+        if self.postgres {
+            sqlx::query(NOTIFY).bind(wakeup::CHANGES_CHANNEL).bind(id).execute(&self.pool).await?;
+        }
+        Ok(())
     }
 
     fn job_from_row(row: &AnyRow) -> Result<JobRecord, StoreError> {
@@ -76,6 +92,10 @@ impl SqlRepo {
         })
     }
 }
+
+/// `NOTIFY channel $1, payload $2` as a statement the `Any` driver can run (`pg_notify` returns
+/// `void`, which it cannot decode).
+const NOTIFY: &str = "SELECT 1 AS sent FROM (SELECT pg_notify($1, $2)) AS n";
 
 /// The PostgreSQL advisory lock that serialises inserts into the queue ("atlasmor").
 const QUEUE_LOCK_KEY: i64 = 0x6174_6c61_736d_6f72;
@@ -161,6 +181,28 @@ impl Repo for SqlRepo {
             }
         };
         Ok(r.rows_affected())
+    }
+
+    async fn list_tokens(&self, tenant: Option<&str>) -> Result<Vec<TokenEntry>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT hash, tenant, name, created_at, expires_at, revoked_at FROM tokens \
+             WHERE ($1 = '' OR tenant = $1) ORDER BY tenant, created_at, hash",
+        )
+        .bind(tenant.unwrap_or(""))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| {
+                Ok(TokenEntry {
+                    hash: r.try_get("hash")?,
+                    tenant: r.try_get("tenant")?,
+                    name: r.try_get("name")?,
+                    created_ms: r.try_get("created_at")?,
+                    expires_ms: r.try_get("expires_at")?,
+                    revoked_ms: r.try_get("revoked_at")?,
+                })
+            })
+            .collect()
     }
 
     async fn has_tokens(&self, now: i64) -> Result<bool, StoreError> {
@@ -327,6 +369,10 @@ impl Repo for SqlRepo {
         .await;
         match result {
             Ok(r) if r.rows_affected() == 1 => {
+                if self.postgres {
+                    // Delivered at commit to every listening process (service::wakeup).
+                    sqlx::query(NOTIFY).bind(wakeup::JOBS_CHANNEL).bind("").execute(&mut *tx).await?;
+                }
                 tx.commit().await?;
                 Ok(Inserted::Created(job.clone()))
             }
@@ -420,6 +466,7 @@ impl Repo for SqlRepo {
         .bind(tenant)
         .execute(&self.pool)
         .await?;
+        self.notify_change(id).await?;
         self.job(tenant, id).await
     }
 
@@ -471,8 +518,29 @@ impl Repo for SqlRepo {
             .bind(now)
             .execute(&self.pool)
             .await?;
+            if self.postgres {
+                // A new lease is a new due time: an idle worker elsewhere wakes to note it
+                // (service::wakeup), so a lease that runs out is taken without waiting for a poll.
+                self.notify_jobs().await?;
+                self.notify_change(&j.id).await?;
+            }
         }
         Ok(job)
+    }
+
+    async fn next_due(&self, now: i64) -> Result<Option<i64>, StoreError> {
+        // A lease is claimable once `lease_until < now`: one millisecond after it.
+        let row = sqlx::query(
+            "SELECT MIN(due) AS due FROM (\
+             SELECT not_before AS due FROM jobs WHERE state = 'queued' AND cancel_requested = 0 \
+             AND not_before > $1 \
+             UNION ALL SELECT lease_until + 1 AS due FROM jobs WHERE state = 'running' AND lease_until >= $1\
+             ) AS d",
+        )
+        .bind(now)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(row.try_get::<Option<i64>, _>("due")?)
     }
 
     async fn heartbeat(&self, id: &str, worker: &str, until: i64) -> Result<Heartbeat, StoreError> {
@@ -492,12 +560,17 @@ impl Repo for SqlRepo {
     }
 
     async fn set_progress(&self, id: &str, worker: &str, p: &Progress) -> Result<(), StoreError> {
-        sqlx::query("UPDATE jobs SET progress = $3 WHERE id = $1 AND lease_owner = $2 AND state = 'running'")
-            .bind(id)
-            .bind(worker)
-            .bind(to_json(p))
-            .execute(&self.pool)
-            .await?;
+        let r = sqlx::query(
+            "UPDATE jobs SET progress = $3 WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
+        )
+        .bind(id)
+        .bind(worker)
+        .bind(to_json(p))
+        .execute(&self.pool)
+        .await?;
+        if r.rows_affected() == 1 {
+            self.notify_change(id).await?;
+        }
         Ok(())
     }
 
@@ -531,6 +604,9 @@ impl Repo for SqlRepo {
         .bind(progress)
         .execute(&self.pool)
         .await?;
+        if r.rows_affected() == 1 {
+            self.notify_change(id).await?;
+        }
         Ok(r.rows_affected() == 1)
     }
 
