@@ -12,6 +12,7 @@
 
 pub mod cli;
 pub mod demo;
+pub mod fe;
 pub mod io;
 pub mod mesh;
 pub mod phantom;

@@ -42,6 +42,8 @@ pub fn run(args: DemoArgs) -> Result<(), CliError> {
     let muscles = args.out.join("tongue_muscles.json");
     std::fs::write(&muscles, TONGUE_MUSCLES_JSON).map_err(CliError::internal)?;
     crate::io::mesh_formats::muscles::attach_muscles(&mut mesh, &muscles).map_err(CliError::internal)?;
+    // The FE boundary node sets (mandible contact, base), derived on the atlas and carried by morphing.
+    crate::fe::boundary::ensure_fixed_node_sets(&mut mesh, &crate::fe::Axes::default(), &Default::default());
     let truth = demo_truth(&atlas);
     let (subject, subject_mask) = demo_subject(&atlas, &truth);
     let setup_s = t.elapsed().as_secs_f64();

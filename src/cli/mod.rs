@@ -3,12 +3,14 @@
 mod bench;
 mod convert;
 mod demo;
+mod fe_model;
 mod inspect;
 mod overlap;
 mod quality;
 pub(crate) mod register;
 mod repair;
 mod serve;
+mod simulate;
 
 use clap::{Parser, Subcommand};
 
@@ -34,6 +36,10 @@ pub enum Command {
     Overlap(overlap::OverlapArgs),
     /// Convert a mesh between formats (chosen by file extension).
     Convert(convert::ConvertArgs),
+    /// Write a simulation-ready FE model folder (CalculiX deck) for a tongue mesh.
+    FeModel(fe_model::FeModelArgs),
+    /// Run CalculiX on a model folder and write the displacement and strain results.
+    Simulate(simulate::SimulateArgs),
     /// Run the whole job on the embedded demo-tongue atlas and a synthetic subject with a known answer.
     Demo(demo::DemoArgs),
     /// Print speed figures of the registration on the synthetic tongue-sized case and the lung pair.
@@ -80,6 +86,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Repair(a) => repair::run(a),
         Command::Overlap(a) => overlap::run(a),
         Command::Convert(a) => convert::run(a),
+        Command::FeModel(a) => fe_model::run(a),
+        Command::Simulate(a) => simulate::run(a),
         Command::Register(a) => register::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Demo(a) => demo::run(a),

@@ -34,6 +34,12 @@ pub async fn ensure_demo_atlas(state: &AppState) -> ApiResult<()> {
             .map_err(|e| ApiError::Internal(e.to_string()))?;
         crate::io::mesh_formats::muscles::attach_muscles(&mut mesh, &muscles)
             .map_err(|e| ApiError::Internal(e.to_string()))?;
+        // The FE boundary node sets (mandible contact, base), carried to every job's mesh.
+        crate::fe::boundary::ensure_fixed_node_sets(
+            &mut mesh,
+            &crate::fe::Axes::default(),
+            &Default::default(),
+        );
         Prepared::write(&dir, atlas.image, Some(atlas.mask), mesh)
     })
     .await?;

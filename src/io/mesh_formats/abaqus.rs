@@ -344,7 +344,8 @@ pub fn write_abaqus(path: &Path, mesh: &Mesh) -> Result<(), MeshFormatError> {
     write_file(path, &abaqus_bytes(mesh, &path.display().to_string())?)
 }
 
-fn set_name(file: &str, n: &str) -> Result<String, MeshFormatError> {
+/// A set name as Abaqus reads it (quoted when it has characters other than letters, digits and `_`).
+pub(crate) fn set_name(file: &str, n: &str) -> Result<String, MeshFormatError> {
     if n.is_empty() || n.contains(['"', ',', '\n', '\r']) {
         return Err(MeshFormatError::unwritable(file, format!("set name {n:?} cannot be written to Abaqus")));
     }
@@ -353,29 +354,54 @@ fn set_name(file: &str, n: &str) -> Result<String, MeshFormatError> {
     Ok(if plain { n.to_string() } else { format!("\"{n}\"") })
 }
 
-fn write_labels(s: &mut String, ids: &[u32]) {
+/// Write 0-based indices as 1-based labels, 16 a line.
+pub(crate) fn write_labels(s: &mut String, ids: &[u32]) {
     for chunk in ids.chunks(16) {
         let l: Vec<String> = chunk.iter().map(|i| (i + 1).to_string()).collect();
         let _ = writeln!(s, "{}", l.join(", "));
     }
 }
 
+/// Options of the Abaqus writer beyond the plain mesh part.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct AbaqusWriteOptions {
+    /// Write pyramids as collapsed 8-node hexahedra `C3D8` with nodes `0, 1, 2, 3, 4, 4, 4, 4` (apex
+    /// repeated on the top face), for solvers without a 5-node pyramid, such as CalculiX. The reader
+    /// then sees hexahedra with repeated nodes, not pyramids.
+    pub collapsed_pyramids: bool,
+    /// Put every node in the set `NALL` and every element in `ELSET=EALL` (for loads and sections).
+    pub all_sets: bool,
+}
+
 /// The `.inp` text of a mesh; `name` labels errors.
 pub fn abaqus_bytes(mesh: &Mesh, file: &str) -> Result<Vec<u8>, MeshFormatError> {
+    Ok(abaqus_text(mesh, file, &AbaqusWriteOptions::default())?.into_bytes())
+}
+
+/// The mesh part of an `.inp` (from `*HEADING` to the last `*ELSET`) with `opts`; `file` labels errors.
+pub fn abaqus_text(mesh: &Mesh, file: &str, opts: &AbaqusWriteOptions) -> Result<String, MeshFormatError> {
     check_writable(file, mesh)?;
-    let mut s = String::from("*HEADING\natlasmorph mesh, LPS mm\n*NODE\n");
+    let nall = if opts.all_sets { ", NSET=NALL" } else { "" };
+    let mut s = format!("*HEADING\natlasmorph mesh, LPS mm\n*NODE{nall}\n");
     for (i, p) in mesh.points.iter().enumerate() {
         let _ = writeln!(s, "{}, {}, {}, {}", i + 1, fmt_f64(p[0]), fmt_f64(p[1]), fmt_f64(p[2]));
     }
+    let collapse = |k: CellKind| opts.collapsed_pyramids && k == CellKind::Pyramid;
     let mut kind = None;
     for (ci, c) in mesh.cells.iter().enumerate() {
-        if kind != Some(c.kind) {
-            let _ = writeln!(s, "*ELEMENT, TYPE={}", abaqus_type(c.kind));
-            kind = Some(c.kind);
+        let written = if collapse(c.kind) { "C3D8" } else { abaqus_type(c.kind) };
+        if kind != Some(written) {
+            let eall = if opts.all_sets { ", ELSET=EALL" } else { "" };
+            let _ = writeln!(s, "*ELEMENT, TYPE={written}{eall}");
+            kind = Some(written);
         }
         let _ = write!(s, "{}", ci + 1);
         for &n in c.nodes() {
             let _ = write!(s, ", {}", n + 1);
+        }
+        if collapse(c.kind) {
+            let apex = c.nodes()[4] + 1;
+            let _ = write!(s, ", {apex}, {apex}, {apex}");
         }
         s.push('\n');
     }
@@ -387,7 +413,7 @@ pub fn abaqus_bytes(mesh: &Mesh, file: &str) -> Result<Vec<u8>, MeshFormatError>
         let _ = writeln!(s, "*ELSET, ELSET={}", set_name(file, n)?);
         write_labels(&mut s, ids);
     }
-    Ok(s.into_bytes())
+    Ok(s)
 }
 
 #[cfg(test)]

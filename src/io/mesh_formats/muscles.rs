@@ -22,7 +22,7 @@ use crate::mesh::{DataArray, Mesh, Polylines, ScalarType};
 
 #[derive(Deserialize)]
 struct File {
-    muscles: Vec<Muscle>,
+    muscles: Vec<MuscleDef>,
     #[serde(default)]
     jaw_attachment_nodes: Vec<u32>,
     #[serde(default)]
@@ -31,13 +31,35 @@ struct File {
     extra_points: Vec<Extra>,
 }
 
-#[derive(Deserialize)]
-struct Muscle {
-    index: u32,
-    name: String,
-    cells: Vec<u32>,
+/// One muscle of a muscle file, as written there.
+#[derive(Debug, Clone, Deserialize)]
+pub struct MuscleDef {
+    /// 1-based index in the file.
+    pub index: u32,
+    /// Name (e.g. `GGP_R`).
+    pub name: String,
+    /// 0-based cells of the mesh the file indexes (the hexahedral atlas).
+    pub cells: Vec<u32>,
+    /// Fibre polylines as 0-based point lists: indices below the first extra point are mesh nodes.
     #[serde(default)]
-    fibres: Vec<Vec<u32>>,
+    pub fibres: Vec<Vec<u32>>,
+}
+
+/// The muscles of a muscle file and the index of its first point that is not a mesh node.
+#[derive(Debug, Clone)]
+pub struct MuscleFile {
+    /// The muscles in file order.
+    pub muscles: Vec<MuscleDef>,
+    /// Fibre point indices `>= first_extra_point` are the file's `extra_points` (not mesh nodes).
+    pub first_extra_point: usize,
+}
+
+/// Parse a muscle file (JSON bytes); `name` labels errors. Indices are not checked against a mesh.
+pub fn parse_muscle_file(bytes: &[u8], name: &str) -> Result<MuscleFile, MeshFormatError> {
+    let f: File = serde_json::from_slice(bytes)
+        .map_err(|e| MeshFormatError::malformed(name, Location::Line(e.line()), format!("JSON: {e}")))?;
+    let first_extra_point = f.extra_points.iter().map(|e| e.index as usize).min().unwrap_or(usize::MAX);
+    Ok(MuscleFile { muscles: f.muscles, first_extra_point })
 }
 
 #[derive(Deserialize)]
@@ -58,9 +80,19 @@ pub fn attach_muscles_via(mesh: &mut Mesh, path: &Path, parent: &str) -> Result<
 }
 
 fn attach(mesh: &mut Mesh, path: &Path, parent: Option<&str>) -> Result<(), MeshFormatError> {
-    let name = path.display().to_string();
-    let bytes = read_file(path)?;
-    let f: File = serde_json::from_slice(&bytes)
+    attach_muscles_bytes(mesh, &read_file(path)?, &path.display().to_string(), parent)
+}
+
+/// [`attach_muscles`] / [`attach_muscles_via`] (with `parent`) for a muscle file in memory (e.g. the
+/// embedded `assets/tongue/tongue_muscles.json`); `name` labels errors.
+pub fn attach_muscles_bytes(
+    mesh: &mut Mesh,
+    bytes: &[u8],
+    name: &str,
+    parent: Option<&str>,
+) -> Result<(), MeshFormatError> {
+    let name = name.to_string();
+    let f: File = serde_json::from_slice(bytes)
         .map_err(|e| MeshFormatError::malformed(&name, Location::Line(e.line()), format!("JSON: {e}")))?;
     let bad = |m: String| MeshFormatError::malformed(&name, Location::Whole, m);
     let n_cells = mesh.cells.len();

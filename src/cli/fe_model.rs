@@ -1,0 +1,105 @@
+//! `atlasmorph fe-model MESH --solver calculix --out DIR [--activate MUSCLE=LEVEL …]
+//! [--passive MUSCLE[:left|right] …] [--gravity]`: write a simulation-ready model folder
+//! ([`crate::fe::folder`]) for a tongue mesh — the atlas or a morphed one.
+//!
+//! The muscles come from `--muscles` (default: the embedded `assets/tongue/tongue_muscles.json`),
+//! mapped through the cell array `parent_hex` when the mesh has one (the mixed-element atlas and its
+//! morphs). The fixed node sets `mandible` and `base` are the mesh's own when it has them (carried from
+//! its atlas through morphing), else derived here from its geometry ([`crate::fe::boundary`]).
+
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+
+use super::CliError;
+use crate::demo::TONGUE_MUSCLES_JSON;
+use crate::fe::boundary::{ensure_fixed_node_sets, BoundaryParams};
+use crate::fe::{Activation, FeSpec, MuscleSelector};
+use crate::io::mesh_formats::muscles::{attach_muscles_bytes, parse_muscle_file};
+use crate::io::mesh_formats::{read_mesh, ReadOptions};
+
+/// The solver to write a deck for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SolverArg {
+    /// CalculiX (`model.inp`).
+    Calculix,
+    /// FEBio 4 (`model.feb`).
+    Febio,
+}
+
+/// Arguments of `atlasmorph fe-model`.
+#[derive(Debug, Args)]
+pub struct FeModelArgs {
+    /// The tongue mesh (format by extension), mm.
+    pub mesh: PathBuf,
+    /// The solver.
+    #[arg(long, value_enum, default_value = "calculix")]
+    pub solver: SolverArg,
+    /// Output folder (created).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Activate a muscle: NAME[:left|right]=LEVEL, LEVEL the contraction along the fibres (0.1 = 10 %).
+    /// NAME is an element set (GGP_L) or a bilateral group (GGP). Repeatable.
+    #[arg(long = "activate", value_name = "MUSCLE=LEVEL")]
+    pub activate: Vec<String>,
+    /// Keep a region passive whatever is activated: NAME[:left|right]. Repeatable.
+    #[arg(long = "passive", value_name = "MUSCLE[:region]")]
+    pub passive: Vec<String>,
+    /// Apply gravity (9.81 m/s², downwards).
+    #[arg(long)]
+    pub gravity: bool,
+    /// Muscle file (`tongue_muscles.json` layout); default: the embedded atlas muscles.
+    #[arg(long)]
+    pub muscles: Option<PathBuf>,
+}
+
+/// Run the command.
+pub fn run(args: FeModelArgs) -> Result<(), CliError> {
+    let spec = FeSpec {
+        activations: args
+            .activate
+            .iter()
+            .map(|a| Activation::parse(a))
+            .collect::<Result<_, _>>()
+            .map_err(CliError::input)?,
+        passive: args
+            .passive
+            .iter()
+            .map(|p| MuscleSelector::parse(p))
+            .collect::<Result<_, _>>()
+            .map_err(CliError::input)?,
+        gravity: args.gravity,
+        ..FeSpec::default()
+    };
+    if args.solver == SolverArg::Febio {
+        return Err(CliError::input(
+            "--solver febio: the FEBio model deck is not implemented yet; use --solver calculix",
+        ));
+    }
+    let mut mesh = read_mesh(&args.mesh, &ReadOptions::default()).map_err(CliError::input)?;
+    let (bytes, name) = match &args.muscles {
+        Some(p) => (
+            std::fs::read(p).map_err(|e| CliError::input(format!("{}: {e}", p.display())))?,
+            p.display().to_string(),
+        ),
+        None => (TONGUE_MUSCLES_JSON.to_vec(), "tongue_muscles.json (embedded)".to_string()),
+    };
+    let via = mesh.cell_data.iter().any(|a| a.name == "parent_hex").then_some("parent_hex");
+    attach_muscles_bytes(&mut mesh, &bytes, &name, via).map_err(CliError::input)?;
+    let muscles = parse_muscle_file(&bytes, &name).map_err(CliError::input)?;
+    let derived = ensure_fixed_node_sets(&mut mesh, &spec.axes, &BoundaryParams::default());
+    let summary = crate::fe::folder::write_calculix_model(&args.out, &mesh, &muscles, &spec)
+        .map_err(|e| CliError::input(format!("{}: {e}", args.mesh.display())))?;
+    println!(
+        "wrote {}: CalculiX deck, {} nodes, {} elements ({} pyramids as collapsed C3D8), {} active, {} fixed nodes ({}){}",
+        args.out.display(),
+        summary.nodes,
+        summary.elements.values().sum::<usize>(),
+        summary.pyramids_as_collapsed_c3d8,
+        summary.active_elements,
+        summary.fixed_nodes,
+        if derived { "mandible and base derived from this mesh" } else { "the mesh's own mandible and base sets" },
+        if summary.gravity { ", gravity" } else { "" }
+    );
+    Ok(())
+}

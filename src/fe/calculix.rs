@@ -1,0 +1,168 @@
+//! The CalculiX input deck (`model.inp`) of an FE model: the mesh part from the Abaqus writer (with
+//! pyramids as collapsed `C3D8`: CalculiX has no 5-node pyramid), the Mooney–Rivlin material, one
+//! `*ORIENTATION` and section per activated element, the fixed node sets, and one static step with
+//! nonlinear geometry. Units: mm, N, tonne, s (MPa).
+//!
+//! Element types: tetrahedra `C3D4`, wedges `C3D6`, hexahedra `C3D8`, pyramids `C3D8` with nodes
+//! `0,1,2,3,4,4,4,4`. All are fully integrated linear elements, which are stiff (volumetric locking)
+//! at the quasi-incompressible bulk modulus: displacements are underestimated, more so for
+//! tetrahedra. Of CalculiX's alternatives, `C3D8I` (incompatible modes) did not converge on the atlas'
+//! GGp case, and `C3D8R` (reduced integration) needs hourglass control; neither is used.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use serde::Serialize;
+
+use super::fibres::{active_expansions, ActiveExpansion};
+use super::{FeError, FeSpec};
+use crate::io::mesh_formats::abaqus::{abaqus_text, write_labels, AbaqusWriteOptions};
+use crate::io::mesh_formats::muscles::MuscleFile;
+use crate::mesh::{CellKind, Mesh};
+
+/// The deck's file name in a model folder.
+pub const DECK_FILE: &str = "model.inp";
+/// The element set of the passive elements in the deck.
+pub const PASSIVE_SET: &str = "PASSIVE_ELEMENTS";
+/// Gravity (mm/s²).
+pub const GRAVITY_MM_S2: f64 = 9810.0;
+
+/// What a deck contains, for the model's summary.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DeckSummary {
+    /// Nodes.
+    pub nodes: usize,
+    /// Elements of each kind.
+    pub elements: BTreeMap<CellKind, usize>,
+    /// Pyramids written as collapsed C3D8.
+    pub pyramids_as_collapsed_c3d8: usize,
+    /// Elements with an active contraction.
+    pub active_elements: usize,
+    /// Distinct active materials (expansion coefficient triples).
+    pub active_materials: usize,
+    /// Nodes with at least one fixed component.
+    pub fixed_nodes: usize,
+    /// Whether gravity is applied.
+    pub gravity: bool,
+}
+
+/// A number as the deck writes it: 10 significant digits, exponent form (short enough for
+/// CalculiX's 132-character lines).
+fn num(v: f64) -> String {
+    format!("{v:.9e}")
+}
+
+fn material(s: &mut String, name: &str, spec: &FeSpec, alpha: Option<[f64; 3]>) {
+    let m = &spec.material;
+    let mpa = |pa: f64| num(pa * 1e-6);
+    let d1 = 2.0 / (m.bulk_modulus_pa * 1e-6);
+    let _ = writeln!(s, "*MATERIAL, NAME={name}\n*HYPERELASTIC, POLYNOMIAL, N=2");
+    let _ = writeln!(
+        s,
+        "{}, {}, {}, {}, {}, {}, 0.",
+        mpa(m.c10_pa),
+        mpa(m.c01_pa),
+        mpa(m.c20_pa),
+        mpa(m.c11_pa),
+        mpa(m.c02_pa),
+        num(d1)
+    );
+    // kg/m³ → tonne/mm³.
+    let _ = writeln!(s, "*DENSITY\n{}", num(m.density_kg_m3 * 1e-12));
+    if let Some(a) = alpha {
+        let _ = writeln!(s, "*EXPANSION, TYPE=ORTHO, ZERO=0.\n{}, {}, {}", num(a[0]), num(a[1]), num(a[2]));
+    }
+}
+
+/// The deck text of `mesh` with `spec`; the muscle file gives the fibres of activated muscles.
+pub fn calculix_deck(
+    mesh: &Mesh,
+    muscles: &MuscleFile,
+    spec: &FeSpec,
+) -> Result<(String, DeckSummary), FeError> {
+    let opts = AbaqusWriteOptions { collapsed_pyramids: true, all_sets: true };
+    let mut s = abaqus_text(mesh, "model.inp", &opts)?;
+    let mut fixed = vec![false; mesh.points.len()];
+    for f in &spec.fixed {
+        let ids = mesh.node_sets.get(&f.set).ok_or_else(|| FeError::UnknownNodeSet(f.set.clone()))?;
+        if f.dofs.iter().any(|&d| d) {
+            ids.iter().for_each(|&n| fixed[n as usize] = true);
+        }
+    }
+    let fixed_nodes = fixed.iter().filter(|&&f| f).count();
+    if fixed_nodes == 0 {
+        return Err(FeError::NothingFixed(spec.fixed.iter().map(|f| f.set.clone()).collect()));
+    }
+    let active = active_expansions(mesh, muscles, spec)?;
+    s.push_str("** Passive tissue: 5-parameter Mooney-Rivlin (C10, C01, C20, C11, C02 in MPa; D1 = 2/K).\n");
+    material(&mut s, "PASSIVE", spec, None);
+    // One material per distinct coefficient triple.
+    let mut materials: BTreeMap<String, usize> = BTreeMap::new();
+    let mut material_of: Vec<(u32, usize, ActiveExpansion)> = Vec::with_capacity(active.len());
+    for (&c, x) in &active {
+        let key = x.alpha.map(num).join(",");
+        let next = materials.len();
+        let k = *materials.entry(key).or_insert(next);
+        if k == next {
+            s.push_str("** Active: orthotropic expansion along the element orientation (1 = fibre).\n");
+            material(&mut s, &format!("ACTIVE_{k}"), spec, Some(x.alpha));
+        }
+        material_of.push((c, k, *x));
+    }
+    let passive: Vec<u32> = (0..mesh.cells.len() as u32).filter(|c| !active.contains_key(c)).collect();
+    if !passive.is_empty() {
+        let _ = writeln!(s, "*ELSET, ELSET={PASSIVE_SET}");
+        write_labels(&mut s, &passive);
+        let _ = writeln!(s, "*SOLID SECTION, ELSET={PASSIVE_SET}, MATERIAL=PASSIVE");
+    }
+    for (c, k, x) in &material_of {
+        let l = c + 1;
+        let (a, b) = (x.axes[0], x.axes[1]);
+        let _ = writeln!(s, "*ELSET, ELSET=ACT_{l}\n{l}");
+        let _ = writeln!(s, "*ORIENTATION, NAME=OR_{l}, SYSTEM=RECTANGULAR");
+        let _ = writeln!(
+            s,
+            "{}, {}, {}, {}, {}, {}",
+            num(a[0]),
+            num(a[1]),
+            num(a[2]),
+            num(b[0]),
+            num(b[1]),
+            num(b[2])
+        );
+        let _ = writeln!(s, "*SOLID SECTION, ELSET=ACT_{l}, MATERIAL=ACTIVE_{k}, ORIENTATION=OR_{l}");
+    }
+    s.push_str("*BOUNDARY\n");
+    for f in &spec.fixed {
+        for (d, _) in f.dofs.iter().enumerate().filter(|&(_, &on)| on) {
+            let _ = writeln!(
+                s,
+                "{}, {}, {}",
+                crate::io::mesh_formats::abaqus::set_name("model.inp", &f.set)?,
+                d + 1,
+                d + 1
+            );
+        }
+    }
+    s.push_str("*INITIAL CONDITIONS, TYPE=TEMPERATURE\nNALL, 0.\n");
+    s.push_str("*STEP, NLGEOM, INC=1000\n*STATIC\n0.1, 1., 1e-6, 0.25\n");
+    if !active.is_empty() {
+        s.push_str("** Activation: unit temperature rise, expansion only in the active materials.\n*TEMPERATURE\nNALL, 1.\n");
+    }
+    if spec.gravity {
+        let g = spec.axes.superior.map(|v| num(-v));
+        let _ = writeln!(s, "*DLOAD\nEALL, GRAV, {}, {}, {}, {}", num(GRAVITY_MM_S2), g[0], g[1], g[2]);
+    }
+    s.push_str("*NODE FILE\nU\n*EL FILE\nE\n*END STEP\n");
+    let elements = mesh.count_by_kind();
+    let summary = DeckSummary {
+        nodes: mesh.points.len(),
+        pyramids_as_collapsed_c3d8: elements.get(&CellKind::Pyramid).copied().unwrap_or(0),
+        elements,
+        active_elements: active.len(),
+        active_materials: materials.len(),
+        fixed_nodes,
+        gravity: spec.gravity,
+    };
+    Ok((s, summary))
+}
