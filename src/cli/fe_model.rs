@@ -14,7 +14,7 @@ use clap::{Args, ValueEnum};
 use super::CliError;
 use crate::demo::TONGUE_MUSCLES_JSON;
 use crate::fe::boundary::{ensure_fixed_node_sets, BoundaryParams};
-use crate::fe::{Activation, FeSpec, MuscleSelector};
+use crate::fe::{Activation, FeSpec, HexElement, MuscleSelector};
 use crate::io::mesh_formats::muscles::{attach_muscles_bytes, parse_muscle_file};
 use crate::io::mesh_formats::{read_mesh, ReadOptions};
 
@@ -48,6 +48,9 @@ pub struct FeModelArgs {
     /// Apply gravity (9.81 m/s², downwards).
     #[arg(long)]
     pub gravity: bool,
+    /// The element for hexahedra: c3d8 (converges at the paper's bulk modulus, locks) or c3d8i.
+    #[arg(long, value_enum, default_value = "c3d8")]
+    pub hex_element: HexElement,
     /// Muscle file (`tongue_muscles.json` layout); default: the embedded atlas muscles.
     #[arg(long)]
     pub muscles: Option<PathBuf>,
@@ -69,6 +72,7 @@ pub fn run(args: FeModelArgs) -> Result<(), CliError> {
             .collect::<Result<_, _>>()
             .map_err(CliError::input)?,
         gravity: args.gravity,
+        hex_element: args.hex_element,
         ..FeSpec::default()
     };
     if args.solver == SolverArg::Febio {

@@ -3,11 +3,12 @@
 //! `*ORIENTATION` and section per activated element, the fixed node sets, and one static step with
 //! nonlinear geometry. Units: mm, N, tonne, s (MPa).
 //!
-//! Element types: tetrahedra `C3D4`, wedges `C3D6`, hexahedra `C3D8`, pyramids `C3D8` with nodes
-//! `0,1,2,3,4,4,4,4`. All are fully integrated linear elements, which are stiff (volumetric locking)
-//! at the quasi-incompressible bulk modulus: displacements are underestimated, more so for
-//! tetrahedra. Of CalculiX's alternatives, `C3D8I` (incompatible modes) did not converge on the atlas'
-//! GGp case, and `C3D8R` (reduced integration) needs hourglass control; neither is used.
+//! Element types: tetrahedra `C3D4`, wedges `C3D6`, hexahedra `C3D8` (or `C3D8I`, [`super::HexElement`]),
+//! pyramids `C3D8` with nodes `0,1,2,3,4,4,4,4`. The fully integrated linear elements lock
+//! volumetrically at the quasi-incompressible bulk modulus (2·10⁷ Pa): displacements come out about
+//! ten times too small (the column test: 0.17 mm for an analytic 2.07 mm). `C3D8I` does not lock
+//! there (1.82 mm) but does not converge on the atlas' GGp activation at that bulk modulus; `C3D8R`
+//! (reduced integration) needs hourglass control and is not offered.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -80,7 +81,11 @@ pub fn calculix_deck(
     muscles: &MuscleFile,
     spec: &FeSpec,
 ) -> Result<(String, DeckSummary), FeError> {
-    let opts = AbaqusWriteOptions { collapsed_pyramids: true, all_sets: true };
+    let opts = AbaqusWriteOptions {
+        collapsed_pyramids: true,
+        all_sets: true,
+        hexahedron_type: Some(spec.hex_element.calculix_type()),
+    };
     let mut s = abaqus_text(mesh, "model.inp", &opts)?;
     let mut fixed = vec![false; mesh.points.len()];
     for f in &spec.fixed {

@@ -7,7 +7,8 @@
 //! | `fe_model.json` | [`ModelFile`]: solver, the [`FeSpec`], what the deck holds |
 //!
 //! and after `simulate`: `result.vtu` (the mesh with `displacement`, `displacement_magnitude` and
-//! `von_mises_strain`, [`super::results`]), `summary.json` ([`SolveSummary`]), CalculiX's own files.
+//! `von_mises_strain`, [`super::results`]), `displacement.png` ([`super::picture`]), `summary.json`
+//! ([`SolveSummary`]), CalculiX's own files.
 
 use std::path::Path;
 
@@ -15,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use super::calculix::{calculix_deck, DeckSummary, DECK_FILE};
 use super::fibres::active_expansions;
+use super::picture::displacement_png;
 use super::run::{run_calculix, SolveSummary};
 use super::{FeError, FeSpec};
 use crate::io::mesh_formats::muscles::MuscleFile;
@@ -28,6 +30,8 @@ pub const MODEL_FILE: &str = "fe_model.json";
 pub const MESH_FILE: &str = "mesh.vtu";
 /// The results mesh of a folder.
 pub const RESULT_FILE: &str = "result.vtu";
+/// The displacement picture of a folder ([`super::picture`]).
+pub const PICTURE_FILE: &str = "displacement.png";
 /// The solve summary of a folder.
 pub const SUMMARY_FILE: &str = "summary.json";
 
@@ -127,6 +131,12 @@ pub fn simulate_folder(dir: &Path, ccx: &Path, threads: usize) -> Result<SolveSu
     let (summary, result) = run_calculix(ccx, dir, job, &mesh, &fixed, &file.spec.axes, threads)?;
     if let Some(r) = result {
         write_vtu(&dir.join(RESULT_FILE), &r)?;
+        if let Some(a) = r.point_data.iter().find(|a| a.name == "displacement") {
+            let u: Vec<[f64; 3]> = a.values.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+            let png = displacement_png(&mesh, &u, &file.spec.axes, None)?;
+            let p = dir.join(PICTURE_FILE);
+            std::fs::write(&p, png).map_err(|e| FeError::io(&p, e))?;
+        }
     }
     write_json(&dir.join(SUMMARY_FILE), &summary)?;
     Ok(summary)

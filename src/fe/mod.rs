@@ -30,11 +30,12 @@ pub mod calculix;
 pub mod fibres;
 pub mod folder;
 pub mod frd;
+pub mod picture;
 pub mod results;
 pub mod run;
 pub mod spec;
 
-pub use spec::{Activation, Axes, FeSpec, FixedSet, MooneyRivlin, MuscleSelector, Side};
+pub use spec::{Activation, Axes, FeSpec, FixedSet, HexElement, MooneyRivlin, MuscleSelector, Side};
 
 use crate::io::mesh_formats::MeshFormatError;
 

@@ -206,6 +206,29 @@ impl FixedSet {
     }
 }
 
+/// The CalculiX element written for hexahedra.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum HexElement {
+    /// `C3D8`, fully integrated: converges on the atlas at the paper's bulk modulus, but locks
+    /// volumetrically (a 50 mm column under gravity sags 0.17 mm instead of the analytic 2.07 mm).
+    #[default]
+    C3d8,
+    /// `C3D8I`, incompatible modes: no such locking (the column sags 1.82 mm), but at the paper's
+    /// bulk modulus it does not converge on the atlas' GGp activation.
+    C3d8i,
+}
+
+impl HexElement {
+    /// The CalculiX type name.
+    pub fn calculix_type(self) -> &'static str {
+        match self {
+            HexElement::C3d8 => "C3D8",
+            HexElement::C3d8i => "C3D8I",
+        }
+    }
+}
+
 /// Everything of an FE model but the mesh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FeSpec {
@@ -221,6 +244,9 @@ pub struct FeSpec {
     pub fixed: Vec<FixedSet>,
     /// Anatomical axes of the mesh frame.
     pub axes: Axes,
+    /// The element for hexahedra (tetrahedra, wedges and pyramids are always C3D4, C3D6, C3D8).
+    #[serde(default)]
+    pub hex_element: HexElement,
 }
 
 impl Default for FeSpec {
@@ -232,6 +258,7 @@ impl Default for FeSpec {
             gravity: false,
             fixed: vec![FixedSet::all(super::boundary::MANDIBLE), FixedSet::all(super::boundary::BASE)],
             axes: Axes::default(),
+            hex_element: HexElement::default(),
         }
     }
 }

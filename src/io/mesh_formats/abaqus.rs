@@ -371,6 +371,8 @@ pub struct AbaqusWriteOptions {
     pub collapsed_pyramids: bool,
     /// Put every node in the set `NALL` and every element in `ELSET=EALL` (for loads and sections).
     pub all_sets: bool,
+    /// The element type written for hexahedra (e.g. CalculiX's `C3D8I`); `None`: `C3D8`.
+    pub hexahedron_type: Option<&'static str>,
 }
 
 /// The `.inp` text of a mesh; `name` labels errors.
@@ -389,7 +391,11 @@ pub fn abaqus_text(mesh: &Mesh, file: &str, opts: &AbaqusWriteOptions) -> Result
     let collapse = |k: CellKind| opts.collapsed_pyramids && k == CellKind::Pyramid;
     let mut kind = None;
     for (ci, c) in mesh.cells.iter().enumerate() {
-        let written = if collapse(c.kind) { "C3D8" } else { abaqus_type(c.kind) };
+        let written = match c.kind {
+            CellKind::Pyramid if collapse(c.kind) => "C3D8",
+            CellKind::Hexahedron => opts.hexahedron_type.unwrap_or("C3D8"),
+            k => abaqus_type(k),
+        };
         if kind != Some(written) {
             let eall = if opts.all_sets { ", ELSET=EALL" } else { "" };
             let _ = writeln!(s, "*ELEMENT, TYPE={written}{eall}");
