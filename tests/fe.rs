@@ -95,8 +95,9 @@ fn displacement(m: &Mesh) -> Vec<[f64; 3]> {
 /// One 10 mm cube whose fibre is its body diagonal, contracted by 10 % and held only against rigid
 /// motion (3-2-1): it takes its stress-free active shape, principal stretches 0.9 and 1/√0.9 twice
 /// (CalculiX's thermal stretch `1 + α`), volume kept, the contracted direction along the fibre. The
-/// direction is off by a little: measured 2.4° — CalculiX's expansion axes do not follow the small rigid
-/// rotation (about 5°) that the 3-2-1 supports let the cube make.
+/// direction is off by a little, measured 2.5° (principal values 0.8101, 1.1111, 1.1112; det F
+/// 1.0001): CalculiX's expansion axes do not follow the small rigid rotation that the 3-2-1 supports
+/// let the cube make (2.4° for a fibre along a face diagonal).
 #[test]
 fn one_element_contracts_along_its_fibre_isochorically() {
     if ccx().is_none() {
@@ -339,6 +340,12 @@ fn the_ggp_experiment_on_the_demo_subject() {
         args.extend(extra);
         let r = atlasmorph(&args);
         assert_eq!(r.status.code(), Some(0), "{}", String::from_utf8_lossy(&r.stderr));
+    }
+    // 98 GGp elements, 49 of them GGP_R (the atlas' labels, not the side of a tilted mid-plane).
+    for (dir, active) in [(&pre, 98), (&post, 49)] {
+        let model: Value =
+            serde_json::from_slice(&std::fs::read(dir.join("fe_model.json")).unwrap()).unwrap();
+        assert_eq!(model["contents"]["active_elements"], active, "{}", dir.display());
     }
     let (a, b) = (simulate_json(&pre), simulate_json(&post));
     eprintln!("GGp experiment: before {a}\nafter {b}");

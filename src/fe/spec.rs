@@ -97,7 +97,8 @@ pub enum Side {
 }
 
 /// A muscle, or one side of it: `NAME` or `NAME:left|right`. `NAME` is an element set of the mesh
-/// (case-insensitive) or a bilateral group: `GGP` is `GGP_L` ∪ `GGP_R`. A side keeps the elements whose
+/// (case-insensitive) or a bilateral group: `GGP` is `GGP_L` ∪ `GGP_R`. A side of a bilateral group is
+/// its `_L` or `_R` set (`GGP:right` = `GGP_R`); a side of any other set keeps the elements whose
 /// centroid lies on that side of the mesh's mid-sagittal plane (the mid-plane of its bounding box along
 /// [`Axes::right`]).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -144,11 +145,26 @@ impl MuscleSelector {
 
     /// The selected cells (0-based, ascending).
     pub fn cells(&self, mesh: &Mesh, axes: &Axes) -> Result<Vec<u32>, FeError> {
-        let sets = self.set_names(mesh)?;
+        let mut sets = self.set_names(mesh)?;
+        // A bilateral group's side is its `_L` / `_R` set, the atlas' own labels.
+        let suffix = match self.side {
+            Some(Side::Left) => "_L",
+            Some(Side::Right) => "_R",
+            None => "",
+        };
+        let sided: Vec<String> = sets
+            .iter()
+            .filter(|n| !suffix.is_empty() && n.to_ascii_uppercase().ends_with(suffix))
+            .cloned()
+            .collect();
+        let by_label = sets.len() > 1 && !sided.is_empty();
+        if by_label {
+            sets = sided;
+        }
         let mut cells: Vec<u32> = sets.iter().flat_map(|s| mesh.element_sets[s].iter().copied()).collect();
         cells.sort_unstable();
         cells.dedup();
-        if let Some(side) = self.side {
+        if let Some(side) = self.side.filter(|_| !by_label) {
             let right = axes.right();
             let (lo, hi) = mesh.points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
                 let v = dot(*p, right);

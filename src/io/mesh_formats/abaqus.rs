@@ -14,7 +14,10 @@
 //! Writing: `*NODE` (labels 1..n, full-precision coordinates), one `*ELEMENT` block per run of cells of
 //! one kind (C3D4, C3D5, C3D6, C3D8), `*NSET` / `*ELSET` for every set (names with characters other than
 //! letters, digits and `_` are double-quoted). Point and cell data and polylines have no place in
-//! the mesh part of an input file and are not written.
+//! the mesh part of an input file and are not written. [`abaqus_text`] with [`AbaqusWriteOptions`]
+//! also writes pyramids as collapsed `C3D8` (for CalculiX, which has no pyramid), another hexahedron
+//! type, and the all-node / all-element sets `NALL` / `EALL`: the mesh part of the FE decks of
+//! [`crate::fe::calculix`].
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fmt::Write as _;
