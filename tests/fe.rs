@@ -315,10 +315,11 @@ fn simulate_json(dir: &Path) -> Value {
 /// The paper's experiment (its Fig. 9, qualitatively) through the two commands, on the demo
 /// subject's tongue (the atlas through the demo's known deformation, the mesh the registration
 /// approximates): GGp contracted by 10 %, before and after a hemiglossectomy that leaves the right
-/// half of the GGp passive. After it, the response is asymmetric: the passive right side moves less.
-/// Measured right/left mean displacement 0.117 / 0.136 mm before (ratio 0.86), 0.093 / 0.150 mm after
-/// (0.62). The paper's smaller frontal displacement after surgery is *not* reproduced here (front
-/// mean forwards 0.220 mm before, 0.284 mm after), so it is not asserted.
+/// half of the GGp (GGP_R) passive. After it, the response is asymmetric — the passive right side
+/// moves less — and the front moves less far forwards. Measured: right/left mean displacement
+/// 0.117 / 0.136 mm before (ratio 0.86), 0.060 / 0.120 mm after (0.50); front mean forwards
+/// 0.221 mm before, 0.201 mm after. The front's vertical motion (−0.005 / −0.004 mm) is not the
+/// paper's "upwards" and is not asserted (see `ggp_activation_of_the_atlas_moves_the_front_forwards`).
 #[test]
 fn the_ggp_experiment_on_the_demo_subject() {
     if ccx().is_none() {
@@ -359,8 +360,9 @@ fn the_ggp_experiment_on_the_demo_subject() {
         rl[0].as_f64().unwrap() / rl[1].as_f64().unwrap()
     };
     assert!(f(&a, 0) > 0.1 && f(&b, 0) > 0.1, "the front moves forwards before and after: {a} {b}");
+    assert!(f(&b, 0) < f(&a, 0), "after surgery the front moves less far forwards: {a} {b}");
     assert!(
-        ratio(&b) < 0.85 * ratio(&a),
+        ratio(&b) < 0.7 * ratio(&a),
         "after: the passive right side moves less, {} vs {}",
         ratio(&b),
         ratio(&a)
