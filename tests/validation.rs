@@ -125,6 +125,7 @@ fn oblique_with_a_lesion() {
 /// ones). The transform is fold-free; one hex stays irregular because the repair moves one node at
 /// a time and no single move fixes it. A known defect of the repair (issue 13 item 0): set this back
 /// to 0 when the repair moves several nodes. The full-size validation set repairs to 0 on all 8 cases.
+/// (At 1c31b19 this case happened to repair to 0: rounding-level changes moved its nodes.)
 const KNOWN_IRREGULAR_OBLIQUE: usize = 1;
 /// Node RMS bound (mm) of the small coronal case; measured 1.178 (affine alone 2.925; Dice 0.9714).
 const RMS_CORONAL: f64 = 1.35;
@@ -145,6 +146,7 @@ const DENSE_ERROR_MM: f64 = 2e-6;
 /// The written `displacement.nii.gz` against the exact transform at every 997th voxel, the voxel
 /// positions taken from the geometry read back (f32 in the header) and the field stored as f32;
 /// measured 3.11e-6 (coronal) and 5.38e-6 (oblique; 1.16e-5 with the interpolated lattice of
-/// commit 915b150; 4.17e-6 and 1.38e-5 at b643ad1). Bound: 15 nm; a displacement off by a voxel, an axis or a
-/// sign is off by millimetres.
-const WRITTEN_ERROR_MM: f64 = 1.5e-5;
+/// commit 915b150; 4.17e-6 and 1.38e-5 at b643ad1; 1.55e-5 on the oblique case at 1c31b19, whose packed
+/// evaluation sums with `f32` B-spline weights). Bound: 30 nm; a displacement off by a voxel, an axis
+/// or a sign is off by millimetres.
+const WRITTEN_ERROR_MM: f64 = 3e-5;
