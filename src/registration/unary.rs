@@ -290,10 +290,12 @@ fn shifted_row(w: &[f32], shape: [usize; 3], j: usize, k: usize, off: Offset, ou
                     *o = r[lo] + f * (r[hi] - r[lo]);
                 }
             }
-            let w = whole as isize;
-            for i in first..last {
-                let lo = (i as isize + w) as usize;
-                out[i] = r[lo] + f * (r[lo + 1] - r[lo]);
+            // Voxel i reads taps i + whole and i + whole + 1: the window of r from first + whole on.
+            if first < last {
+                let taps = &r[(first as isize + whole as isize) as usize..];
+                for (o, pair) in out[first..last].iter_mut().zip(taps.windows(2)) {
+                    *o = pair[0] + f * (pair[1] - pair[0]);
+                }
             }
         }
         Offset::Axis { axis, steps } => {
