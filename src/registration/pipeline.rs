@@ -461,6 +461,9 @@ fn level_cache(t: &Transform, g: &Geometry) -> Vec<[f32; 3]> {
 /// transform before `E`), so the cache never extrapolates.
 fn compose_cache(e: &BSplineFfd, g: &Geometry, disp: &[[f32; 3]], before: &Transform) -> Vec<[f32; 3]> {
     let de = e.dense(g);
+    // Points that leave the grid are many on a whole-image registration (a slab at every face):
+    // the packed evaluation, not the f64 one, for them.
+    let before = super::packed::PackedNonrigid::new(before);
     let to_idx = g.world_to_index_map();
     let [nx, ny, nz] = g.shape;
     let mut out = vec![[0f32; 3]; nx * ny * nz];
@@ -475,7 +478,7 @@ fn compose_cache(e: &BSplineFfd, g: &Geometry, disp: &[[f32; 3]], before: &Trans
                 let old = if inside(q, g.shape) {
                     trilinear3(disp, g.shape, q)
                 } else {
-                    let z = before.apply_nonrigid(y);
+                    let z = before.apply(y);
                     [(z[0] - y[0]) as f32, (z[1] - y[1]) as f32, (z[2] - y[2]) as f32]
                 };
                 s[i + nx * j] = [d[0] + old[0], d[1] + old[1], d[2] + old[2]];
