@@ -18,7 +18,7 @@ use atlasmorph::io::mesh_formats::muscles::{attach_muscles_bytes, parse_muscle_f
 use atlasmorph::io::mesh_formats::vtu::read_vtu;
 use atlasmorph::io::mesh_formats::{read_mesh, ReadOptions};
 use atlasmorph::mesh::morph::{morph, FnMap};
-use atlasmorph::mesh::{Cell, CellKind, Mesh};
+use atlasmorph::mesh::Mesh;
 use serde_json::Value;
 
 /// `ccx`, or `None` (skip) when it is missing outside CI.
@@ -44,37 +44,6 @@ fn tmp(name: &str) -> PathBuf {
 
 fn asset(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
-
-/// A box of `n` hexahedra of `h` mm along each axis; node (i, j, k) is `i + (nx+1)(j + (ny+1)k)`.
-fn box_mesh(n: [usize; 3], h: [f64; 3]) -> Mesh {
-    let id = |i: usize, j: usize, k: usize| (i + (n[0] + 1) * (j + (n[1] + 1) * k)) as u32;
-    let mut m = Mesh::default();
-    for k in 0..=n[2] {
-        for j in 0..=n[1] {
-            for i in 0..=n[0] {
-                m.points.push([i as f64 * h[0], j as f64 * h[1], k as f64 * h[2]]);
-            }
-        }
-    }
-    for k in 0..n[2] {
-        for j in 0..n[1] {
-            for i in 0..n[0] {
-                let c = [
-                    id(i, j, k),
-                    id(i + 1, j, k),
-                    id(i + 1, j + 1, k),
-                    id(i, j + 1, k),
-                    id(i, j, k + 1),
-                    id(i + 1, j, k + 1),
-                    id(i + 1, j + 1, k + 1),
-                    id(i, j + 1, k + 1),
-                ];
-                m.cells.push(Cell::new(CellKind::Hexahedron, &c).unwrap());
-            }
-        }
-    }
-    m
 }
 
 fn solve(name: &str, mesh: &Mesh, muscles: &MuscleFile, spec: &FeSpec) -> (Value, Mesh) {
@@ -103,7 +72,7 @@ fn one_element_contracts_along_its_fibre_isochorically() {
     if ccx().is_none() {
         return;
     }
-    let mut m = box_mesh([1, 1, 1], [10.0; 3]);
+    let mut m = Mesh::hex_box([1, 1, 1], [10.0; 3]);
     m.element_sets.insert("M".into(), vec![0]);
     m.node_sets.insert("a".into(), vec![0]);
     m.node_sets.insert("b".into(), vec![1]);
@@ -154,7 +123,7 @@ fn a_column_under_its_own_weight_sags_as_the_analytic_estimate() {
     if ccx().is_none() {
         return;
     }
-    let mut m = box_mesh([2, 2, 10], [5.0, 5.0, 5.0]);
+    let mut m = Mesh::hex_box([2, 2, 10], [5.0, 5.0, 5.0]);
     let base: Vec<u32> = (0..m.points.len() as u32).filter(|&n| m.points[n as usize][2] == 0.0).collect();
     let top: Vec<usize> = (0..m.points.len()).filter(|&n| m.points[n][2] == 50.0).collect();
     m.node_sets.insert("base".into(), base);

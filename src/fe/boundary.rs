@@ -134,37 +134,10 @@ pub fn ensure_fixed_node_sets(mesh: &mut Mesh, axes: &Axes, p: &BoundaryParams) 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mesh::Cell;
 
     /// A 2×2×2 block of unit hexahedra: 27 nodes, 26 on the boundary.
     fn block() -> Mesh {
-        let id = |i: u32, j: u32, k: u32| i + 3 * j + 9 * k;
-        let mut m = Mesh::default();
-        for k in 0..3 {
-            for j in 0..3 {
-                for i in 0..3 {
-                    m.points.push([i as f64, j as f64, k as f64]);
-                }
-            }
-        }
-        for k in 0..2 {
-            for j in 0..2 {
-                for i in 0..2 {
-                    let n = [
-                        id(i, j, k),
-                        id(i + 1, j, k),
-                        id(i + 1, j + 1, k),
-                        id(i, j + 1, k),
-                        id(i, j, k + 1),
-                        id(i + 1, j, k + 1),
-                        id(i + 1, j + 1, k + 1),
-                        id(i, j + 1, k + 1),
-                    ];
-                    m.cells.push(Cell::new(CellKind::Hexahedron, &n).unwrap());
-                }
-            }
-        }
-        m
+        Mesh::hex_box([2, 2, 2], [1.0; 3])
     }
 
     #[test]

@@ -207,6 +207,38 @@ pub enum MeshError {
 }
 
 impl Mesh {
+    /// A box of `n` hexahedra of `h` mm along each axis, from the origin: node (i, j, k) is
+    /// `i + (nx+1)(j + (ny+1)k)`, cells in VTK hexahedron order, i fastest.
+    pub fn hex_box(n: [usize; 3], h: [f64; 3]) -> Self {
+        let id = |i: usize, j: usize, k: usize| (i + (n[0] + 1) * (j + (n[1] + 1) * k)) as u32;
+        let mut m = Mesh::default();
+        for k in 0..=n[2] {
+            for j in 0..=n[1] {
+                for i in 0..=n[0] {
+                    m.points.push([i as f64 * h[0], j as f64 * h[1], k as f64 * h[2]]);
+                }
+            }
+        }
+        for k in 0..n[2] {
+            for j in 0..n[1] {
+                for i in 0..n[0] {
+                    let c = [
+                        id(i, j, k),
+                        id(i + 1, j, k),
+                        id(i + 1, j + 1, k),
+                        id(i, j + 1, k),
+                        id(i, j, k + 1),
+                        id(i + 1, j, k + 1),
+                        id(i + 1, j + 1, k + 1),
+                        id(i, j + 1, k + 1),
+                    ];
+                    m.cells.push(Cell::new(CellKind::Hexahedron, &c).expect("8 nodes"));
+                }
+            }
+        }
+        m
+    }
+
     /// Check that every index and array length is consistent and every coordinate finite.
     pub fn validate(&self) -> Result<(), MeshError> {
         let n = self.points.len();
