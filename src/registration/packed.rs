@@ -151,6 +151,23 @@ impl PackedNonrigid {
         Self { grids: t.elementary.iter().rev().map(PackedFfd::new).collect() }
     }
 
+    /// `N(x) − x` (mm) at every voxel of `g`, i fastest.
+    pub fn displacement_on(&self, g: &crate::volume::Geometry) -> Vec<[f32; 3]> {
+        use rayon::prelude::*;
+        let [nx, ny, nz] = g.shape;
+        let mut out = vec![[0f32; 3]; nx * ny * nz];
+        out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, slice)| {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let x = g.index_to_world([i as f64, j as f64, k as f64]);
+                    let y = self.apply(x);
+                    slice[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
+                }
+            }
+        });
+        out
+    }
+
     /// `E_1 ∘ … ∘ E_N (p)` (mm).
     #[inline]
     pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {

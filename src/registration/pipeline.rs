@@ -452,8 +452,7 @@ fn level_cache(t: &Transform, g: &Geometry) -> Vec<[f32; 3]> {
     if t.elementary.is_empty() {
         return vec![[0f32; 3]; g.len()];
     }
-    let nonrigid = Transform { affine: Transform::identity().affine, elementary: t.elementary.clone() };
-    DenseTransform::new(&nonrigid, g).displacement
+    super::packed::PackedNonrigid::new(t).displacement_on(g)
 }
 
 /// New cache after appending `E`: `disp'(x) = D_E(x) + disp(x + D_E(x))` (trilinear in `disp`).
