@@ -7,7 +7,6 @@ use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use serde::Serialize;
-use serde_json::json;
 
 use crate::io::mesh_formats::{write_mesh, MeshFormatError};
 use crate::io::nifti::{write_displacement, write_volume, NiftiDtype, NiftiError};
@@ -58,7 +57,13 @@ pub enum JobError {
     Registration(#[from] RegistrationError),
     /// The morphed mesh could not be scored.
     #[error("mesh quality: {0}")]
-    Quality(String),
+    Quality(#[from] crate::mesh::quality::QualityError),
+    /// The morphed mesh could not be repaired.
+    #[error("mesh repair: {0}")]
+    Repair(#[from] crate::mesh::repair::RepairError),
+    /// The warped atlas mask could not be compared with the subject mask.
+    #[error("mask overlap: {0}")]
+    Overlap(#[from] crate::mesh::overlap::OverlapError),
     /// Writing a NIfTI result failed.
     #[error(transparent)]
     Nifti(#[from] NiftiError),
@@ -81,10 +86,10 @@ pub struct JobSummary {
     pub timings: Vec<(String, f64)>,
     /// Per-cycle MRF figures.
     pub cycles: Vec<crate::registration::pipeline::CycleReport>,
-    /// Mean |I − J∘T| on normalised intensities over the subject grid, before and after.
-    pub final_similarity: serde_json::Value,
-    /// `det ∇T` over the subject grid.
-    pub jacobian: serde_json::Value,
+    /// Mean |I − J∘T| over the subject grid, after the registration.
+    pub final_similarity: SimilarityFigures,
+    /// `det ∇T` of the written displacement over the subject grid.
+    pub jacobian: JacobianFigures,
     /// Worst `|T(x_node) − node|` over the morphed mesh nodes (mm).
     pub worst_inversion_residual_mm: f64,
     /// Largest difference between the dense outputs and the exact transform at sampled voxels (mm).
@@ -147,46 +152,20 @@ pub fn run_job(
         .fold(0.0, f64::max);
     timings.push(("morph".into(), t.elapsed().as_secs_f64()));
     let t = Instant::now();
-    let before = summarize(&mesh).map_err(|e| JobError::Quality(e.to_string()))?;
+    let before = summarize(&mesh)?;
     let repair_report = if options.repair && before.irregular > 0 {
-        Some(repair(&mut mesh, &options.repair_params).map_err(|e| JobError::Quality(e.to_string()))?)
+        Some(repair(&mut mesh, &options.repair_params)?)
     } else {
         None
     };
-    crate::mesh::quality::attach_cell_data(&mut mesh).map_err(|e| JobError::Quality(e.to_string()))?;
-    let quality = summarize(&mesh).map_err(|e| JobError::Quality(e.to_string()))?;
+    crate::mesh::quality::attach_cell_data(&mut mesh)?;
+    let quality = summarize(&mesh)?;
     timings.push(("quality_and_repair".into(), t.elapsed().as_secs_f64()));
 
-    // Dense outputs on the subject grid.
+    // Dense outputs on the subject grid, each written and dropped before the next is made (on the
+    // 512×512×72 validation case the field is 226 MB and every warped image 75 MB).
+    let dense = dense_outputs(inputs, &reg, out, &mut timings)?;
     let t = Instant::now();
-    let g = &inputs.subject_image.geometry;
-    let (dense, dense_report) = reg.dense_on(g, 4000);
-    timings.push(("dense_field".into(), t.elapsed().as_secs_f64()));
-    let t = Instant::now();
-    let jac = dense.jacobian_stats();
-    timings.push(("dense_jacobian".into(), t.elapsed().as_secs_f64()));
-    let t = Instant::now();
-    let warped = dense.warp(inputs.atlas_image, Interpolation::Linear);
-    let warped_mask = inputs.atlas_mask.map(|am| dense.warp(am, Interpolation::Nearest));
-    timings.push(("warp".into(), t.elapsed().as_secs_f64()));
-    let t = Instant::now();
-    write_volume(&out.join("warped_atlas.nii.gz"), &warped, NiftiDtype::Float32)?;
-    write_displacement(&out.join("displacement.nii.gz"), g, &dense.displacement)?;
-    let overlap_report = match (warped_mask, inputs.subject_mask) {
-        (Some(wm), sm) => {
-            write_volume(&out.join("warped_atlas_mask.nii.gz"), &wm, NiftiDtype::UInt8)?;
-            match sm {
-                Some(sm) => {
-                    let r = overlap(&wm, sm, MaskRule::Threshold)
-                        .map_err(|e| JobError::Quality(e.to_string()))?;
-                    write_json(&out.join("overlap.json"), &serde_json::to_value(&r).unwrap_or_default())?;
-                    Some(r)
-                }
-                None => None,
-            }
-        }
-        _ => None,
-    };
     write_mesh(&out.join("mesh.vtk"), &mesh)?;
     write_json(&out.join("quality.json"), &serde_json::to_value(&quality).unwrap_or_default())?;
     // The exact transform (affine + every elementary grid): compact, it is large and read by programs.
@@ -195,33 +174,124 @@ pub fn run_job(
     std::fs::write(&t_path, t_json).map_err(|source| JobError::Io { path: t_path.clone(), source })?;
     timings.push(("write".into(), t.elapsed().as_secs_f64()));
 
-    let sim = final_similarity(inputs.subject_image, &warped);
     let summary = JobSummary {
         software_version: env!("CARGO_PKG_VERSION"),
         params: params.clone(),
         timings,
         cycles: reg.cycles.clone(),
-        final_similarity: sim,
-        jacobian: json!({"min": jac.min, "max": jac.max, "non_positive_voxels": jac.non_positive, "voxels": jac.count}),
+        final_similarity: dense.similarity,
+        jacobian: dense.jacobian,
         worst_inversion_residual_mm: worst_residual,
-        dense_field_error_mm: dense_report.error_mm,
-        dense_field: dense_report,
+        dense_field_error_mm: dense.report.error_mm,
+        dense_field: dense.report,
         irregular_before_repair: before.irregular,
         repair: repair_report,
         quality,
-        overlap: overlap_report,
+        overlap: dense.overlap,
     };
     write_json(&out.join("registration.json"), &serde_json::to_value(&summary).unwrap_or_default())?;
     Ok((summary, mesh, reg.transform))
 }
 
-fn final_similarity(subject: &Volume, warped: &Volume) -> serde_json::Value {
-    let s = subject.as_slice();
-    let w = warped.as_slice();
-    let (lo, hi, _) = subject.stats();
-    let scale = if hi > lo { 1.0 / (hi - lo) as f64 } else { 1.0 };
-    let mad: f64 = s.iter().zip(w).map(|(a, b)| ((a - b) as f64).abs()).sum::<f64>() / s.len().max(1) as f64;
-    json!({"mean_abs_difference": mad, "mean_abs_difference_over_subject_range": mad * scale})
+/// What the dense outputs report.
+struct DenseOutputs {
+    report: crate::registration::dense::DenseReport,
+    jacobian: JacobianFigures,
+    similarity: SimilarityFigures,
+    overlap: Option<OverlapReport>,
+}
+
+/// `T` on the subject grid: writes `displacement.nii.gz`, `warped_atlas.nii.gz` and, with an atlas
+/// mask, `warped_atlas_mask.nii.gz` (and `overlap.json` with a subject mask). Holds the field and
+/// one warped image at a time.
+fn dense_outputs(
+    inputs: &JobInputs,
+    reg: &crate::registration::pipeline::Registration,
+    out: &Path,
+    timings: &mut Vec<(String, f64)>,
+) -> Result<DenseOutputs, JobError> {
+    let g = &inputs.subject_image.geometry;
+    let t = Instant::now();
+    let (dense, report) = reg.dense_on(g, DENSE_FIELD_CHECKS);
+    timings.push(("dense_field".into(), t.elapsed().as_secs_f64()));
+    let t = Instant::now();
+    let jacobian = JacobianFigures::from(dense.jacobian_stats());
+    timings.push(("dense_jacobian".into(), t.elapsed().as_secs_f64()));
+    let (mut warp_s, mut write_s) = (0.0, 0.0);
+    let timed = |slot: &mut f64, t: Instant| *slot += t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    write_displacement(&out.join("displacement.nii.gz"), g, &dense.displacement)?;
+    timed(&mut write_s, t);
+    let t = Instant::now();
+    let warped = dense.warp(inputs.atlas_image, Interpolation::Linear);
+    timed(&mut warp_s, t);
+    let similarity = SimilarityFigures::between(inputs.subject_image, &warped);
+    let t = Instant::now();
+    write_volume(&out.join("warped_atlas.nii.gz"), &warped, NiftiDtype::Float32)?;
+    timed(&mut write_s, t);
+    drop(warped);
+
+    let mut overlap_report = None;
+    if let Some(am) = inputs.atlas_mask {
+        let t = Instant::now();
+        let wm = dense.warp(am, Interpolation::Nearest);
+        timed(&mut warp_s, t);
+        let t = Instant::now();
+        write_volume(&out.join("warped_atlas_mask.nii.gz"), &wm, NiftiDtype::UInt8)?;
+        if let Some(sm) = inputs.subject_mask {
+            let r = overlap(&wm, sm, MaskRule::Threshold)?;
+            write_json(&out.join("overlap.json"), &serde_json::to_value(&r).unwrap_or_default())?;
+            overlap_report = Some(r);
+        }
+        timed(&mut write_s, t);
+    }
+    timings.push(("warp".into(), warp_s));
+    timings.push(("write_dense".into(), write_s));
+    Ok(DenseOutputs { report, jacobian, similarity, overlap: overlap_report })
+}
+
+/// Voxels spread over the subject grid at which the dense field is checked against the exact
+/// transform (`dense_field_error_mm`).
+const DENSE_FIELD_CHECKS: usize = 4000;
+
+/// `det ∇T` of the written displacement over the subject grid (`registration.json`'s `jacobian`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct JacobianFigures {
+    /// Smallest and largest determinant.
+    pub min: f64,
+    pub max: f64,
+    /// Voxels with a determinant ≤ 0 (folds; 0 for every transform this project makes).
+    pub non_positive_voxels: usize,
+    /// Voxels examined.
+    pub voxels: usize,
+}
+
+impl From<crate::registration::transform::JacobianStats> for JacobianFigures {
+    fn from(j: crate::registration::transform::JacobianStats) -> Self {
+        Self { min: j.min, max: j.max, non_positive_voxels: j.non_positive, voxels: j.count }
+    }
+}
+
+/// How closely the warped atlas matches the subject (`registration.json`'s `final_similarity`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SimilarityFigures {
+    /// Mean |I − J∘T| over the subject grid, in the images' own intensities.
+    pub mean_abs_difference: f64,
+    /// The same over the subject's intensity range.
+    pub mean_abs_difference_over_subject_range: f64,
+}
+
+impl SimilarityFigures {
+    fn between(subject: &Volume, warped: &Volume) -> Self {
+        let s = subject.as_slice();
+        let w = warped.as_slice();
+        let (lo, hi, _) = subject.stats();
+        let scale = if hi > lo { 1.0 / (hi - lo) as f64 } else { 1.0 };
+        let mad: f64 =
+            s.iter().zip(w).map(|(a, b)| ((a - b) as f64).abs()).sum::<f64>() / s.len().max(1) as f64;
+        Self { mean_abs_difference: mad, mean_abs_difference_over_subject_range: mad * scale }
+    }
 }
 
 fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), JobError> {

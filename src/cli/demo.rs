@@ -115,8 +115,8 @@ pub fn run(args: DemoArgs) -> Result<(), CliError> {
             o.dice, o.overlap, o.hausdorff_mm.map_or("-".into(), |v| format!("{v:.2}")), o.mean_surface_mm.map_or("-".into(), |v| format!("{v:.3}")));
     }
     println!("det ∇T on the subject grid: min {:.3}, max {:.3}, voxels ≤ 0: {}; worst inversion residual {:.1e} mm",
-        summary.jacobian["min"].as_f64().unwrap_or(f64::NAN), summary.jacobian["max"].as_f64().unwrap_or(f64::NAN),
-        summary.jacobian["non_positive_voxels"], summary.worst_inversion_residual_mm);
+        summary.jacobian.min, summary.jacobian.max,
+        summary.jacobian.non_positive_voxels, summary.worst_inversion_residual_mm);
     match &summary.repair {
         Some(r) => println!(
             "repair: {} irregular before, {} after; {} nodes moved (max {:.3} mm, mean {:.3} mm)",

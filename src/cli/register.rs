@@ -100,7 +100,7 @@ pub fn run(args: RegisterArgs) -> Result<(), CliError> {
     let total: f64 = summary.timings.iter().map(|(_, s)| s).sum();
     eprintln!(
         "done in {total:.2} s: det ∇T min {}, irregular before repair {}, after {}; results in {}",
-        summary.jacobian["min"],
+        summary.jacobian.min,
         summary.irregular_before_repair,
         summary.quality.irregular,
         args.out.display()

@@ -19,7 +19,7 @@
 use std::path::Path;
 
 use super::header::NiftiDtype;
-use super::write::{encode_values, header_bytes, write_file, HeaderSpec};
+use super::write::{header_bytes, write_file, HeaderSpec, NiiStream};
 use super::NiftiError;
 use crate::volume::Geometry;
 
@@ -34,12 +34,17 @@ pub const INTENT_VECTOR: i32 = 1007;
 /// order, one `[dx, dy, dz]` per voxel. Stored as float32, intent 1007, LPS components; gzip when
 /// `path` ends in `.gz`.
 pub fn write_displacement(path: &Path, geometry: &Geometry, field: &[[f32; 3]]) -> Result<(), NiftiError> {
-    let bytes = displacement_to_nii_bytes(geometry, field)?;
-    write_file(path, &bytes)
+    write_file(path, &displacement_stream(geometry, field)?)
 }
 
 /// The bytes of an uncompressed `.nii` holding a displacement field (see [`write_displacement`]).
 pub fn displacement_to_nii_bytes(geometry: &Geometry, field: &[[f32; 3]]) -> Result<Vec<u8>, NiftiError> {
+    Ok(displacement_stream(geometry, field)?.to_vec())
+}
+
+/// The file of [`write_displacement`], encoded on demand: element `c·n + v` is component `c` of voxel
+/// `v` (three whole component volumes one after the other).
+fn displacement_stream<'a>(geometry: &Geometry, field: &'a [[f32; 3]]) -> Result<NiiStream<'a>, NiftiError> {
     let n = geometry.len();
     if field.len() != n {
         return Err(NiftiError::FieldSize { shape: geometry.shape, want: n, got: field.len() });
@@ -50,15 +55,19 @@ pub fn displacement_to_nii_bytes(geometry: &Geometry, field: &[[f32; 3]]) -> Res
         dtype: NiftiDtype::Float32,
         intent_code: INTENT_VECTOR as i16,
     };
-    let mut out = header_bytes(geometry, &spec)?;
-    out.reserve(3 * n * 4);
-    let mut component = Vec::with_capacity(n);
-    for c in 0..3 {
-        component.clear();
-        component.extend(field.iter().map(|v| v[c]));
-        encode_values(&component, NiftiDtype::Float32, &mut out);
-    }
-    Ok(out)
+    let encode = move |r: std::ops::Range<usize>, out: &mut Vec<u8>| {
+        out.reserve(4 * r.len());
+        for e in r {
+            let v = if n == 0 { 0.0 } else { field[e % n][e / n] };
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    };
+    Ok(NiiStream {
+        header: header_bytes(geometry, &spec)?,
+        element_bytes: 4,
+        elements: 3 * n,
+        encode: Box::new(encode),
+    })
 }
 
 /// Read a displacement field: a NIfTI vector image with 3 components in the 5th dimension

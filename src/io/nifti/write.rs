@@ -9,6 +9,7 @@
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use flate2::write::GzEncoder;
@@ -51,36 +52,95 @@ pub(crate) struct HeaderSpec {
 /// The file is gzip-compressed when `path` ends in `.gz` (e.g. `out.nii.gz`), plain otherwise;
 /// it is written to a temporary name next to `path` and renamed, so a reader never sees half a file.
 pub fn write_volume(path: &Path, volume: &Volume, dtype: NiftiDtype) -> Result<(), NiftiError> {
-    let bytes = volume_to_nii_bytes(volume, dtype)?;
-    write_file(path, &bytes)
+    write_file(path, &volume_stream(volume, dtype)?)
 }
 
 /// The bytes of an uncompressed `.nii` holding one volume (see [`write_volume`]).
 pub fn volume_to_nii_bytes(volume: &Volume, dtype: NiftiDtype) -> Result<Vec<u8>, NiftiError> {
+    Ok(volume_stream(volume, dtype)?.to_vec())
+}
+
+fn volume_stream(volume: &Volume, dtype: NiftiDtype) -> Result<NiiStream<'_>, NiftiError> {
     let g = &volume.geometry;
     let [nx, ny, nz] = g.shape;
     let spec = HeaderSpec { dim: [3, nx as i64, ny as i64, nz as i64, 1, 1, 1, 1], dtype, intent_code: 0 };
-    let mut out = header_bytes(g, &spec)?;
-    out.reserve(g.len() * dtype.size());
-    encode_values(volume.as_slice(), dtype, &mut out);
-    Ok(out)
+    let values = volume.as_slice();
+    Ok(NiiStream {
+        header: header_bytes(g, &spec)?,
+        element_bytes: dtype.size(),
+        elements: values.len(),
+        encode: Box::new(move |r, out| encode_values(&values[r], dtype, out)),
+    })
 }
 
-/// Write `bytes` to `path` (gzip when the name ends in `.gz`) via a temporary file and a rename.
-pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), NiftiError> {
+/// Encodes a range of a file's payload elements, appending their bytes.
+type EncodeElements<'a> = Box<dyn Fn(Range<usize>, &mut Vec<u8>) + Sync + 'a>;
+
+/// A NIfTI file as a header and a payload encoded on demand, a range of elements at a time: writing
+/// an image never holds a second, encoded copy of it (the 512×512×72 validation subject's
+/// displacement field is 226 MB as floats).
+pub(crate) struct NiiStream<'a> {
+    /// Header and extension bytes (`vox_offset` of them).
+    pub header: Vec<u8>,
+    /// Bytes per payload element.
+    pub element_bytes: usize,
+    /// Payload elements.
+    pub elements: usize,
+    /// Appends the encoding of payload elements `range`.
+    pub encode: EncodeElements<'a>,
+}
+
+impl NiiStream<'_> {
+    fn len(&self) -> usize {
+        self.header.len() + self.element_bytes * self.elements
+    }
+
+    /// Appends the file's bytes `range` to `out`.
+    fn fill(&self, range: Range<usize>, out: &mut Vec<u8>) {
+        let h = self.header.len();
+        if range.start < h {
+            out.extend_from_slice(&self.header[range.start..range.end.min(h)]);
+        }
+        let (p0, p1) = (range.start.max(h) - h, range.end.max(h) - h);
+        if p1 <= p0 {
+            return;
+        }
+        let e = self.element_bytes;
+        let (e0, e1) = (p0 / e, p1.div_ceil(e));
+        if p0 % e == 0 && p1 % e == 0 {
+            (self.encode)(e0..e1, out);
+        } else {
+            let mut whole = Vec::with_capacity((e1 - e0) * e);
+            (self.encode)(e0..e1, &mut whole);
+            out.extend_from_slice(&whole[p0 - e0 * e..p1 - e0 * e]);
+        }
+    }
+
+    /// The whole file's bytes.
+    pub(crate) fn to_vec(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.len());
+        self.fill(0..self.len(), &mut out);
+        out
+    }
+}
+
+/// Write `file` to `path` (gzip when the name ends in `.gz`) via a temporary file and a rename.
+pub(crate) fn write_file(path: &Path, file: &NiiStream) -> Result<(), NiftiError> {
     let io = |e| NiftiError::File { path: path.to_path_buf(), error: Box::new(NiftiError::Io(e)) };
     let tmp = temp_name(path);
     let result = (|| {
-        let file = BufWriter::new(File::create(&tmp)?);
+        let mut out = BufWriter::new(File::create(&tmp)?);
         if path.to_string_lossy().to_ascii_lowercase().ends_with(".gz") {
-            let mut file = file;
-            write_gzip_members(&mut file, bytes)?;
-            file.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+            write_gzip_members(&mut out, file)?;
         } else {
-            let mut file = file;
-            file.write_all(bytes)?;
-            file.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+            let mut chunk = Vec::with_capacity(GZIP_MEMBER_BYTES);
+            for start in (0..file.len()).step_by(GZIP_MEMBER_BYTES) {
+                chunk.clear();
+                file.fill(start..(start + GZIP_MEMBER_BYTES).min(file.len()), &mut chunk);
+                out.write_all(&chunk)?;
+            }
         }
+        out.into_inner().map_err(|e| e.into_error())?.sync_all()?;
         std::fs::rename(&tmp, path)
     })();
     if result.is_err() {
@@ -89,25 +149,29 @@ pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), NiftiError> {
     result.map_err(io)
 }
 
-/// Bytes per gzip member of [`write_gzip_members`].
+/// Bytes per gzip member of [`write_gzip_members`] (and per write of an uncompressed file).
 const GZIP_MEMBER_BYTES: usize = 4 << 20;
 
-/// `bytes` as a multi-member gzip stream (RFC 1952 §2.2: members concatenated), the members
-/// compressed in parallel, a batch of two per thread at a time (so at most that many compressed
-/// members are held). Every gzip reader (zlib's `gzread`, Python's `gzip`, nibabel, ITK) reads the
-/// concatenation as one stream, and so does ours (`MultiGzDecoder`).
-fn write_gzip_members(out: &mut impl Write, bytes: &[u8]) -> std::io::Result<()> {
+/// `file` as a multi-member gzip stream (RFC 1952 §2.2: members concatenated), the members
+/// encoded and compressed in parallel, a batch of two per thread at a time (so at most that many
+/// members, encoded and compressed, are held). Every gzip reader (zlib's `gzread`, Python's `gzip`,
+/// nibabel, ITK) reads the concatenation as one stream, and so does ours (`MultiGzDecoder`).
+fn write_gzip_members(out: &mut impl Write, file: &NiiStream) -> std::io::Result<()> {
     use rayon::prelude::*;
-    let chunks: Vec<&[u8]> = bytes.chunks(GZIP_MEMBER_BYTES).collect();
-    let member = |c: &[u8], level: Compression| {
-        let mut enc = GzEncoder::new(Vec::with_capacity(c.len() / 2), level);
-        enc.write_all(c)?;
+    let len = file.len();
+    let ranges: Vec<Range<usize>> =
+        (0..len).step_by(GZIP_MEMBER_BYTES).map(|s| s..(s + GZIP_MEMBER_BYTES).min(len)).collect();
+    let member = |r: &Range<usize>, level: Compression| {
+        let mut bytes = Vec::with_capacity(r.len());
+        file.fill(r.clone(), &mut bytes);
+        let mut enc = GzEncoder::new(Vec::with_capacity(r.len() / 2), level);
+        enc.write_all(&bytes)?;
         enc.finish()
     };
     // The first member decides whether the data compresses at all.
     let mut level = Compression::new(GZIP_LEVEL);
-    let mut rest = &chunks[..];
-    if let Some((first, others)) = chunks.split_first() {
+    let mut rest = &ranges[..];
+    if let Some((first, others)) = ranges.split_first() {
         let mut m = member(first, level)?;
         if (m.len() as f64) > (1.0 - GZIP_MIN_SAVING) * first.len() as f64 {
             level = Compression::none();
@@ -118,12 +182,12 @@ fn write_gzip_members(out: &mut impl Write, bytes: &[u8]) -> std::io::Result<()>
     }
     let batch = 2 * rayon::current_num_threads().max(1);
     for group in rest.chunks(batch) {
-        let members: Vec<std::io::Result<Vec<u8>>> = group.par_iter().map(|c| member(c, level)).collect();
+        let members: Vec<std::io::Result<Vec<u8>>> = group.par_iter().map(|r| member(r, level)).collect();
         for m in members {
             out.write_all(&m?)?;
         }
     }
-    if bytes.is_empty() {
+    if len == 0 {
         out.write_all(&GzEncoder::new(Vec::new(), Compression::new(GZIP_LEVEL)).finish()?)?;
     }
     Ok(())
@@ -271,6 +335,41 @@ mod tests {
     use super::super::header::quaternion_to_rotation;
     use super::*;
 
+    /// `bytes` as a stream with no header, one byte per element.
+    fn raw(bytes: &[u8]) -> NiiStream<'_> {
+        NiiStream {
+            header: Vec::new(),
+            element_bytes: 1,
+            elements: bytes.len(),
+            encode: Box::new(move |r, out| out.extend_from_slice(&bytes[r])),
+        }
+    }
+
+    #[test]
+    fn any_byte_range_of_a_stream_is_the_same_range_of_the_whole_file() {
+        // A 10-byte header and 4-byte elements: ranges that start and end inside the header, inside
+        // an element, and across both.
+        let values: Vec<f32> = (0..50).map(|v| v as f32 * 1.5 - 7.0).collect();
+        let values = &values;
+        let file = NiiStream {
+            header: (100..110).collect(),
+            element_bytes: 4,
+            elements: values.len(),
+            encode: Box::new(move |r, out| encode_values(&values[r], NiftiDtype::Float32, out)),
+        };
+        let whole = file.to_vec();
+        let mut expected = file.header.clone();
+        values.iter().for_each(|v| expected.extend_from_slice(&v.to_le_bytes()));
+        assert_eq!(whole, expected);
+        for (a, b) in
+            [(0, 3), (3, 10), (7, 13), (10, 14), (11, 17), (13, 210), (0, 210), (209, 210), (50, 50)]
+        {
+            let mut part = vec![0xAB];
+            file.fill(a..b, &mut part);
+            assert_eq!(&part[1..], &whole[a..b], "{a}..{b}");
+        }
+    }
+
     #[test]
     fn parallel_gzip_members_read_back_as_one_stream() {
         use std::io::Read;
@@ -279,13 +378,13 @@ mod tests {
             (0..GZIP_MEMBER_BYTES * 5 / 2).map(|i| (i % 251) as u8 ^ (i >> 13) as u8).collect();
         for input in [&bytes[..], &[][..]] {
             let mut gz = Vec::new();
-            write_gzip_members(&mut gz, input).unwrap();
+            write_gzip_members(&mut gz, &raw(input)).unwrap();
             let mut back = Vec::new();
             flate2::read::MultiGzDecoder::new(&gz[..]).read_to_end(&mut back).unwrap();
             assert_eq!(back, input);
         }
         let mut gz = Vec::new();
-        write_gzip_members(&mut gz, &bytes).unwrap();
+        write_gzip_members(&mut gz, &raw(&bytes)).unwrap();
         // Three members: the gzip magic at the start of each.
         let starts = gz.windows(3).filter(|w| w == &[0x1f, 0x8b, 0x08]).count();
         assert!(starts >= 3, "{starts} members");
@@ -305,7 +404,7 @@ mod tests {
             })
             .collect();
         let mut gz = Vec::new();
-        write_gzip_members(&mut gz, &bytes).unwrap();
+        write_gzip_members(&mut gz, &raw(&bytes)).unwrap();
         let mut back = Vec::new();
         flate2::read::MultiGzDecoder::new(&gz[..]).read_to_end(&mut back).unwrap();
         assert_eq!(back, bytes);

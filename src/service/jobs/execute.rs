@@ -226,7 +226,9 @@ fn compute(
             JobError::Registration(RegistrationError::Cancelled) => Finish::Cancelled,
             JobError::Registration(RegistrationError::Params(m)) => fail(JobFailureCode::InvalidParams, &m),
             JobError::Registration(e) => fail(JobFailureCode::RegistrationFailed, &e),
-            JobError::Quality(m) => fail(JobFailureCode::MeshQualityFailed, &m),
+            e @ (JobError::Quality(_) | JobError::Repair(_) | JobError::Overlap(_)) => {
+                fail(JobFailureCode::MeshQualityFailed, &e)
+            }
             other => fail(JobFailureCode::WriteFailed, &other),
         })?;
     progress.send_replace(Progress { stage: "storing".into(), level: 0, cycle: 0, fraction: 0.95 });
