@@ -73,7 +73,7 @@ fn run(name: &str, factor: usize) -> Outcome {
         max: d.iter().copied().fold(0.0, f64::max),
         affine_rms: (da.iter().map(|v| v * v).sum::<f64>() / da.len() as f64).sqrt(),
         dense_error: summary.dense_field_error_mm,
-        non_positive: summary.jacobian["non_positive_voxels"].as_u64().unwrap() as usize,
+        non_positive: summary.jacobian.non_positive_voxels,
         irregular_after: summary.quality.irregular,
         dice: summary.overlap.map_or(0.0, |o| o.dice),
         written_error,
@@ -139,10 +139,11 @@ const DICE_OBLIQUE: f64 = 0.974;
 /// `dense_field_error_mm` bound (the dense outputs against the exact transform at 4000 voxels);
 /// measured 9.53e-7 in both cases (9.54e-7 after commit 915b150's decaying region grids): the f32
 /// rounding of the stored field (half an f32 ulp is 9.5e-7 mm for displacements of 16–32 mm); with
-/// the f32 sums of `registration::packed` (b643ad1) 1.29e-6 (coronal) and 1.41e-6 (oblique). The
-/// bound, 2e-6, fails an interpolation error of 2 nm, where the job accepts up to
-/// `DENSE_TOLERANCE_MM` = 5 µm.
-const DENSE_ERROR_MM: f64 = 2e-6;
+/// the f32 sums of `registration::packed` (b643ad1) 1.29e-6 (coronal) and 1.41e-6 (oblique); with
+/// its AVX2 sums (fused multiply-adds, two accumulators) 2.77e-6 (oblique), three f32 ulps of a
+/// 16–32 mm displacement. The bound, 4e-6, fails an interpolation error of 4 nm, where the job
+/// accepts up to `DENSE_TOLERANCE_MM` = 5 µm.
+const DENSE_ERROR_MM: f64 = 4e-6;
 /// The written `displacement.nii.gz` against the exact transform at every 997th voxel, the voxel
 /// positions taken from the geometry read back (f32 in the header) and the field stored as f32;
 /// measured 3.11e-6 (coronal) and 5.38e-6 (oblique; 1.16e-5 with the interpolated lattice of

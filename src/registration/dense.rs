@@ -129,14 +129,6 @@ fn lattice_stride(t: &Transform, g: &Geometry, fraction: f64) -> [usize; 3] {
     [0, 1, 2].map(|a| ((fraction * finest / g.spacing[a]).floor() as usize).max(1))
 }
 
-/// The exact `T(x) − x` (mm) at voxel `(i, j, k)`.
-#[inline]
-fn exact_at(t: &Transform, packed: &PackedNonrigid, g: &Geometry, i: usize, j: usize, k: usize) -> [f32; 3] {
-    let x = g.index_to_world([i as f64, j as f64, k as f64]);
-    let y = t.apply_affine(packed.apply(x));
-    [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32]
-}
-
 /// Every lattice cell (the voxels between lattice nodes, `m` per axis; index `ci + cx·(cj + cy·ck)`)
 /// whose error estimate lies in `(above, up_to]` is evaluated exactly at every voxel. Returns how
 /// many.
@@ -162,6 +154,7 @@ fn exact_where_needed(
         .map(|(ck, slab)| {
             let (k0, k1) = (ck * m[2], ((ck + 1) * m[2]).min(nz));
             let mut exact_cells = 0;
+            let mut row = vec![[0f64; 3]; m[0]];
             for cj in 0..cy {
                 let chosen = |ci: &usize| {
                     let e = estimates[ci + cx * (cj + cy * ck)] as f64;
@@ -169,10 +162,16 @@ fn exact_where_needed(
                 };
                 for ci in (0..cx).filter(chosen) {
                     exact_cells += 1;
+                    let (i0, i1) = (ci * m[0], ((ci + 1) * m[0]).min(nx));
                     for k in k0..k1 {
                         for j in cj * m[1]..((cj + 1) * m[1]).min(ny) {
-                            for i in ci * m[0]..((ci + 1) * m[0]).min(nx) {
-                                slab[i + nx * (j + ny * (k - k0))] = exact_at(t, packed, &g, i, j, k);
+                            let row = &mut row[..i1 - i0];
+                            packed.apply_row(&g, j, k, i0, row);
+                            for (n, y) in row.iter().enumerate() {
+                                let x = g.index_to_world([(i0 + n) as f64, j as f64, k as f64]);
+                                let y = t.apply_affine(*y);
+                                slab[i0 + n + nx * (j + ny * (k - k0))] =
+                                    [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
                             }
                         }
                     }
@@ -239,11 +238,14 @@ fn interpolated(
     // Exact non-rigid displacement at the lattice nodes.
     let mut lattice = vec![[0f64; 3]; lx * ly * lz];
     lattice.par_chunks_mut(lx * ly).enumerate().for_each(|(c, s)| {
-        for b in 0..ly {
-            for a in 0..lx {
-                let x = g.index_to_world([ax[0].voxel(a), ax[1].voxel(b), ax[2].voxel(c)]);
-                let y = packed.apply(x);
-                s[a + lx * b] = [y[0] - x[0], y[1] - x[1], y[2] - x[2]];
+        let node = |a: usize, b: usize| g.index_to_world([ax[0].voxel(a), ax[1].voxel(b), ax[2].voxel(c)]);
+        let mut row = vec![[0f64; 3]; lx];
+        for (b, s) in s.chunks_mut(lx).enumerate() {
+            row.iter_mut().enumerate().for_each(|(a, p)| *p = node(a, b));
+            packed.apply_many(&mut row);
+            for (a, (o, y)) in s.iter_mut().zip(&row).enumerate() {
+                let x = node(a, b);
+                *o = [y[0] - x[0], y[1] - x[1], y[2] - x[2]];
             }
         }
     });

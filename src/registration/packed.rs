@@ -8,7 +8,7 @@
 //! displacement, micrometres below a millimetre of motion) is far below the dense outputs'
 //! tolerance ([`super::dense::DENSE_TOLERANCE_MM`]) and the `f32` they are written in.
 
-use super::ffd::{BSplineFfd, ControlGrid};
+use super::ffd::{BSplineFfd, Beyond, ControlGrid};
 use super::transform::Transform;
 
 /// One elementary transform, packed.
@@ -23,6 +23,8 @@ struct PackedFfd {
     tiles: [f64; 3],
     /// Linear-index steps along j and k.
     steps: [usize; 2],
+    /// Whether the CPU runs the AVX2 + FMA sums ([`avx2::taps`]).
+    avx2: bool,
 }
 
 impl PackedFfd {
@@ -36,11 +38,17 @@ impl PackedFfd {
             e.coefficients.iter().map(|c| [c[0] as f32, c[1] as f32, c[2] as f32, 0.0]).collect();
         let tiles = [0, 1, 2].map(|a| (g.dims[a] - 3) as f64);
         let steps = [g.dims[0], g.dims[0] * g.dims[1]];
-        Self { grid: g.clone(), to_grid, offset, coefficients, tiles, steps }
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
+        Self { grid: g.clone(), to_grid, offset, coefficients, tiles, steps, avx2 }
     }
 
-    #[inline]
-    fn displacement(&self, p: [f64; 3]) -> [f64; 3] {
+    /// `D(p)`; with `SIMD` the sums inside the support run in [`avx2::taps`] (callers: only from
+    /// code compiled for AVX2 + FMA on a CPU that has them, i.e. [`avx2::apply_grid`]).
+    #[inline(always)]
+    fn displacement<const SIMD: bool>(&self, p: [f64; 3]) -> [f64; 3] {
         let (m, o) = (&self.to_grid, &self.offset);
         let u = [
             m[0][0] * p[0] + m[0][1] * p[1] + m[0][2] * p[2] + o[0],
@@ -55,22 +63,70 @@ impl PackedFfd {
             && u[2] >= 1.0
             && u[2] < t[2] + 1.0;
         if inside {
-            self.inside(u)
+            self.inside::<SIMD>(u)
+        } else if self.grid.beyond == Beyond::Extend {
+            self.extended(u)
         } else {
             self.beyond(u)
         }
     }
 
+    /// Beyond the support of an extended grid: every control index clamped to the grid. Taps that
+    /// clamp to the same control point are merged, so a point beyond the support along an axis
+    /// (two spacings or more) has one tap there: beyond along all three axes, one coefficient.
+    #[inline]
+    fn extended(&self, u: [f64; 3]) -> [f64; 3] {
+        let axis = |a: usize| -> ([usize; 4], [f32; 4], usize) {
+            let n = self.grid.dims[a] as isize;
+            // A coordinate far outside (or not finite) behaves as the nearest face's.
+            let v = if u[a].is_finite() { u[a].clamp(-2.0, n as f64 + 1.0) } else { 0.0 };
+            let f = v.floor();
+            let w = bspline_weights_f32((v - f) as f32);
+            let (mut idx, mut wt, mut len) = ([0usize; 4], [0f32; 4], 0usize);
+            for (q, wq) in w.iter().enumerate() {
+                let i = (f as isize - 1 + q as isize).clamp(0, n - 1) as usize;
+                if len > 0 && idx[len - 1] == i {
+                    wt[len - 1] += wq;
+                } else {
+                    idx[len] = i;
+                    wt[len] = *wq;
+                    len += 1;
+                }
+            }
+            (idx, wt, len)
+        };
+        let ((ix, wx, nx), (iy, wy, ny), (iz, wz, nz)) = (axis(0), axis(1), axis(2));
+        let mut acc = [0f32; 4];
+        for c in 0..nz {
+            for b in 0..ny {
+                let row = iy[b] * self.steps[0] + iz[c] * self.steps[1];
+                let w = wz[c] * wy[b];
+                for a in 0..nx {
+                    lanes_add(&mut acc, w * wx[a], &self.coefficients[row + ix[a]]);
+                }
+            }
+        }
+        [acc[0] as f64, acc[1] as f64, acc[2] as f64]
+    }
+
     /// Inside the support: the plain B-spline, the weights in `f32`, one bounds check per row of
     /// four control points.
-    #[inline]
-    fn inside(&self, u: [f64; 3]) -> [f64; 3] {
+    #[inline(always)]
+    fn inside<const SIMD: bool>(&self, u: [f64; 3]) -> [f64; 3] {
         // The casts truncate, the floor of these positive coordinates.
         let (i, j, k) = (u[0] as usize, u[1] as usize, u[2] as usize);
         let wx = bspline_weights_f32((u[0] - i as f64) as f32);
         let wy = bspline_weights_f32((u[1] - j as f64) as f32);
         let wz = bspline_weights_f32((u[2] - k as f64) as f32);
         let base = (i - 1) + self.steps[0] * (j - 1) + self.steps[1] * (k - 1);
+        #[cfg(target_arch = "x86_64")]
+        if SIMD && base + 3 * (self.steps[0] + self.steps[1]) + 4 <= self.coefficients.len() {
+            // SAFETY: `SIMD` is only set by `avx2::apply_grid`, which runs on a CPU with AVX2 and
+            // FMA; the 4×4 rows of four control points at `base` lie in `coefficients` (checked
+            // just above).
+            let acc = unsafe { avx2::taps(&self.coefficients, base, self.steps, wx, wy, wz) };
+            return [acc[0] as f64, acc[1] as f64, acc[2] as f64];
+        }
         let mut acc = [0f32; 4];
         for (c, wzc) in wz.iter().enumerate() {
             for (b, wyb) in wy.iter().enumerate() {
@@ -117,6 +173,68 @@ impl PackedFfd {
     }
 }
 
+/// `p ← p + D_e(p)` for every point.
+#[inline(always)]
+fn apply_grid<const SIMD: bool>(e: &PackedFfd, points: &mut [[f64; 3]]) {
+    for p in points.iter_mut() {
+        let d = e.displacement::<SIMD>(*p);
+        *p = [p[0] + d[0], p[1] + d[1], p[2] + d[2]];
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    /// [`super::apply_grid`] compiled for AVX2 + FMA, the sums in [`taps`] inlined.
+    ///
+    /// # Safety
+    /// The CPU supports AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn apply_grid(e: &super::PackedFfd, points: &mut [[f64; 3]]) {
+        super::apply_grid::<true>(e, points)
+    }
+
+    /// The sum of [`super::PackedFfd::inside`] with AVX2 + FMA: each row of four control points
+    /// (16 `f32`) is two 8-lane vectors, taps 0–1 and 2–3, so a row costs two loads, a multiply and
+    /// three fused multiply-adds; the two halves are added at the end. Two accumulators, alternating
+    /// by row, shorten the chain of dependent additions.
+    ///
+    /// # Safety
+    /// The CPU supports AVX2 and FMA, and `base + 3·(steps[0] + steps[1]) + 4 ≤ c.len()`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn taps(
+        c: &[[f32; 4]],
+        base: usize,
+        steps: [usize; 2],
+        wx: [f32; 4],
+        wy: [f32; 4],
+        wz: [f32; 4],
+    ) -> [f32; 4] {
+        let w01 = _mm256_setr_ps(wx[0], wx[0], wx[0], wx[0], wx[1], wx[1], wx[1], wx[1]);
+        let w23 = _mm256_setr_ps(wx[2], wx[2], wx[2], wx[2], wx[3], wx[3], wx[3], wx[3]);
+        let p = c.as_ptr() as *const f32;
+        let mut acc = [_mm256_setzero_ps(); 2];
+        for (zc, wzc) in wz.iter().enumerate() {
+            for (b, wyb) in wy.iter().enumerate() {
+                let row = base + b * steps[0] + zc * steps[1];
+                // SAFETY: row + 4 ≤ c.len() (the caller's bound), and a row of four `[f32; 4]` is 16
+                // contiguous `f32`.
+                let (r01, r23) =
+                    unsafe { (_mm256_loadu_ps(p.add(4 * row)), _mm256_loadu_ps(p.add(4 * row + 8))) };
+                let s = _mm256_fmadd_ps(r01, w01, _mm256_mul_ps(r23, w23));
+                acc[b & 1] = _mm256_fmadd_ps(s, _mm256_set1_ps(wzc * wyb), acc[b & 1]);
+            }
+        }
+        let a = _mm256_add_ps(acc[0], acc[1]);
+        let v = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
+        let mut out = [0f32; 4];
+        // SAFETY: `out` holds four `f32`.
+        unsafe { _mm_storeu_ps(out.as_mut_ptr(), v) };
+        out
+    }
+}
+
 /// `acc += w · r`, lane by lane (one short vector multiply-add).
 #[inline(always)]
 fn lanes_add(acc: &mut [f32; 4], w: f32, r: &[f32; 4]) {
@@ -157,31 +275,61 @@ impl PackedNonrigid {
         let [nx, ny, nz] = g.shape;
         let mut out = vec![[0f32; 3]; nx * ny * nz];
         out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, slice)| {
-            for j in 0..ny {
-                for i in 0..nx {
+            let mut row = vec![[0f64; 3]; nx];
+            for (j, s) in slice.chunks_mut(nx).enumerate() {
+                self.apply_row(g, j, k, 0, &mut row);
+                for (i, (o, y)) in s.iter_mut().zip(&row).enumerate() {
                     let x = g.index_to_world([i as f64, j as f64, k as f64]);
-                    let y = self.apply(x);
-                    slice[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
+                    *o = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
                 }
             }
         });
         out
     }
 
+    /// `N` at the voxels `(i0 + n, j, k)` of `g` for `n` in `0..out.len()`, into `out` (mm).
+    pub fn apply_row(
+        &self,
+        g: &crate::volume::Geometry,
+        j: usize,
+        k: usize,
+        i0: usize,
+        out: &mut [[f64; 3]],
+    ) {
+        for (n, p) in out.iter_mut().enumerate() {
+            *p = g.index_to_world([(i0 + n) as f64, j as f64, k as f64]);
+        }
+        self.apply_many(out);
+    }
+
+    /// `N(p)` for every point of `points`, in place (mm). The same sums as [`Self::apply`], one
+    /// elementary grid over all the points at a time: the points' evaluations are independent, so
+    /// the processor overlaps them (one point's composition is a chain of dependent grid
+    /// evaluations), and each grid's coefficients stay in cache while the points go through it.
+    pub fn apply_many(&self, points: &mut [[f64; 3]]) {
+        for e in &self.grids {
+            #[cfg(target_arch = "x86_64")]
+            if e.avx2 {
+                // SAFETY: `avx2` is set only when the CPU has AVX2 and FMA.
+                unsafe { avx2::apply_grid(e, points) };
+                continue;
+            }
+            apply_grid::<false>(e, points);
+        }
+    }
+
     /// `E_1 ∘ … ∘ E_N (p)` (mm).
     #[inline]
     pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {
-        self.grids.iter().fold(p, |x, e| {
-            let d = e.displacement(x);
-            [x[0] + d[0], x[1] + d[1], x[2] + d[2]]
-        })
+        let mut q = [p];
+        self.apply_many(&mut q);
+        q[0]
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::registration::ffd::Beyond;
     use crate::volume::Geometry;
 
     #[test]
@@ -201,17 +349,22 @@ mod tests {
                 e.grid = e.grid.with_beyond(beyond);
                 t.elementary.push(e);
             }
-            let packed = PackedNonrigid::new(&t);
-            let mut worst = 0f64;
-            // From 30 mm before the grid to 30 mm beyond it along a diagonal, through the support.
-            for s in 0..=400 {
-                let f = s as f64 / 400.0;
-                let p = [-50.0 + 110.0 * f, -48.0 + 100.0 * f, -55.0 + 120.0 * f];
-                let (a, b) = (t.apply_nonrigid(p), packed.apply(p));
-                worst = worst.max((0..3).map(|r| (a[r] - b[r]).abs()).fold(0.0, f64::max));
+            let simd = PackedNonrigid::new(&t);
+            // The portable sums too, wherever the CPU would take the AVX2 ones.
+            let mut portable = PackedNonrigid::new(&t);
+            portable.grids.iter_mut().for_each(|e| e.avx2 = false);
+            for (name, packed) in [("cpu's", &simd), ("portable", &portable)] {
+                let mut worst = 0f64;
+                // From 30 mm before the grid to 30 mm beyond it along a diagonal, through the support.
+                for s in 0..=400 {
+                    let f = s as f64 / 400.0;
+                    let p = [-50.0 + 110.0 * f, -48.0 + 100.0 * f, -55.0 + 120.0 * f];
+                    let (a, b) = (t.apply_nonrigid(p), packed.apply(p));
+                    worst = worst.max((0..3).map(|r| (a[r] - b[r]).abs()).fold(0.0, f64::max));
+                }
+                // f32 sums of displacements of a few millimetres: micrometres at most.
+                assert!(worst < 1e-5, "{beyond:?}, {name} sums: {worst} mm");
             }
-            // f32 sums of displacements of a few millimetres: micrometres at most.
-            assert!(worst < 1e-5, "{beyond:?}: {worst} mm");
         }
     }
 }

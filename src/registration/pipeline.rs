@@ -239,7 +239,7 @@ pub fn register_region(
     }
     timings.push(("affine".to_string(), t1.elapsed().as_secs_f64()));
     let fixed = match (region, params.roi_margin_mm) {
-        (Some(r), Some(m)) => crop_to_region(&fixed, &transform, r, m),
+        (Some(r), Some(m)) => crop_to_region(fixed, &transform, r, m),
         _ => fixed,
     };
 
@@ -387,10 +387,10 @@ pub fn register_region(
 
 /// The part of `fixed` whose voxels map (through the affine `t`) into `region` widened by `margin`
 /// mm: the subject-space bounding box of the widened region's corners, in whole voxels; the whole
-/// image when the box misses it.
-fn crop_to_region(fixed: &Volume, t: &Transform, region: AtlasRegion, margin: f64) -> Volume {
+/// image when the box misses it. Takes the image, so the whole one is freed once cropped.
+fn crop_to_region(fixed: Volume, t: &Transform, region: AtlasRegion, margin: f64) -> Volume {
     let Some(inv) = t.affine_matrix().try_inverse() else {
-        return fixed.clone();
+        return fixed;
     };
     let g = &fixed.geometry;
     let to_idx = g.world_to_index_map();
@@ -411,17 +411,17 @@ fn crop_to_region(fixed: &Volume, t: &Transform, region: AtlasRegion, margin: f6
         let n = g.shape[a] as f64;
         let (l, h) = (lo[a].floor().max(0.0), hi[a].ceil().min(n - 1.0));
         if l.partial_cmp(&h).is_none_or(|o| o == std::cmp::Ordering::Greater) {
-            return fixed.clone();
+            return fixed;
         }
         start[a] = l as usize;
         shape[a] = (h - l) as usize + 1;
     }
     if shape == g.shape {
-        return fixed.clone();
+        return fixed;
     }
     let origin = g.index_to_world([start[0] as f64, start[1] as f64, start[2] as f64]);
     let Ok(cg) = Geometry::with_direction(shape, g.spacing, origin, g.direction) else {
-        return fixed.clone();
+        return fixed;
     };
     Volume::from_fn(cg, |i, j, k| fixed.data[[start[0] + i, start[1] + j, start[2] + k]])
 }
@@ -467,21 +467,30 @@ fn compose_cache(e: &BSplineFfd, g: &Geometry, disp: &[[f32; 3]], before: &Trans
     let [nx, ny, nz] = g.shape;
     let mut out = vec![[0f32; 3]; nx * ny * nz];
     out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, s)| {
+        // The slice's points off the grid, evaluated together after the rest.
+        let (mut off, mut off_at) = (Vec::new(), Vec::new());
         for j in 0..ny {
             for i in 0..nx {
-                let o = i + nx * j + nx * ny * k;
-                let d = de[o];
+                let o = i + nx * j;
+                let d = de[o + nx * ny * k];
                 let x = g.index_to_world([i as f64, j as f64, k as f64]);
                 let y = [x[0] + d[0] as f64, x[1] + d[1] as f64, x[2] + d[2] as f64];
                 let q = to_idx.apply(y);
-                let old = if inside(q, g.shape) {
-                    trilinear3(disp, g.shape, q)
+                if inside(q, g.shape) {
+                    let old = trilinear3(disp, g.shape, q);
+                    s[o] = [d[0] + old[0], d[1] + old[1], d[2] + old[2]];
                 } else {
-                    let z = before.apply(y);
-                    [(z[0] - y[0]) as f32, (z[1] - y[1]) as f32, (z[2] - y[2]) as f32]
-                };
-                s[i + nx * j] = [d[0] + old[0], d[1] + old[1], d[2] + old[2]];
+                    s[o] = d;
+                    off.push(y);
+                    off_at.push(o);
+                }
             }
+        }
+        let mut z = off.clone();
+        before.apply_many(&mut z);
+        for ((o, y), z) in off_at.into_iter().zip(&off).zip(&z) {
+            let old = [(z[0] - y[0]) as f32, (z[1] - y[1]) as f32, (z[2] - y[2]) as f32];
+            s[o] = [s[o][0] + old[0], s[o][1] + old[1], s[o][2] + old[2]];
         }
     });
     out

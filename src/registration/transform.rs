@@ -308,11 +308,13 @@ impl DenseTransform {
         let [nx, ny, nz] = g.shape;
         let mut displacement = vec![[0f32; 3]; nx * ny * nz];
         displacement.par_chunks_mut(nx * ny).enumerate().for_each(|(k, slice)| {
-            for j in 0..ny {
-                for i in 0..nx {
+            let mut row = vec![[0f64; 3]; nx];
+            for (j, s) in slice.chunks_mut(nx).enumerate() {
+                packed.apply_row(g, j, k, 0, &mut row);
+                for (i, (o, n)) in s.iter_mut().zip(&row).enumerate() {
                     let x = g.index_to_world([i as f64, j as f64, k as f64]);
-                    let y = t.apply_affine(packed.apply(x));
-                    slice[i + nx * j] = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
+                    let y = t.apply_affine(*n);
+                    *o = [(y[0] - x[0]) as f32, (y[1] - x[1]) as f32, (y[2] - x[2]) as f32];
                 }
             }
         });
