@@ -7,6 +7,7 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
 
+use super::job_limits::JobCost;
 use crate::io::dicom::DicomError;
 use crate::io::nifti::NiftiError;
 
@@ -24,6 +25,10 @@ pub struct Problem {
     pub detail: String,
     /// The stable machine-readable code (e.g. `body_too_large`).
     pub code: String,
+    /// The job's estimated cost, with `job_too_large` only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
+    pub estimate: Option<JobCost>,
 }
 
 /// Every error the API returns.
@@ -77,9 +82,9 @@ pub enum ApiError {
     /// Registration parameters that do not validate.
     #[error("invalid parameters: {0}")]
     InvalidParams(String),
-    /// A job whose estimated cost exceeds the per-job limits (the text holds the estimate).
-    #[error("{0}")]
-    JobTooLarge(String),
+    /// A job whose estimated cost exceeds the per-job limits (sent with the estimate).
+    #[error("{detail}")]
+    JobTooLarge { detail: String, estimate: JobCost },
     /// A job's results asked for before it succeeded.
     #[error("job is {state}: results exist only once it has succeeded")]
     NotFinished { state: String },
@@ -156,7 +161,7 @@ impl ApiError {
             InvalidMesh(_) => ("invalid_mesh", StatusCode::UNPROCESSABLE_ENTITY),
             InvalidRequest(_) => ("invalid_request", StatusCode::BAD_REQUEST),
             InvalidParams(_) => ("invalid_params", StatusCode::UNPROCESSABLE_ENTITY),
-            JobTooLarge(_) => ("job_too_large", StatusCode::UNPROCESSABLE_ENTITY),
+            JobTooLarge { .. } => ("job_too_large", StatusCode::UNPROCESSABLE_ENTITY),
             NotFinished { .. } => ("job_not_finished", StatusCode::CONFLICT),
             NoSuchResult(_) => ("no_such_result", StatusCode::NOT_FOUND),
             Conflict(_) => ("conflict", StatusCode::CONFLICT),
@@ -218,6 +223,10 @@ impl IntoResponse for ApiError {
             status: status.as_u16(),
             detail,
             code: code.to_string(),
+            estimate: match &self {
+                ApiError::JobTooLarge { estimate, .. } => Some(*estimate),
+                _ => None,
+            },
         };
         let mut resp = (status, axum::Json(body)).into_response();
         resp.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));

@@ -90,6 +90,7 @@ impl AppState {
         job_limits::JobLimits {
             max_control_points: self.config.max_control_points,
             max_job_memory_bytes: self.config.max_job_memory_bytes,
+            max_job_seconds: self.config.job_timeout_seconds,
         }
     }
 

@@ -4,6 +4,7 @@
 use utoipa::OpenApi;
 
 use super::error::Problem;
+use super::job_limits::JobCost;
 use super::routes::{atlases, jobs, ops, results, volumes};
 use super::store::{AtlasInfo, JobFailure, JobState, Priority, Progress, VolumeInfo};
 
@@ -48,7 +49,7 @@ pub enum PresetName {
     components(schemas(
         Problem, VolumeInfo, volumes::VolumeList, AtlasInfo, atlases::AtlasList, atlases::AtlasMetadata,
         atlases::MeshFrame, jobs::CreateJob, PresetName, jobs::JobView, jobs::JobList, jobs::JobTimings, jobs::JobLinks,
-        JobState, Priority, Progress, JobFailure, results::MeshDownload, ops::Health,
+        JobState, Priority, Progress, JobFailure, JobCost, results::MeshDownload, ops::Health,
     )),
     modifiers(&BearerAuth, &RateLimited),
     security(("bearer" = [])),

@@ -322,6 +322,7 @@ pub fn queued_record(
         },
         idempotency_key: None,
         request_hash: String::new(),
+        estimate: Default::default(),
         attempts: 0,
         max_attempts: 3,
         lease_owner: None,

@@ -46,34 +46,68 @@ async fn oversized_job_parameters_are_refused_naming_the_limit() {
     assert!(list["jobs"].as_array().unwrap().is_empty(), "{list}");
 }
 
+/// Post the quick demo job on `app` (a server without workers); the response.
+async fn post_quick_job(app: &TestApp, subject: &Value) -> reqwest::Response {
+    app.post_json(
+        "/v1/jobs",
+        &json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params()}),
+    )
+    .await
+}
+
 #[tokio::test]
 async fn a_job_over_the_memory_limit_gets_job_too_large_with_its_estimate() {
     let dir = fresh_dir("job-too-large");
-    // 1 MiB per job: even the quick parameters on the demo subject need more.
-    let app = spawn_app_with(&dir, &[("ATLASMORPH_MAX_JOB_MEMORY_BYTES", "1048576")]).await;
+    // Within the limits: accepted, with its estimate in the job.
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_WORKERS", "0")]).await;
     let v = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
-    let r = app
-        .post_json(
-            "/v1/jobs",
-            &json!({"atlas_id": "demo-tongue", "subject_volume_id": v["id"], "params": quick_params()}),
-        )
-        .await;
-    let body = problem_body(r).await;
+    let r = post_quick_job(&app, &v).await;
+    assert_eq!(r.status(), 202);
+    let job: Value = r.json().await.unwrap();
+    let (bytes, seconds) =
+        (job["estimate"]["memory_bytes"].as_u64().unwrap(), job["estimate"]["seconds"].as_u64().unwrap());
+    assert!(bytes > 64 << 20 && seconds >= 1, "{job}");
+    assert_eq!(app.job(job["id"].as_str().unwrap()).await["estimate"], job["estimate"]);
+    drop(app);
+    // One byte less memory per job than that job's estimate: refused, with the same estimate.
+    let limit = (bytes - 1).to_string();
+    let env = [("ATLASMORPH_WORKERS", "0"), ("ATLASMORPH_MAX_JOB_MEMORY_BYTES", limit.as_str())];
+    let app = spawn_app_with(&dir, &env).await;
+    let body = problem_body(post_quick_job(&app, &v).await).await;
     assert_eq!(
         (body["status"].as_u64(), body["code"].as_str()),
         (Some(422), Some("job_too_large")),
         "{body}"
     );
+    assert_eq!(body["estimate"], job["estimate"], "{body}");
     let detail = body["detail"].as_str().unwrap();
-    assert!(detail.contains("MiB of memory at its peak") && detail.contains("limit of 1 MiB"), "{detail}");
+    let mib = format!("about {} MiB of memory at its peak and about {seconds} s", bytes >> 20);
+    assert!(detail.contains(&mib) && detail.contains("max_job_memory_bytes"), "{detail}");
+    drop(app);
+    // A time limit shorter than the estimate: refused too.
+    let limit = (seconds - 1).max(1).to_string();
+    let env = [("ATLASMORPH_WORKERS", "0"), ("ATLASMORPH_JOB_TIMEOUT_SECONDS", limit.as_str())];
+    let app = spawn_app_with(&dir, &env).await;
+    let body = problem_body(post_quick_job(&app, &v).await).await;
+    assert_eq!(
+        (body["code"].as_str(), &body["estimate"]),
+        (Some("job_too_large"), &job["estimate"]),
+        "{body}"
+    );
+    assert!(body["detail"].as_str().unwrap().contains(&format!("{limit} s (job_timeout_seconds)")), "{body}");
+    // Other errors carry no estimate.
+    let r = app.post_json("/v1/jobs", &json!({"atlas_id": "nope", "subject_volume_id": v["id"]})).await;
+    assert!(problem_body(r).await.get("estimate").is_none());
 }
 
 #[tokio::test]
 async fn a_job_past_its_time_limit_fails_timed_out() {
     let dir = fresh_dir("timeout");
+    // The time limit must pass the job's estimate to be accepted (the quick demo job's is below
+    // 10 s); the failure point makes it run for 60 s.
     let app = spawn_app_with(
         &dir,
-        &[("ATLASMORPH_JOB_TIMEOUT_SECONDS", "1"), ("ATLASMORPH_FAILPOINT", "delay_ms:60000")],
+        &[("ATLASMORPH_JOB_TIMEOUT_SECONDS", "10"), ("ATLASMORPH_FAILPOINT", "delay_ms:60000")],
     )
     .await;
     let v = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
@@ -84,12 +118,12 @@ async fn a_job_past_its_time_limit_fails_timed_out() {
         .await;
     assert_eq!(s, 202, "{job}");
     let id = job["id"].as_str().unwrap();
-    // The failpoint would wait 60 s; the time limit ends it after 1 s, and it is not retried.
-    let done = app.wait_state(id, &["failed", "succeeded", "cancelled"], Duration::from_secs(30)).await;
+    // The failpoint would wait 60 s; the time limit ends it after 10 s, and it is not retried.
+    let done = app.wait_state(id, &["failed", "succeeded", "cancelled"], Duration::from_secs(45)).await;
     assert_eq!(done["state"], "failed", "{done}");
     assert_eq!(done["error"]["code"], "timed_out", "{done}");
     assert_eq!(done["attempts"], 1, "{done}");
-    assert!(done["error"]["message"].as_str().unwrap().contains("limit of 1 s"), "{done}");
+    assert!(done["error"]["message"].as_str().unwrap().contains("limit of 10 s"), "{done}");
 }
 
 #[tokio::test]

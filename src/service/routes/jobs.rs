@@ -15,7 +15,7 @@ use utoipa::{IntoParams, ToSchema};
 use crate::registration::params::{Preset, RegistrationParams};
 use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
-use crate::service::job_limits::JobLimitError;
+use crate::service::job_limits::{JobCost, JobLimitError, JobSize};
 use crate::service::jobs::callback_url::CallbackUrl;
 use crate::service::openapi::PresetName;
 use crate::service::store::{
@@ -124,6 +124,9 @@ pub struct JobView {
     pub cancel_requested: bool,
     /// Seconds spent.
     pub timings: JobTimings,
+    /// The estimated peak memory and run time, checked at creation against `max_job_memory_bytes`
+    /// and `job_timeout_seconds`; a worker reserves the memory before it starts the job.
+    pub estimate: JobCost,
     /// Key figures once succeeded (Jacobian, quality, repair, overlap).
     #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
@@ -176,6 +179,7 @@ impl JobView {
             error: j.error.clone(),
             cancel_requested: j.cancel_requested,
             timings: JobTimings { queued_seconds, run_seconds, steps },
+            estimate: j.estimate,
             summary: j.summary.clone(),
             created_at: rfc3339(j.created_ms),
             started_at: j.started_ms.map(rfc3339),
@@ -234,7 +238,7 @@ pub struct JobQuery {
         (status = 409, description = "Idempotency key reused with another body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Request body over 2 MiB", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not `application/json`", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid parameters or callback URL (`invalid_params`: limits are stages ≤ 4, levels ≤ 6, cycles ≤ 20, finest control-point spacing ≥ 2 mm and ≥ the subject's smallest voxel edge, control points ≤ `max_control_points`, solver sweeps ≤ 100), or a job whose estimated peak memory exceeds `max_job_memory_bytes` (`job_too_large`, with the estimate)", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid parameters or callback URL (`invalid_params`: limits are stages ≤ 4, levels ≤ 6, cycles ≤ 20, finest control-point spacing ≥ 2 mm and ≥ the subject's smallest voxel edge, control points ≤ `max_control_points`, solver sweeps ≤ 100), or a job whose estimated peak memory exceeds `max_job_memory_bytes` or whose estimated run time exceeds `job_timeout_seconds` (`job_too_large`, with the estimate in `estimate`)", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "Queue full (`queue_full`, `max_queued_jobs`) or the tenant's quota of waiting jobs reached (`tenant_quota`, `max_queued_jobs_per_tenant`); see Retry-After", body = Problem, content_type = "application/problem+json"),
     ))]
 pub async fn create(
@@ -291,11 +295,22 @@ pub async fn create(
     }
     params.validate().map_err(ApiError::InvalidParams)?;
     let shape = &subject.info.shape;
-    let shape3 = [0, 1, 2].map(|a| shape.get(a).copied().unwrap_or(1).max(1));
-    let atlas_voxels: u64 = atlas.info.image_shape.iter().map(|&d| d as u64).product();
-    state.job_limits().check(&params, shape3, subject.info.spacing, atlas_voxels).map_err(|e| match e {
-        JobLimitError::Param(m) => ApiError::InvalidParams(m),
-        too_large => ApiError::JobTooLarge(too_large.to_string()),
+    let size = JobSize {
+        subject_shape: [0, 1, 2].map(|a| shape.get(a).copied().unwrap_or(1).max(1)),
+        subject_spacing: subject.info.spacing,
+        atlas_shape: atlas.info.image_shape.map(|d| d.max(1)),
+        atlas_spacing: atlas.info.image_spacing,
+        mesh_nodes: atlas.info.nodes as u64,
+        mesh_elements: atlas.info.elements as u64,
+    };
+    let estimate = state.job_limits().check(&params, &size).map_err(|e| {
+        let detail = e.to_string();
+        match e {
+            JobLimitError::Param(m) => ApiError::InvalidParams(m),
+            JobLimitError::TooLarge { estimate, .. } => {
+                ApiError::JobTooLarge { detail, estimate: estimate.cost }
+            }
+        }
     })?;
     let callback_url = match &req.callback_url {
         Some(url) => Some(
@@ -325,6 +340,7 @@ pub async fn create(
         },
         idempotency_key: key,
         request_hash: request_hash.clone(),
+        estimate: estimate.cost,
         attempts: 0,
         max_attempts: state.config.max_attempts,
         lease_owner: None,

@@ -58,6 +58,29 @@ pub struct QueueLimits {
     pub max_queued_per_tenant: u64,
 }
 
+/// The memory a claimed job may need: only jobs whose estimate fits `free_bytes` are claimed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MemoryFit {
+    /// Bytes free in the claiming process's job budget.
+    pub free_bytes: u64,
+    /// What a job stored without an estimate (estimate 0) counts as.
+    pub unknown_bytes: u64,
+}
+
+impl MemoryFit {
+    /// Any job fits.
+    pub const ANY: MemoryFit = MemoryFit { free_bytes: u64::MAX, unknown_bytes: 0 };
+
+    /// The bytes `job` counts as.
+    pub fn need(&self, job: &JobRecord) -> u64 {
+        if job.estimate.memory_bytes == 0 {
+            self.unknown_bytes
+        } else {
+            job.estimate.memory_bytes
+        }
+    }
+}
+
 /// What the rows point at in the blob store (for the start-up sweep, [`crate::service::sweep`]).
 #[derive(Debug, Clone, Default)]
 pub struct BlobReferences {
@@ -181,7 +204,18 @@ pub trait Repo: Send + Sync {
     /// before batch, and within a priority round-robin across tenants (the tenant whose last claim
     /// is oldest first), then oldest first. Jobs whose lease expired with no attempts left are
     /// failed first.
-    async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError>;
+    async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError> {
+        self.claim_fitting(worker, now_ms, lease_ms, MemoryFit::ANY).await
+    }
+    /// [`claim`](Self::claim) among the jobs whose estimated memory fits `fit` (others are passed
+    /// over and stay queued).
+    async fn claim_fitting(
+        &self,
+        worker: &str,
+        now_ms: i64,
+        lease_ms: i64,
+        fit: MemoryFit,
+    ) -> Result<Option<JobRecord>, StoreError>;
     /// When the next job becomes claimable by time alone (Unix ms), after `now_ms`: the earliest
     /// `not_before` of a queued job (a retry's back-off) or lease end of a running one. `None`:
     /// nothing is due without a new event.

@@ -330,6 +330,8 @@ pub struct JobRecord {
     pub idempotency_key: Option<String>,
     /// SHA-256 of the request body (to tell a reused key with another body).
     pub request_hash: String,
+    /// Estimated peak memory and run time (zero for jobs stored before the estimate was kept).
+    pub estimate: crate::service::job_limits::JobCost,
     /// Times started.
     pub attempts: u64,
     /// Most starts.

@@ -7,6 +7,7 @@ use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::{AnyPool, Executor, Row};
 
 use super::*;
+use crate::service::job_limits::JobCost;
 use crate::service::jobs::failure::JobFailureCode;
 use crate::service::wakeup;
 
@@ -20,7 +21,7 @@ pub struct SqlRepo {
 
 const JOB_COLUMNS: &str = "id, tenant, state, priority, spec, idempotency_key, request_hash, attempts, \
     max_attempts, lease_owner, lease_until, not_before, cancel_requested, progress, summary, error, \
-    created_at, started_at, finished_at";
+    created_at, started_at, finished_at, estimated_memory_bytes, estimated_seconds";
 
 impl SqlRepo {
     /// Connect (creating a SQLite file if missing) and run the migrations.
@@ -76,6 +77,10 @@ impl SqlRepo {
                 .map_err(|e| corrupt(&e.to_string()))?,
             idempotency_key: row.try_get("idempotency_key")?,
             request_hash: row.try_get("request_hash")?,
+            estimate: JobCost {
+                memory_bytes: row.try_get::<i64, _>("estimated_memory_bytes")?.max(0) as u64,
+                seconds: row.try_get::<i64, _>("estimated_seconds")?.max(0) as u64,
+            },
             attempts: row.try_get::<i64, _>("attempts")? as u64,
             max_attempts: row.try_get::<i64, _>("max_attempts")? as u64,
             lease_owner: row.try_get("lease_owner")?,
@@ -346,7 +351,8 @@ impl Repo for SqlRepo {
         let result = sqlx::query(
             "INSERT INTO jobs (id, tenant, state, priority, spec, idempotency_key, request_hash, attempts, \
              max_attempts, not_before, cancel_requested, progress, created_at, subject_volume_id, \
-             subject_mask_volume_id) SELECT $1, $2, $3, $4, $5, $6, $7, 0, $8, $9, 0, $10, $11, $12, $13 \
+             subject_mask_volume_id, estimated_memory_bytes, estimated_seconds) \
+             SELECT $1, $2, $3, $4, $5, $6, $7, 0, $8, $9, 0, $10, $11, $12, $13, $16, $17 \
              WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $14 \
              AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant = $2) < $15",
         )
@@ -365,6 +371,8 @@ impl Repo for SqlRepo {
         .bind(&job.spec.subject_mask_volume_id)
         .bind(clamp_i64(limits.max_queued))
         .bind(clamp_i64(limits.max_queued_per_tenant))
+        .bind(clamp_i64(job.estimate.memory_bytes))
+        .bind(clamp_i64(job.estimate.seconds))
         .execute(&mut *tx)
         .await;
         match result {
@@ -470,7 +478,13 @@ impl Repo for SqlRepo {
         self.job(tenant, id).await
     }
 
-    async fn claim(&self, worker: &str, now: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError> {
+    async fn claim_fitting(
+        &self,
+        worker: &str,
+        now: i64,
+        lease_ms: i64,
+        fit: MemoryFit,
+    ) -> Result<Option<JobRecord>, StoreError> {
         // Expired leases first: cancelled on request, failed when out of attempts.
         sqlx::query(
             "UPDATE jobs SET state = 'cancelled', finished_at = $1, lease_owner = NULL \
@@ -497,6 +511,7 @@ impl Repo for SqlRepo {
              started_at = $3 WHERE id = (SELECT j.id FROM jobs j LEFT JOIN tenant_turns t ON t.tenant = j.tenant \
              WHERE j.cancel_requested = 0 AND ((j.state = 'queued' AND j.not_before <= $3) OR \
              (j.state = 'running' AND j.lease_until < $3 AND j.attempts < j.max_attempts)) \
+             AND (CASE WHEN j.estimated_memory_bytes > 0 THEN j.estimated_memory_bytes ELSE $5 END) <= $4 \
              ORDER BY j.priority, COALESCE(t.last_claim, 0), j.created_at, j.id LIMIT 1 {lock}) \
              RETURNING {JOB_COLUMNS}"
         );
@@ -504,6 +519,8 @@ impl Repo for SqlRepo {
             .bind(worker)
             .bind(now + lease_ms)
             .bind(now)
+            .bind(clamp_i64(fit.free_bytes))
+            .bind(clamp_i64(fit.unknown_bytes))
             .fetch_optional(&self.pool)
             .await?;
         let job = row.as_ref().map(Self::job_from_row).transpose()?;
