@@ -57,8 +57,14 @@ pub struct Config {
     /// Most estimated peak memory of one job (bytes); beyond it `POST /v1/jobs` answers 422
     /// `job_too_large` with the estimate.
     pub max_job_memory_bytes: u64,
-    /// Seconds a job attempt may run before the worker stops it (`timed_out`, not retried).
+    /// Seconds a job attempt may run before the worker stops it (`timed_out`, not retried); a job
+    /// whose estimated run time is longer is refused at `POST /v1/jobs` (422 `job_too_large`).
     pub job_timeout_seconds: u64,
+    /// Memory (bytes) the running jobs of one process may reserve together: a worker reserves a
+    /// job's estimated peak memory before it computes and claims only jobs that fit what is free
+    /// (others wait in the queue). 0: the machine's memory (or the cgroup's limit, when lower)
+    /// minus 1 GiB, and in `serve` minus `max_ingest_memory_bytes` as well.
+    pub job_memory_budget_bytes: u64,
     /// Most jobs waiting (queued) before `POST /v1/jobs` answers 429 `queue_full`.
     pub max_queued_jobs: u64,
     /// Most jobs one tenant may have waiting (queued) before `POST /v1/jobs` answers 429
@@ -155,6 +161,7 @@ impl Default for Config {
             max_control_points: 1_000_000,
             max_job_memory_bytes: 8 << 30,
             job_timeout_seconds: 3600,
+            job_memory_budget_bytes: 0,
             max_queued_jobs: 1000,
             max_queued_jobs_per_tenant: 200,
             lease_seconds: 30,

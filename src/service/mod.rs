@@ -63,6 +63,11 @@ pub struct AppState {
     pub job_cache: Arc<cache::JobCache>,
     /// Memory that decoding uploads may hold at once (`max_ingest_memory_bytes`).
     pub ingest_budget: budget::MemoryBudget,
+    /// Memory that this process's running jobs may reserve together (`job_memory_budget_bytes`).
+    pub job_budget: budget::MemoryBudget,
+    /// Taken by a worker from reading the free job budget to reserving its claimed job's share,
+    /// so that two workers of this process cannot both claim against the same free bytes.
+    pub claim_lock: Arc<tokio::sync::Mutex<()>>,
     /// Open job event streams per tenant (`max_sse_streams_per_tenant`).
     pub sse_slots: Arc<events::StreamSlots>,
     /// Requests per tenant (`tenant_requests_per_second`, `tenant_request_burst`).
@@ -153,6 +158,11 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     let require_auth = config.require_auth || !config.is_loopback();
     let config_cache_ms = config.job_cache_ms;
     let ingest_budget = budget::MemoryBudget::new(config.max_ingest_memory_bytes);
+    // Uploads may decode in this process too (`serve`); `run_workers` gives its jobs that share.
+    let job_budget = budget::MemoryBudget::new(budget::job_budget_bytes(
+        config.job_memory_budget_bytes,
+        config.max_ingest_memory_bytes,
+    ));
     let sse_slots = Arc::new(events::StreamSlots::new(config.max_sse_streams_per_tenant));
     let rate_limiter = Arc::new(rate_limit::TenantRateLimiter::new(rate_limit::RateLimit {
         per_second: config.tenant_requests_per_second,
@@ -169,6 +179,8 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         require_auth,
         job_cache: Arc::new(cache::JobCache::new(config_cache_ms)),
         ingest_budget,
+        job_budget,
+        claim_lock: Arc::default(),
         sse_slots,
         rate_limiter,
         callback_roots,
@@ -268,7 +280,10 @@ impl Application {
 pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
     let started = std::time::SystemTime::now();
     let n = config.workers.max(1);
-    let state = open_state(config).await?;
+    let mut state = open_state(config).await?;
+    // No uploads decode in a worker process: its jobs may have the ingest budget's share too.
+    state.job_budget =
+        budget::MemoryBudget::new(budget::job_budget_bytes(state.config.job_memory_budget_bytes, 0));
     sweep_at_start(&state, started).await;
     state.ready.store(true, Ordering::Relaxed);
     let (tx, rx) = watch::channel(false);

@@ -11,6 +11,7 @@ mod edges;
 mod errors;
 mod fairness;
 mod flow;
+mod job_budget;
 mod jobs;
 mod limits;
 mod memory;

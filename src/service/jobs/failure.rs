@@ -40,11 +40,13 @@ pub enum JobFailureCode {
     TimedOut,
     /// The worker running the job stopped answering and no attempts are left (set by the store).
     LeaseExpired,
+    /// The job's estimated memory is more than the claiming worker's whole job budget.
+    OverWorkerBudget,
 }
 
 impl JobFailureCode {
     /// Every code, in table order.
-    pub const ALL: [Self; 12] = [
+    pub const ALL: [Self; 13] = [
         Self::InputMissing,
         Self::StoreUnavailable,
         Self::Injected,
@@ -57,6 +59,7 @@ impl JobFailureCode {
         Self::WriteFailed,
         Self::TimedOut,
         Self::LeaseExpired,
+        Self::OverWorkerBudget,
     ];
 
     /// The table: the code clients see and whether the job is tried again.
@@ -75,6 +78,7 @@ impl JobFailureCode {
             WriteFailed => ("write_failed", Retry::Backoff),
             TimedOut => ("timed_out", Retry::Never),
             LeaseExpired => ("lease_expired", Retry::Never),
+            OverWorkerBudget => ("over_worker_budget", Retry::Never),
         }
     }
 

@@ -5,6 +5,26 @@
 //! Errors are *permanent* (bad input, a registration that cannot run, a panic: the job fails) or
 //! *transient* (storage and I/O: the job is queued again with back-off until its attempts run out).
 //! A worker that dies leaves its lease to expire; the next claim takes the job again.
+//!
+//! **Memory: estimate and reserve.** Every job carries its estimated peak memory
+//! ([`crate::service::job_limits::cost_model`], computed at `POST /v1/jobs`, an upper bound of
+//! the peak RSS measured on the calibration runs). The workers of a process share one budget
+//! (`job_memory_budget_bytes`, by default the machine's or cgroup's memory less 1 GiB and, in
+//! `serve`, less the ingest budget). Under [`AppState::claim_lock`] a worker reads what is free,
+//! claims only a job whose estimate fits it (larger ones stay queued for a later claim, here or
+//! in another process) and reserves the estimate; the reservation is given back when the job
+//! ends, and waiting workers are woken. So the jobs running in a process together hold at most
+//! the budget, and as long as each estimate is an upper bound, a job cannot exhaust the memory
+//! that other tenants' running jobs rely on: an allocation failure needs one job to pass its own
+//! estimate. A job larger than the whole budget is claimed only by an idle worker with nothing
+//! reserved and fails `over_worker_budget` at once.
+//!
+//! Not covered: this is not a child process. A job whose real use passes its estimate (a bug in
+//! the model, an input the model does not describe) can still make the allocator abort, or the
+//! kernel's OOM killer end, the whole process with every job in it; uploads decoding in `serve`
+//! are held to their own budget (`max_ingest_memory_bytes`), not this one; and other processes on
+//! the machine are not counted. Jobs are claimed by fit, so a large job can wait while smaller ones
+//! behind it run.
 
 pub mod callback;
 pub mod callback_tls;
@@ -20,8 +40,10 @@ use std::time::Duration;
 
 use tokio::sync::watch;
 
-use super::store::{now_ms, Finish, Heartbeat, JobFailure, JobRecord, Progress};
+use super::budget::Reservation;
+use super::store::{now_ms, Finish, Heartbeat, JobFailure, JobRecord, MemoryFit, Progress, StoreError};
 use super::AppState;
+use failure::JobFailureCode;
 
 /// Start `n` workers; they stop when `shutdown` turns true (a running job is left to its lease).
 pub fn spawn_workers(
@@ -29,6 +51,15 @@ pub fn spawn_workers(
     n: usize,
     shutdown: watch::Receiver<bool>,
 ) -> Vec<tokio::task::JoinHandle<()>> {
+    let (budget, per_job) = (state.job_budget.limit(), state.config.max_job_memory_bytes);
+    if n > 0 && budget < per_job {
+        tracing::warn!(
+            job_memory_budget_bytes = budget,
+            max_job_memory_bytes = per_job,
+            "the job budget is smaller than max_job_memory_bytes: jobs estimated above it fail \
+             over_worker_budget here"
+        );
+    }
     (0..n)
         .map(|i| {
             let state = state.clone();
@@ -55,12 +86,23 @@ async fn worker_loop(state: AppState, worker: String, mut shutdown: watch::Recei
         // One lease-owner name per claim: a finish or heartbeat from an earlier claim of the same
         // worker (a lease it lost) can never pass for the current one.
         let claimant = format!("{worker}/{}", uuid::Uuid::new_v4().simple());
-        match state.repo.claim(&claimant, now_ms(), lease_ms).await {
-            Ok(Some(job)) => {
+        match claim_within_budget(&state, &claimant, lease_ms).await {
+            Ok(Some((job, reserved))) => {
                 idle = false;
                 // Its lease is a new due time: an idle worker of this process wakes to note it.
                 state.job_notify.notify_one();
-                run_one(&state, &claimant, job).await
+                match reserved {
+                    Some(reservation) => {
+                        run_one(&state, &claimant, job).await;
+                        drop(reservation);
+                        record_reserved(&state);
+                        // Memory was given back: every waiting worker looks for a job that fits
+                        // (and the next one to wait, if none is waiting yet).
+                        state.job_notify.notify_waiters();
+                        state.job_notify.notify_one();
+                    }
+                    None => refuse_over_budget(&state, &claimant, &job).await,
+                }
             }
             Ok(None) => {
                 if !idle {
@@ -87,6 +129,51 @@ async fn worker_loop(state: AppState, worker: String, mut shutdown: watch::Recei
         }
     }
     tracing::info!(%worker, "worker stopped");
+}
+
+/// Claim a job whose estimated memory fits this process's free job budget and reserve it, under
+/// the claim lock. With nothing reserved any job is claimed; one larger than the whole budget comes
+/// back without a reservation.
+async fn claim_within_budget(
+    state: &AppState,
+    claimant: &str,
+    lease_ms: i64,
+) -> Result<Option<(JobRecord, Option<Reservation>)>, StoreError> {
+    let _turn = state.claim_lock.lock().await;
+    let budget = &state.job_budget;
+    let free_bytes = if budget.is_idle() { u64::MAX } else { budget.available() };
+    let fit = MemoryFit { free_bytes, unknown_bytes: state.config.max_job_memory_bytes };
+    let Some(job) = state.repo.claim_fitting(claimant, now_ms(), lease_ms, fit).await? else {
+        return Ok(None);
+    };
+    // Under the lock reservations only shrink, so what fitted the free bytes is still free.
+    let reserved = budget.try_reserve(fit.need(&job));
+    record_reserved(state);
+    Ok(Some((job, reserved)))
+}
+
+/// The `atlasmorph_job_memory_reserved_bytes` gauge: what this process's running jobs reserve.
+fn record_reserved(state: &AppState) {
+    let b = &state.job_budget;
+    metrics::gauge!("atlasmorph_job_memory_reserved_bytes")
+        .set(b.limit().saturating_sub(b.available()) as f64);
+}
+
+/// End a claimed job whose estimate is more than the whole job budget of this process.
+async fn refuse_over_budget(state: &AppState, claimant: &str, job: &JobRecord) {
+    let need = MemoryFit { free_bytes: 0, unknown_bytes: state.config.max_job_memory_bytes }.need(job);
+    tracing::warn!(job = %job.id, need, budget = state.job_budget.limit(), "job larger than the job budget");
+    let finish = Finish::Failed(JobFailureCode::OverWorkerBudget.failure(format!(
+        "the job's estimated peak memory ({} MiB) is more than this worker's whole job budget \
+         ({} MiB, job_memory_budget_bytes)",
+        need >> 20,
+        state.job_budget.limit() >> 20
+    )));
+    match state.repo.finish(&job.id, claimant, &finish, now_ms()).await {
+        Ok(_) => callback::after_end(state, &job.id).await,
+        Err(e) => tracing::error!(job = %job.id, error = %e, "the end of the job was not recorded"),
+    }
+    state.job_cache.invalidate(&job.id);
 }
 
 /// Run one claimed job to its end.
