@@ -3,7 +3,9 @@
 //!
 //! - `panic`: the job panics; `transient_once`: attempt 1 fails with a transient error;
 //!   `delay_ms:N`: the job waits N ms (cancellable) before computing; `lose_lease`: attempt 1 sends
-//!   no heartbeats and waits 4 s, so another worker takes the job over.
+//!   no heartbeats and waits 4 s, so another worker takes the job over; `hold_cycle:N`: the first
+//!   level's FFD cycle N waits after its progress report (past the pipeline's cancel check for that
+//!   cycle) until the job is cancelled, then runs, so a test can cancel at a known cycle.
 //! - `stall_at:SUFFIX`: the task that reaches a [`stall_at`] point whose name ends with `SUFFIX`
 //!   logs `failpoint reached: NAME` and stops there for good, so that a test can `kill -9` the
 //!   process at exactly that step (the steps of storing results are named in

@@ -38,47 +38,71 @@ async fn cancelling_a_running_job_stops_it_and_a_queued_one_at_once() {
     assert_eq!((s, code.as_str()), (409, "job_not_finished"));
 }
 
+/// The held cycle of [`cancelling_during_registration_stops_within_a_cycle`].
+const HELD_CYCLE: u64 = 3;
+
 #[tokio::test]
 async fn cancelling_during_registration_stops_within_a_cycle() {
-    let app = spawn_app().await;
+    // One FFD level of many cycles: every cycle costs about the same.
+    let params = json!({"stages": [{"levels": 1, "cycles": 8, "initial_spacing_mm": 10.0}]});
+    // A cycle's time, measured: the same job run to its end on a server without the failure point.
+    let cycle_s = {
+        let app = spawn_app().await;
+        let s = subject(&app).await;
+        let (_, job) = app
+            .create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": s["id"], "params": params}))
+            .await;
+        let id = job["id"].as_str().unwrap();
+        let done = app.wait_state(id, &["succeeded", "failed"], Duration::from_secs(240)).await;
+        assert_eq!(done["state"], "succeeded", "{done}");
+        let reg: Value = app.get(&format!("/v1/jobs/{id}/registration")).await.json().await.unwrap();
+        let seconds: Vec<f64> =
+            reg["cycles"].as_array().unwrap().iter().map(|c| c["seconds"].as_f64().unwrap()).collect();
+        assert_eq!(seconds.len(), 8, "{reg}");
+        seconds.iter().copied().fold(0.0, f64::max)
+    };
+    // The failure point holds cycle 3 after its progress report (past its cancel check) until the
+    // job is cancelled: the cancel lands at a known point, however fast the job.
+    let dir = fresh_dir("cancel-cycle");
+    let fp = format!("hold_cycle:{HELD_CYCLE}");
+    let app = spawn_app_with(&dir, &[("ATLASMORPH_FAILPOINT", fp.as_str())]).await;
     let s = subject(&app).await;
-    // One FFD level of many cycles: every cycle costs about the same, and the job is long enough
-    // to measure a few of them before cancelling.
-    let params = json!({"stages": [{"levels": 1, "cycles": 20, "initial_spacing_mm": 10.0}]});
     let (_, job) = app
         .create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": s["id"], "params": params}))
         .await;
     let id = job["id"].as_str().unwrap();
-    // The moments each new FFD cycle was first seen.
-    let mut seen: Vec<(u64, Instant)> = Vec::new();
     let t = Instant::now();
-    while seen.len() < 4 {
+    loop {
         let j = app.job(id).await;
-        assert!(j["state"] != "succeeded", "finished before four FFD cycles were seen");
-        if j["progress"]["stage"] == "ffd" {
-            let c = j["progress"]["cycle"].as_u64().unwrap();
-            if seen.last().map(|l| l.0) != Some(c) {
-                seen.push((c, Instant::now()));
-            }
+        assert!(j["state"] == "queued" || j["state"] == "running", "{j}");
+        if j["progress"]["stage"] == "ffd" && j["progress"]["cycle"] == HELD_CYCLE {
+            break;
         }
         assert!(t.elapsed() < Duration::from_secs(240), "{j}");
-        tokio::time::sleep(Duration::from_millis(10)).await;
+        tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    // Seconds per cycle from the first to the last cycle seen (polls may skip a cycle).
-    let (first, last) = (seen[0], seen[seen.len() - 1]);
-    let cycle_s = (last.1 - first.1).as_secs_f64() / (last.0 - first.0) as f64;
+    // Held: it does not move on by itself.
+    tokio::time::sleep(Duration::from_secs_f64((3.0 * cycle_s).max(0.3))).await;
+    assert_eq!(app.job(id).await["progress"]["cycle"], HELD_CYCLE);
     let cancelled_at = Instant::now();
-    let at_cycle = last.0;
-    app.post_json(&format!("/v1/jobs/{id}/cancel"), &json!({})).await;
-    let done = app.wait_state(id, &["cancelled", "succeeded", "failed"], Duration::from_secs(120)).await;
+    let r = app.post_json(&format!("/v1/jobs/{id}/cancel"), &json!({})).await;
+    assert_eq!(r.status(), 202);
+    let done = loop {
+        let j = app.job(id).await;
+        if j["state"] != "running" {
+            break j;
+        }
+        assert!(cancelled_at.elapsed() < Duration::from_secs(60), "{j}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    };
     let latency = cancelled_at.elapsed().as_secs_f64();
     assert_eq!(done["state"], "cancelled", "{done}");
-    // The flag is read before each cycle: the cycle running then ends, and at most one more starts
-    // (when the cancel landed between the progress report and the check).
-    let end_cycle = done["progress"]["cycle"].as_u64().unwrap();
-    assert!(end_cycle <= at_cycle + 1, "cancelled at cycle {at_cycle}, still ran cycle {end_cycle}");
-    // Measured 0.049 s per cycle and 0.102 s to stop; 0.5 s covers the polling and the store.
-    eprintln!("cycle {cycle_s:.3} s, cancel latency {latency:.3} s");
+    // The held cycle runs to its end and the next one's cancel check stops the job: no later
+    // cycle is ever reported.
+    assert_eq!(done["progress"]["cycle"], HELD_CYCLE, "{done}");
+    // One cycle (the slowest measured, doubled for the shared machine) plus the fixed cost of
+    // ending a job: the cancel request, the end row, the 10 ms polls (measured 0.1 s).
+    eprintln!("slowest cycle {cycle_s:.3} s, cancel latency {latency:.3} s");
     assert!(latency <= 2.0 * cycle_s + 0.5, "stopping took {latency:.2} s, a cycle {cycle_s:.2} s");
 }
 

@@ -213,6 +213,7 @@ fn compute(
         subject_image: &subject,
         subject_mask: subject_mask.as_ref(),
     };
+    let hold = fp.and_then(|f| f.strip_prefix("hold_cycle:")).and_then(|v| v.parse::<usize>().ok());
     let report = |s: &ProgressStep| {
         progress.send_replace(Progress {
             stage: s.stage.to_string(),
@@ -220,6 +221,10 @@ fn compute(
             cycle: s.cycle,
             fraction: 0.05 + 0.85 * s.fraction.clamp(0.0, 1.0),
         });
+        let first_level = s.stage == "ffd" && s.ffd_stage == 0 && s.level == 0 && s.fraction < 1.0;
+        if first_level && hold == Some(s.cycle) {
+            hold_until_cancelled(s.cycle, cancel);
+        }
     };
     let (summary, morphed, _) = run_job(&inputs, params, &JobOptions::default(), work, &report, cancel)
         .map_err(|e| match e {
@@ -246,6 +251,15 @@ fn compute(
         o.remove("params");
     }
     Ok(v)
+}
+
+/// Test failure point `hold_cycle:N`: cycle N of the first level waits, after its progress report
+/// (so after the pipeline's cancel check), until the job is cancelled; then the cycle runs.
+fn hold_until_cancelled(cycle: usize, cancel: &AtomicBool) {
+    tracing::warn!("failpoint reached: hold_cycle:{cycle}");
+    while !cancel.load(Ordering::Relaxed) {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
 }
 
 async fn store_results(state: &AppState, job: &JobRecord, work: &Path, summary: serde_json::Value) -> Finish {
