@@ -101,7 +101,8 @@ async fn cancelling_during_registration_stops_within_a_cycle() {
     // cycle is ever reported.
     assert_eq!(done["progress"]["cycle"], HELD_CYCLE, "{done}");
     // One cycle (the slowest measured, doubled for the shared machine) plus the fixed cost of
-    // ending a job: the cancel request, the end row, the 10 ms polls (measured 0.1 s).
+    // ending a job: the cancel request, the end row, the 10 ms polls. Measured: cycles of
+    // 0.03–0.05 s, latencies of 0.04–0.07 s.
     eprintln!("slowest cycle {cycle_s:.3} s, cancel latency {latency:.3} s");
     assert!(latency <= 2.0 * cycle_s + 0.5, "stopping took {latency:.2} s, a cycle {cycle_s:.2} s");
 }
