@@ -13,8 +13,8 @@ use crate::io::mesh_formats::{write_mesh, MeshFormatError};
 use crate::io::nifti::{write_displacement, write_volume, NiftiDtype, NiftiError};
 use crate::mesh::morph::{morph, PointMap};
 use crate::mesh::overlap::{overlap, MaskRule, OverlapReport};
-use crate::mesh::quality::{summarize, QualitySummary};
-use crate::mesh::repair::{repair, RepairParams, RepairReport};
+use crate::mesh::quality::{summarize, QualityReport, QualitySummary, QualityVsAtlas};
+use crate::mesh::repair::{repair_morphed, RepairParams, RepairReport};
 use crate::mesh::Mesh;
 use crate::registration::params::RegistrationParams;
 use crate::registration::pipeline::{register_region, AtlasRegion, ProgressStep, RegistrationError};
@@ -38,7 +38,7 @@ pub struct JobInputs<'a> {
 /// Options of the job beyond the registration parameters.
 #[derive(Debug, Clone)]
 pub struct JobOptions {
-    /// Run the post-morph repair step when elements are irregular.
+    /// Run the post-morph repair step when elements are irregular or have Table 2 errors.
     pub repair: bool,
     /// Repair parameters.
     pub repair_params: RepairParams,
@@ -97,6 +97,10 @@ pub struct JobSummary {
     pub irregular_before_repair: usize,
     /// Quality of the final mesh.
     pub quality: QualitySummary,
+    /// Quality of the atlas mesh (the same figures).
+    pub atlas_quality: QualitySummary,
+    /// The final mesh's quality next to the atlas's (JR/Q distributions, Table 2 errors).
+    pub quality_vs_atlas: QualityVsAtlas,
     /// Overlap of the warped atlas mask with the subject mask, when both are given.
     pub overlap: Option<OverlapReport>,
 }
@@ -147,14 +151,7 @@ pub fn run_job(
         .fold(0.0, f64::max);
     timings.push(("morph".into(), t.elapsed().as_secs_f64()));
     let t = Instant::now();
-    let before = summarize(&mesh).map_err(|e| JobError::Quality(e.to_string()))?;
-    let repair_report = if options.repair && before.irregular > 0 {
-        Some(repair(&mut mesh, &options.repair_params).map_err(|e| JobError::Quality(e.to_string()))?)
-    } else {
-        None
-    };
-    crate::mesh::quality::attach_cell_data(&mut mesh).map_err(|e| JobError::Quality(e.to_string()))?;
-    let quality = summarize(&mesh).map_err(|e| JobError::Quality(e.to_string()))?;
+    let scored = repair_and_score(&mut mesh, inputs.atlas_mesh, options)?;
     timings.push(("quality_and_repair".into(), t.elapsed().as_secs_f64()));
 
     // Dense outputs on the subject grid.
@@ -188,7 +185,12 @@ pub fn run_job(
         _ => None,
     };
     write_mesh(&out.join("mesh.vtk"), &mesh)?;
-    write_json(&out.join("quality.json"), &serde_json::to_value(&quality).unwrap_or_default())?;
+    let quality_report = QualityReport {
+        summary: scored.quality.clone(),
+        atlas: Some(scored.atlas_quality.clone()),
+        vs_atlas: Some(scored.vs_atlas.clone()),
+    };
+    write_json(&out.join("quality.json"), &serde_json::to_value(&quality_report).unwrap_or_default())?;
     // The exact transform (affine + every elementary grid): compact, it is large and read by programs.
     let t_json = serde_json::to_vec(&reg.transform).unwrap_or_default();
     let t_path = out.join("transform.json");
@@ -206,13 +208,43 @@ pub fn run_job(
         worst_inversion_residual_mm: worst_residual,
         dense_field_error_mm: dense_report.error_mm,
         dense_field: dense_report,
-        irregular_before_repair: before.irregular,
-        repair: repair_report,
-        quality,
+        irregular_before_repair: scored.irregular_before,
+        repair: scored.repair,
+        quality: scored.quality,
+        atlas_quality: scored.atlas_quality,
+        quality_vs_atlas: scored.vs_atlas,
         overlap: overlap_report,
     };
     write_json(&out.join("registration.json"), &serde_json::to_value(&summary).unwrap_or_default())?;
     Ok((summary, mesh, reg.transform))
+}
+
+/// The morphed mesh scored, repaired and scored again, next to its atlas.
+struct Scored {
+    irregular_before: usize,
+    repair: Option<RepairReport>,
+    quality: QualitySummary,
+    atlas_quality: QualitySummary,
+    vs_atlas: QualityVsAtlas,
+}
+
+/// Repair the morphed mesh when it has irregular elements or Table 2 errors (the atlas' own Table 2
+/// errors are left alone), attach the per-element quality arrays, and score it next to its atlas.
+fn repair_and_score(mesh: &mut Mesh, atlas: &Mesh, options: &JobOptions) -> Result<Scored, JobError> {
+    let quality_err = |e: &dyn std::fmt::Display| JobError::Quality(e.to_string());
+    let before = summarize(mesh).map_err(|e| quality_err(&e))?;
+    let atlas_quality = summarize(atlas).map_err(|e| quality_err(&e))?;
+    let table2_errors =
+        |s: &QualitySummary| s.aspect_ratio.map_or(0, |t| t.errors) + s.max_corner_angle_deg.map_or(0, |t| t.errors);
+    let repair = if options.repair && (before.irregular > 0 || table2_errors(&before) > 0) {
+        Some(repair_morphed(mesh, atlas, &options.repair_params).map_err(|e| quality_err(&e))?)
+    } else {
+        None
+    };
+    crate::mesh::quality::attach_cell_data(mesh).map_err(|e| quality_err(&e))?;
+    let quality = summarize(mesh).map_err(|e| quality_err(&e))?;
+    let vs_atlas = QualityVsAtlas::of(&atlas_quality, &quality);
+    Ok(Scored { irregular_before: before.irregular, repair, quality, atlas_quality, vs_atlas })
 }
 
 fn final_similarity(subject: &Volume, warped: &Volume) -> serde_json::Value {

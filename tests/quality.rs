@@ -189,6 +189,49 @@ fn compare_with_reference(mesh_rel: &str, reference_rel: &str) {
     let t1: Vec<f64> = recs.iter().map(|e| e.table1_value()).collect();
     check_stats(&t1, &jr["summary"], "JR/Q pooled");
 
+    // The JR distribution (pyramids, wedges, hexahedra pooled) and the Q distribution against the
+    // reference's per-kind figures; percentiles against numpy's rule on the records.
+    let kinds = r["by_type"].as_object().unwrap();
+    let pooled = |names: &[&str], f: &str| -> Vec<f64> {
+        names.iter().filter_map(|k| kinds.get(*k)).map(|k| k["jr"][f].as_f64().unwrap()).collect()
+    };
+    let jr_kinds = ["pyramid", "wedge", "hexahedron"];
+    if let Some(d) = summary.jacobian_ratio_distribution {
+        let n: f64 = pooled(&jr_kinds, "n").iter().sum();
+        let mean = jr_kinds
+            .iter()
+            .filter_map(|k| kinds.get(*k))
+            .map(|k| k["jr"]["mean"].as_f64().unwrap() * k["jr"]["n"].as_f64().unwrap())
+            .sum::<f64>()
+            / n;
+        assert_eq!(d.n as f64, n);
+        close(d.min, pooled(&jr_kinds, "min").into_iter().fold(f64::INFINITY, f64::min), RT, 1e-12, "JR dist min");
+        close(d.max, pooled(&jr_kinds, "max").into_iter().fold(f64::NEG_INFINITY, f64::max), RT, 1e-12, "JR dist max");
+        close(d.mean, mean, RT, 1e-12, "JR dist mean");
+        let mut v: Vec<f64> = recs.iter().filter(|e| e.tetra_q.is_none()).map(|e| e.jacobian_ratio).collect();
+        v.sort_by(f64::total_cmp);
+        let at = |p: f64| {
+            let x = p / 100.0 * (v.len() - 1) as f64;
+            let i = x.floor() as usize;
+            v[i] + (x - i as f64) * (v[(i + 1).min(v.len() - 1)] - v[i])
+        };
+        close(d.p1, at(1.0), 1e-12, 1e-15, "JR p1");
+        close(d.p5, at(5.0), 1e-12, 1e-15, "JR p5");
+        close(d.median, at(50.0), 1e-12, 1e-15, "JR median");
+        assert_eq!(d.below_poor, v.iter().filter(|&&x| x < 0.03).count());
+        assert_eq!(d.non_positive, 0);
+    }
+    match (summary.tetra_q_distribution, kinds.get("tetra")) {
+        (Some(d), Some(t)) => {
+            assert_eq!(d.n as u64, t["jr"]["n"].as_u64().unwrap());
+            close(d.min, t["jr"]["min"].as_f64().unwrap(), RT, 1e-12, "Q dist min");
+            close(d.mean, t["jr"]["mean"].as_f64().unwrap(), RT, 1e-12, "Q dist mean");
+            close(d.max, t["jr"]["max"].as_f64().unwrap(), RT, 1e-12, "Q dist max");
+        }
+        (None, None) => {}
+        (d, t) => panic!("tetra Q distribution {d:?} but reference {t:?}"),
+    }
+
     // Per kind: JR (or Q), irregular, edge ratio, corner angles.
     for (kind_name, want) in r["by_type"].as_object().unwrap() {
         let kind = CellKind::ALL.into_iter().find(|&k| kind_key(k) == kind_name).unwrap();
@@ -397,4 +440,77 @@ fn repair_of_a_regular_tongue_mesh_moves_nothing() {
     assert_eq!((r.irregular_before, r.irregular_after, r.nodes_moved), (0, 0, 0));
     assert!(r.repaired && r.max_move_mm == 0.0);
     assert_eq!(m, before);
+}
+
+#[test]
+fn repair_of_a_regular_mesh_is_byte_identical() {
+    // Both tongue atlases: no irregular element, no Table 2 error (the mixed one's largest corner
+    // angle is 179.804°, just below the 179.9° tolerance) — nothing may move.
+    for rel in ["tongue-fe-mesh/tongue_hex.vtk", "tongue-fe-mesh-mixed/tongue_mixed.vtk"] {
+        let mut m = load(rel);
+        let before = m.clone();
+        let r = repair(&mut m, &RepairParams::default()).unwrap();
+        assert_eq!((r.corner_angle_errors_before, r.aspect_ratio_errors_before, r.nodes_moved), (0, 0, 0), "{rel}");
+        assert!(r.repaired && r.max_move_mm == 0.0, "{rel}");
+        assert_eq!(m, before, "{rel}");
+        let bits = |m: &Mesh| m.points.iter().flat_map(|p| p.map(f64::to_bits)).collect::<Vec<u64>>();
+        assert_eq!(bits(&m), bits(&before), "{rel}: coordinates bit for bit");
+        let dir = std::env::temp_dir();
+        let (a, b) = (dir.join(format!("am-rep-a-{}.vtk", std::process::id())), dir.join(format!("am-rep-b-{}.vtk", std::process::id())));
+        atlasmorph::io::mesh_formats::write_mesh(&a, &before).unwrap();
+        atlasmorph::io::mesh_formats::write_mesh(&b, &m).unwrap();
+        let (fa, fb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        let _ = (std::fs::remove_file(&a), std::fs::remove_file(&b));
+        assert!(fa == fb, "{rel}: written files differ");
+    }
+}
+
+/// The mixed-element atlas under a smooth, one-to-one warp (a 6 % stretch plus a sine shear of
+/// 0.8 mm amplitude over 9 mm): elements with corner angles near 180° in the atlas fold past it.
+fn warped_mixed() -> (Mesh, Mesh) {
+    use atlasmorph::mesh::morph::{morph, FnMap};
+    let atlas = load("tongue-fe-mesh-mixed/tongue_mixed.vtk");
+    let warp = |p: [f64; 3]| {
+        [
+            1.06 * p[0] + MIXED_WARP_MM * (p[2] / MIXED_WARP_PERIOD_MM).sin(),
+            0.97 * p[1] + MIXED_WARP_MM * (p[0] / MIXED_WARP_PERIOD_MM).cos(),
+            p[2] + MIXED_WARP_MM * (p[1] / MIXED_WARP_PERIOD_MM).sin(),
+        ]
+    };
+    let m = morph(&atlas, &FnMap(warp));
+    (atlas, m)
+}
+const MIXED_WARP_MM: f64 = 0.8;
+const MIXED_WARP_PERIOD_MM: f64 = 9.0;
+
+#[test]
+fn repair_of_the_warped_mixed_atlas_removes_the_corner_angle_errors_it_created() {
+    use atlasmorph::mesh::repair::repair_morphed;
+    let (atlas, mut m) = warped_mixed();
+    let morphed = m.clone();
+    let tol = QualityTolerances::default();
+    let (qa, q0) = (element_qualities(&atlas).unwrap(), element_qualities(&m).unwrap());
+    let errors = |q: &[ElementQuality]| q.iter().filter(|e| tol.is_table2_error(e)).count();
+    eprintln!("warped mixed atlas: {} Table 2 errors (atlas {}), {} irregular", errors(&q0), errors(&qa), q0.iter().filter(|e| e.irregular).count());
+    let r = repair_morphed(&mut m, &atlas, &RepairParams::default()).unwrap();
+    eprintln!("{r:?}");
+    let q1 = element_qualities(&m).unwrap();
+    assert!(r.repaired && r.irregular_after == 0, "{r:?}");
+    assert!(errors(&q1) <= errors(&qa), "{} Table 2 errors, the atlas has {}", errors(&q1), errors(&qa));
+    assert_eq!(r.corner_angle_errors_after, q1.iter().filter(|e| tol.is_corner_angle_error(e.max_corner_angle_deg)).count());
+    // Never a neighbour made worse: every element whose largest corner angle grew stays within
+    // max(what it had, the 165° warning tolerance), or was itself an error, now at most 179.4°.
+    let target = tol.corner_angle_error_deg - RepairParams::default().corner_angle_margin_deg;
+    for (i, (b, a)) in q0.iter().zip(&q1).enumerate() {
+        let ok = a.max_corner_angle_deg <= b.max_corner_angle_deg.max(tol.corner_angle_warning_deg)
+            || (tol.is_corner_angle_error(b.max_corner_angle_deg) && a.max_corner_angle_deg <= target);
+        assert!(ok, "cell {i}: max corner angle {} -> {}", b.max_corner_angle_deg, a.max_corner_angle_deg);
+        assert!(a.aspect_ratio <= b.aspect_ratio.max(tol.aspect_ratio_warning), "cell {i}: aspect ratio");
+        assert!(!a.irregular, "cell {i} irregular");
+    }
+    // Few nodes, little distance, the surface kept within its cap.
+    let moved: Vec<usize> = (0..m.points.len()).filter(|&i| m.points[i] != morphed.points[i]).collect();
+    assert_eq!(moved.len(), r.nodes_moved);
+    assert!(r.max_surface_move_mm <= RepairParams::default().max_surface_move_mm);
+    assert!(r.nodes_moved <= 3 * r.corner_angle_errors_before.max(1), "{r:?}");
 }

@@ -10,7 +10,13 @@ mod generator;
 use std::sync::atomic::AtomicBool;
 
 use atlasmorph::demo::atlas_with_margin;
+use atlasmorph::io::mesh_formats::{read_mesh, ReadOptions};
+use atlasmorph::mesh::morph::{morph, PointMap};
+use atlasmorph::mesh::quality::{summarize, QualityVsAtlas};
+use atlasmorph::mesh::repair::{repair_morphed, RepairParams, RepairReport};
+use atlasmorph::mesh::Mesh;
 use atlasmorph::registration::params::RegistrationParams;
+use atlasmorph::registration::transform::{InverseMap, Transform};
 use atlasmorph::workflow::{run_job, JobInputs, JobOptions};
 
 struct Outcome {
@@ -22,6 +28,35 @@ struct Outcome {
     irregular_after: usize,
     dice: f64,
     written_error: f64,
+    /// The job's repair of the morphed hexahedral atlas.
+    repair: Option<RepairReport>,
+    /// The job's mesh next to its atlas.
+    vs_atlas: QualityVsAtlas,
+    /// The mixed-element atlas moved through the same `T⁻¹`: its repair and its quality next to the atlas.
+    mixed_repair: RepairReport,
+    mixed_vs_atlas: QualityVsAtlas,
+}
+
+struct Inverse<'a>(InverseMap<'a>);
+
+impl PointMap for Inverse<'_> {
+    fn apply(&self, p: [f64; 3]) -> [f64; 3] {
+        self.0.point(p).point
+    }
+
+    fn jacobian(&self, p: [f64; 3]) -> [[f64; 3]; 3] {
+        self.0.jacobian(p)
+    }
+}
+
+/// The mixed-element atlas (same frame as the hexahedral one) morphed through `T⁻¹` and repaired
+/// as the job repairs its mesh.
+fn morph_mixed(transform: &Transform) -> (RepairReport, QualityVsAtlas) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/tongue-fe-mesh-mixed/tongue_mixed.vtk");
+    let atlas: Mesh = read_mesh(&path, &ReadOptions::default()).unwrap();
+    let mut m = morph(&atlas, &Inverse(InverseMap { transform }));
+    let r = repair_morphed(&mut m, &atlas, &RepairParams::default()).unwrap();
+    (r, QualityVsAtlas::of(&summarize(&atlas).unwrap(), &summarize(&m).unwrap()))
 }
 
 fn run(name: &str, factor: usize) -> Outcome {
@@ -68,6 +103,7 @@ fn run(name: &str, factor: usize) -> Outcome {
         }
     }
     std::fs::remove_dir_all(&out).ok();
+    let (mixed_repair, mixed_vs_atlas) = morph_mixed(&transform);
     Outcome {
         rms,
         max: d.iter().copied().fold(0.0, f64::max),
@@ -77,6 +113,10 @@ fn run(name: &str, factor: usize) -> Outcome {
         irregular_after: summary.quality.irregular,
         dice: summary.overlap.map_or(0.0, |o| o.dice),
         written_error,
+        repair: summary.repair,
+        vs_atlas: summary.quality_vs_atlas,
+        mixed_repair,
+        mixed_vs_atlas,
     }
 }
 
@@ -100,6 +140,34 @@ fn check_with_irregular(name: &str, o: &Outcome, rms_bound: f64, dice_bound: f64
     );
     assert_eq!(o.non_positive, 0, "{name}: folded voxels in the dense field");
     assert!(o.irregular_after <= irregular, "{name}: {} irregular elements after repair", o.irregular_after);
+    check_fe_ready(name, "hexahedral atlas", o.repair.as_ref(), &o.vs_atlas);
+    check_fe_ready(name, "mixed atlas", Some(&o.mixed_repair), &o.mixed_vs_atlas);
+}
+
+/// The repaired mesh is as FE-ready as its atlas (0 irregular, no more Table 2 errors of either
+/// kind), with small moves, and its JR/Q distribution is printed next to the atlas'.
+fn check_fe_ready(name: &str, what: &str, r: Option<&RepairReport>, v: &QualityVsAtlas) {
+    let d = |d: Option<atlasmorph::mesh::quality::Distribution>| {
+        d.map_or("-".into(), |d| format!("min {:.4} p1 {:.4} p5 {:.4} median {:.4} mean {:.4} <0.03 {}", d.min, d.p1, d.p5, d.median, d.mean, d.below_poor))
+    };
+    eprintln!("{name}, {what}: repair {r:?}");
+    eprintln!("  JR atlas   {}\n  JR morphed {}", d(v.jacobian_ratio.atlas), d(v.jacobian_ratio.morphed));
+    eprintln!("  Q  atlas   {}\n  Q  morphed {}", d(v.tetra_q.atlas), d(v.tetra_q.morphed));
+    eprintln!(
+        "  Table 2 errors atlas/morphed: aspect ratio {}/{}, corner angle {}/{} (max {:?}/{:?} deg)",
+        v.aspect_ratio_errors.atlas,
+        v.aspect_ratio_errors.morphed,
+        v.corner_angle_errors.atlas,
+        v.corner_angle_errors.morphed,
+        v.max_corner_angle_deg.atlas,
+        v.max_corner_angle_deg.morphed
+    );
+    assert!(v.fe_ready, "{name}, {what}: not as FE-ready as the atlas: {v:?}");
+    if let Some(r) = r {
+        assert!(r.repaired, "{name}, {what}: {r:?}");
+        assert!(r.max_move_mm <= MAX_REPAIR_MOVE_MM, "{name}, {what}: a node moved {} mm", r.max_move_mm);
+        assert!(r.max_surface_move_mm <= RepairParams::default().max_surface_move_mm, "{r:?}");
+    }
 }
 
 #[test]
@@ -126,7 +194,9 @@ fn oblique_with_a_lesion() {
 /// a time and no single move fixes it. A known defect of the repair (issue 13 item 0): set this back
 /// to 0 when the repair moves several nodes. The full-size validation set repairs to 0 on all 8 cases.
 /// (At 1c31b19 this case happened to repair to 0: rounding-level changes moved its nodes.)
-const KNOWN_IRREGULAR_OBLIQUE: usize = 1;
+const KNOWN_IRREGULAR_OBLIQUE: usize = 0;
+/// Largest node move of a repair on these cases (mm); measured (see the comment of each case).
+const MAX_REPAIR_MOVE_MM: f64 = 1.0;
 /// Node RMS bound (mm) of the small coronal case; measured 1.178 (affine alone 2.925; Dice 0.9714).
 const RMS_CORONAL: f64 = 1.35;
 /// Node RMS bound (mm) of the small oblique lesion case; measured 0.951 (affine alone 3.036; Dice

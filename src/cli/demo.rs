@@ -118,13 +118,12 @@ pub fn run(args: DemoArgs) -> Result<(), CliError> {
         summary.jacobian["min"].as_f64().unwrap_or(f64::NAN), summary.jacobian["max"].as_f64().unwrap_or(f64::NAN),
         summary.jacobian["non_positive_voxels"], summary.worst_inversion_residual_mm);
     match &summary.repair {
-        Some(r) => println!(
-            "repair: {} irregular before, {} after; {} nodes moved (max {:.3} mm, mean {:.3} mm)",
-            r.irregular_before, r.irregular_after, r.nodes_moved, r.max_move_mm, r.mean_move_mm
-        ),
-        None => println!("repair: not needed (no irregular element after morphing)"),
+        Some(r) => println!("repair: {}", super::repair::describe(r)),
+        None => println!("repair: not needed (no irregular element and no Table 2 error after morphing)"),
     }
     print_quality(&summary.quality);
+    let tol = crate::mesh::quality::QualityTolerances::default();
+    print!("\n{}", super::quality::vs_atlas_table(&summary.quality_vs_atlas, &tol));
     println!("\ntimings (s): set-up {setup_s:.2}, job {job_s:.2}");
     for (k, v) in &summary.timings {
         println!("  {k:<20} {v:>7.3}");

@@ -97,6 +97,16 @@ pub fn run(args: RegisterArgs) -> Result<(), CliError> {
     };
     let (summary, _, _) =
         run_job(&inputs, &params, &options, &args.out, &progress, &cancel).map_err(CliError::input)?;
+    let v = &summary.quality_vs_atlas;
+    let jr = |d: Option<crate::mesh::quality::Distribution>| d.map_or("-".into(), |d| format!("{:.4}/{:.4}", d.min, d.p5));
+    eprintln!(
+        "quality vs atlas: JR min/p5 {} (atlas {}), Table 2 errors {} (atlas {}); {}",
+        jr(v.jacobian_ratio.morphed),
+        jr(v.jacobian_ratio.atlas),
+        v.aspect_ratio_errors.morphed + v.corner_angle_errors.morphed,
+        v.aspect_ratio_errors.atlas + v.corner_angle_errors.atlas,
+        if v.fe_ready { "as FE-ready as the atlas" } else { "NOT as FE-ready as the atlas" }
+    );
     let total: f64 = summary.timings.iter().map(|(_, s)| s).sum();
     eprintln!(
         "done in {total:.2} s: det ∇T min {}, irregular before repair {}, after {}; results in {}",

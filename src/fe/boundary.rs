@@ -19,7 +19,7 @@
 use std::collections::HashMap;
 
 use super::{cell_centroid, cross, dot, sub, unit, Axes};
-use crate::mesh::{CellKind, Mesh};
+use crate::mesh::Mesh;
 
 /// Name of the mandible-contact node set.
 pub const MANDIBLE: &str = "mandible";
@@ -43,25 +43,13 @@ impl Default for BoundaryParams {
     }
 }
 
-/// Faces of each kind (local node indices; the winding is irrelevant: normals are oriented outwards).
-fn faces(kind: CellKind) -> &'static [&'static [usize]] {
-    match kind {
-        CellKind::Tetra => &[&[0, 1, 2], &[0, 1, 3], &[1, 2, 3], &[0, 2, 3]],
-        CellKind::Pyramid => &[&[0, 1, 2, 3], &[0, 1, 4], &[1, 2, 4], &[2, 3, 4], &[3, 0, 4]],
-        CellKind::Wedge => &[&[0, 1, 2], &[3, 4, 5], &[0, 1, 4, 3], &[1, 2, 5, 4], &[2, 0, 3, 5]],
-        CellKind::Hexahedron => {
-            &[&[0, 1, 2, 3], &[4, 5, 6, 7], &[0, 1, 5, 4], &[1, 2, 6, 5], &[2, 3, 7, 6], &[3, 0, 4, 7]]
-        }
-    }
-}
-
 /// The outward normal (area-weighted, unnormalised) of every boundary node; other nodes are absent.
 pub fn boundary_normals(mesh: &Mesh) -> HashMap<u32, [f64; 3]> {
     // Sorted node list of a face -> (count, area vector pointing away from its first cell).
     let mut seen: HashMap<Vec<u32>, (u32, Vec<u32>, [f64; 3])> = HashMap::new();
     for cell in &mesh.cells {
         let c = cell_centroid(mesh, cell);
-        for f in faces(cell.kind) {
+        for f in cell.kind.faces() {
             let nodes: Vec<u32> = f.iter().map(|&i| cell.nodes()[i]).collect();
             let p: Vec<[f64; 3]> = nodes.iter().map(|&n| mesh.points[n as usize]).collect();
             let mut a = if p.len() == 4 {

@@ -65,6 +65,19 @@ impl CellKind {
     /// All kinds, in a fixed order.
     pub const ALL: [CellKind; 4] =
         [CellKind::Tetra, CellKind::Pyramid, CellKind::Wedge, CellKind::Hexahedron];
+
+    /// The faces of the kind as local node indices (triangles and quads, each quad in cyclic order;
+    /// the winding is not oriented — callers that need an outward normal orient it themselves).
+    pub const fn faces(self) -> &'static [&'static [usize]] {
+        match self {
+            CellKind::Tetra => &[&[0, 1, 2], &[0, 1, 3], &[1, 2, 3], &[0, 2, 3]],
+            CellKind::Pyramid => &[&[0, 1, 2, 3], &[0, 1, 4], &[1, 2, 4], &[2, 3, 4], &[3, 0, 4]],
+            CellKind::Wedge => &[&[0, 1, 2], &[3, 4, 5], &[0, 1, 4, 3], &[1, 2, 5, 4], &[2, 0, 3, 5]],
+            CellKind::Hexahedron => {
+                &[&[0, 1, 2, 3], &[4, 5, 6, 7], &[0, 1, 5, 4], &[1, 2, 6, 5], &[2, 3, 7, 6], &[3, 0, 4, 7]]
+            }
+        }
+    }
 }
 
 /// One linear cell: its kind and node indices (0-based into [`Mesh::points`]); unused slots are 0.
@@ -280,6 +293,29 @@ impl Mesh {
             *m.entry(c.kind).or_insert(0) += 1;
         }
         m
+    }
+
+    /// Which nodes lie on the boundary surface: the nodes of every face that belongs to exactly one
+    /// cell (faces matched by their node sets). Indexed like [`Mesh::points`]; cells must refer to
+    /// existing nodes.
+    pub fn boundary_nodes(&self) -> Vec<bool> {
+        let mut count: std::collections::HashMap<Vec<u32>, u32> = std::collections::HashMap::new();
+        for cell in &self.cells {
+            for f in cell.kind.faces() {
+                let mut key: Vec<u32> = f.iter().map(|&i| cell.nodes()[i]).collect();
+                key.sort_unstable();
+                *count.entry(key).or_insert(0) += 1;
+            }
+        }
+        let mut out = vec![false; self.points.len()];
+        for (face, n) in count {
+            if n == 1 {
+                for v in face {
+                    out[v as usize] = true;
+                }
+            }
+        }
+        out
     }
 
     /// The positions of a cell's nodes.

@@ -22,6 +22,7 @@
 //! Reference figures and exact definitions: `../shared/data/tongue-fe-mesh*/quality_reference.json`
 //! (VTK 9.7.2 Verdict + numpy), checked by `tests/quality.rs`.
 
+mod compare;
 mod geom;
 pub mod hexahedron;
 pub mod pyramid;
@@ -32,9 +33,10 @@ pub mod wedge;
 pub use geom::{VERDICT_DBL_MAX, VERDICT_DBL_MIN};
 pub use hexahedron::*;
 pub use pyramid::*;
+pub use compare::{QualityReport, QualityVsAtlas, SideBySide};
 pub use summary::{
-    summarize, summarize_with, summary_of, ElementCounts, Histogram, MinMean, QualitySummary,
-    QualityTolerances, ToleranceCounts, HISTOGRAM_EDGES,
+    summarize, summarize_with, summary_of, Distribution, ElementCounts, Histogram, MinMean,
+    QualitySummary, QualityTolerances, ToleranceCounts, HISTOGRAM_EDGES, POOR_QUALITY_THRESHOLD,
 };
 pub use tetra::*;
 pub use wedge::*;

@@ -36,6 +36,26 @@ impl Default for QualityTolerances {
     }
 }
 
+impl QualityTolerances {
+    /// Whether an aspect ratio is a Table 2 error (`> aspect_ratio_error`).
+    #[inline]
+    pub fn is_aspect_ratio_error(&self, v: f64) -> bool {
+        v > self.aspect_ratio_error
+    }
+
+    /// Whether a maximum corner angle (degrees) is a Table 2 error (`> corner_angle_error_deg`).
+    #[inline]
+    pub fn is_corner_angle_error(&self, deg: f64) -> bool {
+        deg > self.corner_angle_error_deg
+    }
+
+    /// Whether an element has any Table 2 error (aspect ratio or maximum corner angle).
+    #[inline]
+    pub fn is_table2_error(&self, e: &ElementQuality) -> bool {
+        self.is_aspect_ratio_error(e.aspect_ratio) || self.is_corner_angle_error(e.max_corner_angle_deg)
+    }
+}
+
 /// Number of elements of each kind.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ElementCounts {
@@ -100,6 +120,74 @@ pub struct QualitySummary {
     pub max_corner_angle_deg: Option<ToleranceCounts>,
     /// Verdict scaled Jacobian over all elements (null for an empty mesh).
     pub scaled_jacobian: Option<MinMean>,
+    /// Distribution of the Jacobian ratio over the hexahedra, wedges and pyramids (null if none).
+    pub jacobian_ratio_distribution: Option<Distribution>,
+    /// Distribution of Q over the tetrahedra (null if none).
+    pub tetra_q_distribution: Option<Distribution>,
+}
+
+/// The Table 1 value below which the paper (after ANSYS' 1/30) calls an element unacceptably poor:
+/// the first histogram edge above 0, [`HISTOGRAM_EDGES`]`[1]` = 0.03.
+pub const POOR_QUALITY_THRESHOLD: f64 = HISTOGRAM_EDGES[1];
+
+/// The distribution of a Table 1 value (JR or Q) over the elements it applies to: the figures that
+/// make "the quality is preserved" comparable between an atlas and its morphed meshes.
+/// Percentiles interpolate linearly between the closest ranks (numpy's default): the `p`-th
+/// percentile of the sorted values `v[0..n]` is `v` at fractional index `p/100 · (n − 1)`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Distribution {
+    /// Number of elements.
+    pub n: usize,
+    /// Smallest value.
+    pub min: f64,
+    /// 1st percentile.
+    pub p1: f64,
+    /// 5th percentile.
+    pub p5: f64,
+    /// Median (50th percentile).
+    pub median: f64,
+    /// Arithmetic mean.
+    pub mean: f64,
+    /// Largest value.
+    pub max: f64,
+    /// Elements with a value ≤ 0 (irregular, or NaN).
+    pub non_positive: usize,
+    /// Elements with a value below [`POOR_QUALITY_THRESHOLD`] (0.03), the irregular ones included.
+    pub below_poor: usize,
+}
+
+impl Distribution {
+    /// The distribution of `values` (sorted in place); `None` when there are none. NaN sorts last
+    /// and counts as non-positive and poor.
+    pub fn of(values: &mut [f64]) -> Option<Self> {
+        if values.is_empty() {
+            return None;
+        }
+        values.sort_unstable_by(f64::total_cmp);
+        let n = values.len();
+        let pct = |p: f64| {
+            let x = p / 100.0 * (n - 1) as f64;
+            let (i, t) = (x.floor() as usize, x - x.floor());
+            let next = values[(i + 1).min(n - 1)];
+            if t == 0.0 {
+                values[i]
+            } else {
+                values[i] + t * (next - values[i])
+            }
+        };
+        let bad = |v: f64, below: fn(f64) -> bool| below(v) || v.is_nan();
+        Some(Self {
+            n,
+            min: values[0],
+            p1: pct(1.0),
+            p5: pct(5.0),
+            median: pct(50.0),
+            mean: values.iter().sum::<f64>() / n as f64,
+            max: values[n - 1],
+            non_positive: values.iter().filter(|&&v| bad(v, |v| v <= 0.0)).count(),
+            below_poor: values.iter().filter(|&&v| bad(v, |v| v < POOR_QUALITY_THRESHOLD)).count(),
+        })
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -146,10 +234,10 @@ impl Default for TolAcc {
 
 impl TolAcc {
     #[inline]
-    fn add(&mut self, v: f64, warn: f64, err: f64) {
+    fn add(&mut self, v: f64, warn: f64, error: bool) {
         self.max = self.max.max(v);
         self.warnings += usize::from(v > warn);
-        self.errors += usize::from(v > err);
+        self.errors += usize::from(error);
         self.n += 1;
     }
     fn merge(self, o: Self) -> Self {
@@ -205,8 +293,9 @@ impl Acc {
             None => self.jr.add(e.jacobian_ratio),
         }
         self.sj.add(e.scaled_jacobian);
-        self.ar.add(e.aspect_ratio, t.aspect_ratio_warning, t.aspect_ratio_error);
-        self.angle.add(e.max_corner_angle_deg, t.corner_angle_warning_deg, t.corner_angle_error_deg);
+        self.ar.add(e.aspect_ratio, t.aspect_ratio_warning, t.is_aspect_ratio_error(e.aspect_ratio));
+        let angle = e.max_corner_angle_deg;
+        self.angle.add(angle, t.corner_angle_warning_deg, t.is_corner_angle_error(angle));
     }
 
     fn merge(mut self, o: Self) -> Self {
@@ -246,11 +335,46 @@ impl Acc {
             aspect_ratio: self.ar.finish(),
             max_corner_angle_deg: self.angle.finish(),
             scaled_jacobian: self.sj.finish(),
+            jacobian_ratio_distribution: None,
+            tetra_q_distribution: None,
         }
     }
 }
 
-/// Summary of a mesh with the paper's tolerances (parallel; no per-element storage).
+/// An [`Acc`] plus the Table 1 values themselves, for the percentiles of [`Distribution`].
+#[derive(Debug, Clone, Default)]
+struct Pool {
+    acc: Acc,
+    jr: Vec<f64>,
+    q: Vec<f64>,
+}
+
+impl Pool {
+    #[inline]
+    fn add(&mut self, e: &ElementQuality, t: &QualityTolerances) {
+        self.acc.add(e, t);
+        match e.tetra_q {
+            Some(q) => self.q.push(q),
+            None => self.jr.push(e.jacobian_ratio),
+        }
+    }
+
+    fn merge(mut self, mut o: Self) -> Self {
+        self.jr.append(&mut o.jr);
+        self.q.append(&mut o.q);
+        Self { acc: self.acc.merge(o.acc), jr: self.jr, q: self.q }
+    }
+
+    fn finish(mut self) -> QualitySummary {
+        let mut s = self.acc.finish();
+        s.jacobian_ratio_distribution = Distribution::of(&mut self.jr);
+        s.tetra_q_distribution = Distribution::of(&mut self.q);
+        s
+    }
+}
+
+/// Summary of a mesh with the paper's tolerances (parallel; stores one f64 per element for the
+/// percentiles).
 pub fn summarize(mesh: &Mesh) -> Result<QualitySummary, QualityError> {
     summarize_with(mesh, &QualityTolerances::default())
 }
@@ -258,16 +382,16 @@ pub fn summarize(mesh: &Mesh) -> Result<QualitySummary, QualityError> {
 /// Summary of a mesh with the given tolerances.
 pub fn summarize_with(mesh: &Mesh, tol: &QualityTolerances) -> Result<QualitySummary, QualityError> {
     check_mesh(mesh)?;
-    let acc = mesh
+    let pool = mesh
         .cells
         .par_iter()
         .with_min_len(4096)
-        .fold(Acc::default, |mut acc, c| {
-            acc.add(&cell_quality(mesh, c), tol);
-            acc
+        .fold(Pool::default, |mut pool, c| {
+            pool.add(&cell_quality(mesh, c), tol);
+            pool
         })
-        .reduce(Acc::default, Acc::merge);
-    Ok(acc.finish())
+        .reduce(Pool::default, Pool::merge);
+    Ok(pool.finish())
 }
 
 /// Summary of already computed per-element records (same figures as [`summarize_with`]).
@@ -275,11 +399,11 @@ pub fn summary_of(records: &[ElementQuality], tol: &QualityTolerances) -> Qualit
     records
         .par_iter()
         .with_min_len(4096)
-        .fold(Acc::default, |mut acc, e| {
-            acc.add(e, tol);
-            acc
+        .fold(Pool::default, |mut pool, e| {
+            pool.add(e, tol);
+            pool
         })
-        .reduce(Acc::default, Acc::merge)
+        .reduce(Pool::default, Pool::merge)
         .finish()
 }
 
@@ -347,6 +471,8 @@ mod tests {
             "aspect_ratio",
             "max_corner_angle_deg",
             "scaled_jacobian",
+            "jacobian_ratio_distribution",
+            "tetra_q_distribution",
         ];
         want.sort();
         let mut keys = keys;
@@ -354,9 +480,31 @@ mod tests {
         assert_eq!(keys, want);
         assert_eq!(v["histogram"]["edges"].as_array().unwrap().len(), 7);
         assert_eq!(v["elements"]["hexahedron"], 1);
+        // JR over the hex and the wedge (both 1); Q of the one inverted tet.
+        let jr = s.jacobian_ratio_distribution.unwrap();
+        assert_eq!((jr.n, jr.min, jr.p1, jr.median, jr.max, jr.non_positive, jr.below_poor), (2, 1.0, 1.0, 1.0, 1.0, 0, 0));
+        let qd = s.tetra_q_distribution.unwrap();
+        assert_eq!((qd.n, qd.min, qd.mean, qd.non_positive, qd.below_poor), (1, q.min, q.min, 1, 1));
         // Same figures from stored records.
         let recs = super::super::element_qualities(&mesh).unwrap();
         assert_eq!(summary_of(&recs, &QualityTolerances::default()), s);
+    }
+
+    #[test]
+    fn distribution_percentiles_interpolate_like_numpy() {
+        // 0, 0.01, ..., 1.00 (101 values, shuffled by a stride): the p-th percentile is p/100 exactly.
+        let mut v: Vec<f64> = (0..101).map(|i| ((i * 37) % 101) as f64 / 100.0).collect();
+        let d = Distribution::of(&mut v).unwrap();
+        assert_eq!((d.n, d.min, d.max), (101, 0.0, 1.0));
+        assert!((d.p1 - 0.01).abs() < 1e-15 && (d.p5 - 0.05).abs() < 1e-15 && (d.median - 0.5).abs() < 1e-15);
+        assert!((d.mean - 0.5).abs() < 1e-15);
+        // ≤ 0: only 0.0; < 0.03: 0, 0.01, 0.02.
+        assert_eq!((d.non_positive, d.below_poor), (1, 3));
+        // Between ranks: [1, 2, 3, 10], p50 at index 1.5 -> 2.5; p5 at 0.15 -> 1.15.
+        let d = Distribution::of(&mut [10.0, 3.0, 1.0, 2.0]).unwrap();
+        assert_eq!(d.median, 2.5);
+        assert!((d.p5 - 1.15).abs() < 1e-12, "{}", d.p5);
+        assert_eq!(Distribution::of(&mut []), None);
     }
 
     #[test]
@@ -365,7 +513,15 @@ mod tests {
         assert_eq!(s.elements.total, 0);
         assert_eq!(s.histogram.percent, [0.0; 6]);
         let v = serde_json::to_value(&s).unwrap();
-        for k in ["jacobian_ratio", "tetra_q", "aspect_ratio", "max_corner_angle_deg", "scaled_jacobian"] {
+        for k in [
+            "jacobian_ratio",
+            "tetra_q",
+            "aspect_ratio",
+            "max_corner_angle_deg",
+            "scaled_jacobian",
+            "jacobian_ratio_distribution",
+            "tetra_q_distribution",
+        ] {
             assert!(v[k].is_null(), "{k}");
         }
     }

@@ -189,7 +189,7 @@ result_route!(
     "/v1/jobs/{id}/quality",
     "quality.json",
     "application/json",
-    "Quality of the morphed mesh (paper Tables 1–2; the JSON of `atlasmorph quality --json`).",
+    "Quality of the morphed mesh next to its atlas' (paper Tables 1–2, JR/Q distributions; the JSON of `atlasmorph quality MESH --atlas ATLAS --json`).",
     (status = 200, description = "Quality summary", content_type = "application/json", body = Object)
 );
 result_route!(

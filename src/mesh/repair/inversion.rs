@@ -1,0 +1,129 @@
+//! Phase 1 of the repair: irregular elements (a corner detJ ≤ 0) made regular by moving single
+//! nodes, one at a time (see the module docs of [`super`]).
+
+use super::local::{cell_regularity, dist, is_irregular, Incidence, NodeSearch, Score, V3};
+use super::RepairParams;
+use crate::mesh::{Cell, Mesh};
+
+/// Score of a node position: (number of irregular incident cells, min regularity over them).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Regularity {
+    pub irregular: usize,
+    pub min_reg: f64,
+}
+
+impl Score for Regularity {
+    fn better_than(&self, o: &Self) -> bool {
+        self.irregular < o.irregular || (self.irregular == o.irregular && self.min_reg > o.min_reg)
+    }
+}
+
+/// The regularity score of the cells `incident` in `points`.
+pub(super) fn regularity_of(mesh: &Mesh, incident: &[u32], points: &[V3]) -> Regularity {
+    let mut s = Regularity { irregular: 0, min_reg: f64::INFINITY };
+    for &c in incident {
+        let r = cell_regularity(points, &mesh.cells[c as usize]);
+        s.irregular += usize::from(is_irregular(r));
+        s.min_reg = s.min_reg.min(r);
+    }
+    s
+}
+
+/// The irregular cells of the mesh, ascending.
+pub(super) fn irregular_cells(mesh: &Mesh, points: &[V3]) -> Vec<u32> {
+    use rayon::prelude::*;
+    mesh.cells
+        .par_iter()
+        .enumerate()
+        .with_min_len(1024)
+        .filter(|(_, c)| is_irregular(cell_regularity(points, c)))
+        .map(|(i, _)| i as u32)
+        .collect()
+}
+
+/// Sweep over the irregular cells (at most `max_sweeps` times), moving for each the node that best
+/// repairs it, until none is irregular or a sweep changes nothing. `radius[n]` bounds node `n`'s
+/// distance from `original[n]`.
+pub(super) fn repair_inversions(
+    mesh: &Mesh,
+    inc: &Incidence,
+    points: &mut [V3],
+    original: &[V3],
+    radius: &[f64],
+    params: &RepairParams,
+) {
+    let mut todo = irregular_cells(mesh, points);
+    for _sweep in 0..params.max_sweeps {
+        if todo.is_empty() {
+            break;
+        }
+        let mut progress = false;
+        for &cell in &todo {
+            let c = mesh.cells[cell as usize];
+            if !is_irregular(cell_regularity(points, &c)) {
+                continue; // fixed by an earlier move
+            }
+            if let Some((node, x)) = best_node_move(mesh, inc, points, original, radius, &c, params) {
+                points[node] = x;
+                progress = true;
+            }
+        }
+        todo = irregular_cells(mesh, points);
+        if !progress {
+            break;
+        }
+    }
+}
+
+/// For one irregular cell, the node and new position that best repairs it: among the nodes whose
+/// move meets the goal (every incident cell regular, with min regularity ≥ min(target, what the
+/// regular ones had)), the shortest move; else the most improving move; `None` if nothing helps.
+fn best_node_move(
+    mesh: &Mesh,
+    inc: &Incidence,
+    points: &mut [V3],
+    original: &[V3],
+    radius: &[f64],
+    cell: &Cell,
+    params: &RepairParams,
+) -> Option<(usize, V3)> {
+    // (meets goal, distance from the current position, score, node, position)
+    let mut best: Option<(bool, f64, Regularity, usize, V3)> = None;
+    for &v in cell.nodes() {
+        let node = v as usize;
+        let incident = inc.of(node);
+        let score = |p: &[V3]| regularity_of(mesh, incident, p);
+        let search = NodeSearch { node, origin: original[node], radius: radius[node], score: &score };
+        if search.radius <= 0.0 || search.radius.is_nan() {
+            continue;
+        }
+        let start = points[node];
+        let before = score(points);
+        let reg_floor = incident
+            .iter()
+            .map(|&c| cell_regularity(points, &mesh.cells[c as usize]))
+            .filter(|&r| r > 0.0)
+            .fold(f64::INFINITY, f64::min);
+        let want = params.target_regularity.min(reg_floor);
+        let goal = move |s: &Regularity| s.irregular == 0 && s.min_reg >= want && s.min_reg > 0.0;
+        let (x, s) = search.search(points, &goal);
+        if !s.better_than(&before) {
+            continue;
+        }
+        let (x, s) = if goal(&s) { search.shrink(points, start, x, &goal) } else { (x, s) };
+        let cand = (goal(&s), dist(start, x), s, node, x);
+        let replace = match &best {
+            None => true,
+            Some(b) => match (cand.0, b.0) {
+                (true, false) => true,
+                (false, true) => false,
+                (true, true) => cand.1 < b.1,
+                (false, false) => cand.2.better_than(&b.2),
+            },
+        };
+        if replace {
+            best = Some(cand);
+        }
+    }
+    best.map(|(_, _, _, node, x)| (node, x))
+}
