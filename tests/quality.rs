@@ -433,24 +433,33 @@ fn repair_fixes_the_inverted_tongue_elements_with_small_moves() {
 }
 
 #[test]
-fn repair_of_a_regular_tongue_mesh_moves_nothing() {
+fn repair_of_the_hex_atlas_mends_its_own_two_corner_angle_errors() {
+    // tongue_hex.vtk is regular but has 2 corner-angle errors (max 180.224°, quality_reference.json):
+    // `repair` (no atlas) targets them, 2 surface nodes by 0.045 mm each when this was written.
     let mut m = load("tongue-fe-mesh/tongue_hex.vtk");
-    let before = m.clone();
     let r = repair(&mut m, &RepairParams::default()).unwrap();
-    assert_eq!((r.irregular_before, r.irregular_after, r.nodes_moved), (0, 0, 0));
-    assert!(r.repaired && r.max_move_mm == 0.0);
-    assert_eq!(m, before);
+    assert_eq!((r.irregular_before, r.irregular_after), (0, 0), "{r:?}");
+    assert_eq!((r.corner_angle_errors_before, r.corner_angle_errors_after), (2, 0), "{r:?}");
+    assert!(r.repaired && r.nodes_moved == 2 && r.max_move_mm < 0.1, "{r:?}");
+    assert_eq!(summarize(&m).unwrap().max_corner_angle_deg.unwrap().errors, 0);
 }
 
 #[test]
 fn repair_of_a_regular_mesh_is_byte_identical() {
-    // Both tongue atlases: no irregular element, no Table 2 error (the mixed one's largest corner
-    // angle is 179.804°, just below the 179.9° tolerance) — nothing may move.
-    for rel in ["tongue-fe-mesh/tongue_hex.vtk", "tongue-fe-mesh-mixed/tongue_mixed.vtk"] {
+    // The mixed atlas: no irregular element, no Table 2 error (its largest corner angle is
+    // 179.804°, just below the 179.9° tolerance); the hexahedral atlas as its own atlas (its two
+    // corner-angle errors are exempt) — nothing may move.
+    use atlasmorph::mesh::repair::repair_morphed;
+    for (rel, own_atlas) in [("tongue-fe-mesh-mixed/tongue_mixed.vtk", false), ("tongue-fe-mesh/tongue_hex.vtk", true)] {
         let mut m = load(rel);
         let before = m.clone();
-        let r = repair(&mut m, &RepairParams::default()).unwrap();
-        assert_eq!((r.corner_angle_errors_before, r.aspect_ratio_errors_before, r.nodes_moved), (0, 0, 0), "{rel}");
+        let r = if own_atlas {
+            repair_morphed(&mut m, &before, &RepairParams::default()).unwrap()
+        } else {
+            repair(&mut m, &RepairParams::default()).unwrap()
+        };
+        let errors = if own_atlas { 2 } else { 0 };
+        assert_eq!((r.corner_angle_errors_before, r.exempt, r.nodes_moved), (errors, errors, 0), "{rel}");
         assert!(r.repaired && r.max_move_mm == 0.0, "{rel}");
         assert_eq!(m, before, "{rel}");
         let bits = |m: &Mesh| m.points.iter().flat_map(|p| p.map(f64::to_bits)).collect::<Vec<u64>>();
@@ -465,8 +474,9 @@ fn repair_of_a_regular_mesh_is_byte_identical() {
     }
 }
 
-/// The mixed-element atlas under a smooth, one-to-one warp (a 6 % stretch plus a sine shear of
-/// 0.8 mm amplitude over 9 mm): elements with corner angles near 180° in the atlas fold past it.
+/// The mixed-element atlas under a smooth warp (a 6 % stretch plus sine shears of 2.5 mm amplitude
+/// and 6 mm period): elements with corner angles near 180° in the atlas fold past it (3 corner-angle
+/// errors, max 184.8°, by an independent numpy check of the same definition).
 fn warped_mixed() -> (Mesh, Mesh) {
     use atlasmorph::mesh::morph::{morph, FnMap};
     let atlas = load("tongue-fe-mesh-mixed/tongue_mixed.vtk");
@@ -480,8 +490,8 @@ fn warped_mixed() -> (Mesh, Mesh) {
     let m = morph(&atlas, &FnMap(warp));
     (atlas, m)
 }
-const MIXED_WARP_MM: f64 = 0.8;
-const MIXED_WARP_PERIOD_MM: f64 = 9.0;
+const MIXED_WARP_MM: f64 = 2.5;
+const MIXED_WARP_PERIOD_MM: f64 = 6.0;
 
 #[test]
 fn repair_of_the_warped_mixed_atlas_removes_the_corner_angle_errors_it_created() {
@@ -499,11 +509,13 @@ fn repair_of_the_warped_mixed_atlas_removes_the_corner_angle_errors_it_created()
     assert!(errors(&q1) <= errors(&qa), "{} Table 2 errors, the atlas has {}", errors(&q1), errors(&qa));
     assert_eq!(r.corner_angle_errors_after, q1.iter().filter(|e| tol.is_corner_angle_error(e.max_corner_angle_deg)).count());
     // Never a neighbour made worse: every element whose largest corner angle grew stays within
-    // max(what it had, the 165° warning tolerance), or was itself an error, now at most 179.4°.
+    // max(what it had, the 165° warning tolerance), or was itself an error, now at most 179.4°, or
+    // was irregular (its angles then mean little; it ends regular and without error).
     let target = tol.corner_angle_error_deg - RepairParams::default().corner_angle_margin_deg;
     for (i, (b, a)) in q0.iter().zip(&q1).enumerate() {
         let ok = a.max_corner_angle_deg <= b.max_corner_angle_deg.max(tol.corner_angle_warning_deg)
-            || (tol.is_corner_angle_error(b.max_corner_angle_deg) && a.max_corner_angle_deg <= target);
+            || (tol.is_corner_angle_error(b.max_corner_angle_deg) && a.max_corner_angle_deg <= target)
+            || b.irregular;
         assert!(ok, "cell {i}: max corner angle {} -> {}", b.max_corner_angle_deg, a.max_corner_angle_deg);
         assert!(a.aspect_ratio <= b.aspect_ratio.max(tol.aspect_ratio_warning), "cell {i}: aspect ratio");
         assert!(!a.irregular, "cell {i} irregular");
@@ -512,5 +524,6 @@ fn repair_of_the_warped_mixed_atlas_removes_the_corner_angle_errors_it_created()
     let moved: Vec<usize> = (0..m.points.len()).filter(|&i| m.points[i] != morphed.points[i]).collect();
     assert_eq!(moved.len(), r.nodes_moved);
     assert!(r.max_surface_move_mm <= RepairParams::default().max_surface_move_mm);
-    assert!(r.nodes_moved <= 3 * r.corner_angle_errors_before.max(1), "{r:?}");
+    assert_eq!(r.corner_angle_errors_before, 3, "{r:?}");
+    assert!(r.nodes_moved <= 3 * (r.corner_angle_errors_before + r.irregular_before), "{r:?}");
 }

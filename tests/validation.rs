@@ -188,15 +188,15 @@ fn oblique_with_a_lesion() {
     );
 }
 
-/// Irregular elements after repair on the small oblique lesion case: 1 since the control grids
-/// extend beyond the region (`Beyond::Extend`, commit b643ad1; 0 with clamped grids, 1 with decaying
-/// ones). The transform is fold-free; one hex stays irregular because the repair moves one node at
-/// a time and no single move fixes it. A known defect of the repair (issue 13 item 0): set this back
-/// to 0 when the repair moves several nodes. The full-size validation set repairs to 0 on all 8 cases.
-/// (At 1c31b19 this case happened to repair to 0: rounding-level changes moved its nodes.)
+/// Irregular elements after repair on the small oblique lesion case: 0 (11 before). Until the
+/// repair's corner-angle phase and its undo step learnt to keep the cells around a node as good as
+/// they were, one hex stayed irregular here (1 since the control grids extend beyond the region,
+/// `Beyond::Extend`, commit b643ad1).
 const KNOWN_IRREGULAR_OBLIQUE: usize = 0;
-/// Largest node move of a repair on these cases (mm); measured (see the comment of each case).
-const MAX_REPAIR_MOVE_MM: f64 = 1.0;
+/// Largest node move of a repair on these cases (mm): measured 1.150 (coronal, hexahedral atlas)
+/// and 1.146 (oblique, hexahedral atlas; an interior node, bounded by 0.3 × its shortest edge);
+/// the mixed atlas' largest moves are smaller (0.578 mm on the oblique case).
+const MAX_REPAIR_MOVE_MM: f64 = 1.5;
 /// Node RMS bound (mm) of the small coronal case; measured 1.178 (affine alone 2.925; Dice 0.9714).
 const RMS_CORONAL: f64 = 1.35;
 /// Node RMS bound (mm) of the small oblique lesion case; measured 0.951 (affine alone 3.036; Dice
