@@ -188,14 +188,15 @@ fn oblique_with_a_lesion() {
     );
 }
 
-/// Irregular elements after repair on the small oblique lesion case: 0 (11 before). Until the
-/// repair's corner-angle phase and its undo step learnt to keep the cells around a node as good as
-/// they were, one hex stayed irregular here (1 since the control grids extend beyond the region,
-/// `Beyond::Extend`, commit b643ad1).
+/// Irregular elements after repair on the small oblique lesion case: measured 0 (11 before; 10
+/// corner-angle errors before, 2 after, the 2 the atlas has). Before the repair also took Table 2
+/// errors into account (its moves now keep the cells around a node free of new errors, and its undo
+/// step counts them) one hex stayed irregular here (1 since `Beyond::Extend`, commit b643ad1); which
+/// of the changes fixed it was not isolated.
 const KNOWN_IRREGULAR_OBLIQUE: usize = 0;
-/// Largest node move of a repair on these cases (mm): measured 1.150 (coronal, hexahedral atlas)
-/// and 1.146 (oblique, hexahedral atlas; an interior node, bounded by 0.3 × its shortest edge);
-/// the mixed atlas' largest moves are smaller (0.578 mm on the oblique case).
+/// Largest node move of a repair on these cases (mm): measured 1.115 (coronal) and 1.146 (oblique)
+/// on the hexahedral atlas, 1.304 (coronal) and 0.578 (oblique) on the mixed one — interior nodes,
+/// bounded by 0.3 × their shortest edge; surface nodes at most 0.458 mm.
 const MAX_REPAIR_MOVE_MM: f64 = 1.5;
 /// Node RMS bound (mm) of the small coronal case; measured 1.178 (affine alone 2.925; Dice 0.9714).
 const RMS_CORONAL: f64 = 1.35;

@@ -1,30 +1,66 @@
 //! Phase 1 of the repair: irregular elements (a corner detJ ≤ 0) made regular by moving single
 //! nodes, one at a time (see the module docs of [`super`]).
 
-use super::local::{cell_regularity, dist, is_irregular, Incidence, NodeSearch, Score, V3};
+use super::local::{cell_regularity, dist, is_irregular, NodeSearch, Score, V3};
+use super::table2::{figures, Table2Setup};
 use super::RepairParams;
 use crate::mesh::{Cell, Mesh};
 
-/// Score of a node position: (number of irregular incident cells, min regularity over them).
+/// Score of a node position, lexicographic: regular cells around it given a Table 2 error they did
+/// not have (`hard`), irregular cells, regular cells given a Table 2 warning they did not have
+/// (`soft`), then the min regularity over the cells (larger is better).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(super) struct Regularity {
+    pub hard: usize,
     pub irregular: usize,
+    pub soft: usize,
     pub min_reg: f64,
 }
 
 impl Score for Regularity {
     fn better_than(&self, o: &Self) -> bool {
-        self.irregular < o.irregular || (self.irregular == o.irregular && self.min_reg > o.min_reg)
+        let (a, b) = ((self.hard, self.irregular, self.soft), (o.hard, o.irregular, o.soft));
+        a < b || (a == b && self.min_reg > o.min_reg)
     }
 }
 
-/// The regularity score of the cells `incident` in `points`.
-pub(super) fn regularity_of(mesh: &Mesh, incident: &[u32], points: &[V3]) -> Regularity {
-    let mut s = Regularity { irregular: 0, min_reg: f64::INFINITY };
+/// The Table 2 caps of one cell that was regular when a node's problem was set up: (angle, aspect
+/// ratio) at the error level (the target angle) and at the warning level, never below what it had.
+#[derive(Debug, Clone, Copy)]
+struct Caps {
+    cell: u32,
+    hard: (f64, f64),
+    soft: (f64, f64),
+}
+
+fn caps_of(setup: &Table2Setup, incident: &[u32], points: &[V3]) -> Vec<Caps> {
+    let t = &setup.tol;
+    incident
+        .iter()
+        .filter_map(|&cell| {
+            let f = figures(points, &setup.mesh.cells[cell as usize]);
+            (!is_irregular(f.reg)).then_some(Caps {
+                cell,
+                hard: (f.angle.max(setup.target_deg), f.ar.max(t.aspect_ratio_error)),
+                soft: (f.angle.max(t.corner_angle_warning_deg), f.ar.max(t.aspect_ratio_warning)),
+            })
+        })
+        .collect()
+}
+
+/// The score of the cells `incident` in `points`, `caps` those that were regular.
+fn regularity_of(setup: &Table2Setup, incident: &[u32], caps: &[Caps], points: &[V3]) -> Regularity {
+    let mut s = Regularity { hard: 0, irregular: 0, soft: 0, min_reg: f64::INFINITY };
     for &c in incident {
-        let r = cell_regularity(points, &mesh.cells[c as usize]);
+        let r = cell_regularity(points, &setup.mesh.cells[c as usize]);
         s.irregular += usize::from(is_irregular(r));
         s.min_reg = s.min_reg.min(r);
+    }
+    for c in caps {
+        let f = figures(points, &setup.mesh.cells[c.cell as usize]);
+        let over = |(angle, ar): (f64, f64)| usize::from(!(f.angle <= angle && f.ar <= ar));
+        s.hard += over(c.hard);
+        s.soft += over(c.soft);
     }
     s
 }
@@ -45,13 +81,13 @@ pub(super) fn irregular_cells(mesh: &Mesh, points: &[V3]) -> Vec<u32> {
 /// repairs it, until none is irregular or a sweep changes nothing. `radius[n]` bounds node `n`'s
 /// distance from `original[n]`.
 pub(super) fn repair_inversions(
-    mesh: &Mesh,
-    inc: &Incidence,
+    setup: &Table2Setup,
     points: &mut [V3],
     original: &[V3],
     radius: &[f64],
     params: &RepairParams,
 ) {
+    let mesh = setup.mesh;
     let mut todo = irregular_cells(mesh, points);
     for _sweep in 0..params.max_sweeps {
         if todo.is_empty() {
@@ -63,7 +99,7 @@ pub(super) fn repair_inversions(
             if !is_irregular(cell_regularity(points, &c)) {
                 continue; // fixed by an earlier move
             }
-            if let Some((node, x)) = best_node_move(mesh, inc, points, original, radius, &c, params) {
+            if let Some((node, x)) = best_node_move(setup, points, original, radius, &c, params) {
                 points[node] = x;
                 progress = true;
             }
@@ -77,10 +113,10 @@ pub(super) fn repair_inversions(
 
 /// For one irregular cell, the node and new position that best repairs it: among the nodes whose
 /// move meets the goal (every incident cell regular, with min regularity ≥ min(target, what the
-/// regular ones had)), the shortest move; else the most improving move; `None` if nothing helps.
+/// regular ones had), and no new Table 2 error or warning around it), the shortest move; else the
+/// most improving move (never one that gives a cell a new error); `None` if nothing helps.
 fn best_node_move(
-    mesh: &Mesh,
-    inc: &Incidence,
+    setup: &Table2Setup,
     points: &mut [V3],
     original: &[V3],
     radius: &[f64],
@@ -91,8 +127,9 @@ fn best_node_move(
     let mut best: Option<(bool, f64, Regularity, usize, V3)> = None;
     for &v in cell.nodes() {
         let node = v as usize;
-        let incident = inc.of(node);
-        let score = |p: &[V3]| regularity_of(mesh, incident, p);
+        let incident = setup.inc.of(node);
+        let caps = caps_of(setup, incident, points);
+        let score = |p: &[V3]| regularity_of(setup, incident, &caps, p);
         let search = NodeSearch { node, origin: original[node], radius: radius[node], score: &score };
         if search.radius <= 0.0 || search.radius.is_nan() {
             continue;
@@ -101,11 +138,13 @@ fn best_node_move(
         let before = score(points);
         let reg_floor = incident
             .iter()
-            .map(|&c| cell_regularity(points, &mesh.cells[c as usize]))
+            .map(|&c| cell_regularity(points, &setup.mesh.cells[c as usize]))
             .filter(|&r| r > 0.0)
             .fold(f64::INFINITY, f64::min);
         let want = params.target_regularity.min(reg_floor);
-        let goal = move |s: &Regularity| s.irregular == 0 && s.min_reg >= want && s.min_reg > 0.0;
+        let goal = move |s: &Regularity| {
+            s.hard == 0 && s.irregular == 0 && s.soft == 0 && s.min_reg >= want && s.min_reg > 0.0
+        };
         let (x, s) = search.search(points, &goal);
         if !s.better_than(&before) {
             continue;

@@ -13,10 +13,14 @@
 //! 1. **Irregular elements.** Each element gets a scale-free regularity `m_e = min corner detJ / L̄³`
 //!    (L̄ its mean edge length; `m_e > 0` exactly when the element is regular; 1 for the unit cube,
 //!    0.71 for the regular tetrahedron). For every irregular element each of its nodes is tried: the
-//!    search improves, lexicographically, (fewer irregular incident elements, larger min `m_e` over
-//!    them); the goal is every incident element regular with `min m_e ≥ min(target_regularity, what
-//!    the regular ones had)`. The node whose move meets the goal with the shortest distance is moved;
-//!    if none can, the best improving move is kept and the next sweep continues from there.
+//!    search improves, lexicographically, (regular incident elements given a Table 2 error they did
+//!    not have — corner angle above max(before, the target angle below) or aspect ratio above
+//!    max(before, 1e6) —, irregular incident elements, regular ones given a new Table 2 warning —
+//!    above max(before, 165°) or max(before, 20) —, then larger min `m_e`); the goal is none of the
+//!    three and every incident element regular with `min m_e ≥ min(target_regularity, what the
+//!    regular ones had)`. The node whose move meets the goal with the shortest distance is moved; if
+//!    none can, the best improving move is kept (it may trade a neighbour's new warning for an
+//!    inversion fixed, never a new error) and the next sweep continues from there.
 //! 2. **Corner-angle errors.** The targets are the elements whose maximum corner angle (as
 //!    [`crate::mesh::quality`] defines it) exceeds the error tolerance (179.9°) and that were not
 //!    errors in the atlas ([`repair_morphed`]; [`repair`] targets all). Around a moving node, every
@@ -253,9 +257,6 @@ fn repair_with(mesh: &mut Mesh, exempt: &[bool], params: &RepairParams) -> Resul
         let inc = Incidence::new(mesh);
         let radius: Vec<f64> =
             shortest_edges(mesh, &points).iter().map(|l| params.max_move_fraction * l).collect();
-        if before.irregular > 0 {
-            inversion::repair_inversions(mesh, &inc, &mut points, &original, &radius, params);
-        }
         let surface_radius: Vec<f64> = radius
             .iter()
             .zip(&boundary)
@@ -271,6 +272,9 @@ fn repair_with(mesh: &mut Mesh, exempt: &[bool], params: &RepairParams) -> Resul
             target_deg: tol.corner_angle_error_deg - params.corner_angle_margin_deg,
             target_regularity: params.target_regularity,
         };
+        if before.irregular > 0 {
+            inversion::repair_inversions(&setup, &mut points, &original, &radius, params);
+        }
         setup.repair(&mut points, &original, params.max_sweeps);
         undo::undo_useless_moves(&setup, &mut points, &original);
     }
