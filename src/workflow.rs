@@ -234,8 +234,9 @@ fn repair_and_score(mesh: &mut Mesh, atlas: &Mesh, options: &JobOptions) -> Resu
     let quality_err = |e: &dyn std::fmt::Display| JobError::Quality(e.to_string());
     let before = summarize(mesh).map_err(|e| quality_err(&e))?;
     let atlas_quality = summarize(atlas).map_err(|e| quality_err(&e))?;
-    let table2_errors =
-        |s: &QualitySummary| s.aspect_ratio.map_or(0, |t| t.errors) + s.max_corner_angle_deg.map_or(0, |t| t.errors);
+    let table2_errors = |s: &QualitySummary| {
+        s.aspect_ratio.map_or(0, |t| t.errors) + s.max_corner_angle_deg.map_or(0, |t| t.errors)
+    };
     let repair = if options.repair && (before.irregular > 0 || table2_errors(&before) > 0) {
         Some(repair_morphed(mesh, atlas, &options.repair_params).map_err(|e| quality_err(&e))?)
     } else {

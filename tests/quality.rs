@@ -205,8 +205,20 @@ fn compare_with_reference(mesh_rel: &str, reference_rel: &str) {
             .sum::<f64>()
             / n;
         assert_eq!(d.n as f64, n);
-        close(d.min, pooled(&jr_kinds, "min").into_iter().fold(f64::INFINITY, f64::min), RT, 1e-12, "JR dist min");
-        close(d.max, pooled(&jr_kinds, "max").into_iter().fold(f64::NEG_INFINITY, f64::max), RT, 1e-12, "JR dist max");
+        close(
+            d.min,
+            pooled(&jr_kinds, "min").into_iter().fold(f64::INFINITY, f64::min),
+            RT,
+            1e-12,
+            "JR dist min",
+        );
+        close(
+            d.max,
+            pooled(&jr_kinds, "max").into_iter().fold(f64::NEG_INFINITY, f64::max),
+            RT,
+            1e-12,
+            "JR dist max",
+        );
         close(d.mean, mean, RT, 1e-12, "JR dist mean");
         let mut v: Vec<f64> = recs.iter().filter(|e| e.tetra_q.is_none()).map(|e| e.jacobian_ratio).collect();
         v.sort_by(f64::total_cmp);
@@ -450,7 +462,9 @@ fn repair_of_a_regular_mesh_is_byte_identical() {
     // 179.804°, just below the 179.9° tolerance); the hexahedral atlas as its own atlas (its two
     // corner-angle errors are exempt) — nothing may move.
     use atlasmorph::mesh::repair::repair_morphed;
-    for (rel, own_atlas) in [("tongue-fe-mesh-mixed/tongue_mixed.vtk", false), ("tongue-fe-mesh/tongue_hex.vtk", true)] {
+    for (rel, own_atlas) in
+        [("tongue-fe-mesh-mixed/tongue_mixed.vtk", false), ("tongue-fe-mesh/tongue_hex.vtk", true)]
+    {
         let mut m = load(rel);
         let before = m.clone();
         let r = if own_atlas {
@@ -465,7 +479,10 @@ fn repair_of_a_regular_mesh_is_byte_identical() {
         let bits = |m: &Mesh| m.points.iter().flat_map(|p| p.map(f64::to_bits)).collect::<Vec<u64>>();
         assert_eq!(bits(&m), bits(&before), "{rel}: coordinates bit for bit");
         let dir = std::env::temp_dir();
-        let (a, b) = (dir.join(format!("am-rep-a-{}.vtk", std::process::id())), dir.join(format!("am-rep-b-{}.vtk", std::process::id())));
+        let (a, b) = (
+            dir.join(format!("am-rep-a-{}.vtk", std::process::id())),
+            dir.join(format!("am-rep-b-{}.vtk", std::process::id())),
+        );
         atlasmorph::io::mesh_formats::write_mesh(&a, &before).unwrap();
         atlasmorph::io::mesh_formats::write_mesh(&b, &m).unwrap();
         let (fa, fb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
@@ -504,13 +521,21 @@ fn repair_of_the_warped_mixed_atlas_removes_the_corner_angle_errors_it_created()
     let tol = QualityTolerances::default();
     let (qa, q0) = (element_qualities(&atlas).unwrap(), element_qualities(&m).unwrap());
     let errors = |q: &[ElementQuality]| q.iter().filter(|e| tol.is_table2_error(e)).count();
-    eprintln!("warped mixed atlas: {} Table 2 errors (atlas {}), {} irregular", errors(&q0), errors(&qa), q0.iter().filter(|e| e.irregular).count());
+    eprintln!(
+        "warped mixed atlas: {} Table 2 errors (atlas {}), {} irregular",
+        errors(&q0),
+        errors(&qa),
+        q0.iter().filter(|e| e.irregular).count()
+    );
     let r = repair_morphed(&mut m, &atlas, &RepairParams::default()).unwrap();
     eprintln!("{r:?}");
     let q1 = element_qualities(&m).unwrap();
     assert!(r.repaired && r.irregular_after == 0, "{r:?}");
     assert!(errors(&q1) <= errors(&qa), "{} Table 2 errors, the atlas has {}", errors(&q1), errors(&qa));
-    assert_eq!(r.corner_angle_errors_after, q1.iter().filter(|e| tol.is_corner_angle_error(e.max_corner_angle_deg)).count());
+    assert_eq!(
+        r.corner_angle_errors_after,
+        q1.iter().filter(|e| tol.is_corner_angle_error(e.max_corner_angle_deg)).count()
+    );
     // Never a new error: every element ends regular, with an aspect ratio and a largest corner
     // angle at most max(what it had, the target 179.4°) unless it was irregular. New warnings
     // (above max(before, 165°)) are allowed where an inversion could not be fixed otherwise; they
@@ -523,7 +548,9 @@ fn repair_of_the_warped_mixed_atlas_removes_the_corner_angle_errors_it_created()
         if !b.irregular {
             assert!(a.max_corner_angle_deg <= b.max_corner_angle_deg.max(target), "cell {i}: {b:?} -> {a:?}");
             assert!(a.aspect_ratio <= b.aspect_ratio.max(tol.aspect_ratio_warning), "cell {i}: aspect ratio");
-            new_warnings += usize::from(a.max_corner_angle_deg > b.max_corner_angle_deg.max(tol.corner_angle_warning_deg));
+            new_warnings += usize::from(
+                a.max_corner_angle_deg > b.max_corner_angle_deg.max(tol.corner_angle_warning_deg),
+            );
         }
     }
     eprintln!("cells given a new corner-angle warning: {new_warnings}");

@@ -52,7 +52,8 @@ impl PointMap for Inverse<'_> {
 /// The mixed-element atlas (same frame as the hexahedral one) morphed through `T⁻¹` and repaired
 /// as the job repairs its mesh.
 fn morph_mixed(transform: &Transform) -> (RepairReport, QualityVsAtlas) {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/tongue-fe-mesh-mixed/tongue_mixed.vtk");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/tongue-fe-mesh-mixed/tongue_mixed.vtk");
     let atlas: Mesh = read_mesh(&path, &ReadOptions::default()).unwrap();
     let mut m = morph(&atlas, &Inverse(InverseMap { transform }));
     let r = repair_morphed(&mut m, &atlas, &RepairParams::default()).unwrap();
@@ -148,7 +149,12 @@ fn check_with_irregular(name: &str, o: &Outcome, rms_bound: f64, dice_bound: f64
 /// kind), with small moves, and its JR/Q distribution is printed next to the atlas'.
 fn check_fe_ready(name: &str, what: &str, r: Option<&RepairReport>, v: &QualityVsAtlas) {
     let d = |d: Option<atlasmorph::mesh::quality::Distribution>| {
-        d.map_or("-".into(), |d| format!("min {:.4} p1 {:.4} p5 {:.4} median {:.4} mean {:.4} <0.03 {}", d.min, d.p1, d.p5, d.median, d.mean, d.below_poor))
+        d.map_or("-".into(), |d| {
+            format!(
+                "min {:.4} p1 {:.4} p5 {:.4} median {:.4} mean {:.4} <0.03 {}",
+                d.min, d.p1, d.p5, d.median, d.mean, d.below_poor
+            )
+        })
     };
     eprintln!("{name}, {what}: repair {r:?}");
     eprintln!("  JR atlas   {}\n  JR morphed {}", d(v.jacobian_ratio.atlas), d(v.jacobian_ratio.morphed));

@@ -8,8 +8,8 @@ use clap::Args;
 use super::{print_json, CliError};
 use crate::io::mesh_formats::{read_mesh, ReadOptions};
 use crate::mesh::quality::{
-    summarize_with, Distribution, QualityReport, QualitySummary, QualityTolerances, QualityVsAtlas, SideBySide,
-    ToleranceCounts,
+    summarize_with, Distribution, QualityReport, QualitySummary, QualityTolerances, QualityVsAtlas,
+    SideBySide, ToleranceCounts,
 };
 
 /// Arguments of `atlasmorph quality`.
@@ -138,7 +138,8 @@ fn distribution_row(d: &Option<Distribution>) -> String {
 /// bins and the Table 2 error counts, atlas row above morphed row.
 pub fn vs_atlas_table(v: &QualityVsAtlas, tol: &QualityTolerances) -> String {
     let mut out = String::new();
-    let _ = writeln!(out, "Quality next to the atlas (paper: \"the quality of the mesh is almost maintained\")");
+    let _ =
+        writeln!(out, "Quality next to the atlas (paper: \"the quality of the mesh is almost maintained\")");
     let _ = writeln!(out, "  {:<30}{}", "JR (pyramid, wedge, hexahedron)", DISTRIBUTION_HEADER);
     for (name, d) in [("atlas", v.jacobian_ratio.atlas), ("morphed", v.jacobian_ratio.morphed)] {
         let _ = writeln!(out, "    {name:<28}{}", distribution_row(&d));
@@ -147,7 +148,10 @@ pub fn vs_atlas_table(v: &QualityVsAtlas, tol: &QualityTolerances) -> String {
     for (name, d) in [("atlas", v.tetra_q.atlas), ("morphed", v.tetra_q.morphed)] {
         let _ = writeln!(out, "    {name:<28}{}", distribution_row(&d));
     }
-    let _ = writeln!(out, "  Table 1 bins (% of elements)    < 0.03 0.03-0.2  0.2-0.4  0.4-0.6  0.6-0.8    0.8-1");
+    let _ = writeln!(
+        out,
+        "  Table 1 bins (% of elements)    < 0.03 0.03-0.2  0.2-0.4  0.4-0.6  0.6-0.8    0.8-1"
+    );
     for (name, p) in [("atlas", v.histogram_percent.atlas), ("morphed", v.histogram_percent.morphed)] {
         let row: String = p.iter().map(|x| format!("{x:>9.2}")).collect();
         let _ = writeln!(out, "    {name:<27}{row}");

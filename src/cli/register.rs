@@ -98,7 +98,9 @@ pub fn run(args: RegisterArgs) -> Result<(), CliError> {
     let (summary, _, _) =
         run_job(&inputs, &params, &options, &args.out, &progress, &cancel).map_err(CliError::input)?;
     let v = &summary.quality_vs_atlas;
-    let jr = |d: Option<crate::mesh::quality::Distribution>| d.map_or("-".into(), |d| format!("{:.4}/{:.4}", d.min, d.p5));
+    let jr = |d: Option<crate::mesh::quality::Distribution>| {
+        d.map_or("-".into(), |d| format!("{:.4}/{:.4}", d.min, d.p5))
+    };
     eprintln!(
         "quality vs atlas: JR min/p5 {} (atlas {}), Table 2 errors {} (atlas {}); {}",
         jr(v.jacobian_ratio.morphed),

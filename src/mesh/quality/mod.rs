@@ -30,13 +30,13 @@ mod summary;
 pub mod tetra;
 pub mod wedge;
 
+pub use compare::{QualityReport, QualityVsAtlas, SideBySide};
 pub use geom::{VERDICT_DBL_MAX, VERDICT_DBL_MIN};
 pub use hexahedron::*;
 pub use pyramid::*;
-pub use compare::{QualityReport, QualityVsAtlas, SideBySide};
 pub use summary::{
-    summarize, summarize_with, summary_of, Distribution, ElementCounts, Histogram, MinMean,
-    QualitySummary, QualityTolerances, ToleranceCounts, HISTOGRAM_EDGES, POOR_QUALITY_THRESHOLD,
+    summarize, summarize_with, summary_of, Distribution, ElementCounts, Histogram, MinMean, QualitySummary,
+    QualityTolerances, ToleranceCounts, HISTOGRAM_EDGES, POOR_QUALITY_THRESHOLD,
 };
 pub use tetra::*;
 pub use wedge::*;

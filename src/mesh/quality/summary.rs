@@ -482,7 +482,10 @@ mod tests {
         assert_eq!(v["elements"]["hexahedron"], 1);
         // JR over the hex and the wedge (both 1); Q of the one inverted tet.
         let jr = s.jacobian_ratio_distribution.unwrap();
-        assert_eq!((jr.n, jr.min, jr.p1, jr.median, jr.max, jr.non_positive, jr.below_poor), (2, 1.0, 1.0, 1.0, 1.0, 0, 0));
+        assert_eq!(
+            (jr.n, jr.min, jr.p1, jr.median, jr.max, jr.non_positive, jr.below_poor),
+            (2, 1.0, 1.0, 1.0, 1.0, 0, 0)
+        );
         let qd = s.tetra_q_distribution.unwrap();
         assert_eq!((qd.n, qd.min, qd.mean, qd.non_positive, qd.below_poor), (1, q.min, q.min, 1, 1));
         // Same figures from stored records.

@@ -1,6 +1,6 @@
 //! Post-morph repair to an FE-ready mesh: when morphing leaves irregular elements (a corner
-//! detJ ≤ 0, DESIGN §5) or paper Table 2 errors its atlas did not have (maximum corner angle
-//! > 179.9°: a concave or folded face), move as few nodes as possible, each by as little as
+//! detJ ≤ 0, DESIGN §5) or paper Table 2 errors its atlas did not have (a maximum corner angle
+//! above 179.9°: a concave or folded face), move as few nodes as possible, each by as little as
 //! possible, until every element is regular and no such error is left.
 //!
 //! Method. Every node `n` may move inside a ball around its morphed position whose radius is
@@ -166,7 +166,11 @@ fn check_params(p: &RepairParams) -> Result<(), RepairError> {
     let tol = QualityTolerances::default();
     let margin = p.corner_angle_margin_deg;
     if !(margin >= 0.0 && margin < tol.corner_angle_error_deg - tol.corner_angle_warning_deg) {
-        return bad("corner_angle_margin_deg", margin, "must be ≥ 0 and below the error − warning tolerance (14.9°)");
+        return bad(
+            "corner_angle_margin_deg",
+            margin,
+            "must be ≥ 0 and below the error − warning tolerance (14.9°)",
+        );
     }
     if !(p.max_surface_move_mm >= 0.0 && p.max_surface_move_mm.is_finite()) {
         return bad("max_surface_move_mm", p.max_surface_move_mm, "must be finite and ≥ 0");
@@ -222,11 +226,19 @@ pub fn repair(mesh: &mut Mesh, params: &RepairParams) -> Result<RepairReport, Re
 /// atlas already had in the same elements are not targets (they are left as they are and never
 /// made worse), so the morphed mesh ends with no more Table 2 errors than its atlas when the repair
 /// succeeds.
-pub fn repair_morphed(mesh: &mut Mesh, atlas: &Mesh, params: &RepairParams) -> Result<RepairReport, RepairError> {
+pub fn repair_morphed(
+    mesh: &mut Mesh,
+    atlas: &Mesh,
+    params: &RepairParams,
+) -> Result<RepairReport, RepairError> {
     check_mesh(atlas)?;
     if atlas.cells != mesh.cells {
-        let first_difference =
-            atlas.cells.iter().zip(&mesh.cells).position(|(a, b)| a != b).unwrap_or(atlas.cells.len().min(mesh.cells.len()));
+        let first_difference = atlas
+            .cells
+            .iter()
+            .zip(&mesh.cells)
+            .position(|(a, b)| a != b)
+            .unwrap_or(atlas.cells.len().min(mesh.cells.len()));
         return Err(RepairError::AtlasMismatch {
             atlas_cells: atlas.cells.len(),
             mesh_cells: mesh.cells.len(),
@@ -288,7 +300,8 @@ fn repair_with(mesh: &mut Mesh, exempt: &[bool], params: &RepairParams) -> Resul
         .collect();
     let nodes_moved = moves.len();
     let max_move_mm = moves.iter().map(|m| m.0).fold(0.0, f64::max);
-    let mean_move_mm = if nodes_moved > 0 { moves.iter().map(|m| m.0).sum::<f64>() / nodes_moved as f64 } else { 0.0 };
+    let mean_move_mm =
+        if nodes_moved > 0 { moves.iter().map(|m| m.0).sum::<f64>() / nodes_moved as f64 } else { 0.0 };
     mesh.points = points;
     Ok(RepairReport {
         irregular_before: before.irregular,
@@ -435,7 +448,8 @@ mod tests {
     }
 
     fn max_angle(m: &Mesh) -> f64 {
-        crate::mesh::quality::element_quality(m.cells[0].kind, &m.cell_points(&m.cells[0])).max_corner_angle_deg
+        crate::mesh::quality::element_quality(m.cells[0].kind, &m.cell_points(&m.cells[0]))
+            .max_corner_angle_deg
     }
 
     #[test]

@@ -182,7 +182,12 @@ impl Table2Setup<'_> {
 
     /// The best move of one node: (meets the goal, distance, score, node, position), or `None` when
     /// no position in its ball improves on where it is.
-    fn node_move(&self, points: &mut [V3], original: &[V3], node: usize) -> Option<(bool, f64, FeScore, usize, V3)> {
+    fn node_move(
+        &self,
+        points: &mut [V3],
+        original: &[V3],
+        node: usize,
+    ) -> Option<(bool, f64, FeScore, usize, V3)> {
         let radius = self.radius[node];
         if radius <= 0.0 || radius.is_nan() {
             return None;

@@ -58,7 +58,8 @@ pub(super) fn undo_useless_moves(setup: &Table2Setup, points: &mut [V3], origina
         }
         let want_reg = setup.target_regularity.min(now.min_reg);
         let angle_cap = now.max_angle.max(setup.target_deg);
-        let goal = move |s: &Around| s.defects <= now.defects && s.min_reg >= want_reg && s.max_angle <= angle_cap;
+        let goal =
+            move |s: &Around| s.defects <= now.defects && s.min_reg >= want_reg && s.max_angle <= angle_cap;
         let (x, _) = search.shrink(points, original[node], points[node], &goal);
         points[node] = x;
     }
