@@ -189,6 +189,61 @@ fn compare_with_reference(mesh_rel: &str, reference_rel: &str) {
     let t1: Vec<f64> = recs.iter().map(|e| e.table1_value()).collect();
     check_stats(&t1, &jr["summary"], "JR/Q pooled");
 
+    // The JR distribution (pyramids, wedges, hexahedra pooled) and the Q distribution against the
+    // reference's per-kind figures; percentiles against numpy's rule on the records.
+    let kinds = r["by_type"].as_object().unwrap();
+    let pooled = |names: &[&str], f: &str| -> Vec<f64> {
+        names.iter().filter_map(|k| kinds.get(*k)).map(|k| k["jr"][f].as_f64().unwrap()).collect()
+    };
+    let jr_kinds = ["pyramid", "wedge", "hexahedron"];
+    if let Some(d) = summary.jacobian_ratio_distribution {
+        let n: f64 = pooled(&jr_kinds, "n").iter().sum();
+        let mean = jr_kinds
+            .iter()
+            .filter_map(|k| kinds.get(*k))
+            .map(|k| k["jr"]["mean"].as_f64().unwrap() * k["jr"]["n"].as_f64().unwrap())
+            .sum::<f64>()
+            / n;
+        assert_eq!(d.n as f64, n);
+        close(
+            d.min,
+            pooled(&jr_kinds, "min").into_iter().fold(f64::INFINITY, f64::min),
+            RT,
+            1e-12,
+            "JR dist min",
+        );
+        close(
+            d.max,
+            pooled(&jr_kinds, "max").into_iter().fold(f64::NEG_INFINITY, f64::max),
+            RT,
+            1e-12,
+            "JR dist max",
+        );
+        close(d.mean, mean, RT, 1e-12, "JR dist mean");
+        let mut v: Vec<f64> = recs.iter().filter(|e| e.tetra_q.is_none()).map(|e| e.jacobian_ratio).collect();
+        v.sort_by(f64::total_cmp);
+        let at = |p: f64| {
+            let x = p / 100.0 * (v.len() - 1) as f64;
+            let i = x.floor() as usize;
+            v[i] + (x - i as f64) * (v[(i + 1).min(v.len() - 1)] - v[i])
+        };
+        close(d.p1, at(1.0), 1e-12, 1e-15, "JR p1");
+        close(d.p5, at(5.0), 1e-12, 1e-15, "JR p5");
+        close(d.median, at(50.0), 1e-12, 1e-15, "JR median");
+        assert_eq!(d.below_poor, v.iter().filter(|&&x| x < 0.03).count());
+        assert_eq!(d.non_positive, 0);
+    }
+    match (summary.tetra_q_distribution, kinds.get("tetra")) {
+        (Some(d), Some(t)) => {
+            assert_eq!(d.n as u64, t["jr"]["n"].as_u64().unwrap());
+            close(d.min, t["jr"]["min"].as_f64().unwrap(), RT, 1e-12, "Q dist min");
+            close(d.mean, t["jr"]["mean"].as_f64().unwrap(), RT, 1e-12, "Q dist mean");
+            close(d.max, t["jr"]["max"].as_f64().unwrap(), RT, 1e-12, "Q dist max");
+        }
+        (None, None) => {}
+        (d, t) => panic!("tetra Q distribution {d:?} but reference {t:?}"),
+    }
+
     // Per kind: JR (or Q), irregular, edge ratio, corner angles.
     for (kind_name, want) in r["by_type"].as_object().unwrap() {
         let kind = CellKind::ALL.into_iter().find(|&k| kind_key(k) == kind_name).unwrap();
@@ -390,11 +445,120 @@ fn repair_fixes_the_inverted_tongue_elements_with_small_moves() {
 }
 
 #[test]
-fn repair_of_a_regular_tongue_mesh_moves_nothing() {
+fn repair_of_the_hex_atlas_mends_its_own_two_corner_angle_errors() {
+    // tongue_hex.vtk is regular but has 2 corner-angle errors (max 180.224°, quality_reference.json):
+    // `repair` (no atlas) targets them, 2 surface nodes by 0.045 mm each when this was written.
     let mut m = load("tongue-fe-mesh/tongue_hex.vtk");
-    let before = m.clone();
     let r = repair(&mut m, &RepairParams::default()).unwrap();
-    assert_eq!((r.irregular_before, r.irregular_after, r.nodes_moved), (0, 0, 0));
-    assert!(r.repaired && r.max_move_mm == 0.0);
-    assert_eq!(m, before);
+    assert_eq!((r.irregular_before, r.irregular_after), (0, 0), "{r:?}");
+    assert_eq!((r.corner_angle_errors_before, r.corner_angle_errors_after), (2, 0), "{r:?}");
+    assert!(r.repaired && r.nodes_moved == 2 && r.max_move_mm < 0.1, "{r:?}");
+    assert_eq!(summarize(&m).unwrap().max_corner_angle_deg.unwrap().errors, 0);
+}
+
+#[test]
+fn repair_of_a_regular_mesh_is_byte_identical() {
+    // The mixed atlas: no irregular element, no Table 2 error (its largest corner angle is
+    // 179.804°, just below the 179.9° tolerance); the hexahedral atlas as its own atlas (its two
+    // corner-angle errors are exempt) — nothing may move.
+    use atlasmorph::mesh::repair::repair_morphed;
+    for (rel, own_atlas) in
+        [("tongue-fe-mesh-mixed/tongue_mixed.vtk", false), ("tongue-fe-mesh/tongue_hex.vtk", true)]
+    {
+        let mut m = load(rel);
+        let before = m.clone();
+        let r = if own_atlas {
+            repair_morphed(&mut m, &before, &RepairParams::default()).unwrap()
+        } else {
+            repair(&mut m, &RepairParams::default()).unwrap()
+        };
+        let errors = if own_atlas { 2 } else { 0 };
+        assert_eq!((r.corner_angle_errors_before, r.exempt, r.nodes_moved), (errors, errors, 0), "{rel}");
+        assert!(r.repaired && r.max_move_mm == 0.0, "{rel}");
+        assert_eq!(m, before, "{rel}");
+        let bits = |m: &Mesh| m.points.iter().flat_map(|p| p.map(f64::to_bits)).collect::<Vec<u64>>();
+        assert_eq!(bits(&m), bits(&before), "{rel}: coordinates bit for bit");
+        let dir = std::env::temp_dir();
+        let (a, b) = (
+            dir.join(format!("am-rep-a-{}.vtk", std::process::id())),
+            dir.join(format!("am-rep-b-{}.vtk", std::process::id())),
+        );
+        atlasmorph::io::mesh_formats::write_mesh(&a, &before).unwrap();
+        atlasmorph::io::mesh_formats::write_mesh(&b, &m).unwrap();
+        let (fa, fb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        let _ = (std::fs::remove_file(&a), std::fs::remove_file(&b));
+        assert!(fa == fb, "{rel}: written files differ");
+    }
+}
+
+/// The mixed-element atlas under a smooth warp (a 6 % stretch plus sine shears of 2.5 mm amplitude
+/// and 6 mm period): elements with corner angles near 180° in the atlas fold past it (3 corner-angle
+/// errors, max 184.8°, by an independent numpy check of the same definition).
+fn warped_mixed() -> (Mesh, Mesh) {
+    use atlasmorph::mesh::morph::{morph, FnMap};
+    let atlas = load("tongue-fe-mesh-mixed/tongue_mixed.vtk");
+    let warp = |p: [f64; 3]| {
+        [
+            1.06 * p[0] + MIXED_WARP_MM * (p[2] / MIXED_WARP_PERIOD_MM).sin(),
+            0.97 * p[1] + MIXED_WARP_MM * (p[0] / MIXED_WARP_PERIOD_MM).cos(),
+            p[2] + MIXED_WARP_MM * (p[1] / MIXED_WARP_PERIOD_MM).sin(),
+        ]
+    };
+    let m = morph(&atlas, &FnMap(warp));
+    (atlas, m)
+}
+const MIXED_WARP_MM: f64 = 2.5;
+const MIXED_WARP_PERIOD_MM: f64 = 6.0;
+/// Regular cells of the warped mixed atlas the repair gives a new corner-angle warning (> 165°),
+/// traded for the 61 inversions it fixes: measured 2 (e.g. cell 2119, 147.6° → 171.2°).
+const MIXED_WARP_NEW_WARNINGS: usize = 2;
+
+#[test]
+fn repair_of_the_warped_mixed_atlas_removes_the_corner_angle_errors_it_created() {
+    use atlasmorph::mesh::repair::repair_morphed;
+    let (atlas, mut m) = warped_mixed();
+    let morphed = m.clone();
+    let tol = QualityTolerances::default();
+    let (qa, q0) = (element_qualities(&atlas).unwrap(), element_qualities(&m).unwrap());
+    let errors = |q: &[ElementQuality]| q.iter().filter(|e| tol.is_table2_error(e)).count();
+    eprintln!(
+        "warped mixed atlas: {} Table 2 errors (atlas {}), {} irregular",
+        errors(&q0),
+        errors(&qa),
+        q0.iter().filter(|e| e.irregular).count()
+    );
+    let r = repair_morphed(&mut m, &atlas, &RepairParams::default()).unwrap();
+    eprintln!("{r:?}");
+    let q1 = element_qualities(&m).unwrap();
+    assert!(r.repaired && r.irregular_after == 0, "{r:?}");
+    assert!(errors(&q1) <= errors(&qa), "{} Table 2 errors, the atlas has {}", errors(&q1), errors(&qa));
+    assert_eq!(
+        r.corner_angle_errors_after,
+        q1.iter().filter(|e| tol.is_corner_angle_error(e.max_corner_angle_deg)).count()
+    );
+    // Never a new error: every element ends regular, with an aspect ratio and a largest corner
+    // angle at most max(what it had, the target 179.4°) unless it was irregular. New warnings
+    // (above max(before, 165°)) are allowed where an inversion could not be fixed otherwise; they
+    // are counted here.
+    let target = tol.corner_angle_error_deg - RepairParams::default().corner_angle_margin_deg;
+    let mut new_warnings = 0;
+    for (i, (b, a)) in q0.iter().zip(&q1).enumerate() {
+        assert!(!a.irregular, "cell {i} irregular");
+        assert!(!tol.is_table2_error(a), "cell {i}: {a:?}");
+        if !b.irregular {
+            assert!(a.max_corner_angle_deg <= b.max_corner_angle_deg.max(target), "cell {i}: {b:?} -> {a:?}");
+            assert!(a.aspect_ratio <= b.aspect_ratio.max(tol.aspect_ratio_warning), "cell {i}: aspect ratio");
+            new_warnings += usize::from(
+                a.max_corner_angle_deg > b.max_corner_angle_deg.max(tol.corner_angle_warning_deg),
+            );
+        }
+    }
+    eprintln!("cells given a new corner-angle warning: {new_warnings}");
+    assert!(new_warnings <= MIXED_WARP_NEW_WARNINGS, "{new_warnings} new warnings");
+    // Few nodes, little distance, the surface kept within its cap.
+    let moved: Vec<usize> = (0..m.points.len()).filter(|&i| m.points[i] != morphed.points[i]).collect();
+    assert_eq!(moved.len(), r.nodes_moved);
+    assert!(r.max_surface_move_mm <= RepairParams::default().max_surface_move_mm);
+    assert_eq!(r.corner_angle_errors_before, 3, "{r:?}");
+    assert!(r.nodes_moved <= 3 * (r.corner_angle_errors_before + r.irregular_before), "{r:?}");
 }
