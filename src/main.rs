@@ -1,5 +1,6 @@
 //! The `atlasmorph` binary: parse the command line, run it, turn an error into one line and an exit code.
 
+use atlasmorph::cli::Command;
 use clap::error::ErrorKind;
 use clap::Parser;
 
@@ -8,6 +9,9 @@ fn main() {
         Ok(cli) => cli,
         Err(e) => usage_error(e),
     };
+    if !matches!(cli.command, Command::Serve(_) | Command::Worker(_)) {
+        quiet_on_closed_pipe();
+    }
     if let Err(e) = atlasmorph::cli::run(cli) {
         eprintln!("atlasmorph: {}", one_line(&e.message));
         std::process::exit(e.code);
@@ -42,4 +46,15 @@ fn usage_error(e: clap::Error) -> ! {
 /// A message on one line (inner line breaks become spaces, runs of spaces one).
 fn one_line(message: &str) -> String {
     message.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// A command whose output goes to a pipe the reader closed (`atlasmorph inspect F | head`) ends
+/// quietly, as Unix tools do, instead of panicking in `println!`: SIGPIPE back to its default action.
+/// Not for `serve` and `worker`, whose sockets report a closed peer as an error to handle.
+fn quiet_on_closed_pipe() {
+    #[cfg(unix)]
+    // SAFETY: called once at start-up, before any thread exists; SIG_DFL is a valid disposition.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
 }

@@ -135,6 +135,21 @@ fn openapi_prints_the_served_document() {
 }
 
 #[test]
+#[cfg(unix)]
+fn output_to_a_closed_pipe_ends_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    use std::process::Stdio;
+    // More than a Linux pipe holds (64 KiB), so the command writes into a pipe nobody reads.
+    assert!(atlasmorph::service::openapi::document_json().len() > 65_536);
+    let mut child = bin().arg("openapi").stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{:?} {stderr}", out.status);
+}
+
+#[test]
 fn print_config_layers_file_environment_and_flags() {
     let dir = tmp("config");
     let file = dir.join("c.toml");

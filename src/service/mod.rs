@@ -20,6 +20,7 @@ pub mod job_limits;
 pub mod jobs;
 pub mod openapi;
 pub mod priority;
+pub mod process_memory;
 pub mod rate_limit;
 pub mod routes;
 pub mod store;

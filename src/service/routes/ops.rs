@@ -46,8 +46,9 @@ pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
     Ok(Json(Health { status: "ok".into(), version: env!("CARGO_PKG_VERSION").into() }))
 }
 
-/// Prometheus metrics: queue depth, jobs by state, job and stage durations, HTTP latency. A
-/// server with `metrics_listen` serves them there (without a token) and answers 404 here.
+/// Prometheus metrics: queue depth, jobs by state, job and stage durations, HTTP latency, resident
+/// memory and the allocator's in-use and retained bytes. A server with `metrics_listen` serves them
+/// there (without a token) and answers 404 here.
 #[utoipa::path(get, path = "/metrics", operation_id = "metrics", tag = "operations",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String),
               (status = 401, description = "With `require_auth` (or a non-loopback listen): missing or unknown token", body = Problem, content_type = "application/problem+json"),
@@ -72,6 +73,13 @@ async fn render_metrics(state: &AppState) -> ApiResult<Response> {
         if s == crate::service::store::JobState::Queued {
             metrics::gauge!("atlasmorph_queue_depth").set(n as f64);
         }
+    }
+    if let Some(rss) = crate::service::process_memory::resident_bytes() {
+        metrics::gauge!("atlasmorph_process_resident_bytes").set(rss as f64);
+    }
+    if let Some(heap) = crate::service::process_memory::heap_figures() {
+        metrics::gauge!("atlasmorph_heap_in_use_bytes").set(heap.in_use as f64);
+        metrics::gauge!("atlasmorph_heap_free_retained_bytes").set(heap.free_retained as f64);
     }
     let mut resp = (StatusCode::OK, state.metrics.render()).into_response();
     resp.headers_mut()
