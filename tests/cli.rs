@@ -222,12 +222,26 @@ fn inspect_quality_convert_repair_and_overlap_on_the_demo_inputs() {
     bad(&["convert", s(&dir.join("atlas_mesh.vtk")), s(&out.join("atlas.xyz"))], "xyz");
     bad(&["convert", s(&dir.join("atlas_mesh.vtk")), s(&msh), "--ansys-scale", "0"], "--ansys-scale");
 
-    // repair: nothing to repair, nothing moved.
+    // repair: the atlas has no irregular element but two corner angles > 179.9° (paper Table 2
+    // errors); on its own they are mended by small moves of a few nodes...
+    let atlas_mesh = dir.join("atlas_mesh.vtk");
     let fixed = out.join("repaired.vtk");
+    let r: Value = serde_json::from_str(&ok(&["repair", "--json", s(&atlas_mesh), s(&fixed)])).unwrap();
+    assert_eq!((r["irregular_before"].as_u64(), r["irregular_after"].as_u64()), (Some(0), Some(0)), "{r}");
+    assert_eq!(
+        (r["corner_angle_errors_before"].as_u64(), r["corner_angle_errors_after"].as_u64()),
+        (Some(2), Some(0)),
+        "{r}"
+    );
+    let moved = max_node_difference(&fixed, &atlas_mesh);
+    assert!(moved > 0.0 && moved <= r["max_move_mm"].as_f64().unwrap() + 1e-9 && moved < 0.5, "{moved} {r}");
+    // ...and against itself as the atlas, its own errors are left alone: nothing moves.
+    let same = out.join("repaired-vs-atlas.vtk");
     let r: Value =
-        serde_json::from_str(&ok(&["repair", "--json", s(&dir.join("atlas_mesh.vtk")), s(&fixed)])).unwrap();
-    assert_eq!((r["irregular_before"].as_u64(), r["nodes_moved"].as_u64()), (Some(0), Some(0)), "{r}");
-    assert_eq!(max_node_difference(&fixed, &dir.join("atlas_mesh.vtk")), 0.0);
+        serde_json::from_str(&ok(&["repair", "--json", s(&atlas_mesh), s(&same), "--atlas", s(&atlas_mesh)]))
+            .unwrap();
+    assert_eq!(r["nodes_moved"].as_u64(), Some(0), "{r}");
+    assert_eq!(max_node_difference(&same, &atlas_mesh), 0.0);
 
     // overlap: a mask with itself; its volume is its voxel count times the voxel volume.
     let mask = dir.join("atlas_mask.nii.gz");
