@@ -8,18 +8,33 @@ use crate::mesh::{Cell, Mesh};
 
 /// Score of a node position, lexicographic: regular cells around it given a Table 2 error they did
 /// not have (`hard`), irregular cells, regular cells given a Table 2 warning they did not have
-/// (`soft`), then the min regularity over the cells (larger is better).
+/// (`soft`), then the min regularity over the cells (larger is better). In the [`Priority::Inversions`]
+/// pass irregular cells come first: an inverted element is fatal to an FE solver, a new
+/// corner-angle error is left for phase 2 to mend.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(super) struct Regularity {
     pub hard: usize,
     pub irregular: usize,
     pub soft: usize,
     pub min_reg: f64,
+    pub priority: Priority,
+}
+
+/// Which a move may trade for the other: the first pass never gives a regular cell a new Table 2
+/// error; the second, for the cells the first left irregular, may.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Priority {
+    NoNewErrors,
+    Inversions,
 }
 
 impl Score for Regularity {
     fn better_than(&self, o: &Self) -> bool {
-        let (a, b) = ((self.hard, self.irregular, self.soft), (o.hard, o.irregular, o.soft));
+        let key = |r: &Self| match r.priority {
+            Priority::NoNewErrors => (r.hard, r.irregular, r.soft),
+            Priority::Inversions => (r.irregular, r.hard, r.soft),
+        };
+        let (a, b) = (key(self), key(o));
         a < b || (a == b && self.min_reg > o.min_reg)
     }
 }
@@ -49,8 +64,14 @@ fn caps_of(setup: &Table2Setup, incident: &[u32], points: &[V3]) -> Vec<Caps> {
 }
 
 /// The score of the cells `incident` in `points`, `caps` those that were regular.
-fn regularity_of(setup: &Table2Setup, incident: &[u32], caps: &[Caps], points: &[V3]) -> Regularity {
-    let mut s = Regularity { hard: 0, irregular: 0, soft: 0, min_reg: f64::INFINITY };
+fn regularity_of(
+    setup: &Table2Setup,
+    incident: &[u32],
+    caps: &[Caps],
+    points: &[V3],
+    priority: Priority,
+) -> Regularity {
+    let mut s = Regularity { hard: 0, irregular: 0, soft: 0, min_reg: f64::INFINITY, priority };
     for &c in incident {
         let r = cell_regularity(points, &setup.mesh.cells[c as usize]);
         s.irregular += usize::from(is_irregular(r));
@@ -78,14 +99,28 @@ pub(super) fn irregular_cells(mesh: &Mesh, points: &[V3]) -> Vec<u32> {
 }
 
 /// Sweep over the irregular cells (at most `max_sweeps` times), moving for each the node that best
-/// repairs it, until none is irregular or a sweep changes nothing. `radius[n]` bounds node `n`'s
-/// distance from `original[n]`.
+/// repairs it, until none is irregular or a sweep changes nothing; moves that would give a regular
+/// cell a new Table 2 error are taken only in a second round of sweeps, for the cells the first left
+/// irregular. `radius[n]` bounds node `n`'s distance from `original[n]`.
 pub(super) fn repair_inversions(
     setup: &Table2Setup,
     points: &mut [V3],
     original: &[V3],
     radius: &[f64],
     params: &RepairParams,
+) {
+    for priority in [Priority::NoNewErrors, Priority::Inversions] {
+        sweep_inversions(setup, points, original, radius, params, priority);
+    }
+}
+
+fn sweep_inversions(
+    setup: &Table2Setup,
+    points: &mut [V3],
+    original: &[V3],
+    radius: &[f64],
+    params: &RepairParams,
+    priority: Priority,
 ) {
     let mesh = setup.mesh;
     let mut todo = irregular_cells(mesh, points);
@@ -99,7 +134,7 @@ pub(super) fn repair_inversions(
             if !is_irregular(cell_regularity(points, &c)) {
                 continue; // fixed by an earlier move
             }
-            if let Some((node, x)) = best_node_move(setup, points, original, radius, &c, params) {
+            if let Some((node, x)) = best_node_move(setup, points, original, radius, &c, params, priority) {
                 points[node] = x;
                 progress = true;
             }
@@ -122,6 +157,7 @@ fn best_node_move(
     radius: &[f64],
     cell: &Cell,
     params: &RepairParams,
+    priority: Priority,
 ) -> Option<(usize, V3)> {
     // (meets goal, distance from the current position, score, node, position)
     let mut best: Option<(bool, f64, Regularity, usize, V3)> = None;
@@ -129,7 +165,7 @@ fn best_node_move(
         let node = v as usize;
         let incident = setup.inc.of(node);
         let caps = caps_of(setup, incident, points);
-        let score = |p: &[V3]| regularity_of(setup, incident, &caps, p);
+        let score = |p: &[V3]| regularity_of(setup, incident, &caps, p, priority);
         let search = NodeSearch { node, origin: original[node], radius: radius[node], score: &score };
         if search.radius <= 0.0 || search.radius.is_nan() {
             continue;
