@@ -127,6 +127,8 @@ pub async fn execute(
         let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
             compute(&paths, &params, &work2, &cancel2, &progress, fp.as_deref(), attempt)
         }));
+        // The images, caches and fields of the job are freed by now: give their pages back.
+        crate::service::process_memory::release_free_memory();
         let _ = tx.send(r);
     });
     if let Err(e) = spawned {
