@@ -309,7 +309,7 @@ async fn mixed_client(sh: Arc<Shared>, mut rng: Rng) -> Stats {
     stats
 }
 
-/// The server's allocator figures from `/metrics` (in use, free but retained; MB), NaN if absent.
+/// The server's allocator figures from `/metrics` (in use, free in its heaps; MB), NaN if absent.
 async fn heap_mb(sh: &Shared) -> (f64, f64) {
     let text = match sh.client.get(format!("{}/metrics", sh.base)).send().await {
         Ok(r) => r.text().await.unwrap_or_default(),
@@ -320,7 +320,7 @@ async fn heap_mb(sh: &Shared) -> (f64, f64) {
             .find_map(|l| l.strip_prefix(name)?.trim().parse::<f64>().ok())
             .map_or(f64::NAN, |b| b / 1e6)
     };
-    (gauge("atlasmorph_heap_in_use_bytes "), gauge("atlasmorph_heap_free_retained_bytes "))
+    (gauge("atlasmorph_heap_in_use_bytes "), gauge("atlasmorph_heap_free_bytes "))
 }
 
 fn status_kb(pid: u32, key: &str) -> Option<u64> {
@@ -359,11 +359,9 @@ async fn main() {
                 let m = t.elapsed().as_secs() / 60;
                 if m as usize > minutes.len() {
                     let heap = heap_mb(&sh).await;
-                    minutes.push(
-                        json!({"rss_kb": rss, "heap_in_use_mb": heap.0, "heap_free_retained_mb": heap.1}),
-                    );
+                    minutes.push(json!({"rss_kb": rss, "heap_in_use_mb": heap.0, "heap_free_mb": heap.1}));
                     eprintln!(
-                        "soak: minute {m}: server RSS {} MB, allocator in use {:.0} MB, free but retained {:.0} MB",
+                        "soak: minute {m}: server RSS {} MB, allocator in use {:.0} MB, free in its heaps {:.0} MB",
                         rss / 1024, heap.0, heap.1
                     );
                 }
@@ -442,10 +440,10 @@ async fn main() {
         jobs("jobs_cancelled")
     );
     println!(
-        "server memory: RSS {} MB at the start, peak {} MB (1 s samples), {} MB at the end; VmHWM {} MB; per minute (RSS / allocator in use / retained, MB): {}",
+        "server memory: RSS {} MB at the start, peak {} MB (1 s samples), {} MB at the end; VmHWM {} MB; per minute (RSS / allocator in use / free in its heaps, MB): {}",
         rss_start / 1024, rss_peak / 1024, rss_end / 1024, hwm / 1024,
         minutes.iter().map(|m| format!("{}/{:.0}/{:.0}", m["rss_kb"].as_u64().unwrap_or(0) / 1024,
-            m["heap_in_use_mb"].as_f64().unwrap_or(f64::NAN), m["heap_free_retained_mb"].as_f64().unwrap_or(f64::NAN)))
+            m["heap_in_use_mb"].as_f64().unwrap_or(f64::NAN), m["heap_free_mb"].as_f64().unwrap_or(f64::NAN)))
             .collect::<Vec<_>>().join(", ")
     );
     if let Some(path) = a.json {

@@ -1,15 +1,16 @@
-//! The process' memory as the allocator sees it, for `/metrics`: what is allocated and what freed
-//! memory the allocator keeps instead of returning it to the system. Resident memory that grows while
-//! the allocated bytes do not is the allocator's retention (glibc keeps a heap per thread arena), not
-//! a leak; [`release_free_memory`] hands the retained pages back.
+//! The process' memory as the allocator sees it, for `/metrics`: what is allocated, and what is free
+//! in the allocator's heaps. Resident memory well above the allocated bytes is memory the program
+//! freed and the allocator kept (glibc keeps a heap per thread arena), not a leak;
+//! [`release_free_memory`] hands those pages back (they stay in the heaps as free bytes, no longer
+//! resident).
 
 /// Allocator figures, in bytes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct HeapFigures {
     /// Bytes in live allocations (small-block heap plus large mmap'd blocks).
     pub in_use: u64,
-    /// Free bytes the allocator holds in its heaps.
-    pub free_retained: u64,
+    /// Free bytes in the allocator's heaps: resident until released ([`release_free_memory`]).
+    pub free: u64,
 }
 
 /// The allocator's figures, where the allocator reports them (glibc on Linux); `None` elsewhere.
@@ -18,7 +19,7 @@ pub fn heap_figures() -> Option<HeapFigures> {
     {
         // SAFETY: mallinfo2 only reads the allocator's statistics (glibc ≥ 2.33).
         let m = unsafe { libc::mallinfo2() };
-        Some(HeapFigures { in_use: (m.uordblks + m.hblkhd) as u64, free_retained: m.fordblks as u64 })
+        Some(HeapFigures { in_use: (m.uordblks + m.hblkhd) as u64, free: m.fordblks as u64 })
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     {

@@ -119,6 +119,19 @@ async fn a_separate_metrics_listen_serves_metrics_without_a_token_and_the_api_po
     assert!(r.headers()["content-type"].to_str().unwrap().starts_with("text/plain"));
     let text = r.text().await.unwrap();
     assert!(text.contains("atlasmorph_queue_depth 0\n"), "{text}");
+    // The server's memory: resident bytes (a running server holds at least a few MB) and the
+    // allocator's figures, which glibc reports.
+    let gauge = |name: &str| -> f64 {
+        let line = text.lines().find(|l| l.starts_with(name)).unwrap_or_else(|| panic!("{name}: {text}"));
+        line[name.len()..].trim().parse().unwrap()
+    };
+    let resident = gauge("atlasmorph_process_resident_bytes ");
+    assert!(resident > 4e6, "{resident}");
+    if cfg!(all(target_os = "linux", target_env = "gnu")) {
+        let in_use = gauge("atlasmorph_heap_in_use_bytes ");
+        assert!(in_use > 1e5, "{in_use}");
+        assert!(gauge("atlasmorph_heap_free_bytes ") >= 0.0);
+    }
     assert!(
         text.lines().any(|l| l.starts_with("atlasmorph_http_request_duration_seconds_count")
             && l.contains("route=\"/v1/jobs\"")

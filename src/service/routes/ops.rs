@@ -47,7 +47,7 @@ pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
 }
 
 /// Prometheus metrics: queue depth, jobs by state, job and stage durations, HTTP latency, resident
-/// memory and the allocator's in-use and retained bytes. A server with `metrics_listen` serves them
+/// memory and the allocator's in-use and free bytes. A server with `metrics_listen` serves them
 /// there (without a token) and answers 404 here.
 #[utoipa::path(get, path = "/metrics", operation_id = "metrics", tag = "operations",
     responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String),
@@ -79,7 +79,7 @@ async fn render_metrics(state: &AppState) -> ApiResult<Response> {
     }
     if let Some(heap) = crate::service::process_memory::heap_figures() {
         metrics::gauge!("atlasmorph_heap_in_use_bytes").set(heap.in_use as f64);
-        metrics::gauge!("atlasmorph_heap_free_retained_bytes").set(heap.free_retained as f64);
+        metrics::gauge!("atlasmorph_heap_free_bytes").set(heap.free as f64);
     }
     let mut resp = (StatusCode::OK, state.metrics.render()).into_response();
     resp.headers_mut()
