@@ -110,6 +110,12 @@ pub struct JobSummary {
     pub overlap: Option<OverlapReport>,
 }
 
+/// The atlas mesh moved into the subject through `T⁻¹` (fibres pushed forward by its Jacobian): the
+/// job's morph step, for any atlas mesh in the atlas image's frame.
+pub fn morph_atlas(atlas: &Mesh, transform: &Transform) -> Mesh {
+    morph(atlas, &Inverse(InverseMap { transform }))
+}
+
 struct Inverse<'a>(InverseMap<'a>);
 
 impl PointMap for Inverse<'_> {
@@ -142,8 +148,7 @@ pub fn run_job(
 
     // Morph the atlas mesh through T⁻¹, then score and repair it.
     let t = Instant::now();
-    let inv = Inverse(InverseMap { transform: &reg.transform });
-    let mut mesh = morph(inputs.atlas_mesh, &inv);
+    let mut mesh = morph_atlas(inputs.atlas_mesh, &reg.transform);
     let worst_residual = inputs
         .atlas_mesh
         .points

@@ -11,13 +11,12 @@ use std::sync::atomic::AtomicBool;
 
 use atlasmorph::demo::atlas_with_margin;
 use atlasmorph::io::mesh_formats::{read_mesh, ReadOptions};
-use atlasmorph::mesh::morph::{morph, PointMap};
 use atlasmorph::mesh::quality::{summarize, QualityVsAtlas};
 use atlasmorph::mesh::repair::{repair_morphed, RepairParams, RepairReport};
 use atlasmorph::mesh::Mesh;
 use atlasmorph::registration::params::RegistrationParams;
-use atlasmorph::registration::transform::{InverseMap, Transform};
-use atlasmorph::workflow::{run_job, JobInputs, JobOptions};
+use atlasmorph::registration::transform::Transform;
+use atlasmorph::workflow::{morph_atlas, run_job, JobInputs, JobOptions};
 
 struct Outcome {
     rms: f64,
@@ -39,25 +38,13 @@ struct Outcome {
     known_mixed_corner_errors: usize,
 }
 
-struct Inverse<'a>(InverseMap<'a>);
-
-impl PointMap for Inverse<'_> {
-    fn apply(&self, p: [f64; 3]) -> [f64; 3] {
-        self.0.point(p).point
-    }
-
-    fn jacobian(&self, p: [f64; 3]) -> [[f64; 3]; 3] {
-        self.0.jacobian(p)
-    }
-}
-
 /// The mixed-element atlas (same frame as the hexahedral one) morphed through `T⁻¹` and repaired
 /// as the job repairs its mesh.
 fn morph_mixed(transform: &Transform) -> (RepairReport, QualityVsAtlas) {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../shared/data/tongue-fe-mesh-mixed/tongue_mixed.vtk");
     let atlas: Mesh = read_mesh(&path, &ReadOptions::default()).unwrap();
-    let mut m = morph(&atlas, &Inverse(InverseMap { transform }));
+    let mut m = morph_atlas(&atlas, transform);
     let r = repair_morphed(&mut m, &atlas, &RepairParams::default()).unwrap();
     (r, QualityVsAtlas::of(&summarize(&atlas).unwrap(), &summarize(&m).unwrap()))
 }
