@@ -1,7 +1,7 @@
 //! Phase 1 of the repair: irregular elements (a corner detJ ≤ 0) made regular by moving single
 //! nodes, one at a time (see the module docs of [`super`]).
 
-use super::local::{cell_regularity, dist, is_irregular, NodeSearch, Score, V3};
+use super::local::{cell_regularity, is_irregular, Candidate, NodeSearch, Score, V3};
 use super::table2::{figures, Table2Setup};
 use super::RepairParams;
 use crate::mesh::{Cell, Mesh};
@@ -159,19 +159,13 @@ fn best_node_move(
     params: &RepairParams,
     priority: Priority,
 ) -> Option<(usize, V3)> {
-    // (meets goal, distance from the current position, score, node, position)
-    let mut best: Option<(bool, f64, Regularity, usize, V3)> = None;
+    let mut best: Option<Candidate<Regularity>> = None;
     for &v in cell.nodes() {
         let node = v as usize;
         let incident = setup.inc.of(node);
         let caps = caps_of(setup, incident, points);
         let score = |p: &[V3]| regularity_of(setup, incident, &caps, p, priority);
         let search = NodeSearch { node, origin: original[node], radius: radius[node], score: &score };
-        if search.radius <= 0.0 || search.radius.is_nan() {
-            continue;
-        }
-        let start = points[node];
-        let before = score(points);
         let reg_floor = incident
             .iter()
             .map(|&c| cell_regularity(points, &setup.mesh.cells[c as usize]))
@@ -181,24 +175,9 @@ fn best_node_move(
         let goal = move |s: &Regularity| {
             s.hard == 0 && s.irregular == 0 && s.soft == 0 && s.min_reg >= want && s.min_reg > 0.0
         };
-        let (x, s) = search.search(points, &goal);
-        if !s.better_than(&before) {
-            continue;
-        }
-        let (x, s) = if goal(&s) { search.shrink(points, start, x, &goal) } else { (x, s) };
-        let cand = (goal(&s), dist(start, x), s, node, x);
-        let replace = match &best {
-            None => true,
-            Some(b) => match (cand.0, b.0) {
-                (true, false) => true,
-                (false, true) => false,
-                (true, true) => cand.1 < b.1,
-                (false, false) => cand.2.better_than(&b.2),
-            },
-        };
-        if replace {
-            best = Some(cand);
+        if let Some(cand) = search.best_move(points, &goal) {
+            cand.keep_if_preferred(&mut best);
         }
     }
-    best.map(|(_, _, _, node, x)| (node, x))
+    best.map(|c| (c.node, c.x))
 }

@@ -135,7 +135,56 @@ pub(super) struct NodeSearch<'a, S> {
     pub score: &'a dyn Fn(&[V3]) -> S,
 }
 
+/// A node's move for one target cell, as the phases compare them.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Candidate<S> {
+    /// The move meets the phase's goal (it is then the shortest found that does).
+    pub meets_goal: bool,
+    /// Distance from the node's current position.
+    pub distance: f64,
+    pub score: S,
+    pub node: usize,
+    pub x: V3,
+}
+
+impl<S: Score> Candidate<S> {
+    /// Preferred to `other`: a move that meets the goal to one that does not; of two that do, the
+    /// shorter; of two that do not, the better score.
+    fn preferred_to(&self, other: &Self) -> bool {
+        match (self.meets_goal, other.meets_goal) {
+            (true, false) => true,
+            (false, true) => false,
+            (true, true) => self.distance < other.distance,
+            (false, false) => self.score.better_than(&other.score),
+        }
+    }
+
+    /// `best` becomes `self` when there is none yet or `self` is preferred to it.
+    pub(super) fn keep_if_preferred(self, best: &mut Option<Self>) {
+        if best.as_ref().is_none_or(|b| self.preferred_to(b)) {
+            *best = Some(self);
+        }
+    }
+}
+
 impl<S: Score> NodeSearch<'_, S> {
+    /// The node's best move towards `goal`: the compass search's position, pulled back to the
+    /// shortest move that still meets `goal` when it does; `None` when the node may not move (a
+    /// ball of radius 0) or no position improves on where it is.
+    pub(super) fn best_move(&self, points: &mut [V3], goal: &dyn Fn(&S) -> bool) -> Option<Candidate<S>> {
+        if self.radius <= 0.0 || self.radius.is_nan() {
+            return None;
+        }
+        let start = points[self.node];
+        let before = self.at(points, start);
+        let (x, s) = self.search(points, goal);
+        if !s.better_than(&before) {
+            return None;
+        }
+        let (x, s) = if goal(&s) { self.shrink(points, start, x, goal) } else { (x, s) };
+        Some(Candidate { meets_goal: goal(&s), distance: dist(start, x), score: s, node: self.node, x })
+    }
+
     /// The score with the node at `x` (the node is put back afterwards).
     pub(super) fn at(&self, points: &mut [V3], x: V3) -> S {
         let keep = points[self.node];

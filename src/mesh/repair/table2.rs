@@ -2,7 +2,7 @@
 //! the target angle by moving single nodes, each inside its ball and never making a cell around it
 //! worse (see the module docs of [`super`]).
 
-use super::local::{cell_points, dist, is_irregular, regularity, Incidence, NodeSearch, Score, V3};
+use super::local::{cell_points, is_irregular, regularity, Candidate, Incidence, NodeSearch, Score, V3};
 use crate::mesh::quality::{element_quality, QualityTolerances};
 use crate::mesh::{Cell, Mesh};
 
@@ -154,55 +154,31 @@ impl Table2Setup<'_> {
     /// shortest such move; only then boundary nodes, likewise; else the most improving move of any
     /// node (an interior one on ties); `None` if nothing improves.
     fn best_node_move(&self, points: &mut [V3], original: &[V3], cell: &Cell) -> Option<(usize, V3)> {
-        // (meets goal, distance, score, node, position)
-        let mut best: Option<(bool, f64, FeScore, usize, V3)> = None;
+        let mut best: Option<Candidate<FeScore>> = None;
         for on_boundary in [false, true] {
-            if best.as_ref().is_some_and(|b| b.0) {
+            if best.as_ref().is_some_and(|b| b.meets_goal) {
                 break; // an interior node meets the goal: leave the surface where it is
             }
             for &v in cell.nodes().iter().filter(|&&v| self.boundary[v as usize] == on_boundary) {
                 let node = v as usize;
-                let Some(cand) = self.node_move(points, original, node) else { continue };
-                let replace = match &best {
-                    None => true,
-                    Some(b) => match (cand.0, b.0) {
-                        (true, false) => true,
-                        (false, true) => false,
-                        (true, true) => cand.1 < b.1,
-                        (false, false) => cand.2.better_than(&b.2),
-                    },
-                };
-                if replace {
-                    best = Some(cand);
+                if let Some(cand) = self.node_move(points, original, node) {
+                    cand.keep_if_preferred(&mut best);
                 }
             }
         }
-        best.map(|(_, _, _, node, x)| (node, x))
+        best.map(|c| (c.node, c.x))
     }
 
-    /// The best move of one node: (meets the goal, distance, score, node, position), or `None` when
-    /// no position in its ball improves on where it is.
-    fn node_move(
-        &self,
-        points: &mut [V3],
-        original: &[V3],
-        node: usize,
-    ) -> Option<(bool, f64, FeScore, usize, V3)> {
+    /// The best move of one node towards no broken limit and no target above the target angle, or
+    /// `None` when no position in its ball improves on where it is.
+    fn node_move(&self, points: &mut [V3], original: &[V3], node: usize) -> Option<Candidate<FeScore>> {
         let radius = self.radius[node];
         if radius <= 0.0 || radius.is_nan() {
-            return None;
+            return None; // before the limits are worked out
         }
         let limits = self.limits(node, points);
         let score = |p: &[V3]| self.score(&limits, p);
         let search = NodeSearch { node, origin: original[node], radius, score: &score };
-        let start = points[node];
-        let before = score(points);
-        let goal = |s: &FeScore| s.violations == 0 && s.excess_deg == 0.0;
-        let (x, s) = search.search(points, &goal);
-        if !s.better_than(&before) {
-            return None;
-        }
-        let (x, s) = if goal(&s) { search.shrink(points, start, x, &goal) } else { (x, s) };
-        Some((goal(&s), dist(start, x), s, node, x))
+        search.best_move(points, &|s: &FeScore| s.violations == 0 && s.excess_deg == 0.0)
     }
 }
