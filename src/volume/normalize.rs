@@ -108,8 +108,11 @@ pub fn sorted_foreground(v: &Volume, mask: Option<&Volume>) -> Result<Vec<f32>, 
     Ok(vals)
 }
 
-/// Percentile `p` (0–100) of ascending `sorted` values, numpy "linear" definition; `None` if empty.
-pub fn percentile_of_sorted(sorted: &[f32], p: f64) -> Option<f64> {
+/// Percentile `p` (0–100) of ascending `sorted` values, numpy "linear" definition (the value at
+/// fractional rank `p/100 · (n − 1)`, interpolated between its two neighbours; at a whole rank the
+/// value itself, whatever its neighbour); `None` if empty. The one percentile of the project: image
+/// intensities (`f32`) and mesh quality distributions (`f64`).
+pub fn percentile_of_sorted<T: Copy + Into<f64>>(sorted: &[T], p: f64) -> Option<f64> {
     let n = sorted.len();
     if n == 0 {
         return None;
@@ -118,7 +121,11 @@ pub fn percentile_of_sorted(sorted: &[f32], p: f64) -> Option<f64> {
     let lo = rank.floor() as usize;
     let hi = (lo + 1).min(n - 1);
     let f = rank - lo as f64;
-    Some(sorted[lo] as f64 * (1.0 - f) + sorted[hi] as f64 * f)
+    let a: f64 = sorted[lo].into();
+    if f == 0.0 {
+        return Some(a);
+    }
+    Some(a * (1.0 - f) + sorted[hi].into() * f)
 }
 
 fn check_percentiles(low: f64, high: f64) -> Result<(), NormalizeError> {
@@ -354,7 +361,7 @@ mod tests {
         let v = Volume::from_vec(g, vec![30.0, 0.0, 20.0, 10.0]).unwrap();
         let s = sorted_foreground(&v, None).unwrap();
         assert!((percentile_of_sorted(&s, 40.0).unwrap() - 12.0).abs() < 1e-12);
-        assert_eq!(percentile_of_sorted(&[], 40.0), None);
+        assert_eq!(percentile_of_sorted::<f32>(&[], 40.0), None);
     }
 
     #[test]

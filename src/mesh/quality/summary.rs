@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{cell_quality, check_mesh, ElementQuality, QualityError};
 use crate::mesh::{CellKind, Mesh};
+use crate::volume::normalize::percentile_of_sorted;
 
 /// Bin edges of the Table 1 histogram. Bin `i` is `[edges[i], edges[i+1])`, except that the first
 /// bin is open below (`< 0.03`, so it also holds irregular elements with JR or Q ≤ 0) and the last
@@ -132,8 +133,7 @@ pub const POOR_QUALITY_THRESHOLD: f64 = HISTOGRAM_EDGES[1];
 
 /// The distribution of a Table 1 value (JR or Q) over the elements it applies to: the figures that
 /// make "the quality is preserved" comparable between an atlas and its morphed meshes.
-/// Percentiles interpolate linearly between the closest ranks (numpy's default): the `p`-th
-/// percentile of the sorted values `v[0..n]` is `v` at fractional index `p/100 · (n − 1)`.
+/// Percentiles as everywhere in the project: [`percentile_of_sorted`] (numpy's "linear").
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Distribution {
     /// Number of elements.
@@ -165,16 +165,7 @@ impl Distribution {
         }
         values.sort_unstable_by(f64::total_cmp);
         let n = values.len();
-        let pct = |p: f64| {
-            let x = p / 100.0 * (n - 1) as f64;
-            let (i, t) = (x.floor() as usize, x - x.floor());
-            let next = values[(i + 1).min(n - 1)];
-            if t == 0.0 {
-                values[i]
-            } else {
-                values[i] + t * (next - values[i])
-            }
-        };
+        let pct = |p: f64| percentile_of_sorted(values, p).unwrap_or(f64::NAN);
         let bad = |v: f64, below: fn(f64) -> bool| below(v) || v.is_nan();
         Some(Self {
             n,
