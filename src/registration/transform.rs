@@ -279,6 +279,92 @@ pub(crate) mod tests {
         assert!((prod - Matrix3::identity()).abs().max() < 1e-6);
     }
 
+    /// A 4×4 affine with no zero in its upper 3×4 block, so that every term of `apply_affine` counts.
+    fn dense_affine() -> Matrix4<f64> {
+        Matrix4::new(1.1, 0.2, -0.3, 4.0, -0.15, 0.9, 0.25, -5.0, 0.05, -0.35, 1.2, 6.5, 0.0, 0.0, 0.0, 1.0)
+    }
+
+    #[test]
+    fn the_affine_part_is_the_matrix_product_and_composes_after_the_ffds() {
+        let m = dense_affine();
+        let mut t = Transform::from_affine(m);
+        assert_eq!(t.affine_matrix(), m);
+        for p in [[0.0, 0.0, 0.0], [1.0, -2.0, 3.0], [-7.5, 11.0, 0.25]] {
+            let want = m * Vector4::new(p[0], p[1], p[2], 1.0);
+            let got = t.apply_affine(p);
+            for r in 0..3 {
+                assert!((got[r] - want[r]).abs() < 1e-12, "{p:?}: {got:?} vs {want:?}");
+            }
+            assert_eq!(t.apply_nonrigid(p), p, "no elementary transform: the identity");
+            assert_eq!(t.apply(p), got);
+            let det = m.fixed_view::<3, 3>(0, 0).determinant();
+            assert!((t.jacobian_determinant(p) - det).abs() < 1e-12);
+        }
+        // With elementary transforms: T = A ∘ E_1 ∘ E_2 (E_2 applied first).
+        let (g, wavy_t) = transform();
+        t.elementary = wavy_t.elementary.clone();
+        let p = g.index_to_world([5.5, 8.0, 3.0]);
+        let inner = t.elementary[0].apply(t.elementary[1].apply(p));
+        assert_eq!(t.apply_nonrigid(p), inner);
+        assert_eq!(t.apply(p), t.apply_affine(inner));
+        let other_order = t.elementary[1].apply(t.elementary[0].apply(p));
+        assert!(
+            other_order.iter().zip(&inner).any(|(a, b)| (a - b).abs() > 1e-3),
+            "the order is visible here"
+        );
+        // The inverse of the dense affine alone, and a singular affine has none.
+        let y = Transform::from_affine(m).apply([3.0, -1.0, 2.0]);
+        let back = Transform::from_affine(m).inverse(y).unwrap();
+        assert!(back.point.iter().zip([3.0, -1.0, 2.0]).all(|(a, b)| (a - b).abs() < 1e-12), "{back:?}");
+        assert!(back.residual_mm < 1e-12);
+        let mut singular = m;
+        singular.fixed_view_mut::<1, 4>(2, 0).fill(0.0);
+        assert_eq!(Transform::from_affine(singular).inverse(y), None);
+    }
+
+    #[test]
+    fn jacobian_stats_count_folds_and_undefined_determinants() {
+        // det(i, j, k) over a 3×2×2 grid: one negative, one zero and one NaN are the three
+        // non-positive ones; min and max ignore the NaN.
+        let s = JacobianStats::over_grid([3, 2, 2], |i, j, k| match (i, j, k) {
+            (0, 0, 0) => -0.5,
+            (2, 1, 0) => 0.0,
+            (1, 0, 1) => f64::NAN,
+            (2, 1, 1) => 3.5,
+            _ => 1.0 + 0.1 * i as f64,
+        });
+        assert_eq!(s, JacobianStats { min: -0.5, max: 3.5, non_positive: 3, count: 12 });
+        let t = JacobianStats::over_grid([1, 1, 1], |_, _, _| 0.25);
+        assert_eq!(
+            JacobianStats::merge(s, t),
+            JacobianStats { min: -0.5, max: 3.5, non_positive: 3, count: 13 }
+        );
+        assert_eq!(JacobianStats::merge(t, JacobianStats::empty()), t);
+    }
+
+    #[test]
+    fn a_dense_translation_by_whole_voxels_shifts_the_atlas() {
+        // T(x) = x + (2, 0, -5) mm on a 1 × 1 × 5 mm grid: two voxels along i, one back along k.
+        // J ∘ T at voxel (i, j, k) is the atlas at (i + 2, j, k − 1), 0 outside.
+        let g = Geometry::new([6, 3, 4], [1.0, 1.0, 5.0], [-3.0, 2.0, 10.0]).unwrap();
+        let mut m = Matrix4::identity();
+        m[(0, 3)] = 2.0;
+        m[(2, 3)] = -5.0;
+        let dense = DenseTransform::new(&Transform::from_affine(m), &g);
+        assert!(dense.displacement.iter().all(|d| *d == [2.0, 0.0, -5.0]));
+        let s = dense.jacobian_stats();
+        assert_eq!((s.min, s.max, s.non_positive, s.count), (1.0, 1.0, 0, g.len()));
+        let atlas = crate::volume::Volume::from_fn(g.clone(), |i, j, k| (1 + i + 10 * j + 100 * k) as f32);
+        for interp in [crate::volume::Interpolation::Nearest, crate::volume::Interpolation::Linear] {
+            let w = dense.warp(&atlas, interp);
+            for ((i, j, k), v) in w.data.indexed_iter() {
+                let want =
+                    if i + 2 < 6 && k >= 1 { (1 + (i + 2) + 10 * j + 100 * (k - 1)) as f32 } else { 0.0 };
+                assert_eq!(*v, want, "{interp:?} at ({i}, {j}, {k})");
+            }
+        }
+    }
+
     #[test]
     fn identity_is_identity() {
         let t = Transform::identity();
