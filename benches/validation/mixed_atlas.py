@@ -52,11 +52,11 @@ def main():
             fail(f"unknown case(s): {', '.join(unknown)} (have: {', '.join(names)})")
         names = [n for n in names if n in want]
 
+    os.makedirs(a.out, exist_ok=True)
     rows, bad = [], 0
     for name in names:
         c = os.path.join(cases_dir, name)
         out = os.path.join(a.out, name)
-        os.makedirs(a.out, exist_ok=True)
         cmd = [a.bin, "register", "--atlas-image", os.path.join(atlas, "atlas_image.nii.gz"),
                "--atlas-mask", os.path.join(atlas, "atlas_mask.nii.gz"), "--atlas-mesh", a.mesh,
                "--subject", os.path.join(c, "subject.nii.gz"), "--preset", "tongue", "--out", out]

@@ -289,6 +289,7 @@ pub(crate) mod tests {
         let m = dense_affine();
         let mut t = Transform::from_affine(m);
         assert_eq!(t.affine_matrix(), m);
+        let det = m.fixed_view::<3, 3>(0, 0).determinant();
         for p in [[0.0, 0.0, 0.0], [1.0, -2.0, 3.0], [-7.5, 11.0, 0.25]] {
             let want = m * Vector4::new(p[0], p[1], p[2], 1.0);
             let got = t.apply_affine(p);
@@ -297,7 +298,6 @@ pub(crate) mod tests {
             }
             assert_eq!(t.apply_nonrigid(p), p, "no elementary transform: the identity");
             assert_eq!(t.apply(p), got);
-            let det = m.fixed_view::<3, 3>(0, 0).determinant();
             assert!((t.jacobian_determinant(p) - det).abs() < 1e-12);
         }
         // With elementary transforms: T = A ∘ E_1 ∘ E_2 (E_2 applied first).
