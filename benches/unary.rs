@@ -41,6 +41,7 @@ fn bench(c: &mut Criterion) {
                     weight_sums: &sums,
                     labels: &labels,
                     similarity: sim,
+                    weights: None,
                 })
             })
         });

@@ -15,9 +15,10 @@ use serde_json::Value;
 const DEMO_MEAN_NODE_ERROR_MM: f64 = 0.70;
 /// Largest node error (mm) of the same; measured 2.311.
 const DEMO_MAX_NODE_ERROR_MM: f64 = 2.6;
-/// Mean node error (mm) of `register` with two quick FFD levels of two cycles on the demo inputs;
-/// measured 0.897 (largest 2.586).
-const QUICK_MEAN_NODE_ERROR_MM: f64 = 1.0;
+/// Mean node error (mm) of `register` with two quick FFD levels of two cycles (and each level's
+/// continuous refinement) on the demo inputs; measured 0.704 (largest 2.163); 0.897 (2.586) without
+/// the refinement.
+const QUICK_MEAN_NODE_ERROR_MM: f64 = 0.8;
 /// Largest node difference (mm) between `--mesh-frame ras` on the RAS copy of the atlas mesh and
 /// the LPS run; measured 0 (the same registration, nodes written to the same digits).
 const RAS_VS_LPS_MM: f64 = 1e-6;
@@ -312,7 +313,13 @@ fn register_writes_the_results_and_reads_ras_meshes() {
     assert!(mean <= QUICK_MEAN_NODE_ERROR_MM, "mean node error {mean} mm");
     let reg: Value =
         serde_json::from_str(&std::fs::read_to_string(lps.join("registration.json")).unwrap()).unwrap();
-    assert_eq!(reg["cycles"].as_array().unwrap().len(), 4, "two levels of two cycles");
+    let kinds: Vec<bool> = reg["cycles"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["solver"].as_str().unwrap().starts_with("continuous refinement"))
+        .collect();
+    assert_eq!(kinds, [false, false, true, false, false, true], "two levels of two cycles, each refined");
     let overlap: Value =
         serde_json::from_str(&std::fs::read_to_string(lps.join("overlap.json")).unwrap()).unwrap();
     assert!(overlap["dice"].as_f64().unwrap() > 0.9, "{overlap}");

@@ -14,13 +14,13 @@ use atlasmorph::registration::transform::Transform;
 use atlasmorph::volume::{resample, Interpolation, Volume};
 
 /// Mean landmark error (mm) after the whole registration: below elastix's 2.24 mm on this pair
-/// (issue 9's target); measured 2.02.
+/// (issue 9's target); measured 2.01 (2.02 before outlier weighting, line sweeps and refinement).
 const LANDMARKS_FULL_MM: f64 = 2.24;
 /// Mean landmark error (mm) after the affine stage alone; measured 5.72.
 const LANDMARKS_AFFINE_MM: f64 = 6.0;
 /// The landmarks before registration (a check of the data); measured 34.86 mm (31–43 per pair).
 const LANDMARKS_IDENTITY_MM: (f64, f64) = (34.0, 36.0);
-/// Lung Dice after registration; measured 0.9842.
+/// Lung Dice after registration; measured 0.9846 (0.9842 before).
 const DICE_MIN: f64 = 0.98;
 
 fn data(name: &str) -> PathBuf {

@@ -6,10 +6,11 @@ use atlasmorph::registration::params::RegistrationParams;
 use atlasmorph::registration::pipeline::register;
 use atlasmorph::volume::{Geometry, Volume};
 
-/// Mean node error (mm) after recovering the known smooth deformation; measured 0.614 (2.495
-/// before), the same on 1 and 2 threads. The bound leaves about 15 % for other compilers and
-/// processors and for small legitimate changes; a fifth worse fails.
-const SMOOTH_MEAN_NODE_ERROR_MM: f64 = 0.70;
+/// Mean node error (mm) after recovering the known smooth deformation; measured 0.490 (2.495
+/// before; 0.614 before the continuous refinement), the same on 1 and 2 threads. The bound leaves
+/// about 15 % for other compilers and processors and for small legitimate changes; a fifth worse
+/// fails.
+const SMOOTH_MEAN_NODE_ERROR_MM: f64 = 0.56;
 /// Largest corner displacement (mm) registering an image onto itself with the affine stage (MI's
 /// small estimation bias on identical images); measured 0.095, on 1 and 2 threads. Bound: 25 % over,
 /// 6 % of the 2 mm voxel.

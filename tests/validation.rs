@@ -223,19 +223,23 @@ const KNOWN_IRREGULAR_OBLIQUE: usize = 0;
 /// (its branch), then, after transform changes of about 1e-6 mm (the AVX2 sums of `dcc8672`), 2
 /// irregular elements left; with the second inversion pass (an inversion may be traded for a
 /// corner-angle error) 0 irregular and 2 corner angles of up to 181.9° that no single-node move
-/// within the bounds mends. The repair needs moves of several nodes at once; set this to 0 then.
-const KNOWN_CORNER_ERRORS_MIXED_CORONAL: usize = 2;
+/// within the bounds mends. With outlier weighting, line sweeps and continuous refinement (the
+/// registration of `benches/validation/RESULTS.md`'s latest run) the morph leaves 7 corner-angle
+/// errors that the repair mends all: 0.
+const KNOWN_CORNER_ERRORS_MIXED_CORONAL: usize = 0;
 /// Largest node move of a repair on these cases (mm): measured 1.115 (coronal) and 1.146 (oblique)
 /// on the hexahedral atlas, 1.304 (coronal) and 0.578 (oblique) on the mixed one — interior nodes,
 /// bounded by 0.3 × their shortest edge; surface nodes at most 0.458 mm.
 const MAX_REPAIR_MOVE_MM: f64 = 1.5;
-/// Node RMS bound (mm) of the small coronal case; measured 1.178 (affine alone 2.925; Dice 0.9714).
-const RMS_CORONAL: f64 = 1.35;
-/// Node RMS bound (mm) of the small oblique lesion case; measured 0.951 (affine alone 3.036; Dice
-/// 0.9792), 0.960 (Dice 0.9790) with extended grids.
-const RMS_OBLIQUE: f64 = 1.10;
-/// Dice bounds of the warped atlas mask against the subject's: measured 0.9714 (coronal) and 0.9792
-/// (oblique); the bounds allow a quarter more disagreement (1 − Dice).
+/// Node RMS bound (mm) of the small coronal case; measured 0.970 (affine alone 2.925; Dice 0.9706);
+/// 1.178 (Dice 0.9714) before outlier weighting, line sweeps and continuous refinement.
+const RMS_CORONAL: f64 = 1.10;
+/// Node RMS bound (mm) of the small oblique lesion case; measured 0.739 (affine alone 3.036; Dice
+/// 0.9798); 0.951 (Dice 0.9792), then 0.960 with extended grids, before outlier weighting, line
+/// sweeps and continuous refinement.
+const RMS_OBLIQUE: f64 = 0.85;
+/// Dice bounds of the warped atlas mask against the subject's: measured 0.9706 (coronal) and 0.9798
+/// (oblique; 0.9714 and 0.9792 earlier); the bounds allow a quarter more disagreement (1 − Dice).
 const DICE_CORONAL: f64 = 0.964;
 const DICE_OBLIQUE: f64 = 0.974;
 /// `dense_field_error_mm` bound (the dense outputs against the exact transform at 4000 voxels);
@@ -243,13 +247,14 @@ const DICE_OBLIQUE: f64 = 0.974;
 /// rounding of the stored field (half an f32 ulp is 9.5e-7 mm for displacements of 16–32 mm); with
 /// the f32 sums of `registration::packed` (b643ad1) 1.29e-6 (coronal) and 1.41e-6 (oblique); with
 /// its AVX2 sums (fused multiply-adds, two accumulators) 2.77e-6 (oblique), three f32 ulps of a
-/// 16–32 mm displacement. The bound, 4e-6, fails an interpolation error of 4 nm, where the job
+/// 16–32 mm displacement; with the refinement's three more elementary transforms 4.46e-6 (coronal)
+/// and 3.67e-6 (oblique). The bound, 6e-6, fails an interpolation error of 6 nm, where the job
 /// accepts up to `DENSE_TOLERANCE_MM` = 5 µm.
-const DENSE_ERROR_MM: f64 = 4e-6;
+const DENSE_ERROR_MM: f64 = 6e-6;
 /// The written `displacement.nii.gz` against the exact transform at every 997th voxel, the voxel
 /// positions taken from the geometry read back (f32 in the header) and the field stored as f32;
 /// measured 3.11e-6 (coronal) and 5.38e-6 (oblique; 1.16e-5 with the interpolated lattice of
 /// commit 915b150; 4.17e-6 and 1.38e-5 at b643ad1; 1.55e-5 on the oblique case at 1c31b19, whose packed
-/// evaluation sums with `f32` B-spline weights). Bound: 30 nm; a displacement off by a voxel, an axis
+/// evaluation sums with `f32` B-spline weights; 1.65e-5 and 1.90e-5 with the refinement). Bound: 30 nm; a displacement off by a voxel, an axis
 /// or a sign is off by millimetres.
 const WRITTEN_ERROR_MM: f64 = 3e-5;

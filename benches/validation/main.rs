@@ -126,12 +126,15 @@ fn diagnose(set: &Path, case: &str, params: Option<&Path>) -> Result<(), Error> 
         prefix.elementary.push(e.clone());
         let (r, m) = errors(&prefix);
         println!(
-            "  level {} (δ {:>4.1}) cycle {} {:<12} node RMS {r:.3} max {m:.3} mm  (max control {:.2} mm)",
+            "  level {} (δ {:>4.1}) cycle {} {:<12} node RMS {r:.3} max {m:.3} mm  (max control {:.2} mm, outliers {:.2} %, E0 {:.4} E {:.4})",
             c.level,
             c.spacing_mm,
             c.cycle,
             c.solver.split(' ').next().unwrap_or(""),
-            e.max_coefficient()
+            e.max_coefficient(),
+            100.0 * c.outlier_fraction,
+            c.energy_zero,
+            c.energy
         );
     }
     Ok(())

@@ -7,8 +7,10 @@
 pub mod affine;
 pub mod dense;
 pub mod ffd;
+pub mod histogram;
 pub mod labels;
 pub mod mrf;
+pub mod outliers;
 pub mod packed;
 pub mod pairwise;
 pub mod params;

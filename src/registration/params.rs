@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::affine::AffineParams;
 use super::mrf::SolverKind;
+use super::outliers::OutlierParams;
 use super::refine::RefineParams;
 use super::unary::Similarity;
 use crate::volume::normalize::NormalizeParams;
@@ -43,6 +44,9 @@ pub struct FfdStageParams {
     pub max_image_spacing_mm: f64,
     /// Continuous refinement after each level's cycles (see [`super::refine`]).
     pub refine: RefineParams,
+    /// Subject tissue with no counterpart in the atlas, left out of the data term (see
+    /// [`super::outliers`]).
+    pub outliers: OutlierParams,
 }
 
 impl Default for FfdStageParams {
@@ -60,6 +64,7 @@ impl Default for FfdStageParams {
             image_spacing_fraction: 0.25,
             max_image_spacing_mm: 4.0,
             refine: RefineParams::default(),
+            outliers: OutlierParams::default(),
         }
     }
 }
@@ -241,6 +246,7 @@ impl RegistrationParams {
                 return bad("image_spacing_fraction", "must be within (0, 1]");
             }
             s.refine.validate().map_err(|e| format!("stages[{i}].{e}"))?;
+            s.outliers.validate().map_err(|e| format!("stages[{i}].{e}"))?;
         }
         Ok(())
     }

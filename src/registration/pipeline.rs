@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::affine::{register_affine, AffineError, AffineResult};
 use super::ffd::{BSplineFfd, ControlGrid};
 use super::labels::{LabelError, LabelSet};
+use super::outliers;
 use super::params::{FfdStageParams, RegistrationParams};
 use super::refine::{refine_level, RefineCriterion, RefineInput};
 use super::transform::{DenseTransform, Transform};
@@ -135,6 +136,10 @@ pub struct CycleReport {
     /// Mean per-voxel cost (SSD for SSD, else SAD, on normalised intensities) over the working grid
     /// before the cycle.
     pub similarity_before: f64,
+    /// Fraction of the working grid's voxels left out of the data term as outliers
+    /// ([`super::outliers`]); 0 when the level looks for none.
+    #[serde(default)]
+    pub outlier_fraction: f64,
 }
 
 /// The result of a run.
@@ -263,6 +268,11 @@ pub fn register_region(
             let edges =
                 super::mrf::grid_edges(grid.dims).ok_or(RegistrationError::GridTooLarge(grid.dims))?;
             let mut disp = level_cache(&transform, &work);
+            let outliers = stage.outliers.applies_at(level).then(|| {
+                let warped = warp(&moving_l, &transform, &work, &disp);
+                outliers::find(&work, fixed_l.as_slice(), &warped, &stage.outliers)
+            });
+            let outlier_fraction = outliers.as_ref().map_or(0.0, |o| o.fraction);
             for cycle in 0..stage.cycles {
                 if cancel.load(Ordering::Relaxed) {
                     return Err(RegistrationError::Cancelled);
@@ -290,6 +300,7 @@ pub fn register_region(
                     weight_sums: &weight_sums,
                     labels,
                     similarity: stage.similarity,
+                    weights: outliers.as_ref().map(|o| o.weights.as_slice()),
                 });
                 let unary_seconds = tu.elapsed().as_secs_f64();
                 let r = tents.project_displacement(&disp, &weight_sums);
@@ -333,10 +344,12 @@ pub fn register_region(
                     solver_seconds,
                     seconds: tc.elapsed().as_secs_f64(),
                     similarity_before,
+                    outlier_fraction,
                 });
                 done += 1;
             }
-            if stage.refine.iterations > 0 {
+            let refine_iterations = stage.refine.iterations_at(level + 1 == stage.levels);
+            if refine_iterations > 0 {
                 let tc = Instant::now();
                 let warped = warp(&moving_l, &transform, &work, &disp);
                 let criterion = match stage.similarity {
@@ -350,7 +363,7 @@ pub fn register_region(
                     grid: &grid,
                     criterion,
                 };
-                if let Some((ffd, rep)) = refine_level(&input, &stage.refine) {
+                if let Some((ffd, rep)) = refine_level(&input, &stage.refine, refine_iterations) {
                     disp = compose_cache(&ffd, &work, &disp, &transform);
                     transform.elementary.push(ffd);
                     cycles.push(CycleReport {
@@ -369,6 +382,7 @@ pub fn register_region(
                         solver_seconds: tc.elapsed().as_secs_f64(),
                         seconds: tc.elapsed().as_secs_f64(),
                         similarity_before: mean_cost(&fixed_l, &warped, stage),
+                        outlier_fraction,
                     });
                 }
             }

@@ -22,6 +22,13 @@ use super::ffd::{BSplineFfd, ControlGrid};
 use crate::volume::Geometry;
 
 /// Settings of the continuous refinement of each level.
+///
+/// On by default: on the validation set (`benches/validation/RESULTS.md`, 8 tongue cases) the mean
+/// node RMS goes from 0.937 mm (labelling alone, with outliers and one line sweep) to 0.801 mm with
+/// 25 iterations at the coarser levels and 8 at the finest (0.778 with 25 everywhere, at 1.4× the
+/// registration time; 0.859 without the finest level's); the brain pair's mean Dice 0.781 → 0.788,
+/// the lung's landmark error 2.04 → 2.01 mm. The finest level gets fewer iterations because its
+/// working grid dominates the time (16 of 27 s on the whole brain with 25).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RefineParams {
@@ -33,19 +40,42 @@ pub struct RefineParams {
     pub smoothness: f64,
     /// First step: largest control displacement change of the first iteration, as a fraction of δ.
     pub initial_step_fraction: f64,
+    /// Gradient iterations of a stage's finest level, where the working grid is largest (`null`:
+    /// `iterations`; no effect when `iterations` is 0).
+    pub finest_level_iterations: Option<usize>,
 }
 
 impl Default for RefineParams {
     fn default() -> Self {
-        Self { iterations: 0, window_radius: 2, smoothness: 0.05, initial_step_fraction: 0.02 }
+        Self {
+            iterations: DEFAULT_ITERATIONS,
+            window_radius: 2,
+            smoothness: 0.05,
+            initial_step_fraction: 0.02,
+            finest_level_iterations: Some(DEFAULT_FINEST_LEVEL_ITERATIONS),
+        }
     }
 }
 
 impl RefineParams {
+    /// Gradient iterations of a level (`finest`: the stage's last level); 0 everywhere when
+    /// `iterations` is 0.
+    pub fn iterations_at(&self, finest: bool) -> usize {
+        match (finest, self.finest_level_iterations) {
+            _ if self.iterations == 0 => 0,
+            (true, Some(n)) => n,
+            _ => self.iterations,
+        }
+    }
+
     /// Check every field; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
-        if self.iterations > 500 {
-            return Err("refine.iterations must be within 0..=500".into());
+        if self.iterations > MAX_ITERATIONS
+            || self.finest_level_iterations.is_some_and(|n| n > MAX_ITERATIONS)
+        {
+            return Err(format!(
+                "refine.iterations and refine.finest_level_iterations must be within 0..={MAX_ITERATIONS}"
+            ));
         }
         if self.window_radius == 0 || self.window_radius > 8 {
             return Err("refine.window_radius must be within 1..=8".into());
@@ -68,6 +98,15 @@ pub enum RefineCriterion {
     /// Mean squared difference.
     Ssd,
 }
+
+/// Gradient iterations of every level but the finest (see [`RefineParams`]'s default).
+pub const DEFAULT_ITERATIONS: usize = 25;
+/// Gradient iterations of the finest level, whose working grid is the largest (8× the voxels of
+/// the level before): a third of the coarser levels' (see [`RefineParams`]'s default).
+pub const DEFAULT_FINEST_LEVEL_ITERATIONS: usize = 8;
+
+/// Most gradient iterations a level may ask for.
+const MAX_ITERATIONS: usize = 500;
 
 /// Largest control displacement of the refinement, as a fraction of δ (below the 0.4 bound).
 const MAX_FRACTION: f64 = 0.39;
@@ -217,34 +256,73 @@ fn box_sum(f: &[f64], shape: [usize; 3], r: usize) -> Vec<f64> {
     cur
 }
 
-fn box_axis(f: &[f64], shape: [usize; 3], axis: usize, r: usize) -> Vec<f64> {
-    let [nx, ny, nz] = shape;
-    let n = shape[axis];
-    let stride = [1, nx, nx * ny][axis];
-    let lines: Vec<usize> = match axis {
-        0 => (0..ny * nz).map(|l| l * nx).collect(),
-        1 => (0..nz).flat_map(|k| (0..nx).map(move |i| i + nx * ny * k)).collect(),
-        _ => (0..nx * ny).collect(),
-    };
+pub(super) fn box_axis(f: &[f64], shape: [usize; 3], axis: usize, r: usize) -> Vec<f64> {
+    let [nx, ny, _] = shape;
     let mut out = vec![0.0; f.len()];
-    // Each line's running sum (lines are disjoint: write through raw offsets in parallel chunks).
-    let results: Vec<(usize, Vec<f64>)> = lines
-        .par_iter()
-        .map(|&start| {
-            let mut prefix = vec![0.0; n + 1];
-            for t in 0..n {
-                prefix[t + 1] = prefix[t] + f[start + t * stride];
+    match axis {
+        // Along i: a running sum over each row.
+        0 => out.par_chunks_mut(nx).zip(f.par_chunks(nx)).for_each(|(o, row)| window_sums(row, r, o)),
+        // Along j: running sums of whole rows within each slice (contiguous, vectorisable).
+        1 => out.par_chunks_mut(nx * ny).zip(f.par_chunks(nx * ny)).for_each(|(o, slice)| {
+            lines_window(slice, nx, ny, r, o);
+        }),
+        // Along k: the same over slices, one row j at a time so each task writes its own rows.
+        _ => {
+            let nz = shape[2];
+            let rows: Vec<(usize, Vec<f64>)> = (0..ny)
+                .into_par_iter()
+                .map(|j| {
+                    let col: Vec<f64> = (0..nz)
+                        .flat_map(|k| &f[nx * (j + ny * k)..nx * (j + ny * k) + nx])
+                        .copied()
+                        .collect();
+                    let mut o = vec![0.0; nx * nz];
+                    lines_window(&col, nx, nz, r, &mut o);
+                    (j, o)
+                })
+                .collect();
+            for (j, o) in rows {
+                for k in 0..nz {
+                    out[nx * (j + ny * k)..nx * (j + ny * k) + nx].copy_from_slice(&o[nx * k..nx * k + nx]);
+                }
             }
-            let sums = (0..n).map(|t| prefix[(t + r + 1).min(n)] - prefix[t.saturating_sub(r)]).collect();
-            (start, sums)
-        })
-        .collect();
-    for (start, sums) in results {
-        for (t, v) in sums.into_iter().enumerate() {
-            out[start + t * stride] = v;
         }
     }
     out
+}
+
+/// `out[t] = Σ f[t − r ..= t + r]` (clamped to the line) by a running sum.
+fn window_sums(f: &[f64], r: usize, out: &mut [f64]) {
+    let n = f.len();
+    let mut acc: f64 = f[..(r + 1).min(n)].iter().sum();
+    for t in 0..n {
+        out[t] = acc;
+        if t + r + 1 < n {
+            acc += f[t + r + 1];
+        }
+        if t >= r {
+            acc -= f[t - r];
+        }
+    }
+}
+
+/// [`window_sums`] across `m` lines of `w` values each (line `t` is `f[w·t .. w·t + w]`): every
+/// output line is the sum of the input lines within `r` of it.
+fn lines_window(f: &[f64], w: usize, m: usize, r: usize, out: &mut [f64]) {
+    let line = |t: usize| &f[w * t..w * t + w];
+    let mut acc = vec![0.0; w];
+    for t in 0..(r + 1).min(m) {
+        acc.iter_mut().zip(line(t)).for_each(|(a, v)| *a += v);
+    }
+    for t in 0..m {
+        out[w * t..w * t + w].copy_from_slice(&acc);
+        if t + r + 1 < m {
+            acc.iter_mut().zip(line(t + r + 1)).for_each(|(a, v)| *a += v);
+        }
+        if t >= r {
+            acc.iter_mut().zip(line(t - r)).for_each(|(a, v)| *a -= v);
+        }
+    }
 }
 
 /// Window voxel counts (clamped windows), per voxel.
@@ -359,8 +437,12 @@ fn sample_clamped(f: &[f32], shape: [usize; 3], q: [f64; 3]) -> (f64, [f64; 3]) 
 
 /// Refine one level: the elementary transform (on `input.grid`) that lowers the criterion, or `None`
 /// when no iteration lowered it.
-pub fn refine_level(input: &RefineInput, params: &RefineParams) -> Option<(BSplineFfd, RefineReport)> {
-    if params.iterations == 0 {
+pub fn refine_level(
+    input: &RefineInput,
+    params: &RefineParams,
+    iterations: usize,
+) -> Option<(BSplineFfd, RefineReport)> {
+    if iterations == 0 {
         return None;
     }
     let g = input.geometry;
@@ -395,34 +477,39 @@ pub fn refine_level(input: &RefineInput, params: &RefineParams) -> Option<(BSpli
     let evaluate = |c: &[[f64; 3]], want_grad: bool| -> (f64, Option<Vec<[f64; 3]>>) {
         let u = splines.evaluate(c);
         let [nx, ny, _] = g.shape;
-        let sampled: Vec<(f64, [f64; 3])> = (0..u.len())
-            .into_par_iter()
-            .map(|o| {
-                let (i, j, k) = (o % nx, (o / nx) % ny, o / (nx * ny));
-                let q0 = [i as f64, j as f64, k as f64];
-                let d = u[o];
-                let off = to_idx.apply(d);
-                let q = [q0[0] + off[0] - zero[0], q0[1] + off[1] - zero[1], q0[2] + off[2] - zero[2]];
-                sample_clamped(input.warped, g.shape, q)
-            })
-            .collect();
-        let j: Vec<f64> = sampled.iter().map(|s| s.0).collect();
+        // The warped intensity at x + u(x) and its index gradient, one slice per task.
+        let mut j = vec![0.0f64; u.len()];
+        let mut gidx = vec![[0.0f64; 3]; u.len()];
+        j.par_chunks_mut(nx * ny).zip(gidx.par_chunks_mut(nx * ny)).enumerate().for_each(|(k, (js, gs))| {
+            for jj in 0..ny {
+                for i in 0..nx {
+                    let o = i + nx * jj;
+                    let off = to_idx.apply(u[o + nx * ny * k]);
+                    let q = [
+                        i as f64 + off[0] - zero[0],
+                        jj as f64 + off[1] - zero[1],
+                        k as f64 + off[2] - zero[2],
+                    ];
+                    let (v, gr) = sample_clamped(input.warped, g.shape, q);
+                    js[o] = v;
+                    gs[o] = gr;
+                }
+            }
+        });
+        drop(u);
         let (cost, dj) = criterion.eval(&j);
         let (pe, pg) = penalty(c);
         if !want_grad {
             return (cost + pe, None);
         }
-        let f: Vec<[f64; 3]> = sampled
-            .par_iter()
-            .zip(dj.par_iter())
-            .map(|((_, gi), d)| {
-                // World gradient = D · (index gradient / spacing).
-                let s = [gi[0] / sp[0], gi[1] / sp[1], gi[2] / sp[2]];
-                let w = [0, 1, 2].map(|r| dir[r][0] * s[0] + dir[r][1] * s[1] + dir[r][2] * s[2]);
-                [d * w[0], d * w[1], d * w[2]]
-            })
-            .collect();
-        let mut grad = splines.project(&f);
+        // ∂cost/∂J · ∇J in world coordinates, in place of the index gradients.
+        gidx.par_iter_mut().zip(dj.par_iter()).for_each(|(gi, d)| {
+            // World gradient = D · (index gradient / spacing).
+            let s = [gi[0] / sp[0], gi[1] / sp[1], gi[2] / sp[2]];
+            let w = [0, 1, 2].map(|r| dir[r][0] * s[0] + dir[r][1] * s[1] + dir[r][2] * s[2]);
+            *gi = [d * w[0], d * w[1], d * w[2]];
+        });
+        let mut grad = splines.project(&gidx);
         for (gq, pq) in grad.iter_mut().zip(&pg) {
             add(gq, 1.0, *pq);
         }
@@ -435,7 +522,7 @@ pub fn refine_level(input: &RefineInput, params: &RefineParams) -> Option<(BSpli
     let mut cost = cost_before;
     let mut step = params.initial_step_fraction * delta;
     let mut accepted = 0;
-    for _ in 0..params.iterations {
+    for _ in 0..iterations {
         let gmax = grad.iter().map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()).fold(0.0, f64::max);
         if gmax <= 0.0 || !gmax.is_finite() {
             break;
@@ -481,6 +568,39 @@ mod tests {
     use super::*;
 
     #[test]
+    fn box_sums_are_the_clamped_window_sums_along_every_axis() {
+        let shape = [7, 5, 6];
+        let f: Vec<f64> = (0..210).map(|o| ((o * 37) % 23) as f64 - 11.0).collect();
+        for r in [1, 2, 4, 9] {
+            for axis in 0..3 {
+                let got = box_axis(&f, shape, axis, r);
+                for k in 0..6 {
+                    for j in 0..5 {
+                        for i in 0..7 {
+                            let q: [usize; 3] = [i, j, k];
+                            let lo = q[axis].saturating_sub(r as usize);
+                            let hi = (q[axis] + r).min(shape[axis] - 1);
+                            let want: f64 = (lo..=hi)
+                                .map(|t| {
+                                    let mut p = q;
+                                    p[axis] = t;
+                                    f[p[0] + 7 * (p[1] + 5 * p[2])]
+                                })
+                                .sum();
+                            let o = i + 7 * (j + 5 * k);
+                            assert!(
+                                (got[o] - want).abs() < 1e-9,
+                                "axis {axis}, r {r}, {q:?}: {} vs {want}",
+                                got[o]
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
     fn projection_is_the_transpose_of_evaluation() {
         let g = Geometry::new([13, 11, 7], [1.5, 1.5, 3.0], [-9.0, -8.0, -10.0]).unwrap();
         let grid = ControlGrid::covering(&g, 6.0);
@@ -523,7 +643,8 @@ mod tests {
         for criterion in [RefineCriterion::Lncc, RefineCriterion::Ssd] {
             let input = RefineInput { geometry: &g, fixed: &fixed, warped: &warped, grid: &grid, criterion };
             let params = RefineParams { iterations: 200, smoothness: 0.0, ..RefineParams::default() };
-            let (ffd, rep) = refine_level(&input, &params).expect("the cost can be lowered");
+            let (ffd, rep) =
+                refine_level(&input, &params, params.iterations).expect("the cost can be lowered");
             assert!(rep.cost_after < rep.cost_before);
             // J∘E ≈ I needs E(x) = x + (1.2, 0, 0) near the centre. SSD stalls at 1.02 mm: the
             // gradient of the trilinear interpolant jumps where the shift crosses a voxel (1 mm), so

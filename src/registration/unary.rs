@@ -13,10 +13,15 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::ffd::ControlGrid;
+use super::histogram::{IntensityRange, JointHistogram};
 use crate::volume::Geometry;
 
 /// Variance regulariser of NCC (normalised intensity², i.e. a standard deviation of 1 % of the range).
 const NCC_EPS: f64 = 1e-4;
+
+/// A support whose weight ([`UnaryInput::weights`]) is below this share of its voxels' has no data
+/// term (NCC of a handful of voxels is noise).
+const MIN_WEIGHT_SHARE: f64 = 0.05;
 
 /// Matching criterion S between fixed and warped-atlas intensities.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -205,6 +210,10 @@ pub struct UnaryInput<'a> {
     pub labels: &'a [[f64; 3]],
     /// Matching criterion.
     pub similarity: Similarity,
+    /// Per-voxel weights of the data term on the working grid ([`super::outliers`]: 0 leaves a voxel
+    /// out); `None` weighs every voxel 1. A control point's cost is scaled by the share of its
+    /// support's weight that is left, so a support made of outliers keeps only its regulariser.
+    pub weights: Option<&'a [f32]>,
 }
 
 /// The unary table `V_p(l)`, node-major (`[p · L + l]`), as f32.
@@ -250,16 +259,19 @@ pub fn unary_costs(input: &UnaryInput) -> Vec<f32> {
     out
 }
 
-/// Σ η·I and Σ η·I² per control point (NCC).
+/// Σ η·w, Σ η·w·I and Σ η·w·I² per control point (NCC; w = 1 without weights).
 fn project_fixed_moments(input: &UnaryInput) -> Vec<f64> {
     let [nx, ny, _] = input.geometry.shape;
-    input.tents.project(2, |j, k, row| {
+    input.tents.project(3, |j, k, row| {
         let base = nx * (j + ny * k);
-        let (a, b) = row.split_at_mut(nx);
+        let (a, rest) = row.split_at_mut(nx);
+        let (b, c) = rest.split_at_mut(nx);
         for i in 0..nx {
+            let w = input.weights.map_or(1.0, |w| w[base + i]);
             let v = input.fixed[base + i];
-            a[i] = v;
-            b[i] = v * v;
+            a[i] = w;
+            b[i] = w * v;
+            c[i] = w * v * v;
         }
     })
 }
@@ -339,6 +351,7 @@ fn label_costs(
     match input.similarity {
         Similarity::Sad | Similarity::Ssd | Similarity::Mi => {
             let sim = input.similarity;
+            let weights = input.weights;
             let raw = tents.project(1, |j, k, row| {
                 let base = nx * (j + ny * k);
                 shifted_row(warped, shape, j, k, off, row);
@@ -351,28 +364,40 @@ fn label_costs(
                         .zip(f)
                         .for_each(|(b, a)| *b = mi.map_or(0.0, |m| m.cost(*a, *b) as f32)),
                 }
+                if let Some(w) = weights {
+                    row[..nx].iter_mut().zip(&w[base..base + nx]).for_each(|(b, w)| *b *= w);
+                }
             });
             raw.iter().zip(input.weight_sums).map(|(v, w)| if *w > 0.0 { v / w } else { 0.0 }).collect()
         }
         Similarity::Ncc => {
+            let weights = input.weights;
             let raw = tents.project(3, |j, k, row| {
                 let base = nx * (j + ny * k);
                 let (b, rest) = row.split_at_mut(nx);
                 shifted_row(warped, shape, j, k, off, b);
                 let (bb, ab) = rest.split_at_mut(nx);
                 for i in 0..nx {
-                    bb[i] = b[i] * b[i];
-                    ab[i] = fixed[base + i] * b[i];
+                    let w = weights.map_or(1.0, |w| w[base + i]);
+                    bb[i] = w * b[i] * b[i];
+                    ab[i] = w * fixed[base + i] * b[i];
+                    b[i] *= w;
                 }
             });
             let fm = fixed_moments.unwrap_or(&[]);
             (0..input.weight_sums.len())
                 .map(|p| {
-                    let w = input.weight_sums[p];
-                    if w <= 0.0 || fm.len() < 2 * p + 2 {
+                    let all = input.weight_sums[p];
+                    if all <= 0.0 || fm.len() < 3 * p + 3 {
                         return 0.0;
                     }
-                    let (si, sii) = (fm[2 * p] / w, fm[2 * p + 1] / w);
+                    // Supports with (almost) no weight left have no data term.
+                    let w = fm[3 * p];
+                    if w <= MIN_WEIGHT_SHARE * all {
+                        return 0.0;
+                    }
+                    let share = if input.weights.is_some() { w / all } else { 1.0 };
+                    let (si, sii) = (fm[3 * p + 1] / w, fm[3 * p + 2] / w);
                     let (sj, sjj, sij) = (raw[3 * p] / w, raw[3 * p + 1] / w, raw[3 * p + 2] / w);
                     let vi = (sii - si * si).max(0.0);
                     let vj = (sjj - sj * sj).max(0.0);
@@ -381,74 +406,34 @@ fn label_costs(
                     // instead of round-off noise; the moving side is not, so NCC stays invariant to
                     // the moving patch's contrast (a shifted ramp scores as the ramp itself).
                     if vj < 1e-12 {
-                        return 1.0;
+                        return share;
                     }
                     let denom = ((vi + NCC_EPS) * vj).sqrt();
-                    1.0 - ((sij - si * sj) / denom).clamp(-1.0, 1.0)
+                    share * (1.0 - ((sij - si * sj) / denom).clamp(-1.0, 1.0))
                 })
                 .collect()
         }
     }
 }
 
-/// Pointwise mutual information `−log p(i,j) / (p(i) p(j))` from a Parzen-smoothed joint histogram
-/// of intensities normalised to [0, 1] (values outside are clamped).
+/// Pointwise mutual information `−log p(i,j) / (p(i) p(j))` from the Parzen-smoothed joint
+/// histogram ([`super::histogram`]) of intensities normalised to [0, 1] (values outside are clamped).
 pub struct PointwiseMi {
-    bins: usize,
+    histogram: JointHistogram,
     table: Vec<f64>,
 }
 
 impl PointwiseMi {
-    const BINS: usize = 32;
-
     /// Estimate from the current alignment of the two images.
     pub fn estimate(fixed: &[f32], warped: &[f32]) -> Self {
-        let b = Self::BINS;
-        let mut h = vec![1e-3f64; b * b];
-        for (&a, &c) in fixed.iter().zip(warped) {
-            let (x, y) = (Self::bin(a, b), Self::bin(c, b));
-            h[x * b + y] += 1.0;
-        }
-        // Parzen smoothing with a [1 2 1]/4 kernel along both axes.
-        let smooth = |h: &Vec<f64>, along_x: bool| {
-            let mut o = vec![0.0; b * b];
-            for x in 0..b {
-                for y in 0..b {
-                    let get = |dx: isize, dy: isize| {
-                        let (xx, yy) = (x as isize + dx, y as isize + dy);
-                        if xx < 0 || yy < 0 || xx >= b as isize || yy >= b as isize {
-                            h[x * b + y]
-                        } else {
-                            h[xx as usize * b + yy as usize]
-                        }
-                    };
-                    o[x * b + y] = if along_x {
-                        0.25 * get(-1, 0) + 0.5 * get(0, 0) + 0.25 * get(1, 0)
-                    } else {
-                        0.25 * get(0, -1) + 0.5 * get(0, 0) + 0.25 * get(0, 1)
-                    };
-                }
-            }
-            o
-        };
-        let h = smooth(&smooth(&h, true), false);
-        let total: f64 = h.iter().sum();
-        let px: Vec<f64> = (0..b).map(|x| (0..b).map(|y| h[x * b + y]).sum::<f64>() / total).collect();
-        let py: Vec<f64> = (0..b).map(|y| (0..b).map(|x| h[x * b + y]).sum::<f64>() / total).collect();
-        let table = (0..b * b).map(|t| -((h[t] / total) / (px[t / b] * py[t % b])).ln()).collect();
-        Self { bins: b, table }
-    }
-
-    #[inline]
-    fn bin(v: f32, b: usize) -> usize {
-        let v = if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 };
-        ((v * b as f32) as usize).min(b - 1)
+        let histogram = JointHistogram::estimate(fixed, warped, [IntensityRange::UNIT; 2]);
+        Self { table: histogram.pointwise_mi(), histogram }
     }
 
     /// Cost of a fixed / warped intensity pair.
     #[inline]
     pub fn cost(&self, fixed: f32, warped: f32) -> f64 {
-        self.table[Self::bin(fixed, self.bins) * self.bins + Self::bin(warped, self.bins)]
+        self.table[self.histogram.pair(fixed, warped)]
     }
 }
 
@@ -547,6 +532,7 @@ mod tests {
                 weight_sums: &w,
                 labels: &labels,
                 similarity: sim,
+                weights: None,
             };
             let u = unary_costs(&input);
             let totals: Vec<f64> = (0..labels.len())

@@ -14,10 +14,10 @@ use atlasmorph::io::mesh_formats::{read_mesh_bytes, MeshFormat, ReadOptions};
 const FLOW_VS_CLI_MM: f64 = 1e-6;
 
 /// Mean node error (mm) of the built-in atlas on the demo subject with the quick parameters
-/// (two FFD levels of two cycles), against the demo's known deformation through the served mesh;
-/// measured 0.897, as `atlasmorph register` on the same inputs (tests/cli.rs). The bound leaves 11 %
-/// for other compilers and processors; a fifth worse fails.
-const BUILTIN_QUICK_MEAN_NODE_ERROR_MM: f64 = 1.0;
+/// (two FFD levels of two cycles, each refined), against the demo's known deformation through the
+/// served mesh; measured 0.704, as `atlasmorph register` on the same inputs (tests/cli.rs); 0.897
+/// without the refinement. The bound leaves 14 % for other compilers and processors.
+const BUILTIN_QUICK_MEAN_NODE_ERROR_MM: f64 = 0.8;
 
 /// A tiny HTTP receiver for callbacks: the bodies it got.
 async fn callback_receiver() -> (String, tokio::sync::mpsc::UnboundedReceiver<Value>) {

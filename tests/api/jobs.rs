@@ -43,8 +43,8 @@ const HELD_CYCLE: u64 = 3;
 
 #[tokio::test]
 async fn cancelling_during_registration_stops_within_a_cycle() {
-    // One FFD level of many cycles: every cycle costs about the same.
-    let params = json!({"stages": [{"levels": 1, "cycles": 8, "initial_spacing_mm": 10.0}]});
+    // One FFD level of many cycles, no refinement: every cycle costs about the same.
+    let params = json!({"stages": [{"levels": 1, "cycles": 8, "initial_spacing_mm": 10.0, "refine": {"iterations": 0}}]});
     // A cycle's time, measured: the same job run to its end on a server without the failure point.
     let cycle_s = {
         let app = spawn_app().await;

@@ -35,13 +35,17 @@ pub struct TreeDpParams {
 }
 
 impl Default for TreeDpParams {
-    /// Tree DP then 3 ICM sweeps, no line sweeps. Line sweeps lower the MRF energy by about 1 %,
-    /// but on the three known-answer cases (the demo, the synthetic tongue-sized pair, the lung pair)
-    /// they did not make the registration more accurate (demo node error 0.548 mm with one round,
-    /// 0.506 mm without; tongue-sized 1.105 vs 1.028 mm; lung Dice 0.9838 both), and they doubled the
-    /// solver time at the finest level (1.56 → 0.76 s on the tongue-sized case).
+    /// Tree DP, one round of line sweeps, then 3 ICM sweeps. The spanning tree sees a third of the
+    /// grid's edges; its labelling, scored on all of them, can be worse than labelling nothing, and
+    /// ICM alone does not leave the all-zero labelling: on the validation set's axial 5 mm-slice case
+    /// every cycle of the 20 mm level kept zero (node RMS stayed at the affine's 3.60 mm; 1.54 mm
+    /// at the end). One round of line sweeps (exact DP along every grid line in turn) lowers the
+    /// energy there and, with outlier weighting, brings the mean node RMS of the 8 cases from 1.040
+    /// to 0.937 mm (axial 1.66 → 0.96 mm); two rounds were no better (0.960). Earlier, on the three
+    /// known-answer cases of the time (the demo, a synthetic tongue-sized pair, the lung pair), line
+    /// sweeps had not helped (demo node error 0.548 mm with one round, 0.506 mm without).
     fn default() -> Self {
-        Self { line_rounds: 0, icm_sweeps: 3, parallel: true }
+        Self { line_rounds: 1, icm_sweeps: 3, parallel: true }
     }
 }
 

@@ -35,6 +35,10 @@ pub const BYTES_PER_ATLAS_VOXEL: u64 = 20;
 /// on the whole subject; a region of interest only shrinks them): the smoothed images, the warped
 /// atlas and the displacement caches (3 × f32, old and new).
 pub const BYTES_PER_WORKING_VOXEL: u64 = 16;
+/// Bytes per working-grid voxel of a level with continuous refinement
+/// ([`crate::registration::refine`]): the sampled intensities and their gradients (f64), the LNCC
+/// window sums of both images and their temporaries, the criterion's derivative.
+pub const BYTES_PER_REFINE_VOXEL: u64 = 160;
 /// Bytes per control point and label of a level: unary costs (f32) and the solver's messages.
 pub const BYTES_PER_CONTROL_LABEL: u64 = 20;
 /// Bytes per control point of every cycle's elementary transform, kept to the end (3 × f64 and
@@ -62,6 +66,10 @@ pub const SECONDS_PER_WORKING_VOXEL: f64 = 4.5e-7;
 pub const SECONDS_PER_WORKING_LABEL: f64 = 2e-8;
 /// Seconds per control point and label of one cycle (the MRF solver).
 pub const SECONDS_PER_CONTROL_LABEL: f64 = 1.8e-7;
+/// Seconds per working-grid voxel of one refinement iteration (B-spline evaluation, sampling, the
+/// LNCC window sums, the gradient's projection): 1.2e-7 measured on the whole brain pair's finest
+/// level (3.5 M voxels, 2 threads, dev profile).
+pub const SECONDS_PER_REFINE_VOXEL_ITERATION: f64 = 1.5e-7;
 /// Seconds per mesh element (morph, quality, repair).
 pub const SECONDS_PER_MESH_ELEMENT: f64 = 1e-4;
 /// Factor over the sum of the terms above.
@@ -97,9 +105,16 @@ pub fn estimate(
                 )));
             }
             let labels = 6 * s.steps as u64 + 1;
+            let refine_iterations = s.refine.iterations_at(level + 1 == s.levels) as u64;
+            let refine_bytes = if refine_iterations > 0 {
+                l.working_fixed.saturating_mul(BYTES_PER_REFINE_VOXEL)
+            } else {
+                0
+            };
             let level_bytes = (l.working_fixed + l.working_moving)
                 .saturating_mul(BYTES_PER_WORKING_VOXEL)
-                .saturating_add(l.points.saturating_mul(labels).saturating_mul(BYTES_PER_CONTROL_LABEL));
+                .saturating_add(l.points.saturating_mul(labels).saturating_mul(BYTES_PER_CONTROL_LABEL))
+                .saturating_add(refine_bytes);
             peak_level = peak_level.max(level_bytes);
             finest_points = finest_points.max(l.points);
             kept_points = kept_points.saturating_add(l.points.saturating_mul(s.cycles as u64));
@@ -108,7 +123,8 @@ pub fn estimate(
                 * (l.working_fixed as f64 * SECONDS_PER_WORKING_VOXEL
                     + labels as f64
                         * (l.working_fixed as f64 * SECONDS_PER_WORKING_LABEL
-                            + l.points as f64 * SECONDS_PER_CONTROL_LABEL));
+                            + l.points as f64 * SECONDS_PER_CONTROL_LABEL))
+                + (refine_iterations * l.working_fixed) as f64 * SECONDS_PER_REFINE_VOXEL_ITERATION;
         }
     }
     let bytes = BASE_BYTES
