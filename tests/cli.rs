@@ -10,10 +10,11 @@ use atlasmorph::demo::{demo_atlas, demo_subject, demo_truth};
 use atlasmorph::io::mesh_formats::{read_mesh, write_mesh, ReadOptions};
 use serde_json::Value;
 
-/// Mean node error (mm) of `demo`'s written mesh against the known deformation; measured 0.629
-/// (the bounds here leave 10–15 % for other compilers and processors).
-const DEMO_MEAN_NODE_ERROR_MM: f64 = 0.70;
-/// Largest node error (mm) of the same; measured 2.311.
+/// Mean node error (mm) of `demo`'s written mesh against the known deformation; measured 0.518
+/// (0.629 before outlier weighting, line sweeps and refinement; the bounds here leave 10–15 % for
+/// other compilers and processors).
+const DEMO_MEAN_NODE_ERROR_MM: f64 = 0.60;
+/// Largest node error (mm) of the same; measured 2.271 (2.311 before).
 const DEMO_MAX_NODE_ERROR_MM: f64 = 2.6;
 /// Mean node error (mm) of `register` with two quick FFD levels of two cycles (and each level's
 /// continuous refinement) on the demo inputs; measured 0.704 (largest 2.163); 0.897 (2.586) without

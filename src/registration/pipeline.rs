@@ -268,9 +268,12 @@ pub fn register_region(
             let edges =
                 super::mrf::grid_edges(grid.dims).ok_or(RegistrationError::GridTooLarge(grid.dims))?;
             let mut disp = level_cache(&transform, &work);
+            // The atlas warped by the transform so far: the first cycle's, and what the outliers are
+            // found from.
+            let mut level_start = Some(warp(&moving_l, &transform, &work, &disp));
             let outliers = stage.outliers.applies_at(level).then(|| {
-                let warped = warp(&moving_l, &transform, &work, &disp);
-                outliers::find(&work, fixed_l.as_slice(), &warped, &stage.outliers)
+                let warped = level_start.as_deref().unwrap_or_default();
+                outliers::find(&work, fixed_l.as_slice(), warped, &stage.outliers)
             });
             let outlier_fraction = outliers.as_ref().map_or(0.0, |o| o.fraction);
             for cycle in 0..stage.cycles {
@@ -288,7 +291,7 @@ pub fn register_region(
                 let max_d = stage.max_displacement(delta, cycle);
                 let label_set = LabelSet::along_axes(stage.steps, max_d, work.direction)?;
                 let labels = label_set.vectors();
-                let warped = warp(&moving_l, &transform, &work, &disp);
+                let warped = level_start.take().unwrap_or_else(|| warp(&moving_l, &transform, &work, &disp));
                 let similarity_before = mean_cost(&fixed_l, &warped, stage);
                 let tu = Instant::now();
                 let unary = unary_costs(&UnaryInput {

@@ -257,14 +257,20 @@ fn box_sum(f: &[f64], shape: [usize; 3], r: usize) -> Vec<f64> {
 }
 
 pub(super) fn box_axis(f: &[f64], shape: [usize; 3], axis: usize, r: usize) -> Vec<f64> {
+    box_axis_fields(f, 1, shape, axis, r)
+}
+
+/// [`box_axis`] of `m` fields stored interleaved (`f[m·voxel + field]`), all at once.
+fn box_axis_fields(f: &[f64], m: usize, shape: [usize; 3], axis: usize, r: usize) -> Vec<f64> {
     let [nx, ny, _] = shape;
+    let w = nx * m;
     let mut out = vec![0.0; f.len()];
     match axis {
-        // Along i: a running sum over each row.
-        0 => out.par_chunks_mut(nx).zip(f.par_chunks(nx)).for_each(|(o, row)| window_sums(row, r, o)),
+        // Along i: a running sum over each row, per field.
+        0 => out.par_chunks_mut(w).zip(f.par_chunks(w)).for_each(|(o, row)| window_sums(row, m, r, o)),
         // Along j: running sums of whole rows within each slice (contiguous, vectorisable).
-        1 => out.par_chunks_mut(nx * ny).zip(f.par_chunks(nx * ny)).for_each(|(o, slice)| {
-            lines_window(slice, nx, ny, r, o);
+        1 => out.par_chunks_mut(w * ny).zip(f.par_chunks(w * ny)).for_each(|(o, slice)| {
+            lines_window(slice, w, ny, r, o);
         }),
         // Along k: the same over slices, one row j at a time so each task writes its own rows.
         _ => {
@@ -272,18 +278,16 @@ pub(super) fn box_axis(f: &[f64], shape: [usize; 3], axis: usize, r: usize) -> V
             let rows: Vec<(usize, Vec<f64>)> = (0..ny)
                 .into_par_iter()
                 .map(|j| {
-                    let col: Vec<f64> = (0..nz)
-                        .flat_map(|k| &f[nx * (j + ny * k)..nx * (j + ny * k) + nx])
-                        .copied()
-                        .collect();
-                    let mut o = vec![0.0; nx * nz];
-                    lines_window(&col, nx, nz, r, &mut o);
+                    let col: Vec<f64> =
+                        (0..nz).flat_map(|k| &f[w * (j + ny * k)..w * (j + ny * k) + w]).copied().collect();
+                    let mut o = vec![0.0; w * nz];
+                    lines_window(&col, w, nz, r, &mut o);
                     (j, o)
                 })
                 .collect();
             for (j, o) in rows {
                 for k in 0..nz {
-                    out[nx * (j + ny * k)..nx * (j + ny * k) + nx].copy_from_slice(&o[nx * k..nx * k + nx]);
+                    out[w * (j + ny * k)..w * (j + ny * k) + w].copy_from_slice(&o[w * k..w * k + w]);
                 }
             }
         }
@@ -291,17 +295,21 @@ pub(super) fn box_axis(f: &[f64], shape: [usize; 3], axis: usize, r: usize) -> V
     out
 }
 
-/// `out[t] = Σ f[t − r ..= t + r]` (clamped to the line) by a running sum.
-fn window_sums(f: &[f64], r: usize, out: &mut [f64]) {
-    let n = f.len();
-    let mut acc: f64 = f[..(r + 1).min(n)].iter().sum();
-    for t in 0..n {
-        out[t] = acc;
-        if t + r + 1 < n {
-            acc += f[t + r + 1];
-        }
-        if t >= r {
-            acc -= f[t - r];
+/// `out[m·t + c] = Σ f[m·s + c]` over `s` in `t − r ..= t + r` (clamped to the line), for each of the
+/// `m` interleaved fields `c`, by a running sum.
+fn window_sums(f: &[f64], m: usize, r: usize, out: &mut [f64]) {
+    let n = f.len() / m;
+    for c in 0..m {
+        let at = |t: usize| f[m * t + c];
+        let mut acc: f64 = (0..(r + 1).min(n)).map(at).sum();
+        for t in 0..n {
+            out[m * t + c] = acc;
+            if t + r + 1 < n {
+                acc += at(t + r + 1);
+            }
+            if t >= r {
+                acc -= at(t - r);
+            }
         }
     }
 }
@@ -382,18 +390,23 @@ impl<'a> Criterion<'a> {
             }
             RefineCriterion::Lncc => {
                 let shape = self.input.geometry.shape;
-                let sj = box_sum(j, shape, self.r);
-                let sjj = box_sum(&j.iter().map(|v| v * v).collect::<Vec<_>>(), shape, self.r);
-                let ij: Vec<f64> = j.iter().zip(fixed).map(|(a, b)| a * *b as f64).collect();
-                let sij = box_sum(&ij, shape, self.r);
+                // Σ J, Σ J² and Σ I·J over every window, interleaved and boxed together.
+                let mut sums: Vec<f64> =
+                    j.iter().zip(fixed).flat_map(|(&a, &b)| [a, a * a, a * b as f64]).collect();
+                for axis in 0..3 {
+                    sums = box_axis_fields(&sums, 3, shape, axis, self.r);
+                }
+                let sj = |o: usize| sums[3 * o];
+                let sjj = |o: usize| sums[3 * o + 1];
+                let sij = |o: usize| sums[3 * o + 2];
                 let parts: Vec<(f64, f64)> = (0..j.len())
                     .into_par_iter()
                     .map(|o| {
                         let c = self.counts[o];
-                        let (mi, mj) = (self.fixed_mean[o], sj[o] / c);
-                        let a = sij[o] - c * mi * mj;
+                        let (mi, mj) = (self.fixed_mean[o], sj(o) / c);
+                        let a = sij(o) - c * mi * mj;
                         let b = self.fixed_var[o] + LNCC_EPS * c;
-                        let v = sjj[o] - sj[o] * sj[o] / c + LNCC_EPS * c;
+                        let v = sjj(o) - sj(o) * sj(o) / c + LNCC_EPS * c;
                         let cc = a * a / (b * v);
                         // ANTs' derivative at the window centre.
                         let d = -2.0 * a / (b * v) * ((fixed[o] as f64 - mi) - a / v * (j[o] - mj)) / n;
@@ -568,6 +581,21 @@ mod tests {
     use super::*;
 
     #[test]
+    fn interleaved_fields_are_boxed_as_each_field_alone() {
+        let shape = [6, 4, 5];
+        let a: Vec<f64> = (0..120).map(|o| ((o * 13) % 7) as f64).collect();
+        let b: Vec<f64> = (0..120).map(|o| ((o * 5) % 11) as f64 - 3.0).collect();
+        let both: Vec<f64> = a.iter().zip(&b).flat_map(|(x, y)| [*x, *y]).collect();
+        for axis in 0..3 {
+            let got = box_axis_fields(&both, 2, shape, axis, 2);
+            let (wa, wb) = (box_axis(&a, shape, axis, 2), box_axis(&b, shape, axis, 2));
+            for o in 0..120 {
+                assert_eq!((got[2 * o], got[2 * o + 1]), (wa[o], wb[o]), "axis {axis}, voxel {o}");
+            }
+        }
+    }
+
+    #[test]
     fn box_sums_are_the_clamped_window_sums_along_every_axis() {
         let shape = [7, 5, 6];
         let f: Vec<f64> = (0..210).map(|o| ((o * 37) % 23) as f64 - 11.0).collect();
@@ -578,7 +606,7 @@ mod tests {
                     for j in 0..5 {
                         for i in 0..7 {
                             let q: [usize; 3] = [i, j, k];
-                            let lo = q[axis].saturating_sub(r as usize);
+                            let lo = q[axis].saturating_sub(r);
                             let hi = (q[axis] + r).min(shape[axis] - 1);
                             let want: f64 = (lo..=hi)
                                 .map(|t| {
