@@ -158,7 +158,15 @@ impl Splines {
     }
 
     /// `u(x) = Σ_q β_q(x) c_q` at every working voxel.
+    #[cfg(test)]
     fn evaluate(&self, c: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        let mut out = Vec::new();
+        self.evaluate_into(c, &mut out);
+        out
+    }
+
+    /// [`Self::evaluate`] into `out` (resized; its allocation is reused).
+    fn evaluate_into(&self, c: &[[f64; 3]], out: &mut Vec<[f64; 3]>) {
         let [nx, ny, nz] = self.shape;
         let [dx, dy, _] = self.dims;
         // Along k: (cx, cy, k).
@@ -170,7 +178,7 @@ impl Splines {
             }
         });
         // Along j, then i.
-        let mut out = vec![[0.0; 3]; nx * ny * nz];
+        out.resize(nx * ny * nz, [0.0; 3]);
         out.par_chunks_mut(nx * ny).enumerate().for_each(|(k, s)| {
             let plane = &a[dx * dy * k..dx * dy * (k + 1)];
             let mut row = vec![[0.0; 3]; dx];
@@ -185,7 +193,6 @@ impl Splines {
                 }
             }
         });
-        out
     }
 
     /// The transpose: `G_q = Σ_x β_q(x) f(x)`.
@@ -262,9 +269,15 @@ pub(super) fn box_axis(f: &[f64], shape: [usize; 3], axis: usize, r: usize) -> V
 
 /// [`box_axis`] of `m` fields stored interleaved (`f[m·voxel + field]`), all at once.
 fn box_axis_fields(f: &[f64], m: usize, shape: [usize; 3], axis: usize, r: usize) -> Vec<f64> {
+    let mut out = vec![0.0; f.len()];
+    box_axis_fields_into(f, &mut out, m, shape, axis, r);
+    out
+}
+
+/// [`box_axis_fields`] into `out` (same length as `f`; every value is written).
+fn box_axis_fields_into(f: &[f64], out: &mut [f64], m: usize, shape: [usize; 3], axis: usize, r: usize) {
     let [nx, ny, _] = shape;
     let w = nx * m;
-    let mut out = vec![0.0; f.len()];
     match axis {
         // Along i: a running sum over each row, per field.
         0 => out.par_chunks_mut(w).zip(f.par_chunks(w)).for_each(|(o, row)| window_sums(row, m, r, o)),
@@ -292,7 +305,6 @@ fn box_axis_fields(f: &[f64], m: usize, shape: [usize; 3], axis: usize, r: usize
             }
         }
     }
-    out
 }
 
 /// `out[m·t + c] = Σ f[m·s + c]` over `s` in `t − r ..= t + r` (clamped to the line), for each of the
@@ -378,46 +390,67 @@ impl<'a> Criterion<'a> {
         Self { input, r, counts, fixed_mean, fixed_var }
     }
 
-    /// Cost (lower is better) and `∂cost/∂J(x)` for warped intensities `j`.
-    fn eval(&self, j: &[f64]) -> (f64, Vec<f64>) {
+    /// Cost (lower is better) for warped intensities `j`, and `∂cost/∂J(x)` into `b.dj`.
+    fn eval(&self, j: &[f64], b: &mut CriterionBuffers) -> f64 {
         let fixed = self.input.fixed;
         let n = j.len() as f64;
+        let dj = &mut b.dj;
+        dj.resize(j.len(), 0.0);
         match self.input.criterion {
             RefineCriterion::Ssd => {
-                let cost = j.par_iter().zip(fixed).map(|(a, b)| (a - *b as f64).powi(2)).sum::<f64>() / n;
-                let d = j.par_iter().zip(fixed).map(|(a, b)| 2.0 * (a - *b as f64) / n).collect();
-                (cost, d)
+                dj.par_iter_mut()
+                    .zip(j.par_iter().zip(fixed))
+                    .for_each(|(d, (a, f))| *d = 2.0 * (a - *f as f64) / n);
+                j.par_iter().zip(fixed).map(|(a, f)| (a - *f as f64).powi(2)).sum::<f64>() / n
             }
             RefineCriterion::Lncc => {
                 let shape = self.input.geometry.shape;
                 // Σ J, Σ J² and Σ I·J over every window, interleaved and boxed together.
-                let mut sums: Vec<f64> =
-                    j.iter().zip(fixed).flat_map(|(&a, &b)| [a, a * a, a * b as f64]).collect();
+                let (sums, scratch, cc) = (&mut b.sums, &mut b.scratch, &mut b.cc);
+                sums.clear();
+                sums.extend(j.iter().zip(fixed).flat_map(|(&a, &f)| [a, a * a, a * f as f64]));
+                scratch.resize(sums.len(), 0.0);
                 for axis in 0..3 {
-                    sums = box_axis_fields(&sums, 3, shape, axis, self.r);
+                    box_axis_fields_into(sums, scratch, 3, shape, axis, self.r);
+                    std::mem::swap(sums, scratch);
                 }
-                let sj = |o: usize| sums[3 * o];
-                let sjj = |o: usize| sums[3 * o + 1];
-                let sij = |o: usize| sums[3 * o + 2];
-                let parts: Vec<(f64, f64)> = (0..j.len())
-                    .into_par_iter()
-                    .map(|o| {
-                        let c = self.counts[o];
-                        let (mi, mj) = (self.fixed_mean[o], sj(o) / c);
-                        let a = sij(o) - c * mi * mj;
-                        let b = self.fixed_var[o] + LNCC_EPS * c;
-                        let v = sjj(o) - sj(o) * sj(o) / c + LNCC_EPS * c;
-                        let cc = a * a / (b * v);
-                        // ANTs' derivative at the window centre.
-                        let d = -2.0 * a / (b * v) * ((fixed[o] as f64 - mi) - a / v * (j[o] - mj)) / n;
-                        (cc, d)
-                    })
-                    .collect();
-                let cost = -parts.iter().map(|p| p.0).sum::<f64>() / n;
-                (cost, parts.into_iter().map(|p| p.1).collect())
+                let sums = &*sums;
+                cc.resize(j.len(), 0.0);
+                dj.par_iter_mut().zip(cc.par_iter_mut()).enumerate().for_each(|(o, (d, cc))| {
+                    let (sj, sjj, sij) = (sums[3 * o], sums[3 * o + 1], sums[3 * o + 2]);
+                    let c = self.counts[o];
+                    let (mi, mj) = (self.fixed_mean[o], sj / c);
+                    let a = sij - c * mi * mj;
+                    let b = self.fixed_var[o] + LNCC_EPS * c;
+                    let v = sjj - sj * sj / c + LNCC_EPS * c;
+                    *cc = a * a / (b * v);
+                    // ANTs' derivative at the window centre.
+                    *d = -2.0 * a / (b * v) * ((fixed[o] as f64 - mi) - a / v * (j[o] - mj)) / n;
+                });
+                // In voxel order (deterministic).
+                -cc.iter().sum::<f64>() / n
             }
         }
     }
+}
+
+/// The criterion's buffers, kept across a level's iterations.
+#[derive(Default)]
+struct CriterionBuffers {
+    dj: Vec<f64>,
+    sums: Vec<f64>,
+    scratch: Vec<f64>,
+    cc: Vec<f64>,
+}
+
+/// A level's per-iteration buffers, allocated once: on a large working grid (3.5 M voxels on the
+/// whole brain) fresh ones cost page faults at every iteration.
+#[derive(Default)]
+struct Buffers {
+    u: Vec<[f64; 3]>,
+    j: Vec<f64>,
+    gidx: Vec<[f64; 3]>,
+    criterion: CriterionBuffers,
 }
 
 /// Sample a scalar field on a grid at a continuous index (clamped to the grid's edge).
@@ -487,12 +520,14 @@ pub fn refine_level(
         }
         (e, grad)
     };
-    let evaluate = |c: &[[f64; 3]], want_grad: bool| -> (f64, Option<Vec<[f64; 3]>>) {
-        let u = splines.evaluate(c);
+    let evaluate = |c: &[[f64; 3]], want_grad: bool, b: &mut Buffers| -> (f64, Option<Vec<[f64; 3]>>) {
+        let Buffers { u, j, gidx, criterion: cb } = b;
+        splines.evaluate_into(c, u);
+        let u = &*u;
         let [nx, ny, _] = g.shape;
         // The warped intensity at x + u(x) and its index gradient, one slice per task.
-        let mut j = vec![0.0f64; u.len()];
-        let mut gidx = vec![[0.0f64; 3]; u.len()];
+        j.resize(u.len(), 0.0);
+        gidx.resize(u.len(), [0.0; 3]);
         j.par_chunks_mut(nx * ny).zip(gidx.par_chunks_mut(nx * ny)).enumerate().for_each(|(k, (js, gs))| {
             for jj in 0..ny {
                 for i in 0..nx {
@@ -509,8 +544,8 @@ pub fn refine_level(
                 }
             }
         });
-        drop(u);
-        let (cost, dj) = criterion.eval(&j);
+        let cost = criterion.eval(j, cb);
+        let dj = &cb.dj;
         let (pe, pg) = penalty(c);
         if !want_grad {
             return (cost + pe, None);
@@ -522,7 +557,7 @@ pub fn refine_level(
             let w = [0, 1, 2].map(|r| dir[r][0] * s[0] + dir[r][1] * s[1] + dir[r][2] * s[2]);
             *gi = [d * w[0], d * w[1], d * w[2]];
         });
-        let mut grad = splines.project(&gidx);
+        let mut grad = splines.project(gidx);
         for (gq, pq) in grad.iter_mut().zip(&pg) {
             add(gq, 1.0, *pq);
         }
@@ -530,7 +565,8 @@ pub fn refine_level(
     };
     let limit = MAX_FRACTION * delta;
     let mut c = vec![[0.0; 3]; grid.len()];
-    let (cost_before, grad) = evaluate(&c, true);
+    let mut buffers = Buffers::default();
+    let (cost_before, grad) = evaluate(&c, true, &mut buffers);
     let mut grad = grad.unwrap_or_default();
     let mut cost = cost_before;
     let mut step = params.initial_step_fraction * delta;
@@ -553,7 +589,7 @@ pub fn refine_level(
                 }
             })
             .collect();
-        let (tc, tg) = evaluate(&trial, true);
+        let (tc, tg) = evaluate(&trial, true, &mut buffers);
         if tc < cost {
             c = trial;
             cost = tc;
