@@ -5,6 +5,7 @@
 //! atlas point (LPS mm), so `J ∘ T` is the atlas resampled on the subject grid.
 
 pub mod affine;
+mod box_filter;
 pub mod dense;
 pub mod ffd;
 pub mod histogram;

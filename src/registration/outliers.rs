@@ -21,8 +21,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::box_filter::{box_count, box_sum};
 use super::histogram::{IntensityRange, JointHistogram};
-use super::refine::box_axis;
 use crate::volume::Geometry;
 
 /// Width (mm) added around every kept blob: the partial-volume rim of the region.
@@ -85,21 +85,12 @@ pub fn find(g: &Geometry, fixed: &[f32], warped: &[f32], p: &OutlierParams) -> O
     let candidate: Vec<f64> = fixed
         .iter()
         .zip(warped)
-        .map(|(&a, &b)| {
-            let r = relative[histogram.pair(a, b)];
-            if r < p.relative_likelihood {
-                1.0
-            } else {
-                0.0
-            }
-        })
+        .map(|(&a, &b)| indicator(relative[histogram.pair(a, b)] < p.relative_likelihood))
         .collect();
     let half = [0, 1, 2].map(|a| (0.5 * p.min_thickness_mm / g.spacing[a]).floor() as usize);
     let rim = [0, 1, 2].map(|a| (RIM_MM / g.spacing[a]).round() as usize);
     // Opening: the union of the boxes that hold only candidates (erode, then dilate by the same box).
-    let eroded =
-        threshold(&box_sum(&candidate, g.shape, half), &box_count(g.shape, half), |s, n| s > n - 0.5);
-    let opened = dilate(&eroded, g.shape, half);
+    let opened = dilate(&erode(&candidate, g.shape, half), g.shape, half);
     let kept = dilate(&opened, g.shape, rim);
     let outliers = kept.iter().filter(|&&v| v > 0.5).count();
     OutlierWeights {
@@ -108,29 +99,23 @@ pub fn find(g: &Geometry, fixed: &[f32], warped: &[f32], p: &OutlierParams) -> O
     }
 }
 
-/// Box sums over windows `[t − r_a, t + r_a]` per axis, clamped to the grid.
-fn box_sum(f: &[f64], shape: [usize; 3], r: [usize; 3]) -> Vec<f64> {
-    let mut cur = f.to_vec();
-    for (axis, &ra) in r.iter().enumerate() {
-        if ra > 0 {
-            cur = box_axis(&cur, shape, axis, ra);
-        }
-    }
-    cur
-}
-
-/// Voxels in each clamped window.
-fn box_count(shape: [usize; 3], r: [usize; 3]) -> Vec<f64> {
-    box_sum(&vec![1.0; shape.iter().product()], shape, r)
-}
-
-/// The voxels within a box of half-widths `r` of a set voxel.
+/// The voxels within a box of half-widths `r` of a set voxel (sets are 0/1).
 fn dilate(set: &[f64], shape: [usize; 3], r: [usize; 3]) -> Vec<f64> {
-    threshold(&box_sum(set, shape, r), set, |s, _| s > 0.5)
+    box_sum(set, shape, r).iter().map(|&s| indicator(s > 0.5)).collect()
 }
 
-fn threshold(sums: &[f64], counts: &[f64], keep: impl Fn(f64, f64) -> bool) -> Vec<f64> {
-    sums.iter().zip(counts).map(|(&s, &n)| if keep(s, n) { 1.0 } else { 0.0 }).collect()
+/// The voxels whose whole box of half-widths `r` (clamped to the grid) is in the set.
+fn erode(set: &[f64], shape: [usize; 3], r: [usize; 3]) -> Vec<f64> {
+    let n = box_count(shape, r);
+    box_sum(set, shape, r).iter().zip(&n).map(|(&s, &n)| indicator(s > n - 0.5)).collect()
+}
+
+fn indicator(b: bool) -> f64 {
+    if b {
+        1.0
+    } else {
+        0.0
+    }
 }
 
 #[cfg(test)]

@@ -270,11 +270,11 @@ pub fn register_region(
             let mut disp = level_cache(&transform, &work);
             // The atlas warped by the transform so far: the first cycle's, and what the outliers are
             // found from.
-            let mut level_start = Some(warp(&moving_l, &transform, &work, &disp));
-            let outliers = stage.outliers.applies_at(level).then(|| {
-                let warped = level_start.as_deref().unwrap_or_default();
-                outliers::find(&work, fixed_l.as_slice(), warped, &stage.outliers)
-            });
+            let mut level_start = warp(&moving_l, &transform, &work, &disp);
+            let outliers = stage
+                .outliers
+                .applies_at(level)
+                .then(|| outliers::find(&work, fixed_l.as_slice(), &level_start, &stage.outliers));
             let outlier_fraction = outliers.as_ref().map_or(0.0, |o| o.fraction);
             for cycle in 0..stage.cycles {
                 if cancel.load(Ordering::Relaxed) {
@@ -291,7 +291,11 @@ pub fn register_region(
                 let max_d = stage.max_displacement(delta, cycle);
                 let label_set = LabelSet::along_axes(stage.steps, max_d, work.direction)?;
                 let labels = label_set.vectors();
-                let warped = level_start.take().unwrap_or_else(|| warp(&moving_l, &transform, &work, &disp));
+                let warped = if cycle == 0 {
+                    std::mem::take(&mut level_start)
+                } else {
+                    warp(&moving_l, &transform, &work, &disp)
+                };
                 let similarity_before = mean_cost(&fixed_l, &warped, stage);
                 let tu = Instant::now();
                 let unary = unary_costs(&UnaryInput {

@@ -377,11 +377,23 @@ fn label_costs(
                 let (b, rest) = row.split_at_mut(nx);
                 shifted_row(warped, shape, j, k, off, b);
                 let (bb, ab) = rest.split_at_mut(nx);
-                for i in 0..nx {
-                    let w = weights.map_or(1.0, |w| w[base + i]);
-                    bb[i] = w * b[i] * b[i];
-                    ab[i] = w * fixed[base + i] * b[i];
-                    b[i] *= w;
+                let f = &fixed[base..base + nx];
+                // The hot loop: the weights' test once per row, not per voxel.
+                match weights {
+                    None => {
+                        for i in 0..nx {
+                            bb[i] = b[i] * b[i];
+                            ab[i] = f[i] * b[i];
+                        }
+                    }
+                    Some(w) => {
+                        let w = &w[base..base + nx];
+                        for i in 0..nx {
+                            bb[i] = w[i] * b[i] * b[i];
+                            ab[i] = w[i] * f[i] * b[i];
+                            b[i] *= w[i];
+                        }
+                    }
                 }
             });
             let fm = fixed_moments.unwrap_or(&[]);
