@@ -818,6 +818,7 @@ fn corrupted_files_never_panic() {
         (MeshFormat::Json, json::json_bytes(&m, "x").unwrap()),
         (MeshFormat::Gmsh, gmsh::gmsh_bytes(&m, "x").unwrap()),
         (MeshFormat::Abaqus, abaqus::abaqus_bytes(&m, "x").unwrap()),
+        (MeshFormat::Febio, febio::febio_bytes(&m, "x").unwrap()),
     ];
     for encoding in
         [VtuEncoding::Ascii, VtuEncoding::Binary, VtuEncoding::AppendedBase64, VtuEncoding::AppendedRaw]
@@ -839,7 +840,15 @@ fn corrupted_files_never_panic() {
     let junk = b"0123456789-+.eE \n\t,x\"<>=_$*\xff\x00";
     let mut errors = 0;
     for (format, bytes) in &files {
-        assert_eq!(&read_mesh_bytes(bytes, *format, &opts).unwrap().cells, &m.cells, "{format:?} intact");
+        let mut back = read_mesh_bytes(bytes, *format, &opts).unwrap().cells;
+        let mut want = m.cells.clone();
+        if *format == MeshFormat::Febio {
+            // FEBio files hold the cells part by part (here: kind by kind).
+            let key = |c: &atlasmorph::mesh::Cell| c.nodes().to_vec();
+            back.sort_by_key(key);
+            want.sort_by_key(key);
+        }
+        assert_eq!(back, want, "{format:?} intact");
         for k in 0..150 {
             let mut b = bytes.clone();
             let at = (rand() as usize) % b.len();

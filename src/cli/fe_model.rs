@@ -1,4 +1,4 @@
-//! `atlasmorph fe-model MESH --solver calculix --out DIR [--activate MUSCLE=LEVEL …]
+//! `atlasmorph fe-model MESH --solver calculix|febio --out DIR [--activate MUSCLE=LEVEL …]
 //! [--passive MUSCLE[:left|right] …] [--gravity]`: write a simulation-ready model folder
 //! ([`crate::fe::folder`]) for a tongue mesh — the atlas or a morphed one.
 //!
@@ -9,23 +9,15 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, ValueEnum};
+use clap::Args;
 
 use super::CliError;
 use crate::demo::TONGUE_MUSCLES_JSON;
 use crate::fe::boundary::{ensure_fixed_node_sets, BoundaryParams};
+use crate::fe::folder::{write_model, Solver};
 use crate::fe::{Activation, FeSpec, HexElement, MuscleSelector};
 use crate::io::mesh_formats::muscles::{attach_muscles_bytes, parse_muscle_file};
 use crate::io::mesh_formats::{read_mesh, ReadOptions};
-
-/// The solver to write a deck for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum SolverArg {
-    /// CalculiX (`model.inp`).
-    Calculix,
-    /// FEBio 4 (`model.feb`).
-    Febio,
-}
 
 /// Arguments of `atlasmorph fe-model`.
 #[derive(Debug, Args)]
@@ -34,7 +26,7 @@ pub struct FeModelArgs {
     pub mesh: PathBuf,
     /// The solver.
     #[arg(long, value_enum, default_value = "calculix")]
-    pub solver: SolverArg,
+    pub solver: Solver,
     /// Output folder (created).
     #[arg(long)]
     pub out: PathBuf,
@@ -75,11 +67,6 @@ pub fn run(args: FeModelArgs) -> Result<(), CliError> {
         hex_element: args.hex_element,
         ..FeSpec::default()
     };
-    if args.solver == SolverArg::Febio {
-        return Err(CliError::input(
-            "--solver febio: the FEBio model deck is not implemented yet; use --solver calculix",
-        ));
-    }
     let mut mesh = read_mesh(&args.mesh, &ReadOptions::default()).map_err(CliError::input)?;
     let (bytes, name) = match &args.muscles {
         Some(p) => (
@@ -92,17 +79,30 @@ pub fn run(args: FeModelArgs) -> Result<(), CliError> {
     attach_muscles_bytes(&mut mesh, &bytes, &name, via).map_err(CliError::input)?;
     let muscles = parse_muscle_file(&bytes, &name).map_err(CliError::input)?;
     let derived = ensure_fixed_node_sets(&mut mesh, &spec.axes, &BoundaryParams::default());
-    let summary = crate::fe::folder::write_calculix_model(&args.out, &mesh, &muscles, &spec)
+    let solver = args.solver;
+    let summary = write_model(&args.out, &mesh, &muscles, &spec, solver)
         .map_err(|e| CliError::input(format!("{}: {e}", args.mesh.display())))?;
+    let pyramids = match solver {
+        Solver::Calculix => format!(" ({} pyramids as collapsed C3D8)", summary.pyramids_as_collapsed_c3d8),
+        Solver::Febio => String::new(),
+    };
     println!(
-        "wrote {}: CalculiX deck, {} nodes, {} elements ({} pyramids as collapsed C3D8), {} active, {} fixed nodes ({}){}",
+        "wrote {}: {} deck {}, {} nodes, {} elements{pyramids}, {} active, {} fixed nodes ({}){}",
         args.out.display(),
+        match solver {
+            Solver::Calculix => "CalculiX",
+            Solver::Febio => "FEBio 4",
+        },
+        solver.deck_file(),
         summary.nodes,
         summary.elements.values().sum::<usize>(),
-        summary.pyramids_as_collapsed_c3d8,
         summary.active_elements,
         summary.fixed_nodes,
-        if derived { "mandible and base derived from this mesh" } else { "the mesh's own mandible and base sets" },
+        if derived {
+            "mandible and base derived from this mesh"
+        } else {
+            "the mesh's own mandible and base sets"
+        },
         if summary.gravity { ", gravity" } else { "" }
     );
     Ok(())

@@ -87,17 +87,7 @@ pub fn calculix_deck(
         hexahedron_type: Some(spec.hex_element.calculix_type()),
     };
     let mut s = abaqus_text(mesh, "model.inp", &opts)?;
-    let mut fixed = vec![false; mesh.points.len()];
-    for f in &spec.fixed {
-        let ids = mesh.node_sets.get(&f.set).ok_or_else(|| FeError::UnknownNodeSet(f.set.clone()))?;
-        if f.dofs.iter().any(|&d| d) {
-            ids.iter().for_each(|&n| fixed[n as usize] = true);
-        }
-    }
-    let fixed_nodes = fixed.iter().filter(|&&f| f).count();
-    if fixed_nodes == 0 {
-        return Err(FeError::NothingFixed(spec.fixed.iter().map(|f| f.set.clone()).collect()));
-    }
+    let fixed_nodes = spec.fixed_node_count(mesh)?;
     let active = active_expansions(mesh, muscles, spec)?;
     s.push_str("** Passive tissue: 5-parameter Mooney-Rivlin (C10, C01, C20, C11, C02 in MPa; D1 = 2/K).\n");
     material(&mut s, "PASSIVE", spec, None);

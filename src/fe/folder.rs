@@ -15,6 +15,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::calculix::{calculix_deck, DeckSummary, DECK_FILE};
+use super::febio::{febio_deck, FEBIO_DECK_FILE};
 use super::fibres::active_expansions;
 use super::picture::displacement_png;
 use super::run::{run_calculix, SolveSummary};
@@ -36,7 +37,7 @@ pub const PICTURE_FILE: &str = "displacement.png";
 pub const SUMMARY_FILE: &str = "summary.json";
 
 /// The solvers a deck can be written for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Solver {
     /// CalculiX `ccx` (Abaqus-style `.inp`).
@@ -63,6 +64,29 @@ fn write_json(path: &Path, v: &impl Serialize) -> Result<(), FeError> {
     std::fs::write(path, text).map_err(|e| FeError::io(path, e))
 }
 
+impl Solver {
+    /// The deck's file name in a model folder.
+    pub fn deck_file(self) -> &'static str {
+        match self {
+            Solver::Calculix => DECK_FILE,
+            Solver::Febio => FEBIO_DECK_FILE,
+        }
+    }
+
+    /// The deck text and what it holds.
+    pub fn deck(
+        self,
+        mesh: &Mesh,
+        muscles: &MuscleFile,
+        spec: &FeSpec,
+    ) -> Result<(String, DeckSummary), FeError> {
+        match self {
+            Solver::Calculix => calculix_deck(mesh, muscles, spec),
+            Solver::Febio => febio_deck(mesh, muscles, spec),
+        }
+    }
+}
+
 /// Write a CalculiX model folder `dir` (created) for `mesh`; returns what the deck holds.
 pub fn write_calculix_model(
     dir: &Path,
@@ -70,9 +94,20 @@ pub fn write_calculix_model(
     muscles: &MuscleFile,
     spec: &FeSpec,
 ) -> Result<DeckSummary, FeError> {
+    write_model(dir, mesh, muscles, spec, Solver::Calculix)
+}
+
+/// Write a model folder `dir` (created) for `mesh` and `solver`; returns what the deck holds.
+pub fn write_model(
+    dir: &Path,
+    mesh: &Mesh,
+    muscles: &MuscleFile,
+    spec: &FeSpec,
+    solver: Solver,
+) -> Result<DeckSummary, FeError> {
     std::fs::create_dir_all(dir).map_err(|e| FeError::io(dir, e))?;
-    let (deck, summary) = calculix_deck(mesh, muscles, spec)?;
-    let deck_path = dir.join(DECK_FILE);
+    let (deck, summary) = solver.deck(mesh, muscles, spec)?;
+    let deck_path = dir.join(solver.deck_file());
     std::fs::write(&deck_path, deck).map_err(|e| FeError::io(&deck_path, e))?;
     let mut m = mesh.clone();
     let active = active_expansions(mesh, muscles, spec)?;
@@ -92,8 +127,8 @@ pub fn write_calculix_model(
     });
     write_vtu(&dir.join(MESH_FILE), &m)?;
     let file = ModelFile {
-        solver: Solver::Calculix,
-        deck: DECK_FILE.to_string(),
+        solver,
+        deck: solver.deck_file().to_string(),
         spec: spec.clone(),
         contents: serde_json::to_value(&summary).unwrap_or_default(),
     };
@@ -117,7 +152,7 @@ pub fn simulate_folder(dir: &Path, ccx: &Path, threads: usize) -> Result<SolveSu
     let (file, mesh) = read_model(dir)?;
     if file.solver != Solver::Calculix {
         return Err(FeError::BadValue(format!(
-            "{}: the deck is for {:?}; only CalculiX decks are run",
+            "{}: the deck is for {:?}; `atlasmorph simulate` runs CalculiX decks (run FEBio 4 itself: febio4 -i model.feb)",
             dir.display(),
             file.solver
         )));

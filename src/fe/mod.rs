@@ -27,9 +27,11 @@
 
 pub mod boundary;
 pub mod calculix;
+pub mod febio;
 pub mod fibres;
 pub mod folder;
 pub mod frd;
+pub mod package;
 pub mod picture;
 pub mod results;
 pub mod run;

@@ -265,6 +265,24 @@ pub struct FeSpec {
     pub hex_element: HexElement,
 }
 
+impl FeSpec {
+    /// The number of nodes with at least one fixed component; an error when a fixed set is not in the
+    /// mesh or nothing is fixed (the static problem would be singular).
+    pub fn fixed_node_count(&self, mesh: &Mesh) -> Result<usize, FeError> {
+        let mut fixed = vec![false; mesh.points.len()];
+        for f in &self.fixed {
+            let ids = mesh.node_sets.get(&f.set).ok_or_else(|| FeError::UnknownNodeSet(f.set.clone()))?;
+            if f.dofs.iter().any(|&d| d) {
+                ids.iter().for_each(|&n| fixed[n as usize] = true);
+            }
+        }
+        match fixed.iter().filter(|&&f| f).count() {
+            0 => Err(FeError::NothingFixed(self.fixed.iter().map(|f| f.set.clone()).collect())),
+            n => Ok(n),
+        }
+    }
+}
+
 impl Default for FeSpec {
     fn default() -> Self {
         Self {

@@ -244,10 +244,34 @@ async fn the_builtin_atlas_registers_the_demo_subject() {
     assert_eq!(a["builtin"], true);
     assert_eq!(a["nodes"], 946);
     let subject = app.upload_nifti(&inputs.join("subject.nii.gz")).await;
+    // The paper's experiment after surgery as the job's FE model, solved on the worker when CalculiX
+    // is here (always under CI=true).
+    let simulate = atlasmorph::fe::run::find_ccx().is_some();
+    assert!(simulate || std::env::var("CI").as_deref() != Ok("true"), "ccx is missing under CI=true");
+    let fe_model = json!({"activate": ["GGP=0.1"], "passive": ["GGP:right"], "simulate": simulate});
+    for (bad, status, want) in [
+        (json!({"activate": ["XX=0.1"]}), 422, "no muscle 'XX'"),
+        (json!({"activate": ["GGP=0.9"]}), 422, "must be a contraction"),
+        (json!({"solver": "febio", "simulate": true}), 422, "needs solver 'calculix'"),
+        (json!({"solver": "abaqus"}), 400, "unknown variant `abaqus`"),
+        (json!({"activate": "GGP=0.1"}), 400, "expected a sequence"),
+        (json!({"gravity": true, "color": 1}), 400, "color"),
+    ] {
+        let r = app
+            .post_json(
+                "/v1/jobs",
+                &json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "fe_model": bad}),
+            )
+            .await;
+        assert_eq!(r.status().as_u16(), status, "{bad}");
+        let body: Value = r.json().await.unwrap();
+        assert!(body["detail"].as_str().unwrap().contains(want), "{bad}: {body}");
+    }
     let (s, job) = app
-        .create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params(), "priority": "batch"}))
+        .create_job(&json!({"atlas_id": "demo-tongue", "subject_volume_id": subject["id"], "params": quick_params(), "priority": "batch", "fe_model": fe_model}))
         .await;
     assert_eq!(s, 202, "{job}");
+    assert_eq!(job["links"]["fe_model"], format!("/v1/jobs/{}/fe-model", job["id"].as_str().unwrap()));
     let id = job["id"].as_str().unwrap();
     let done = app.wait_state(id, &["succeeded", "failed"], Duration::from_secs(300)).await;
     assert_eq!(done["state"], "succeeded", "{done}");
@@ -274,6 +298,78 @@ async fn the_builtin_atlas_registers_the_demo_subject() {
     // No masks: no overlap.
     let (s, code) = problem(app.get(&format!("/v1/jobs/{id}/overlap")).await).await;
     assert_eq!((s, code.as_str()), (404, "no_such_result"));
+    check_fe_model(&app, id, &mesh, simulate).await;
+}
+
+/// The job's FE model: the CalculiX folder of the served mesh with the job's activation (solved on
+/// the worker when `simulate`), and the same model for FEBio on request.
+async fn check_fe_model(app: &TestApp, id: &str, mesh: &atlasmorph::mesh::Mesh, simulate: bool) {
+    let unzip = |bytes: &[u8]| -> std::collections::BTreeMap<String, Vec<u8>> {
+        let mut z = zip::ZipArchive::new(std::io::Cursor::new(bytes.to_vec())).unwrap();
+        (0..z.len())
+            .map(|i| {
+                let mut f = z.by_index(i).unwrap();
+                let mut v = Vec::new();
+                std::io::Read::read_to_end(&mut f, &mut v).unwrap();
+                (f.name().unwrap().to_string(), v)
+            })
+            .collect()
+    };
+    let r = app.get(&format!("/v1/jobs/{id}/fe-model")).await;
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "application/zip");
+    let files = unzip(&r.bytes().await.unwrap());
+    let model: Value = serde_json::from_slice(&files["fe_model.json"]).unwrap();
+    assert_eq!(model["solver"], "calculix");
+    assert_eq!(model["spec"]["activations"][0]["level"], 0.1);
+    assert_eq!(model["spec"]["passive"][0]["side"], "right");
+    // The left GGp only: the 49 elements of GGP_L.
+    assert_eq!(model["contents"]["active_elements"], 49);
+    let deck = String::from_utf8(files["model.inp"].clone()).unwrap();
+    let vtu = files["mesh.vtu"].clone();
+    let served = read_mesh_bytes(&vtu, MeshFormat::Vtu, &ReadOptions::default()).unwrap();
+    let gap = |a: &atlasmorph::mesh::Mesh| {
+        assert_eq!(a.points.len(), mesh.points.len());
+        a.points
+            .iter()
+            .zip(&mesh.points)
+            .map(|(p, q)| (0..3).map(|k| (p[k] - q[k]).abs()).fold(0.0, f64::max))
+            .fold(0.0, f64::max)
+    };
+    assert!(gap(&served) < 1e-9, "the model is of the job's mesh: {} mm apart", gap(&served));
+    assert_eq!(deck.matches("*ORIENTATION").count(), 49);
+    if simulate {
+        let s: Value = app.get(&format!("/v1/jobs/{id}/simulation")).await.json().await.unwrap();
+        assert_eq!(s["converged"], true, "{s}");
+        assert_eq!(s["max_fixed_displacement_mm"], 0.0, "{s}");
+        // The activated left half moves more than the passive right (the paper's asymmetry).
+        let rl = &s["displacement"]["right_left_mean_mm"];
+        assert!(rl[0].as_f64().unwrap() < rl[1].as_f64().unwrap(), "{s}");
+        assert!(files.contains_key("result.vtu") && files.contains_key("summary.json"), "{:?}", files.keys());
+        let job = app.job(id).await;
+        assert_eq!(job["summary"]["simulation"]["converged"], true);
+    } else {
+        let (s, code) = problem(app.get(&format!("/v1/jobs/{id}/simulation")).await).await;
+        assert_eq!((s, code.as_str()), (404, "no_such_result"));
+    }
+    // The same model for FEBio, made on request and kept.
+    for _ in 0..2 {
+        let r = app.get(&format!("/v1/jobs/{id}/fe-model?solver=febio")).await;
+        assert_eq!(r.status(), 200);
+        let cd = r.headers()["content-disposition"].to_str().unwrap().to_string();
+        assert!(cd.contains(&format!("{id}_fe_model_febio.zip")), "{cd}");
+        let files = unzip(&r.bytes().await.unwrap());
+        let feb = read_mesh_bytes(&files["model.feb"], MeshFormat::Febio, &ReadOptions::default()).unwrap();
+        assert!(gap(&feb) < 1e-9, "FEBio nodes {} mm from the job's", gap(&feb));
+        let model: Value = serde_json::from_slice(&files["fe_model.json"]).unwrap();
+        assert_eq!(
+            (model["solver"].as_str(), model["contents"]["active_elements"].as_u64()),
+            (Some("febio"), Some(49))
+        );
+        assert!(!files.contains_key("result.vtu"));
+    }
+    let (s, code) = problem(app.get(&format!("/v1/jobs/{id}/fe-model?solver=abaqus")).await).await;
+    assert_eq!((s, code.as_str()), (400, "invalid_request"));
 }
 
 #[tokio::test]

@@ -319,6 +319,7 @@ pub fn queued_record(
             params: RegistrationParams::tongue(),
             callback_url: None,
             label: None,
+            fe_model: None,
         },
         idempotency_key: None,
         request_hash: String::new(),

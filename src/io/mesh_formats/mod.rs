@@ -10,7 +10,7 @@
 //! | `.json` | the [`Mesh`] model; [`json`] | yes | yes | everything | — |
 //! | `.msh` | Gmsh ASCII 4.1 (read/write), 2.2 (read); [`gmsh`] | yes | yes | points, cells, sets (physical groups), data values | data types (Float64), directions, polylines |
 //! | `.inp` | Abaqus `*NODE`/`*ELEMENT`/`*NSET`/`*ELSET`; [`abaqus`] | yes | yes | points, cells, sets | data, polylines |
-//! | `.feb` | FEBio 4.0; [`febio`] | no | yes | points, cells (ids in written order), sets | data, polylines |
+//! | `.feb` | FEBio 4.0 (the `<Mesh>` section); [`febio`] | yes | yes | points, cells (ids in written order), sets | data, polylines |
 //!
 //! Muscle element sets and fibres come from a separate file: [`muscles::attach_muscles`].
 //!
@@ -31,6 +31,7 @@ pub mod muscles;
 pub(crate) mod text;
 pub mod vtk;
 pub mod vtu;
+pub(crate) mod xml;
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -203,7 +204,7 @@ pub enum MeshFormat {
     Gmsh,
     /// Abaqus `.inp`.
     Abaqus,
-    /// FEBio `.feb` (write only).
+    /// FEBio `.feb` (the mesh section).
     Febio,
 }
 
@@ -238,7 +239,7 @@ pub fn read_mesh(path: &Path, opts: &ReadOptions) -> Result<Mesh, MeshFormatErro
         MeshFormat::Json => json::read_json(path),
         MeshFormat::Gmsh => gmsh::read_gmsh(path, opts),
         MeshFormat::Abaqus => abaqus::read_abaqus(path, opts),
-        MeshFormat::Febio => Err(febio_unreadable(&path.display().to_string())),
+        MeshFormat::Febio => febio::read_febio(path, opts),
     }
 }
 
@@ -255,7 +256,7 @@ pub fn read_mesh_bytes(
         MeshFormat::Json => json::read_json_bytes(bytes, name),
         MeshFormat::Gmsh => gmsh::read_gmsh_bytes(bytes, name, opts),
         MeshFormat::Abaqus => abaqus::read_abaqus_bytes(bytes, name, opts),
-        MeshFormat::Febio => Err(febio_unreadable(name)),
+        MeshFormat::Febio => febio::read_febio_bytes(bytes, name, opts),
         MeshFormat::Ansys => Err(MeshFormatError::Format {
             file: name.to_string(),
             msg: "an ANSYS mesh is two files; use ansys::read_ansys_bytes(node, elem, ..)".into(),
@@ -274,10 +275,6 @@ pub fn write_mesh(path: &Path, mesh: &Mesh) -> Result<(), MeshFormatError> {
         MeshFormat::Abaqus => abaqus::write_abaqus(path, mesh),
         MeshFormat::Febio => febio::write_febio(path, mesh),
     }
-}
-
-fn febio_unreadable(file: &str) -> MeshFormatError {
-    MeshFormatError::Format { file: file.to_string(), msg: "FEBio .feb files are written, not read".into() }
 }
 
 /// Read a whole file.

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use tokio::sync::watch;
 
 use super::failure::JobFailureCode;
+use crate::fe::package::{model_zip_name, write_model_zip, FeModelJob, SIMULATION_FILE};
 use crate::io::mesh_formats::{read_mesh, ReadOptions};
 use crate::io::open_image;
 use crate::preview::{preview_png, Plane};
@@ -26,7 +27,7 @@ pub fn result_prefix(job_id: &str, attempt: u64) -> String {
 }
 
 /// Files a succeeded job stores under [`result_prefix`].
-pub const RESULT_FILES: [&str; 11] = [
+pub const RESULT_FILES: [&str; 14] = [
     "mesh.vtk",
     "registration.json",
     "quality.json",
@@ -38,6 +39,9 @@ pub const RESULT_FILES: [&str; 11] = [
     "preview_sagittal.png",
     "preview_coronal.png",
     "preview_axial.png",
+    "fe_model_calculix.zip",
+    "fe_model_febio.zip",
+    crate::fe::package::SIMULATION_FILE,
 ];
 
 /// How this attempt of `job` ends with `code` (retried or not, as the table says).
@@ -118,6 +122,7 @@ pub async fn execute(
     }
     let work = state.blobs.scratch().join(format!("job-{}-{}", job.id, job.attempts));
     let params = job.spec.params.clone();
+    let fe_model = job.spec.fe_model.clone();
     let (work2, cancel2, attempt) = (work.clone(), cancel.clone(), job.attempts);
     // A dedicated thread at the compute priority (rayon's threads have it too), off the runtime.
     let nice = state.config.compute_nice;
@@ -125,7 +130,8 @@ pub async fn execute(
     let spawned = std::thread::Builder::new().name(format!("job-{}", job.id)).spawn(move || {
         crate::service::priority::lower_current_thread(nice);
         let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            compute(&paths, &params, &work2, &cancel2, &progress, fp.as_deref(), attempt)
+            let job = JobWork { params: &params, fe_model: fe_model.as_ref(), work: &work2, attempt };
+            compute(&paths, &job, &cancel2, &progress, fp.as_deref())
         }));
         // The images, caches and fields of the job are freed by now: give their pages back.
         crate::service::process_memory::release_free_memory();
@@ -176,15 +182,22 @@ pub async fn execute(
     finish
 }
 
+/// What one attempt computes, and where.
+struct JobWork<'a> {
+    params: &'a crate::registration::params::RegistrationParams,
+    fe_model: Option<&'a FeModelJob>,
+    work: &'a Path,
+    attempt: u64,
+}
+
 fn compute(
     paths: &Paths,
-    params: &crate::registration::params::RegistrationParams,
-    work: &Path,
+    job: &JobWork,
     cancel: &AtomicBool,
     progress: &watch::Sender<Progress>,
     fp: Option<&str>,
-    attempt: u64,
 ) -> Result<serde_json::Value, Finish> {
+    let (params, work, attempt) = (job.params, job.work, job.attempt);
     let fail = |code: JobFailureCode, message: &dyn std::fmt::Display| code.finish(attempt, message);
     let input =
         |what: &str, e: &dyn std::fmt::Display| fail(JobFailureCode::InvalidInput, &format!("{what}: {e}"));
@@ -248,13 +261,41 @@ fn compute(
             std::fs::write(work.join(name), png).map_err(|e| fail(JobFailureCode::WriteFailed, &e))?;
         }
     }
+    let simulation = match job.fe_model {
+        Some(model) => fe_model_step(model, &morphed, work, progress)
+            .map_err(|e| fail(JobFailureCode::FeModelFailed, &e))?,
+        None => None,
+    };
     let mut v = serde_json::to_value(&summary).unwrap_or_default();
     if let Some(o) = v.as_object_mut() {
         // The per-cycle list is in registration.json; the job view stays small.
         o.remove("cycles");
         o.remove("params");
+        if let Some(s) = simulation {
+            o.insert("simulation".into(), serde_json::to_value(s).unwrap_or_default());
+        }
     }
     Ok(v)
+}
+
+/// The job's FE model (`fe_model` option): the zip of its folder, solved first when asked.
+fn fe_model_step(
+    model: &FeModelJob,
+    morphed: &crate::mesh::Mesh,
+    work: &Path,
+    progress: &watch::Sender<Progress>,
+) -> Result<Option<crate::fe::run::SolveSummary>, crate::fe::FeError> {
+    let stage = if model.simulate { "simulate" } else { "fe_model" };
+    progress.send_replace(Progress { stage: stage.into(), level: 0, cycle: 0, fraction: 0.9 });
+    let ccx = crate::fe::run::find_ccx();
+    let zip = work.join(model_zip_name(model.solver));
+    let solved = write_model_zip(&work.join("fe_model"), morphed, model, ccx.as_deref(), &zip)?;
+    if let Some(s) = &solved {
+        let p = work.join(SIMULATION_FILE);
+        let text = serde_json::to_vec_pretty(s).unwrap_or_default();
+        std::fs::write(&p, text).map_err(|e| crate::fe::FeError::io(&p, e))?;
+    }
+    Ok(solved)
 }
 
 /// Test failure point `hold_cycle:N`: cycle N of the first level waits, after its progress report

@@ -42,11 +42,13 @@ pub enum JobFailureCode {
     LeaseExpired,
     /// The job's estimated memory is more than the claiming worker's whole job budget.
     OverWorkerBudget,
+    /// The FE model (`fe_model` option) could not be written or solved.
+    FeModelFailed,
 }
 
 impl JobFailureCode {
     /// Every code, in table order.
-    pub const ALL: [Self; 13] = [
+    pub const ALL: [Self; 14] = [
         Self::InputMissing,
         Self::StoreUnavailable,
         Self::Injected,
@@ -60,6 +62,7 @@ impl JobFailureCode {
         Self::TimedOut,
         Self::LeaseExpired,
         Self::OverWorkerBudget,
+        Self::FeModelFailed,
     ];
 
     /// The table: the code clients see and whether the job is tried again.
@@ -79,6 +82,7 @@ impl JobFailureCode {
             TimedOut => ("timed_out", Retry::Never),
             LeaseExpired => ("lease_expired", Retry::Never),
             OverWorkerBudget => ("over_worker_budget", Retry::Never),
+            FeModelFailed => ("fe_model_failed", Retry::Never),
         }
     }
 

@@ -215,7 +215,6 @@ fn mesh_format(file_name: &str, given: Option<&str>) -> ApiResult<MeshFormat> {
         Ok(MeshFormat::Ansys) => {
             Err(ApiError::InvalidMesh("ANSYS meshes are two files; convert to .vtk or .msh first".into()))
         }
-        Ok(MeshFormat::Febio) => Err(ApiError::InvalidMesh("FEBio files are written, not read".into())),
         Ok(f) => Ok(f),
         Err(e) => Err(ApiError::InvalidMesh(e.to_string())),
     }

@@ -12,6 +12,8 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use utoipa::{IntoParams, ToSchema};
 
+use crate::fe::folder::Solver;
+use crate::fe::package::FeModelJob;
 use crate::registration::params::{Preset, RegistrationParams};
 use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
@@ -54,6 +56,71 @@ pub struct CreateJob {
     pub callback_url: Option<String>,
     /// A free label (at most 200 characters).
     pub label: Option<String>,
+    /// Make an FE model of the morphed mesh with the job (and solve it): `GET /v1/jobs/{id}/fe-model`.
+    pub fe_model: Option<FeModelOption>,
+}
+
+/// Most `activate` or `passive` entries of an FE model option.
+pub const MAX_FE_SELECTORS: usize = 64;
+
+/// The `fe_model` option of a job: the model `atlasmorph fe-model` writes, made by the worker.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FeModelOption {
+    /// `calculix` (default) or `febio`.
+    #[schema(value_type = Option<String>, pattern = "^(calculix|febio)$")]
+    pub solver: Option<Solver>,
+    /// Activated muscles, `MUSCLE[:left|right]=LEVEL`, LEVEL the contraction along the fibres in
+    /// (0, 0.5] (0.1 = 10 %); MUSCLE an element set (`GGP_L`) or a bilateral group (`GGP`). Needs an
+    /// atlas with fibres (the built-in `demo-tongue`). At most 64.
+    #[serde(default)]
+    #[schema(max_items = 64)]
+    pub activate: Vec<String>,
+    /// Regions kept passive, `MUSCLE[:left|right]` (e.g. `GGP:right` after a hemiglossectomy). At most 64.
+    #[serde(default)]
+    #[schema(max_items = 64)]
+    pub passive: Vec<String>,
+    /// Gravity along the atlas' downwards axis.
+    #[serde(default)]
+    pub gravity: bool,
+    /// Solve the model with CalculiX on the worker (`solver` must be `calculix`; the server must have
+    /// `ccx`); the summary is at `GET /v1/jobs/{id}/simulation` and the results are in the zip.
+    #[serde(default)]
+    pub simulate: bool,
+}
+
+impl FeModelOption {
+    /// The job's model, checked against the atlas (its element sets, whether it has fibres) and this
+    /// server (whether it can solve).
+    fn resolve(&self, atlas: &crate::service::store::AtlasInfo) -> ApiResult<FeModelJob> {
+        if self.activate.len() > MAX_FE_SELECTORS || self.passive.len() > MAX_FE_SELECTORS {
+            return Err(ApiError::InvalidParams(format!(
+                "fe_model: at most {MAX_FE_SELECTORS} activate and {MAX_FE_SELECTORS} passive entries"
+            )));
+        }
+        if !self.activate.is_empty() && !atlas.builtin {
+            return Err(ApiError::InvalidParams(format!(
+                "fe_model.activate: atlas '{}' has no muscle fibres (only the built-in demo-tongue has)",
+                atlas.id
+            )));
+        }
+        let solver = self.solver.unwrap_or(Solver::Calculix);
+        let model = FeModelJob::parse(
+            solver,
+            &self.activate,
+            &self.passive,
+            self.gravity,
+            self.simulate,
+            &atlas.element_sets,
+        )
+        .map_err(|e| ApiError::InvalidParams(format!("fe_model: {e}")))?;
+        if model.simulate && crate::fe::run::find_ccx().is_none() {
+            return Err(ApiError::InvalidParams(
+                "fe_model.simulate: CalculiX (ccx) is not installed on this server".into(),
+            ));
+        }
+        Ok(model)
+    }
 }
 
 /// Seconds spent.
@@ -92,6 +159,8 @@ pub struct JobLinks {
     pub warped_atlas: String,
     /// Preview PNG.
     pub preview: String,
+    /// FE model (a zip).
+    pub fe_model: String,
 }
 
 /// A job as the API shows it.
@@ -127,9 +196,13 @@ pub struct JobView {
     /// The estimated peak memory and run time, checked at creation against `max_job_memory_bytes`
     /// and `job_timeout_seconds`; a worker reserves the memory before it starts the job.
     pub estimate: JobCost,
-    /// Key figures once succeeded (Jacobian, quality, repair, overlap).
+    /// Key figures once succeeded (Jacobian, quality, repair, overlap, the simulation's).
     #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
+    /// The FE model the job makes (`fe_model` option, resolved: solver, material, activations,
+    /// passive regions, fixed sets, simulate).
+    #[schema(value_type = Option<Object>)]
+    pub fe_model: Option<FeModelJob>,
     /// Created (RFC 3339).
     pub created_at: String,
     /// Last started.
@@ -181,6 +254,7 @@ impl JobView {
             timings: JobTimings { queued_seconds, run_seconds, steps },
             estimate: j.estimate,
             summary: j.summary.clone(),
+            fe_model: j.spec.fe_model.clone(),
             created_at: rfc3339(j.created_ms),
             started_at: j.started_ms.map(rfc3339),
             finished_at: j.finished_ms.map(rfc3339),
@@ -194,6 +268,7 @@ impl JobView {
                 displacement: format!("{base}/displacement"),
                 warped_atlas: format!("{base}/warped-atlas"),
                 preview: format!("{base}/preview.png?plane=sagittal"),
+                fe_model: format!("{base}/fe-model"),
                 self_: base,
             },
         }
@@ -324,6 +399,7 @@ pub async fn create(
     if req.label.as_ref().is_some_and(|l| l.chars().count() > 200) {
         return Err(ApiError::InvalidParams("label must be at most 200 characters".into()));
     }
+    let fe_model = req.fe_model.as_ref().map(|o| o.resolve(&atlas.info)).transpose()?;
     let job = JobRecord {
         id: format!("job_{}", uuid::Uuid::new_v4().simple()),
         tenant: tenant.0.clone(),
@@ -337,6 +413,7 @@ pub async fn create(
             params,
             callback_url,
             label: req.label,
+            fe_model,
         },
         idempotency_key: key,
         request_hash: request_hash.clone(),

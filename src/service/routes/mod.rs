@@ -43,6 +43,8 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}/displacement", get(results::displacement))
         .route("/v1/jobs/{id}/warped-atlas", get(results::warped_atlas))
         .route("/v1/jobs/{id}/preview.png", get(results::preview))
+        .route("/v1/jobs/{id}/fe-model", get(results::fe_model))
+        .route("/v1/jobs/{id}/simulation", get(results::simulation))
         .route("/healthz", get(ops::healthz))
         .route("/readyz", get(ops::readyz))
         .route("/openapi.json", get(ops::openapi));

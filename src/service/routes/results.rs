@@ -8,6 +8,8 @@ use serde::Deserialize;
 use utoipa::IntoParams;
 
 use super::volumes::blocking;
+use crate::fe::folder::Solver;
+use crate::fe::package::{model_zip_name, write_model_zip, FeModelJob};
 use crate::io::mesh_formats::{read_mesh, write_mesh, ReadOptions};
 use crate::preview::Plane;
 use crate::service::auth::Tenant;
@@ -163,6 +165,72 @@ pub async fn mesh(
     send(&state, &key, "application/octet-stream", Some(&name)).await
 }
 
+/// `?solver=` of the FE model download.
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct FeModelQuery {
+    /// `calculix` or `febio` (default: the job's `fe_model.solver`, else `calculix`).
+    #[param(value_type = Option<String>, pattern = "^(calculix|febio)$")]
+    pub solver: Option<Solver>,
+}
+
+/// The FE model of the morphed mesh, as a zip of the folder `atlasmorph fe-model` writes.
+///
+/// `model.inp` (CalculiX) or `model.feb` (FEBio 4), `mesh.vtu`, `fe_model.json`; with the job's
+/// `fe_model` option its activations, passive regions and gravity (else a passive model with the
+/// mandible and base fixed), and, when the job simulated it, CalculiX's results (`result.vtu`,
+/// `summary.json`, `displacement.png`). Made once per solver, then kept.
+#[utoipa::path(get, path = "/v1/jobs/{id}/fe-model", operation_id = "get_fe_model", tag = "results",
+    params(("id" = String, Path, description = "Job id"), FeModelQuery),
+    responses(
+        (status = 200, description = "The model folder as a zip (named `{id}_fe_model_{solver}.zip`)", content_type = "application/zip", body = inline(Binary)),
+        (status = 400, description = "Unknown solver", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The job has not succeeded", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn fe_model(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+    query: Result<Query<FeModelQuery>, axum::extract::rejection::QueryRejection>,
+) -> ApiResult<Response> {
+    let Query(q) = query.map_err(|_| ApiError::InvalidRequest("solver must be calculix or febio".into()))?;
+    let j = succeeded(&state, &tenant, &id).await?;
+    let model = match (j.spec.fe_model.clone(), q.solver) {
+        (Some(m), None) => m,
+        (Some(m), Some(s)) if s == m.solver => m,
+        // Another solver than the job's: the same model, not solved.
+        (Some(m), Some(solver)) => FeModelJob { solver, simulate: false, ..m },
+        (None, s) => FeModelJob {
+            solver: s.unwrap_or(Solver::Calculix),
+            spec: crate::fe::FeSpec::default(),
+            simulate: false,
+        },
+    };
+    let file = model_zip_name(model.solver);
+    let key = result_key(&state, &j, file).await?;
+    if state.blobs.local_path(&key).await?.is_none() {
+        let src = state
+            .blobs
+            .local_path(&result_key(&state, &j, "mesh.vtk").await?)
+            .await?
+            .ok_or_else(|| ApiError::NoSuchResult("this job has no mesh".into()))?;
+        let scratch = ScratchDir::new(&state.blobs.scratch())?;
+        let (dir, out) = (scratch.0.join("fe_model"), scratch.0.join(file));
+        let out2 = out.clone();
+        blocking(move || {
+            let m =
+                read_mesh(&src, &ReadOptions::default()).map_err(|e| ApiError::Internal(e.to_string()))?;
+            write_model_zip(&dir, &m, &model, None, &out2).map_err(|e| ApiError::Internal(e.to_string()))
+        })
+        .await?;
+        state.blobs.put_file(&key, &out).await?;
+    }
+    let solver = file.trim_start_matches("fe_model_").trim_end_matches(".zip");
+    send(&state, &key, "application/zip", Some(&format!("{id}_fe_model_{solver}.zip"))).await
+}
+
 /// A stored result as a route; `$ok` is its documented 200 response (a JSON object or
 /// [`Binary`] bytes of the route's content type).
 macro_rules! result_route {
@@ -209,6 +277,15 @@ result_route!(
     "application/json",
     "Overlap of the warped atlas mask with the subject mask (Dice, Jaccard, Hausdorff, mean surface distance, mm).",
     (status = 200, description = "Overlap figures (only when both masks were given)", content_type = "application/json", body = Object)
+);
+result_route!(
+    simulation,
+    "get_simulation",
+    "/v1/jobs/{id}/simulation",
+    "simulation.json",
+    "application/json",
+    "The CalculiX solve of the job's FE model (`fe_model.simulate`): converged, increments, solve seconds, maximum displacement and where, front and side displacements.",
+    (status = 200, description = "Solve summary (only when the job simulated its model)", content_type = "application/json", body = Object)
 );
 result_route!(
     displacement,

@@ -311,6 +311,9 @@ pub struct JobSpec {
     pub callback_url: Option<String>,
     /// Client label.
     pub label: Option<String>,
+    /// The FE model to make (and solve) with the job's mesh.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fe_model: Option<crate::fe::package::FeModelJob>,
 }
 
 /// A stored job.

@@ -5,11 +5,11 @@ use std::io::Read;
 use base64::engine::general_purpose::{GeneralPurpose, GeneralPurposeConfig};
 use base64::engine::DecodePaddingMode;
 use base64::Engine;
-use quick_xml::events::Event;
 
 use super::xml_type;
 use crate::io::mesh_formats::text::{clip, parse_real};
 use crate::io::mesh_formats::vtk::{cells_from_vtk, keep_cells, NumKind, VtkType};
+use crate::io::mesh_formats::xml::{parse_tree, Node};
 use crate::io::mesh_formats::{arrays_to_sets, Location, MeshFormatError, ReadOptions};
 use crate::mesh::{DataArray, Mesh};
 
@@ -18,29 +18,6 @@ const B64: GeneralPurpose = GeneralPurpose::new(
     &base64::alphabet::STANDARD,
     GeneralPurposeConfig::new().with_decode_padding_mode(DecodePaddingMode::Indifferent),
 );
-
-/// Deepest element nesting accepted (a VTU file needs 5).
-const MAX_DEPTH: usize = 64;
-
-/// One XML element.
-struct Node {
-    name: String,
-    attrs: Vec<(String, String)>,
-    text: String,
-    children: Vec<Node>,
-    /// Byte offset of the start tag.
-    pos: u64,
-}
-
-impl Node {
-    fn attr(&self, k: &str) -> Option<&str> {
-        self.attrs.iter().find(|(a, _)| a == k).map(|(_, v)| v.as_str())
-    }
-
-    fn child(&self, name: &str) -> Option<&Node> {
-        self.children.iter().find(|c| c.name == name)
-    }
-}
 
 /// Where appended data is and how it is encoded.
 struct Appended<'a> {
@@ -245,89 +222,6 @@ fn find_appended<'a>(bytes: &'a [u8], file: &str) -> Result<(usize, Option<Appen
         &bytes[p..end]
     };
     Ok((start, Some(Appended { raw, data, start: p as u64 })))
-}
-
-/// The element tree of `xml`; `cut` says the text was cut before `<AppendedData` (so `VTKFile` is open).
-fn parse_tree(xml: &[u8], cut: bool, file: &str) -> Result<Node, MeshFormatError> {
-    let mut reader = quick_xml::Reader::from_reader(xml);
-    let mut stack: Vec<Node> = Vec::new();
-    let mut root: Option<Node> = None;
-    let err = |pos: u64, m: String| MeshFormatError::malformed(file, Location::Byte(pos), m);
-    loop {
-        let pos = reader.buffer_position();
-        let ev = reader.read_event().map_err(|e| err(reader.error_position(), format!("XML: {e}")))?;
-        match ev {
-            Event::Start(e) | Event::Empty(e) if stack.len() >= MAX_DEPTH => {
-                let _ = e;
-                return Err(err(pos, "elements nested too deeply".into()));
-            }
-            Event::Start(e) => stack.push(element(&e, pos, file)?),
-            Event::Empty(e) => {
-                let n = element(&e, pos, file)?;
-                match stack.last_mut() {
-                    Some(parent) => parent.children.push(n),
-                    None => root = Some(n),
-                }
-            }
-            Event::End(_) => {
-                let n = stack.pop().ok_or_else(|| err(pos, "closing tag without opening tag".into()))?;
-                match stack.last_mut() {
-                    Some(parent) => parent.children.push(n),
-                    None => root = Some(n),
-                }
-            }
-            Event::Text(t) => {
-                if let Some(top) = stack.last_mut() {
-                    let s = t.decode().map_err(|e| err(pos, format!("text: {e}")))?;
-                    top.text.push_str(&s);
-                }
-            }
-            Event::CData(t) => {
-                if let Some(top) = stack.last_mut() {
-                    top.text.push_str(&String::from_utf8_lossy(&t));
-                }
-            }
-            Event::GeneralRef(r) => {
-                let c = r.resolve_char_ref().map_err(|e| err(pos, format!("entity: {e}")))?;
-                let name = String::from_utf8_lossy(&r).into_owned();
-                let c = c.or(match name.as_str() {
-                    "lt" => Some('<'),
-                    "gt" => Some('>'),
-                    "amp" => Some('&'),
-                    "quot" => Some('"'),
-                    "apos" => Some('\''),
-                    _ => None,
-                });
-                let c = c.ok_or_else(|| err(pos, format!("unknown entity &{};", clip(&name))))?;
-                if let Some(top) = stack.last_mut() {
-                    top.text.push(c);
-                }
-            }
-            Event::Eof => break,
-            _ => {}
-        }
-    }
-    if cut && stack.len() == 1 {
-        root = stack.pop();
-    }
-    match (root, stack.last()) {
-        (Some(r), None) => Ok(r),
-        (_, Some(open)) => Err(err(xml.len() as u64, format!("file ends inside <{}>", clip(&open.name)))),
-        (None, None) => Err(err(0, "no XML element".into())),
-    }
-}
-
-fn element(e: &quick_xml::events::BytesStart, pos: u64, file: &str) -> Result<Node, MeshFormatError> {
-    let err = |m: String| MeshFormatError::malformed(file, Location::Byte(pos), m);
-    let name = String::from_utf8_lossy(e.name().as_ref()).into_owned();
-    let mut attrs = Vec::new();
-    for a in e.attributes() {
-        let a = a.map_err(|x| err(format!("attribute of <{}>: {x}", clip(&name))))?;
-        let k = String::from_utf8_lossy(a.key.as_ref()).into_owned();
-        let v = a.unescape_value().map_err(|x| err(format!("attribute {k}: {x}")))?.into_owned();
-        attrs.push((k, v));
-    }
-    Ok(Node { name, attrs, text: String::new(), children: Vec::new(), pos })
 }
 
 /// The arrays of a `PointData` / `CellData` element, each with `n` tuples.
