@@ -2,9 +2,9 @@
 //! solver's results when it was simulated. The service hands it out at `GET /v1/jobs/{id}/fe-model`
 //! and makes it at the end of a job that asks for it (the `fe_model` job option).
 //!
-//! Fibres: the muscles and fibres are those of the built-in tongue atlas
-//! (`assets/tongue/tongue_muscles.json`), whose node numbering every job mesh of that atlas keeps.
-//! Uploaded atlases carry no fibre file, so their models are passive (no `activate`).
+//! Fibres: the muscle file of the job's atlas (`assets/tongue/tongue_muscles.json` for the built-in
+//! one, the `muscles` part of an upload), whose node and cell numbering every job mesh of that atlas
+//! keeps. An atlas without one gives passive models only.
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::folder::{simulate_folder, write_model, Solver};
 use super::run::SolveSummary;
 use super::{Activation, FeError, FeSpec, MuscleSelector};
+use crate::io::mesh_formats::muscles::MuscleFile;
 use crate::mesh::Mesh;
 
 /// What a job's FE model is: the solver, the model, and whether the worker solves it.
@@ -65,26 +66,25 @@ pub fn model_zip_name(solver: Solver) -> &'static str {
 /// The simulation summary's file name among a job's results.
 pub const SIMULATION_FILE: &str = "simulation.json";
 
-/// Write `model`'s folder for `mesh` into `dir`, solve it with `ccx` when the model asks for it, and
-/// zip the folder into `zip`. Returns the solve summary when it was solved.
+/// Write `model`'s folder for `mesh` (fibres from `muscles`) into `dir`, solve it with `ccx` when the
+/// model asks for it, and zip the folder into `zip`. Returns the solve summary when it was solved.
 pub fn write_model_zip(
     dir: &Path,
     mesh: &Mesh,
     model: &FeModelJob,
+    muscles: Option<&MuscleFile>,
     ccx: Option<&Path>,
     zip: &Path,
 ) -> Result<Option<SolveSummary>, FeError> {
-    let muscles = crate::io::mesh_formats::muscles::parse_muscle_file(
-        crate::demo::TONGUE_MUSCLES_JSON,
-        "tongue_muscles.json (embedded)",
-    )?;
+    let none = MuscleFile { muscles: Vec::new(), first_extra_point: usize::MAX };
+    let muscles = muscles.unwrap_or(&none);
     let mut mesh = mesh.clone();
     super::boundary::ensure_fixed_node_sets(
         &mut mesh,
         &model.spec.axes,
         &super::boundary::BoundaryParams::default(),
     );
-    write_model(dir, &mesh, &muscles, &model.spec, model.solver)?;
+    write_model(dir, &mesh, muscles, &model.spec, model.solver)?;
     let solved = match (model.simulate, ccx) {
         (true, Some(ccx)) => Some(simulate_folder(dir, ccx, 1)?),
         (true, None) => {

@@ -6,8 +6,10 @@ use serde::{Deserialize, Serialize};
 use super::{cell_centroid, cross, dot, unit, FeError};
 use crate::mesh::Mesh;
 
-/// The passive tissue: a 5-parameter Mooney–Rivlin (polynomial N = 2) material, SI units.
+/// The passive tissue: a 5-parameter Mooney–Rivlin (polynomial N = 2) material, SI units. Fields left
+/// out of a JSON object take the paper's values.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct MooneyRivlin {
     /// C10 (Pa); paper 1037 Pa.
     pub c10_pa: f64,
@@ -40,6 +42,36 @@ impl Default for MooneyRivlin {
 }
 
 impl MooneyRivlin {
+    /// Check the values: finite, C10 + C01 > 0 (a positive shear modulus), bulk modulus and density
+    /// positive, the bulk modulus at least the shear modulus (a tissue, not a foam).
+    pub fn validate(&self) -> Result<(), FeError> {
+        let all = [
+            self.c10_pa,
+            self.c01_pa,
+            self.c20_pa,
+            self.c11_pa,
+            self.c02_pa,
+            self.bulk_modulus_pa,
+            self.density_kg_m3,
+        ];
+        if all.iter().any(|v| !v.is_finite()) {
+            return Err(FeError::BadValue("material values must be finite numbers".into()));
+        }
+        let mu = self.shear_modulus_pa();
+        if mu <= 0.0 {
+            return Err(FeError::BadValue(format!(
+                "c10_pa + c01_pa must be positive (shear modulus {mu} Pa)"
+            )));
+        }
+        if self.bulk_modulus_pa < mu || self.density_kg_m3 <= 0.0 {
+            return Err(FeError::BadValue(format!(
+                "bulk_modulus_pa ({}) must be at least the shear modulus ({mu} Pa) and density_kg_m3 ({}) positive",
+                self.bulk_modulus_pa, self.density_kg_m3
+            )));
+        }
+        Ok(())
+    }
+
     /// Small-strain shear modulus `μ = 2 (C10 + C01)` (Pa).
     pub fn shear_modulus_pa(&self) -> f64 {
         2.0 * (self.c10_pa + self.c01_pa)
@@ -317,7 +349,19 @@ mod tests {
         assert_eq!(Axes::default().right(), [0.0, 1.0, 0.0]);
         assert!(Axes::new([1.0, 0.0, 0.0], [1.0, 0.1, 0.0]).is_err());
         let m = MooneyRivlin::default();
+        assert!(m.validate().is_ok());
         assert_eq!(m.shear_modulus_pa(), 2074.0);
+        let partial: MooneyRivlin = serde_json::from_str(r#"{"c10_pa": 2000}"#).unwrap();
+        assert_eq!((partial.c10_pa, partial.c20_pa), (2000.0, 486.0));
+        assert!(serde_json::from_str::<MooneyRivlin>(r#"{"c1": 2}"#).is_err());
+        for bad in [
+            MooneyRivlin { c10_pa: -1037.0, ..m },
+            MooneyRivlin { bulk_modulus_pa: 100.0, ..m },
+            MooneyRivlin { density_kg_m3: 0.0, ..m },
+            MooneyRivlin { c20_pa: f64::NAN, ..m },
+        ] {
+            assert!(bad.validate().is_err(), "{bad:?}");
+        }
         // 9Kμ/(3K+μ) = 6221.78 Pa, just under the incompressible 3μ = 6222 Pa.
         assert!((m.youngs_modulus_pa() - 6221.78).abs() < 0.01, "{}", m.youngs_modulus_pa());
     }

@@ -17,8 +17,11 @@ pub const DEMO_ATLAS_ID: &str = "demo-tongue";
 /// Make sure the built-in atlas is stored; then mark the service ready.
 pub async fn ensure_demo_atlas(state: &AppState) -> ApiResult<()> {
     if let Some(a) = state.repo.atlas("*", DEMO_ATLAS_ID).await? {
+        // Stores from before the muscle file was kept are prepared again.
         let complete = state.blobs.local_path(&a.image_key()).await?.is_some()
-            && state.blobs.local_path(&a.mesh_key()).await?.is_some();
+            && state.blobs.local_path(&a.mesh_key()).await?.is_some()
+            && a.info.has_fibres
+            && state.blobs.local_path(&a.muscles_key()).await?.is_some();
         if complete && a.info.nodes > 0 {
             state.ready.store(true, Ordering::Relaxed);
             return Ok(());
@@ -29,18 +32,13 @@ pub async fn ensure_demo_atlas(state: &AppState) -> ApiResult<()> {
     let prepared = blocking(move || {
         let atlas = crate::demo::demo_atlas().map_err(|e| ApiError::Internal(e.to_string()))?;
         let mut mesh = atlas.mesh.clone();
-        let muscles = dir.join("tongue_muscles.json");
-        std::fs::write(&muscles, crate::demo::TONGUE_MUSCLES_JSON)
-            .map_err(|e| ApiError::Internal(e.to_string()))?;
-        crate::io::mesh_formats::muscles::attach_muscles(&mut mesh, &muscles)
-            .map_err(|e| ApiError::Internal(e.to_string()))?;
         // The FE boundary node sets (mandible contact, base), carried to every job's mesh.
         crate::fe::boundary::ensure_fixed_node_sets(
             &mut mesh,
             &crate::fe::Axes::default(),
             &Default::default(),
         );
-        Prepared::write(&dir, atlas.image, Some(atlas.mask), mesh)
+        Prepared::write(&dir, atlas.image, Some(atlas.mask), mesh, Some(crate::demo::TONGUE_MUSCLES_JSON))
     })
     .await?;
     let info = prepared.info(

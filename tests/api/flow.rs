@@ -397,3 +397,63 @@ async fn operations_routes_answer() {
     assert!(m.headers()["content-type"].to_str().unwrap().starts_with("text/plain"));
     assert!(m.text().await.unwrap().contains("atlasmorph_queue_depth 0"));
 }
+
+/// An atlas uploaded with a muscle file has fibres and its FE material; its jobs' models activate
+/// muscles with that material. Bad muscle files and materials are refused with what is wrong.
+#[tokio::test]
+async fn an_atlas_with_muscles_and_a_material_makes_active_fe_models() {
+    let inputs = demo_inputs();
+    let app = spawn_app().await;
+    let read = |n: &str| std::fs::read(inputs.join(n)).unwrap();
+    let upload = |muscles: Option<Vec<u8>>, meta: Value| {
+        let mut form = Form::new()
+            .part("image", part(read("atlas_image.nii.gz"), "atlas.nii.gz"))
+            .part("mesh", part(read("atlas_mesh.vtk"), "tongue.vtk"))
+            .part("metadata", part(serde_json::to_vec(&meta).unwrap(), "m.json"));
+        if let Some(m) = muscles {
+            form = form.part("muscles", part(m, "tongue_muscles.json"));
+        }
+        app.post_form("/v1/atlases", form)
+    };
+    let muscles = atlasmorph::demo::TONGUE_MUSCLES_JSON.to_vec();
+    let r = upload(Some(muscles.clone()), json!({"fe_material": {"c10_pa": 2000.0}})).await;
+    assert_eq!(r.status(), 201, "{}", r.text().await.unwrap());
+    let atlas: Value = r.json().await.unwrap();
+    assert_eq!(atlas["has_fibres"], true);
+    assert_eq!(atlas["fe_material"]["c10_pa"], 2000.0);
+    assert_eq!(atlas["fe_material"]["c20_pa"], 486.0, "the fields not given keep the paper's values");
+    let plain: Value = upload(None, json!({})).await.json().await.unwrap();
+    assert_eq!(plain["has_fibres"], false);
+    let mut far = serde_json::from_slice::<Value>(&muscles).unwrap();
+    far["muscles"][0]["cells"][0] = json!(99_999);
+    for (muscles, meta, status, want) in [
+        (Some(serde_json::to_vec(&far).unwrap()), json!({}), 422, "cell 99999 does not exist"),
+        (Some(b"not json".to_vec()), json!({}), 422, "muscles part"),
+        (None, json!({"fe_material": {"c10_pa": -1.0}}), 422, "shear modulus"),
+        (None, json!({"fe_material": {"c1": 2}}), 400, "unknown field `c1`"),
+    ] {
+        let r = upload(muscles, meta.clone()).await;
+        assert_eq!(r.status().as_u16(), status, "{meta}");
+        let body: Value = r.json().await.unwrap();
+        assert!(body["detail"].as_str().unwrap().contains(want), "{meta}: {body}");
+    }
+    let subject = app.upload_nifti(&inputs.join("subject.nii.gz")).await;
+    let fe_model = json!({"activate": ["GGP=0.1"]});
+    let (s, job) = app
+        .create_job(
+            &json!({"atlas_id": atlas["id"], "subject_volume_id": subject["id"], "fe_model": fe_model}),
+        )
+        .await;
+    assert_eq!(s, 202, "{job}");
+    assert_eq!(job["fe_model"]["spec"]["material"]["c10_pa"], 2000.0);
+    assert_eq!(job["fe_model"]["solver"], "calculix");
+    let r = app
+        .post_json(
+            "/v1/jobs",
+            &json!({"atlas_id": plain["id"], "subject_volume_id": subject["id"], "fe_model": fe_model}),
+        )
+        .await;
+    assert_eq!(r.status(), 422);
+    let body: Value = r.json().await.unwrap();
+    assert!(body["detail"].as_str().unwrap().contains("has no muscle fibres"), "{body}");
+}

@@ -10,6 +10,7 @@ use tokio::sync::watch;
 
 use super::failure::JobFailureCode;
 use crate::fe::package::{model_zip_name, write_model_zip, FeModelJob, SIMULATION_FILE};
+use crate::io::mesh_formats::muscles::parse_muscle_file;
 use crate::io::mesh_formats::{read_mesh, ReadOptions};
 use crate::io::open_image;
 use crate::preview::{preview_png, Plane};
@@ -54,6 +55,8 @@ struct Paths {
     atlas_image: PathBuf,
     atlas_mesh: PathBuf,
     atlas_mask: Option<PathBuf>,
+    /// The atlas' muscle file, when it has one and the job makes an FE model.
+    atlas_muscles: Option<PathBuf>,
     subject: PathBuf,
     subject_mask: Option<PathBuf>,
 }
@@ -77,10 +80,15 @@ async fn locate(state: &AppState, job: &JobRecord) -> Result<Paths, Finish> {
     };
     let atlas_mask =
         if atlas.info.has_mask { Some(blob(state, job, &atlas.mask_key()).await?) } else { None };
+    let atlas_muscles = match spec.fe_model.is_some() && atlas.info.has_fibres {
+        true => Some(blob(state, job, &atlas.muscles_key()).await?),
+        false => None,
+    };
     Ok(Paths {
         atlas_image: blob(state, job, &atlas.image_key()).await?,
         atlas_mesh: blob(state, job, &atlas.mesh_key()).await?,
         atlas_mask,
+        atlas_muscles,
         subject,
         subject_mask,
     })
@@ -262,8 +270,18 @@ fn compute(
         }
     }
     let simulation = match job.fe_model {
-        Some(model) => fe_model_step(model, &morphed, work, progress)
-            .map_err(|e| fail(JobFailureCode::FeModelFailed, &e))?,
+        Some(model) => {
+            let muscles = paths
+                .atlas_muscles
+                .as_deref()
+                .map(|p| {
+                    let bytes = std::fs::read(p).map_err(|e| input("atlas muscles", &e))?;
+                    parse_muscle_file(&bytes, "atlas muscles").map_err(|e| input("atlas muscles", &e))
+                })
+                .transpose()?;
+            fe_model_step(model, &morphed, muscles.as_ref(), work, progress)
+                .map_err(|e| fail(JobFailureCode::FeModelFailed, &e))?
+        }
         None => None,
     };
     let mut v = serde_json::to_value(&summary).unwrap_or_default();
@@ -282,6 +300,7 @@ fn compute(
 fn fe_model_step(
     model: &FeModelJob,
     morphed: &crate::mesh::Mesh,
+    muscles: Option<&crate::io::mesh_formats::muscles::MuscleFile>,
     work: &Path,
     progress: &watch::Sender<Progress>,
 ) -> Result<Option<crate::fe::run::SolveSummary>, crate::fe::FeError> {
@@ -289,7 +308,7 @@ fn fe_model_step(
     progress.send_replace(Progress { stage: stage.into(), level: 0, cycle: 0, fraction: 0.9 });
     let ccx = crate::fe::run::find_ccx();
     let zip = work.join(model_zip_name(model.solver));
-    let solved = write_model_zip(&work.join("fe_model"), morphed, model, ccx.as_deref(), &zip)?;
+    let solved = write_model_zip(&work.join("fe_model"), morphed, model, muscles, ccx.as_deref(), &zip)?;
     if let Some(s) = &solved {
         let p = work.join(SIMULATION_FILE);
         let text = serde_json::to_vec_pretty(s).unwrap_or_default();

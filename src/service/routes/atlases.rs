@@ -43,6 +43,11 @@ pub struct AtlasMetadata {
     /// Partial parameter override for jobs that give none.
     #[schema(value_type = Option<Object>)]
     pub params: Option<serde_json::Value>,
+    /// The passive tissue of the FE models of its jobs: `{c10_pa, c01_pa, c20_pa, c11_pa, c02_pa,
+    /// bulk_modulus_pa, density_kg_m3}` (default: the paper's 5-parameter Mooney–Rivlin, C10 = 1037 Pa,
+    /// C20 = 486 Pa, K = 2·10⁷ Pa, 1050 kg/m³).
+    #[schema(value_type = Option<Object>)]
+    pub fe_material: Option<crate::fe::MooneyRivlin>,
 }
 
 /// Frame of mesh coordinates.
@@ -69,6 +74,10 @@ pub struct AtlasForm {
     /// Optional atlas mask (NIfTI).
     #[schema(value_type = String, format = Binary, content_media_type = "application/octet-stream", required = false)]
     mask: Option<Vec<u8>>,
+    /// Optional muscle file (JSON, the layout of `assets/tongue/tongue_muscles.json`: per muscle its
+    /// cells and fibres through mesh nodes): element sets, and the fibres FE models activate.
+    #[schema(value_type = String, format = Binary, content_media_type = "application/json", required = false)]
+    muscles: Option<Vec<u8>>,
     /// Optional metadata (JSON).
     #[schema(value_type = AtlasMetadata, required = false)]
     metadata: Option<AtlasMetadata>,
@@ -110,15 +119,16 @@ pub async fn upload(
     let mut mp = multipart(request).await?;
     let mut budget = Budget { limit, used: 0 };
     let (mut image, mut mesh, mut mask, mut meta) = (None, None, None, AtlasMetadata::default());
+    let mut muscles = None;
     let mut mesh_name = String::new();
     while let Some(field) = mp.next_field().await.map_err(super::volumes::multipart_error(limit))? {
         let name = field.name().unwrap_or("").to_string();
         let path = scratch.0.join(format!("part-{name}"));
         match name.as_str() {
-            "image" | "mask" | "mesh" | "metadata" => {}
+            "image" | "mask" | "mesh" | "muscles" | "metadata" => {}
             other => {
                 return Err(ApiError::InvalidRequest(format!(
-                    "unexpected part '{other}': an atlas has parts image, mesh, mask, metadata"
+                    "unexpected part '{other}': an atlas has parts image, mesh, mask, muscles, metadata"
                 )))
             }
         }
@@ -130,6 +140,7 @@ pub async fn upload(
             "image" => image = Some(sp.path),
             "mask" => mask = Some(sp.path),
             "mesh" => mesh = Some(sp.path),
+            "muscles" => muscles = Some(sp.path),
             _ => {
                 let text = tokio::fs::read(&sp.path).await.map_err(|e| ApiError::Internal(e.to_string()))?;
                 // `null` (the schema's "no metadata") keeps the defaults.
@@ -146,6 +157,9 @@ pub async fn upload(
         let resolved = crate::registration::params::apply_override(&RegistrationParams::preset(preset), p)
             .map_err(ApiError::InvalidParams)?;
         resolved.validate().map_err(ApiError::InvalidParams)?;
+    }
+    if let Some(m) = &meta.fe_material {
+        m.validate().map_err(|e| ApiError::InvalidParams(format!("metadata.fe_material: {e}")))?;
     }
     let format = mesh_format(&mesh_name, meta.mesh_format.as_deref())?;
     let limits = state.limits();
@@ -179,11 +193,13 @@ pub async fn upload(
         if frame == MeshFrame::Ras {
             mesh.ras_to_lps();
         }
-        Prepared::write(&dir, image, mask, mesh)
+        let muscles =
+            muscles.map(|p| std::fs::read(p).map_err(|e| ApiError::Internal(e.to_string()))).transpose()?;
+        Prepared::write(&dir, image, mask, mesh, muscles.as_deref())
     })
     .await?;
     let id = format!("atl_{}", uuid::Uuid::new_v4().simple());
-    let info = prepared.info(
+    let mut info = prepared.info(
         &id,
         meta.name.unwrap_or_else(|| id.clone()),
         meta.description.unwrap_or_default(),
@@ -191,6 +207,7 @@ pub async fn upload(
         meta.params,
         false,
     );
+    info.fe_material = meta.fe_material;
     let record = AtlasRecord { info, tenant: tenant.0.clone(), stored_bytes: prepared.bytes() };
     prepared.store(&state, &record).await?;
     let quota = state.config.max_stored_bytes_per_tenant;
@@ -283,6 +300,7 @@ pub struct Prepared {
     image: PathBuf,
     mesh: PathBuf,
     mask: Option<PathBuf>,
+    muscles: Option<PathBuf>,
     shape: [usize; 3],
     spacing: [f64; 3],
     nodes: usize,
@@ -292,9 +310,31 @@ pub struct Prepared {
 }
 
 impl Prepared {
-    /// Write the atlas parts (image and mask as NIfTI float32 / uint8, mesh as JSON) into `dir`.
-    pub fn write(dir: &FsPath, image: Volume, mask: Option<Volume>, mesh: Mesh) -> ApiResult<Self> {
+    /// Write the atlas parts (image and mask as NIfTI float32 / uint8, mesh as JSON, the muscle
+    /// file as given) into `dir`. The muscle file's element sets are added to the mesh (through its
+    /// `parent_hex` cell array when it has one, as for the mixed-element atlas), which checks its
+    /// cell indices; its fibres are used by the FE models.
+    pub fn write(
+        dir: &FsPath,
+        image: Volume,
+        mask: Option<Volume>,
+        mut mesh: Mesh,
+        muscles: Option<&[u8]>,
+    ) -> ApiResult<Self> {
         let internal = |e: &dyn std::fmt::Display| ApiError::Internal(e.to_string());
+        let muscles_path = match muscles {
+            Some(bytes) => {
+                let via = mesh.cell_data.iter().any(|a| a.name == "parent_hex").then_some("parent_hex");
+                let invalid = |e: MeshFormatError| ApiError::InvalidMesh(format!("muscles part: {e}"));
+                crate::io::mesh_formats::muscles::parse_muscle_file(bytes, "muscles").map_err(invalid)?;
+                crate::io::mesh_formats::muscles::attach_muscles_bytes(&mut mesh, bytes, "muscles", via)
+                    .map_err(invalid)?;
+                let p = dir.join("atlas-muscles.json");
+                std::fs::write(&p, bytes).map_err(|e| internal(&e))?;
+                Some(p)
+            }
+            None => None,
+        };
         let image_path = dir.join("atlas-image.nii");
         write_volume(&image_path, &image, NiftiDtype::Float32).map_err(|e| internal(&e))?;
         let mask_path = match &mask {
@@ -324,6 +364,7 @@ impl Prepared {
             image: image_path,
             mesh: mesh_path,
             mask: mask_path,
+            muscles: muscles_path,
             shape: image.geometry.shape,
             spacing: image.geometry.spacing,
             nodes: mesh.points.len(),
@@ -358,12 +399,14 @@ impl Prepared {
             default_params: params,
             builtin,
             created_at: rfc3339(now_ms()),
+            has_fibres: self.muscles.is_some(),
+            fe_material: None,
         }
     }
 
     /// Bytes of the files [`Prepared::store`] puts.
     pub fn bytes(&self) -> u64 {
-        [Some(&self.image), Some(&self.mesh), self.mask.as_ref()]
+        [Some(&self.image), Some(&self.mesh), self.mask.as_ref(), self.muscles.as_ref()]
             .into_iter()
             .flatten()
             .map(|p| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
@@ -376,6 +419,9 @@ impl Prepared {
         state.blobs.put_file(&record.mesh_key(), &self.mesh).await?;
         if let Some(m) = &self.mask {
             state.blobs.put_file(&record.mask_key(), m).await?;
+        }
+        if let Some(m) = &self.muscles {
+            state.blobs.put_file(&record.muscles_key(), m).await?;
         }
         Ok(())
     }

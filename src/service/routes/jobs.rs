@@ -72,7 +72,8 @@ pub struct FeModelOption {
     pub solver: Option<Solver>,
     /// Activated muscles, `MUSCLE[:left|right]=LEVEL`, LEVEL the contraction along the fibres in
     /// (0, 0.5] (0.1 = 10 %); MUSCLE an element set (`GGP_L`) or a bilateral group (`GGP`). Needs an
-    /// atlas with fibres (the built-in `demo-tongue`). At most 64.
+    /// atlas with fibres (`has_fibres`: the built-in `demo-tongue`, or one uploaded with a `muscles`
+    /// part). At most 64.
     #[serde(default)]
     #[schema(max_items = 64)]
     pub activate: Vec<String>,
@@ -98,14 +99,14 @@ impl FeModelOption {
                 "fe_model: at most {MAX_FE_SELECTORS} activate and {MAX_FE_SELECTORS} passive entries"
             )));
         }
-        if !self.activate.is_empty() && !atlas.builtin {
+        if !self.activate.is_empty() && !atlas.has_fibres {
             return Err(ApiError::InvalidParams(format!(
-                "fe_model.activate: atlas '{}' has no muscle fibres (only the built-in demo-tongue has)",
+                "fe_model.activate: atlas '{}' has no muscle fibres (upload it with a 'muscles' part)",
                 atlas.id
             )));
         }
         let solver = self.solver.unwrap_or(Solver::Calculix);
-        let model = FeModelJob::parse(
+        let mut model = FeModelJob::parse(
             solver,
             &self.activate,
             &self.passive,
@@ -114,6 +115,9 @@ impl FeModelOption {
             &atlas.element_sets,
         )
         .map_err(|e| ApiError::InvalidParams(format!("fe_model: {e}")))?;
+        if let Some(m) = atlas.fe_material {
+            model.spec.material = m;
+        }
         if model.simulate && crate::fe::run::find_ccx().is_none() {
             return Err(ApiError::InvalidParams(
                 "fe_model.simulate: CalculiX (ccx) is not installed on this server".into(),

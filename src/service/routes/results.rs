@@ -10,6 +10,7 @@ use utoipa::IntoParams;
 use super::volumes::blocking;
 use crate::fe::folder::Solver;
 use crate::fe::package::{model_zip_name, write_model_zip, FeModelJob};
+use crate::io::mesh_formats::muscles::parse_muscle_file;
 use crate::io::mesh_formats::{read_mesh, write_mesh, ReadOptions};
 use crate::preview::Plane;
 use crate::service::auth::Tenant;
@@ -216,13 +217,25 @@ pub async fn fe_model(
             .local_path(&result_key(&state, &j, "mesh.vtk").await?)
             .await?
             .ok_or_else(|| ApiError::NoSuchResult("this job has no mesh".into()))?;
+        // The atlas' muscle file gives the fibres (jobs activate muscles only of atlases that have one).
+        let atlas = state.repo.atlas(&tenant.0, &j.spec.atlas_id).await?;
+        let muscles = match atlas.filter(|a| a.info.has_fibres) {
+            Some(a) => state.blobs.local_path(&a.muscles_key()).await?,
+            None => None,
+        };
         let scratch = ScratchDir::new(&state.blobs.scratch())?;
         let (dir, out) = (scratch.0.join("fe_model"), scratch.0.join(file));
         let out2 = out.clone();
         blocking(move || {
-            let m =
-                read_mesh(&src, &ReadOptions::default()).map_err(|e| ApiError::Internal(e.to_string()))?;
-            write_model_zip(&dir, &m, &model, None, &out2).map_err(|e| ApiError::Internal(e.to_string()))
+            let internal = |e: &dyn std::fmt::Display| ApiError::Internal(e.to_string());
+            let m = read_mesh(&src, &ReadOptions::default()).map_err(|e| internal(&e))?;
+            let muscles = muscles
+                .map(|p| {
+                    let bytes = std::fs::read(&p).map_err(|e| internal(&e))?;
+                    parse_muscle_file(&bytes, "atlas muscles").map_err(|e| internal(&e))
+                })
+                .transpose()?;
+            write_model_zip(&dir, &m, &model, muscles.as_ref(), None, &out2).map_err(|e| internal(&e))
         })
         .await?;
         state.blobs.put_file(&key, &out).await?;

@@ -186,6 +186,15 @@ pub struct AtlasInfo {
     pub builtin: bool,
     /// When it was stored (RFC 3339, UTC).
     pub created_at: String,
+    /// Whether it has a muscle file (element sets and fibres, `muscles` part): FE models of its
+    /// jobs can activate muscles.
+    #[serde(default)]
+    pub has_fibres: bool,
+    /// The passive tissue of its FE models (`metadata.fe_material`; default the paper's
+    /// Mooney–Rivlin).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
+    pub fe_material: Option<crate::fe::MooneyRivlin>,
 }
 
 /// A stored atlas.
@@ -211,6 +220,10 @@ impl AtlasRecord {
     /// Blob key of the mask (NIfTI).
     pub fn mask_key(&self) -> String {
         format!("atlases/{}/{}/mask.nii", self.tenant_dir(), self.info.id)
+    }
+    /// Blob key of the muscle file (`tongue_muscles.json` layout).
+    pub fn muscles_key(&self) -> String {
+        format!("atlases/{}/{}/muscles.json", self.tenant_dir(), self.info.id)
     }
     /// The folder of the atlas's blobs (`atlases/{tenant}/{id}`).
     pub fn prefix(&self) -> String {
