@@ -27,6 +27,43 @@ pub enum PresetName {
     Lung,
 }
 
+/// The passive tissue of an atlas' FE models (the documented form of `fe::MooneyRivlin`): any of the
+/// fields; those left out take the paper's values.
+#[derive(utoipa::ToSchema, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+#[allow(dead_code)]
+pub struct FeMaterial {
+    /// C10 (Pa); the paper's 1037.
+    c10_pa: f64,
+    /// C01 (Pa); 0.
+    c01_pa: f64,
+    /// C20 (Pa); 486.
+    c20_pa: f64,
+    /// C11 (Pa); 0.
+    c11_pa: f64,
+    /// C02 (Pa); 0.
+    c02_pa: f64,
+    /// Bulk modulus K (Pa), at least the shear modulus 2 (C10 + C01); 2·10⁷.
+    bulk_modulus_pa: f64,
+    /// Density (kg/m³), positive; 1050.
+    density_kg_m3: f64,
+}
+
+impl Default for FeMaterial {
+    fn default() -> Self {
+        let m = crate::fe::MooneyRivlin::default();
+        Self {
+            c10_pa: m.c10_pa,
+            c01_pa: m.c01_pa,
+            c20_pa: m.c20_pa,
+            c11_pa: m.c11_pa,
+            c02_pa: m.c02_pa,
+            bulk_modulus_pa: m.bulk_modulus_pa,
+            density_kg_m3: m.density_kg_m3,
+        }
+    }
+}
+
 /// The API.
 #[derive(OpenApi)]
 #[openapi(
@@ -51,6 +88,7 @@ pub enum PresetName {
         Problem, VolumeInfo, volumes::VolumeList, AtlasInfo, atlases::AtlasList, atlases::AtlasMetadata,
         atlases::MeshFrame, jobs::CreateJob, PresetName, jobs::JobView, jobs::JobList, jobs::JobTimings, jobs::JobLinks,
         JobState, Priority, Progress, JobFailure, JobCost, results::MeshDownload, ops::Health, jobs::FeModelOption,
+        FeMaterial,
     )),
     modifiers(&BearerAuth, &RateLimited),
     security(("bearer" = [])),

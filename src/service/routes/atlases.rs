@@ -18,7 +18,7 @@ use crate::service::auth::Tenant;
 use crate::service::budget::{MemoryBudget, Reservation};
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::ingest::{self, Limits};
-use crate::service::openapi::PresetName;
+use crate::service::openapi::{FeMaterial, PresetName};
 use crate::service::store::{now_ms, rfc3339, AtlasInfo, AtlasRecord, Stored};
 use crate::service::upload::{check_content_length, media_type, spool, Budget, ScratchDir};
 use crate::service::AppState;
@@ -46,7 +46,7 @@ pub struct AtlasMetadata {
     /// The passive tissue of the FE models of its jobs: `{c10_pa, c01_pa, c20_pa, c11_pa, c02_pa,
     /// bulk_modulus_pa, density_kg_m3}` (default: the paper's 5-parameter Mooney–Rivlin, C10 = 1037 Pa,
     /// C20 = 486 Pa, K = 2·10⁷ Pa, 1050 kg/m³).
-    #[schema(value_type = Option<Object>)]
+    #[schema(value_type = Option<FeMaterial>)]
     pub fe_material: Option<crate::fe::MooneyRivlin>,
 }
 

@@ -193,7 +193,7 @@ pub struct AtlasInfo {
     /// The passive tissue of its FE models (`metadata.fe_material`; default the paper's
     /// Mooney–Rivlin).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(value_type = Option<Object>)]
+    #[schema(value_type = Option<crate::service::openapi::FeMaterial>)]
     pub fe_material: Option<crate::fe::MooneyRivlin>,
 }
 
