@@ -49,26 +49,37 @@ impl PackedFfd {
     /// code compiled for AVX2 + FMA on a CPU that has them, i.e. [`avx2::apply_grid`]).
     #[inline(always)]
     fn displacement<const SIMD: bool>(&self, p: [f64; 3]) -> [f64; 3] {
-        let (m, o) = (&self.to_grid, &self.offset);
-        let u = [
-            m[0][0] * p[0] + m[0][1] * p[1] + m[0][2] * p[2] + o[0],
-            m[1][0] * p[0] + m[1][1] * p[1] + m[1][2] * p[2] + o[1],
-            m[2][0] * p[0] + m[2][1] * p[1] + m[2][2] * p[2] + o[2],
-        ];
-        let t = &self.tiles;
-        let inside = u[0] >= 1.0
-            && u[0] < t[0] + 1.0
-            && u[1] >= 1.0
-            && u[1] < t[1] + 1.0
-            && u[2] >= 1.0
-            && u[2] < t[2] + 1.0;
-        if inside {
+        let u = self.grid_coordinates(p);
+        if self.is_inside(u) {
             self.inside::<SIMD>(u)
         } else if self.grid.beyond == Beyond::Extend {
             self.extended(u)
         } else {
             self.beyond(u)
         }
+    }
+
+    /// Grid coordinates of a point.
+    #[inline(always)]
+    fn grid_coordinates(&self, p: [f64; 3]) -> [f64; 3] {
+        let (m, o) = (&self.to_grid, &self.offset);
+        [
+            m[0][0] * p[0] + m[0][1] * p[1] + m[0][2] * p[2] + o[0],
+            m[1][0] * p[0] + m[1][1] * p[1] + m[1][2] * p[2] + o[1],
+            m[2][0] * p[0] + m[2][1] * p[1] + m[2][2] * p[2] + o[2],
+        ]
+    }
+
+    /// Whether grid coordinates `u` lie inside the support, where the plain B-spline applies.
+    #[inline(always)]
+    fn is_inside(&self, u: [f64; 3]) -> bool {
+        let t = &self.tiles;
+        u[0] >= 1.0
+            && u[0] < t[0] + 1.0
+            && u[1] >= 1.0
+            && u[1] < t[1] + 1.0
+            && u[2] >= 1.0
+            && u[2] < t[2] + 1.0
     }
 
     /// Beyond the support of an extended grid: every control index clamped to the grid. Taps that
@@ -118,6 +129,19 @@ impl PackedFfd {
         let wx = bspline_weights_f32((u[0] - i as f64) as f32);
         let wy = bspline_weights_f32((u[1] - j as f64) as f32);
         let wz = bspline_weights_f32((u[2] - k as f64) as f32);
+        self.inside_sum::<SIMD>([i, j, k], wx, wy, wz)
+    }
+
+    /// The sum of [`Self::inside`] for the cell `[i, j, k]` (the floors of the grid coordinates) and the
+    /// weights along each axis.
+    #[inline(always)]
+    fn inside_sum<const SIMD: bool>(
+        &self,
+        [i, j, k]: [usize; 3],
+        wx: [f32; 4],
+        wy: [f32; 4],
+        wz: [f32; 4],
+    ) -> [f64; 3] {
         let base = (i - 1) + self.steps[0] * (j - 1) + self.steps[1] * (k - 1);
         #[cfg(target_arch = "x86_64")]
         if SIMD && base + 3 * (self.steps[0] + self.steps[1]) + 4 <= self.coefficients.len() {
@@ -186,13 +210,75 @@ fn apply_grid<const SIMD: bool>(e: &PackedFfd, points: &mut [[f64; 3]]) {
 mod avx2 {
     use std::arch::x86_64::*;
 
-    /// [`super::apply_grid`] compiled for AVX2 + FMA, the sums in [`taps`] inlined.
+    /// [`super::apply_grid`] compiled for AVX2 + FMA, the sums in [`taps`] inlined, and the B-spline
+    /// weights of eight points at a time computed in the eight lanes of a vector ([`weights8`]: the
+    /// same operations in the same order as [`super::bspline_weights_f32`], so the same numbers) when
+    /// all eight lie inside the support; other points go one by one.
     ///
     /// # Safety
     /// The CPU supports AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn apply_grid(e: &super::PackedFfd, points: &mut [[f64; 3]]) {
-        super::apply_grid::<true>(e, points)
+        let mut blocks = points.chunks_exact_mut(8);
+        for block in &mut blocks {
+            let u: [[f64; 3]; 8] = std::array::from_fn(|q| e.grid_coordinates(block[q]));
+            if !u.iter().all(|&u| e.is_inside(u)) {
+                super::apply_grid::<true>(e, block);
+                continue;
+            }
+            // The casts truncate, the floor of these positive coordinates.
+            let cell: [[usize; 3]; 8] = u.map(|u| u.map(|v| v as usize));
+            let fraction =
+                |a: usize| -> [f32; 8] { std::array::from_fn(|q| (u[q][a] - cell[q][a] as f64) as f32) };
+            // SAFETY: the CPU has AVX2 (this function's contract).
+            let (wx, wy, wz) =
+                unsafe { (weights8(fraction(0)), weights8(fraction(1)), weights8(fraction(2))) };
+            for (q, p) in block.iter_mut().enumerate() {
+                let pick = |w: &[[f32; 8]; 4]| [w[0][q], w[1][q], w[2][q], w[3][q]];
+                let d = e.inside_sum::<true>(cell[q], pick(&wx), pick(&wy), pick(&wz));
+                *p = [p[0] + d[0], p[1] + d[1], p[2] + d[2]];
+            }
+        }
+        super::apply_grid::<true>(e, blocks.into_remainder());
+    }
+
+    /// [`super::bspline_weights_f32`] of eight coordinates, lane by lane: the four weights, each as
+    /// eight lanes.
+    ///
+    /// # Safety
+    /// The CPU supports AVX2.
+    #[target_feature(enable = "avx2")]
+    unsafe fn weights8(t: [f32; 8]) -> [[f32; 8]; 4] {
+        // SAFETY: `t` holds eight `f32`.
+        let t = unsafe { _mm256_loadu_ps(t.as_ptr()) };
+        let c = _mm256_set1_ps;
+        let s = _mm256_sub_ps(c(1.0), t);
+        let (t2, t3) = (_mm256_mul_ps(t, t), _mm256_mul_ps(_mm256_mul_ps(t, t), t));
+        let sixth = c(1.0 / 6.0);
+        let w = [
+            _mm256_mul_ps(_mm256_mul_ps(_mm256_mul_ps(s, s), s), sixth),
+            _mm256_mul_ps(
+                _mm256_add_ps(_mm256_sub_ps(_mm256_mul_ps(c(3.0), t3), _mm256_mul_ps(c(6.0), t2)), c(4.0)),
+                sixth,
+            ),
+            _mm256_mul_ps(
+                _mm256_add_ps(
+                    _mm256_add_ps(
+                        _mm256_add_ps(_mm256_mul_ps(c(-3.0), t3), _mm256_mul_ps(c(3.0), t2)),
+                        _mm256_mul_ps(c(3.0), t),
+                    ),
+                    c(1.0),
+                ),
+                sixth,
+            ),
+            _mm256_mul_ps(t3, sixth),
+        ];
+        let mut out = [[0f32; 8]; 4];
+        for (o, v) in out.iter_mut().zip(w) {
+            // SAFETY: `o` holds eight `f32`.
+            unsafe { _mm256_storeu_ps(o.as_mut_ptr(), v) };
+        }
+        out
     }
 
     /// The sum of [`super::PackedFfd::inside`] with AVX2 + FMA: each row of four control points
@@ -364,6 +450,18 @@ mod tests {
                 }
                 // f32 sums of displacements of a few millimetres: micrometres at most.
                 assert!(worst < 1e-5, "{beyond:?}, {name} sums: {worst} mm");
+            }
+            // Rows of voxels (blocks of eight inside the support, and the rest one by one): the
+            // eight-lane weights give the same numbers as the one-point path, to the last bit.
+            let (mut many, mut one) = (vec![[0f64; 3]; 37], vec![[0f64; 3]; 37]);
+            for j in [0, 7, 18, 35] {
+                for k in [0, 5, 11] {
+                    simd.apply_row(&g, j, k, 2, &mut many);
+                    for (n, p) in one.iter_mut().enumerate() {
+                        *p = simd.apply(g.index_to_world([(2 + n) as f64, j as f64, k as f64]));
+                    }
+                    assert_eq!(many, one, "{beyond:?}, row j {j}, k {k}");
+                }
             }
         }
     }
