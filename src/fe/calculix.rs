@@ -47,6 +47,27 @@ pub struct DeckSummary {
     pub gravity: bool,
 }
 
+impl DeckSummary {
+    /// The summary of a deck of `mesh` (no pyramids collapsed).
+    pub fn of(
+        mesh: &Mesh,
+        active_elements: usize,
+        active_materials: usize,
+        fixed_nodes: usize,
+        gravity: bool,
+    ) -> Self {
+        Self {
+            nodes: mesh.points.len(),
+            elements: mesh.count_by_kind(),
+            pyramids_as_collapsed_c3d8: 0,
+            active_elements,
+            active_materials,
+            fixed_nodes,
+            gravity,
+        }
+    }
+}
+
 /// A number as the deck writes it: 10 significant digits, exponent form (short enough for
 /// CalculiX's 132-character lines).
 fn num(v: f64) -> String {
@@ -149,15 +170,7 @@ pub fn calculix_deck(
         let _ = writeln!(s, "*DLOAD\nEALL, GRAV, {}, {}, {}, {}", num(GRAVITY_MM_S2), g[0], g[1], g[2]);
     }
     s.push_str("*NODE FILE\nU\n*EL FILE\nE\n*END STEP\n");
-    let elements = mesh.count_by_kind();
-    let summary = DeckSummary {
-        nodes: mesh.points.len(),
-        pyramids_as_collapsed_c3d8: elements.get(&CellKind::Pyramid).copied().unwrap_or(0),
-        elements,
-        active_elements: active.len(),
-        active_materials: materials.len(),
-        fixed_nodes,
-        gravity: spec.gravity,
-    };
+    let mut summary = DeckSummary::of(mesh, active.len(), materials.len(), fixed_nodes, spec.gravity);
+    summary.pyramids_as_collapsed_c3d8 = summary.elements.get(&CellKind::Pyramid).copied().unwrap_or(0);
     Ok((s, summary))
 }

@@ -228,17 +228,7 @@ pub fn febio_deck(
         "  <LoadData>\n    <load_controller id=\"{RAMP_CURVE}\" type=\"loadcurve\">\n      <interpolate>LINEAR</interpolate>\n      <extend>CONSTANT</extend>\n      <points>\n        <pt>0,0</pt>\n        <pt>1,1</pt>\n      </points>\n    </load_controller>\n  </LoadData>"
     );
     s.push_str("  <Output>\n    <plotfile type=\"febio\">\n      <var type=\"displacement\"/>\n      <var type=\"stress\"/>\n      <var type=\"Lagrange strain\"/>\n    </plotfile>\n  </Output>\n</febio_spec>\n");
-    let elements = mesh.count_by_kind();
-    let summary = DeckSummary {
-        nodes: mesh.points.len(),
-        pyramids_as_collapsed_c3d8: 0,
-        elements,
-        active_elements: active.len(),
-        active_materials: materials.len(),
-        fixed_nodes,
-        gravity: spec.gravity,
-    };
-    Ok((s, summary))
+    Ok((s, DeckSummary::of(mesh, active.len(), materials.len(), fixed_nodes, spec.gravity)))
 }
 
 #[cfg(test)]

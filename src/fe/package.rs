@@ -43,10 +43,8 @@ impl FeModelJob {
             activate.iter().map(|a| Activation::parse(a)).collect::<Result<_, _>>()?;
         let passive: Vec<MuscleSelector> =
             passive.iter().map(|p| MuscleSelector::parse(p)).collect::<Result<_, _>>()?;
-        let mesh =
-            Mesh { element_sets: sets.iter().map(|s| (s.clone(), Vec::new())).collect(), ..Mesh::default() };
         for m in activations.iter().map(|a| &a.muscle).chain(&passive) {
-            m.set_names(&mesh)?;
+            m.set_names_among(sets)?;
         }
         if simulate && solver != Solver::Calculix {
             return Err(FeError::BadValue("simulate runs CalculiX: it needs solver 'calculix'".into()));

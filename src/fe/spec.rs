@@ -160,8 +160,13 @@ impl MuscleSelector {
 
     /// The element sets the name stands for: the set of that name, else the `_L` and `_R` sets.
     pub fn set_names(&self, mesh: &Mesh) -> Result<Vec<String>, FeError> {
+        self.set_names_among(&mesh.element_sets.keys().cloned().collect::<Vec<_>>())
+    }
+
+    /// [`Self::set_names`] among the element set names `known` (e.g. an atlas record's).
+    pub fn set_names_among(&self, known: &[String]) -> Result<Vec<String>, FeError> {
         let matching = |n: &str| -> Vec<String> {
-            mesh.element_sets.keys().filter(|k| k.eq_ignore_ascii_case(n)).cloned().collect()
+            known.iter().filter(|k| k.eq_ignore_ascii_case(n)).cloned().collect()
         };
         let mut sets = matching(&self.name);
         if sets.is_empty() {
@@ -169,7 +174,6 @@ impl MuscleSelector {
             sets.extend(matching(&format!("{}_R", self.name)));
         }
         if sets.is_empty() {
-            let known: Vec<&str> = mesh.element_sets.keys().map(String::as_str).collect();
             return Err(FeError::UnknownMuscle { name: self.name.clone(), known: known.join(", ") });
         }
         Ok(sets)

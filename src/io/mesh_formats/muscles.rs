@@ -62,6 +62,11 @@ pub fn parse_muscle_file(bytes: &[u8], name: &str) -> Result<MuscleFile, MeshFor
     Ok(MuscleFile { muscles: f.muscles, first_extra_point })
 }
 
+/// Read and parse a muscle file ([`parse_muscle_file`]).
+pub fn read_muscle_file(path: &Path) -> Result<MuscleFile, MeshFormatError> {
+    parse_muscle_file(&read_file(path)?, &path.display().to_string())
+}
+
 #[derive(Deserialize)]
 struct Extra {
     index: u32,

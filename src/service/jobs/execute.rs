@@ -10,7 +10,7 @@ use tokio::sync::watch;
 
 use super::failure::JobFailureCode;
 use crate::fe::package::{model_zip_name, write_model_zip, FeModelJob, SIMULATION_FILE};
-use crate::io::mesh_formats::muscles::parse_muscle_file;
+use crate::io::mesh_formats::muscles::read_muscle_file;
 use crate::io::mesh_formats::{read_mesh, ReadOptions};
 use crate::io::open_image;
 use crate::preview::{preview_png, Plane};
@@ -274,10 +274,7 @@ fn compute(
             let muscles = paths
                 .atlas_muscles
                 .as_deref()
-                .map(|p| {
-                    let bytes = std::fs::read(p).map_err(|e| input("atlas muscles", &e))?;
-                    parse_muscle_file(&bytes, "atlas muscles").map_err(|e| input("atlas muscles", &e))
-                })
+                .map(|p| read_muscle_file(p).map_err(|e| input("atlas muscles", &e)))
                 .transpose()?;
             fe_model_step(model, &morphed, muscles.as_ref(), work, progress)
                 .map_err(|e| fail(JobFailureCode::FeModelFailed, &e))?

@@ -10,8 +10,9 @@ use utoipa::IntoParams;
 use super::volumes::blocking;
 use crate::fe::folder::Solver;
 use crate::fe::package::{model_zip_name, write_model_zip, FeModelJob};
-use crate::io::mesh_formats::muscles::parse_muscle_file;
+use crate::io::mesh_formats::muscles::read_muscle_file;
 use crate::io::mesh_formats::{read_mesh, write_mesh, ReadOptions};
+use crate::mesh::Mesh;
 use crate::preview::Plane;
 use crate::service::auth::Tenant;
 use crate::service::error::{ApiError, ApiResult, Problem};
@@ -42,6 +43,36 @@ async fn succeeded(state: &AppState, tenant: &Tenant, id: &str) -> ApiResult<Job
         return Err(ApiError::NotFinished { state: j.state.as_str().into() });
     }
     Ok(j)
+}
+
+fn internal(e: &dyn std::fmt::Display) -> ApiError {
+    ApiError::Internal(e.to_string())
+}
+
+/// A result made from the job's stored mesh the first time it is asked for, then kept under `key`:
+/// `make(mesh, scratch, out)` writes `out` (named `file`, in the scratch folder) off the runtime.
+async fn made_once<F>(state: &AppState, j: &JobRecord, key: &str, file: &str, make: F) -> ApiResult<()>
+where
+    F: FnOnce(Mesh, &std::path::Path, &std::path::Path) -> ApiResult<()> + Send + 'static,
+{
+    if state.blobs.local_path(key).await?.is_some() {
+        return Ok(());
+    }
+    let src = state
+        .blobs
+        .local_path(&result_key(state, j, "mesh.vtk").await?)
+        .await?
+        .ok_or_else(|| ApiError::NoSuchResult("this job has no mesh".into()))?;
+    let scratch = ScratchDir::new(&state.blobs.scratch())?;
+    let (dir, out) = (scratch.0.clone(), scratch.0.join(file));
+    let out2 = out.clone();
+    blocking(move || {
+        let m = read_mesh(&src, &ReadOptions::default()).map_err(|e| internal(&e))?;
+        make(m, &dir, &out2)
+    })
+    .await?;
+    state.blobs.put_file(key, &out).await?;
+    Ok(())
 }
 
 async fn send(
@@ -143,23 +174,9 @@ pub async fn mesh(
     let j = succeeded(&state, &tenant, &id).await?;
     let format = q.format.unwrap_or_default();
     let key = result_key(&state, &j, &format!("mesh.{}", format.ext())).await?;
-    if format != MeshDownload::Vtk && state.blobs.local_path(&key).await?.is_none() {
-        // Converted once from the stored VTK, then kept.
-        let src = state
-            .blobs
-            .local_path(&result_key(&state, &j, "mesh.vtk").await?)
-            .await?
-            .ok_or_else(|| ApiError::NoSuchResult("this job has no mesh".into()))?;
-        let scratch = ScratchDir::new(&state.blobs.scratch())?;
-        let out = scratch.0.join(format!("mesh.{}", format.ext()));
-        let out2 = out.clone();
-        blocking(move || {
-            let m =
-                read_mesh(&src, &ReadOptions::default()).map_err(|e| ApiError::Internal(e.to_string()))?;
-            write_mesh(&out2, &m).map_err(|e| ApiError::Internal(e.to_string()))
-        })
-        .await?;
-        state.blobs.put_file(&key, &out).await?;
+    if format != MeshDownload::Vtk {
+        let file = format!("mesh.{}", format.ext());
+        made_once(&state, &j, &key, &file, |m, _, out| write_mesh(out, &m).map_err(|e| internal(&e))).await?;
     }
     let name = format!("{id}.{}", format.ext());
     // An attachment in any format: one documented media type, the file name tells the format.
@@ -211,35 +228,19 @@ pub async fn fe_model(
     };
     let file = model_zip_name(model.solver);
     let key = result_key(&state, &j, file).await?;
-    if state.blobs.local_path(&key).await?.is_none() {
-        let src = state
-            .blobs
-            .local_path(&result_key(&state, &j, "mesh.vtk").await?)
-            .await?
-            .ok_or_else(|| ApiError::NoSuchResult("this job has no mesh".into()))?;
-        // The atlas' muscle file gives the fibres (jobs activate muscles only of atlases that have one).
-        let atlas = state.repo.atlas(&tenant.0, &j.spec.atlas_id).await?;
-        let muscles = match atlas.filter(|a| a.info.has_fibres) {
-            Some(a) => state.blobs.local_path(&a.muscles_key()).await?,
-            None => None,
-        };
-        let scratch = ScratchDir::new(&state.blobs.scratch())?;
-        let (dir, out) = (scratch.0.join("fe_model"), scratch.0.join(file));
-        let out2 = out.clone();
-        blocking(move || {
-            let internal = |e: &dyn std::fmt::Display| ApiError::Internal(e.to_string());
-            let m = read_mesh(&src, &ReadOptions::default()).map_err(|e| internal(&e))?;
-            let muscles = muscles
-                .map(|p| {
-                    let bytes = std::fs::read(&p).map_err(|e| internal(&e))?;
-                    parse_muscle_file(&bytes, "atlas muscles").map_err(|e| internal(&e))
-                })
-                .transpose()?;
-            write_model_zip(&dir, &m, &model, muscles.as_ref(), None, &out2).map_err(|e| internal(&e))
-        })
-        .await?;
-        state.blobs.put_file(&key, &out).await?;
-    }
+    // The atlas' muscle file gives the fibres (jobs activate muscles only of atlases that have one).
+    let atlas = state.repo.atlas(&tenant.0, &j.spec.atlas_id).await?;
+    let muscles = match atlas.filter(|a| a.info.has_fibres) {
+        Some(a) => state.blobs.local_path(&a.muscles_key()).await?,
+        None => None,
+    };
+    made_once(&state, &j, &key, file, move |m, scratch, out| {
+        let muscles = muscles.map(|p| read_muscle_file(&p).map_err(|e| internal(&e))).transpose()?;
+        write_model_zip(&scratch.join("fe_model"), &m, &model, muscles.as_ref(), None, out)
+            .map(drop)
+            .map_err(|e| internal(&e))
+    })
+    .await?;
     let solver = file.trim_start_matches("fe_model_").trim_end_matches(".zip");
     send(&state, &key, "application/zip", Some(&format!("{id}_fe_model_{solver}.zip"))).await
 }
