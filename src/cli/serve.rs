@@ -25,9 +25,13 @@ pub struct ServiceArgs {
     /// Job store URL, `sqlite://…` or `postgres://…` (key `database_url`).
     #[arg(long)]
     pub database_url: Option<String>,
-    /// Jobs run at once (key `workers`; default 1).
-    #[arg(long)]
+    /// Jobs run at once in this process (key `workers`; default 1).
+    #[arg(long, visible_alias = "concurrency")]
     pub workers: Option<usize>,
+    /// Seconds a stopping process lets its running jobs go on before it queues them again (key
+    /// `drain_seconds`; default 60).
+    #[arg(long)]
+    pub drain_seconds: Option<u64>,
     /// Rayon threads (key `threads`; default all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -56,6 +60,9 @@ impl ServiceArgs {
         }
         if let Some(v) = self.threads {
             o.push(("threads", v.to_string()));
+        }
+        if let Some(v) = self.drain_seconds {
+            o.push(("drain_seconds", v.to_string()));
         }
         Config::load(self.config.as_deref(), &o).map_err(CliError::input)
     }

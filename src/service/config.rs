@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use super::batch_window::BatchWindow;
+
 /// Least `worker_poll_ms` (a busier poll is a load on the store, not a faster pick-up: queued jobs
 /// wake workers at once).
 pub const MIN_WORKER_POLL_MS: u64 = 100;
@@ -138,6 +140,16 @@ pub struct Config {
     pub sweep_min_age_seconds: u64,
     /// Log as JSON lines instead of text.
     pub log_json: bool,
+    /// Hours in which `batch` jobs may start, `HH:MM-HH:MM` in the server's local time or with a
+    /// zone (`20:00-06:00`, `20:00-06:00 UTC`, `20:00-06:00 +01:00`); empty: any time.
+    /// `interactive` jobs always start ([`crate::service::batch_window`]).
+    pub batch_window: BatchWindow,
+    /// Most items of one `POST /v1/batches`.
+    pub max_batch_items: u64,
+    /// Seconds a worker process given SIGTERM (or SIGINT) lets its running jobs go on; it claims
+    /// nothing new, and jobs still running at the end are put back in the queue (their attempt not
+    /// counted) for another worker. Then it exits 0.
+    pub drain_seconds: u64,
 }
 
 impl Default for Config {
@@ -162,8 +174,8 @@ impl Default for Config {
             max_job_memory_bytes: 8 << 30,
             job_timeout_seconds: 3600,
             job_memory_budget_bytes: 0,
-            max_queued_jobs: 1000,
-            max_queued_jobs_per_tenant: 200,
+            max_queued_jobs: 10_000,
+            max_queued_jobs_per_tenant: 2000,
             lease_seconds: 30,
             worker_poll_ms: 2000,
             max_attempts: 3,
@@ -190,6 +202,9 @@ impl Default for Config {
             startup_sweep: true,
             sweep_min_age_seconds: 600,
             log_json: false,
+            batch_window: BatchWindow::ALWAYS,
+            max_batch_items: 1000,
+            drain_seconds: 60,
         }
     }
 }
@@ -270,6 +285,7 @@ impl Config {
         }
         for (key, value) in [
             ("max_connections", self.max_connections),
+            ("max_batch_items", self.max_batch_items),
             ("max_queued_jobs_per_tenant", self.max_queued_jobs_per_tenant),
             ("max_stored_bytes_per_tenant", self.max_stored_bytes_per_tenant),
             ("header_read_timeout_seconds", self.header_read_timeout_seconds),

@@ -37,6 +37,9 @@ pub enum ApiError {
     /// No such resource for this tenant.
     #[error("no {what} with id '{id}'")]
     NotFound { what: &'static str, id: String },
+    /// No such resource for one item of a batch.
+    #[error("items[{item}]: no {what} with id '{id}'")]
+    ItemNotFound { item: usize, what: &'static str, id: String },
     /// No route.
     #[error("no such route")]
     NoRoute,
@@ -127,6 +130,12 @@ pub enum ApiError {
     /// The queue is full.
     #[error("the job queue is full ({limit} jobs waiting); retry later")]
     QueueFull { limit: u64, retry_after_s: u64 },
+    /// A batch's jobs do not all fit the bound on waiting jobs (nothing was queued).
+    #[error(
+        "a batch of {items} jobs does not fit with the jobs already waiting ({key} = {limit}); nothing \
+         was queued: retry later or split the batch"
+    )]
+    BatchNoRoom { items: u64, key: &'static str, limit: u64 },
     /// A `Host` this loopback server does not answer for (DNS rebinding).
     #[error("this server does not answer for host '{0}'; use localhost or 127.0.0.1, or add the name to allowed_hosts")]
     UnknownHost(String),
@@ -146,7 +155,7 @@ impl ApiError {
     pub fn code_and_status(&self) -> (&'static str, StatusCode) {
         use ApiError::*;
         match self {
-            NotFound { .. } => ("not_found", StatusCode::NOT_FOUND),
+            NotFound { .. } | ItemNotFound { .. } => ("not_found", StatusCode::NOT_FOUND),
             NoRoute => ("no_route", StatusCode::NOT_FOUND),
             Unauthorized(_) => ("unauthorized", StatusCode::UNAUTHORIZED),
             BodyTooLarge { .. } => ("body_too_large", StatusCode::PAYLOAD_TOO_LARGE),
@@ -168,6 +177,10 @@ impl ApiError {
             BodyTimeout => ("body_timeout", StatusCode::REQUEST_TIMEOUT),
             TooManyStreams { .. } => ("too_many_streams", StatusCode::TOO_MANY_REQUESTS),
             QueueFull { .. } => ("queue_full", StatusCode::TOO_MANY_REQUESTS),
+            BatchNoRoom { key: "max_queued_jobs_per_tenant", .. } => {
+                ("tenant_quota", StatusCode::TOO_MANY_REQUESTS)
+            }
+            BatchNoRoom { .. } => ("queue_full", StatusCode::TOO_MANY_REQUESTS),
             TenantQuota { .. } => ("tenant_quota", StatusCode::TOO_MANY_REQUESTS),
             RateLimited { .. } => ("rate_limited", StatusCode::TOO_MANY_REQUESTS),
             StorageQuota { .. } => ("storage_quota", StatusCode::PAYLOAD_TOO_LARGE),
@@ -240,6 +253,9 @@ impl IntoResponse for ApiError {
             }
             ApiError::TooManyStreams { .. } => {
                 resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+            }
+            ApiError::BatchNoRoom { .. } => {
+                resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("60"));
             }
             ApiError::BodyTimeout => {
                 resp.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));

@@ -7,6 +7,7 @@
 //! rayon pool through `spawn_blocking`, so HTTP stays responsive while every core computes.
 
 pub mod auth;
+pub mod batch_window;
 pub mod budget;
 pub mod builtin;
 pub mod cache;
@@ -75,6 +76,8 @@ pub struct AppState {
     pub rate_limiter: Arc<rate_limit::TenantRateLimiter>,
     /// CA certificates https callbacks trust besides the system's (`callback_ca_file`).
     pub callback_roots: jobs::callback_tls::CallbackRoots,
+    /// Set when a drain's `drain_seconds` are over: running jobs stop and go back to the queue.
+    pub releasing: Arc<AtomicBool>,
 }
 
 impl AppState {
@@ -182,6 +185,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         ingest_budget,
         job_budget,
         claim_lock: Arc::default(),
+        releasing: Arc::default(),
         sse_slots,
         rate_limiter,
         callback_roots,
@@ -236,7 +240,7 @@ impl Application {
         self.metrics_listener.as_ref().map(TcpListener::local_addr)
     }
 
-    /// Serve until SIGINT / SIGTERM; running jobs are left to their leases.
+    /// Serve until SIGINT / SIGTERM, then drain the workers ([`jobs::drain`]).
     pub async fn run(self) -> Result<(), ServiceError> {
         let (tx, rx) = watch::channel(false);
         let state = self.state.clone();
@@ -267,7 +271,8 @@ impl Application {
         })
         .await
         .map_err(ServiceError::Serve)?;
-        for w in workers.into_iter().chain(listener) {
+        jobs::drain(&self.state, workers).await;
+        if let Some(w) = listener {
             w.abort();
         }
         if let Some(m) = metrics_server {
@@ -308,10 +313,9 @@ pub async fn run_workers(config: Config) -> Result<(), ServiceError> {
             .await?;
     let handles = jobs::spawn_workers(&state, n, rx);
     shutdown_signal().await;
+    tracing::info!(drain_seconds = state.config.drain_seconds, "stopping: no new jobs, draining");
     let _ = tx.send(true);
-    for h in handles {
-        let _ = h.await;
-    }
+    jobs::drain(&state, handles).await;
     if let Some(l) = listener {
         l.abort();
     }

@@ -5,7 +5,7 @@ use utoipa::OpenApi;
 
 use super::error::Problem;
 use super::job_limits::JobCost;
-use super::routes::{atlases, jobs, ops, results, volumes};
+use super::routes::{atlases, batch_report, batches, jobs, ops, results, volumes};
 use super::store::{AtlasInfo, JobFailure, JobState, Priority, Progress, VolumeInfo};
 
 // A file's raw bytes as a request or response body: `{"type": "string", "format": "binary"}`, which
@@ -78,7 +78,8 @@ impl Default for FeMaterial {
     paths(
         volumes::upload, volumes::get, volumes::delete,
         atlases::upload, atlases::list, atlases::get,
-        jobs::create, jobs::list, jobs::get, jobs::cancel, jobs::events,
+        jobs::create, jobs::list, jobs::get, jobs::cancel, jobs::retry, jobs::events,
+        batches::create, batches::list, batches::get, batches::cancel, batches::report,
         results::mesh, results::quality, results::registration, results::overlap,
         results::displacement, results::warped_atlas, results::preview, results::fe_model,
         results::simulation,
@@ -88,7 +89,9 @@ impl Default for FeMaterial {
         Problem, VolumeInfo, volumes::VolumeList, AtlasInfo, atlases::AtlasList, atlases::AtlasMetadata,
         atlases::MeshFrame, jobs::CreateJob, PresetName, jobs::JobView, jobs::JobList, jobs::JobTimings, jobs::JobLinks,
         JobState, Priority, Progress, JobFailure, JobCost, results::MeshDownload, ops::Health, jobs::FeModelOption,
-        FeMaterial,
+        FeMaterial, batches::CreateBatch, batches::BatchItem, batches::BatchView, batches::BatchList,
+        batches::BatchCounts, batches::BatchLinks, batch_report::BatchReport, batch_report::ReportRow,
+        batch_report::ReportSummary, batch_report::FigureSummary,
     )),
     modifiers(&BearerAuth, &RateLimited),
     security(("bearer" = [])),
@@ -96,6 +99,7 @@ impl Default for FeMaterial {
         (name = "volumes", description = "Subject images and masks (NIfTI, DICOM)"),
         (name = "atlases", description = "Atlas image + FE mesh pairs"),
         (name = "jobs", description = "Registration and morphing jobs"),
+        (name = "batches", description = "Many subjects against one atlas: one job per item, followed and reported as one"),
         (name = "results", description = "Results of a succeeded job"),
         (name = "operations", description = "Health, metrics, this document"),
     )

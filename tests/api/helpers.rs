@@ -159,6 +159,15 @@ impl TestApp {
         self.auth(self.client.post(self.url(path))).json(body).send().await.unwrap()
     }
 
+    /// POST JSON with an `Idempotency-Key` (if given).
+    pub async fn auth_post(&self, path: &str, body: &Value, key: Option<&str>) -> reqwest::Response {
+        let mut r = self.auth(self.client.post(self.url(path))).json(body);
+        if let Some(k) = key {
+            r = r.header("idempotency-key", k);
+        }
+        r.send().await.unwrap()
+    }
+
     /// POST a body with a content type.
     pub async fn post_bytes(&self, path: &str, content_type: &str, body: Vec<u8>) -> reqwest::Response {
         self.auth(self.client.post(self.url(path)).header("content-type", content_type).body(body))
@@ -336,5 +345,6 @@ pub fn queued_record(
         created_ms,
         started_ms: None,
         finished_ms: None,
+        lineage: Default::default(),
     }
 }

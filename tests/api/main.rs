@@ -3,6 +3,7 @@
 
 mod helpers;
 
+mod batches;
 mod callbacks;
 mod connections;
 mod crash;
@@ -10,6 +11,7 @@ mod durability;
 mod edges;
 mod errors;
 mod fairness;
+mod fleet;
 mod flow;
 mod job_budget;
 mod jobs;

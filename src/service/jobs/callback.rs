@@ -42,22 +42,54 @@ pub fn signature(secret: &str, unix_seconds: u64, body: &[u8]) -> String {
     format!("t={unix_seconds},v1={}", hex(&hmac_sha256(secret.as_bytes(), &message)))
 }
 
-/// Deliver the callback of a job that has just ended (in the background).
+/// Deliver the callback of a job that has just ended (in the background), and its batch's when it
+/// was the batch's last job to end.
 pub async fn after_end(state: &AppState, id: &str) {
     let job = match state.repo.job_any_tenant(id).await {
         Ok(Some(j)) => j,
         _ => return,
     };
-    let Some(url) = job.spec.callback_url.clone() else { return };
-    let body = match serde_json::to_vec(&JobView::of(&job)) {
-        Ok(b) => b,
-        Err(_) => return,
+    if let Some(url) = job.spec.callback_url.clone() {
+        if let Ok(body) = serde_json::to_vec(&JobView::of(&job)) {
+            send(state, id.to_string(), url, body);
+        }
+    }
+    if let Some((batch_id, _)) = &job.lineage.batch {
+        after_batch_job_end(state, &job.tenant, batch_id).await;
+    }
+}
+
+/// Send a batch's callback if its jobs have all ended and nobody has sent it yet.
+pub async fn after_batch_job_end(state: &AppState, tenant: &str, batch_id: &str) {
+    match state.repo.mark_batch_ended(batch_id).await {
+        Ok(true) => {}
+        Ok(false) => return,
+        Err(e) => {
+            tracing::warn!(batch = %batch_id, error = %e, "the end of a batch could not be checked");
+            return;
+        }
+    }
+    tracing::info!(batch = %batch_id, "batch ended");
+    let view = match crate::service::routes::batches::BatchView::load(state, tenant, batch_id).await {
+        Ok(Some(v)) => v,
+        Ok(None) => return,
+        Err(e) => {
+            tracing::warn!(batch = %batch_id, error = %e, "the ended batch could not be read");
+            return;
+        }
     };
+    if let (Some(url), Ok(body)) = (view.callback_url.clone(), serde_json::to_vec(&view)) {
+        send(state, batch_id.to_string(), url, body);
+    }
+}
+
+/// POST `body` to `url` in the background, retried with back-off; `id` names the job or batch in
+/// the logs.
+fn send(state: &AppState, id: String, url: String, body: Vec<u8>) {
     let (attempts, backoff) = (state.config.callback_attempts.max(1), state.config.callback_backoff_seconds);
     let policy = state.callback_policy();
     let secret = state.config.callback_secret.clone();
     let roots = state.callback_roots.clone();
-    let id = id.to_string();
     tokio::spawn(async move {
         let mut wait = backoff.max(0.0);
         for attempt in 1..=attempts {

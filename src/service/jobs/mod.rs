@@ -45,7 +45,8 @@ use super::store::{now_ms, Finish, Heartbeat, JobFailure, JobRecord, MemoryFit, 
 use super::AppState;
 use failure::JobFailureCode;
 
-/// Start `n` workers; they stop when `shutdown` turns true (a running job is left to its lease).
+/// Start `n` workers; they stop claiming when `shutdown` turns true and end after their running
+/// job ([`drain`]).
 pub fn spawn_workers(
     state: &AppState,
     n: usize,
@@ -112,10 +113,16 @@ async fn worker_loop(state: AppState, worker: String, mut shutdown: watch::Recei
                 // Announced jobs wake it at once (a notification sent after the claim above is
                 // kept by the `Notify`); time-due ones when they are due; the poll is a fallback.
                 let now = now_ms();
-                let due = state.repo.next_due(now).await.unwrap_or_else(|e| {
+                let window = state.config.batch_window;
+                let due = state.repo.next_due(now, window.is_open(now)).await.unwrap_or_else(|e| {
                     tracing::warn!(error = %e, "reading the next due job failed");
                     None
                 });
+                // A closed batch window opens: batch jobs become claimable then.
+                let due = match (due, window.next_open(now)) {
+                    (Some(a), Some(b)) => Some(a.min(b)),
+                    (a, b) => a.or(b),
+                };
                 tokio::select! {
                     _ = state.job_notify.notified() => {}
                     _ = tokio::time::sleep(super::wakeup::idle_wait(now, due, poll)) => {}
@@ -131,6 +138,44 @@ async fn worker_loop(state: AppState, worker: String, mut shutdown: watch::Recei
     tracing::info!(%worker, "worker stopped");
 }
 
+/// Wait for the workers of a stopping process (their loops claim nothing more): up to
+/// `drain_seconds` for the running jobs to end, then stop those still running and put them back in
+/// the queue for another worker ([`Repo::release`](super::store::Repo::release)).
+pub async fn drain(state: &AppState, workers: Vec<tokio::task::JoinHandle<()>>) {
+    let mut all = futures_util::future::join_all(workers);
+    let limit = Duration::from_secs(state.config.drain_seconds);
+    if tokio::time::timeout(limit, &mut all).await.is_ok() {
+        tracing::info!("drained: every running job ended");
+        return;
+    }
+    let running: Vec<String> = state.cancels.lock().map(|m| m.keys().cloned().collect()).unwrap_or_default();
+    tracing::warn!(
+        jobs = running.len(),
+        "drain time over: stopping the running jobs and queueing them again"
+    );
+    state.releasing.store(true, Ordering::Relaxed);
+    if let Ok(m) = state.cancels.lock() {
+        for flag in m.values() {
+            flag.store(true, Ordering::Relaxed);
+        }
+    }
+    all.await;
+}
+
+/// Give a stopped job back to the queue (a drain's end); its results so far are dropped.
+async fn release(state: &AppState, worker: &str, job: &JobRecord) {
+    // First: the next attempt has this attempt's number again, so its results go to the same place.
+    if let Err(e) = state.blobs.delete_prefix(&execute::result_prefix(&job.id, job.attempts)).await {
+        tracing::warn!(job = %job.id, error = %e, "results of a released attempt not removed");
+    }
+    match state.repo.release(&job.id, worker, now_ms()).await {
+        Ok(true) => tracing::info!(job = %job.id, "job put back in the queue"),
+        Ok(false) => tracing::warn!(job = %job.id, "lease lost before the job could be put back"),
+        Err(e) => tracing::error!(job = %job.id, error = %e, "job not put back; its lease will expire"),
+    }
+    state.job_cache.invalidate(&job.id);
+}
+
 /// Claim a job whose estimated memory fits this process's free job budget and reserve it, under
 /// the claim lock. With nothing reserved any job is claimed; one larger than the whole budget comes
 /// back without a reservation.
@@ -143,7 +188,9 @@ async fn claim_within_budget(
     let budget = &state.job_budget;
     let free_bytes = if budget.is_idle() { u64::MAX } else { budget.available() };
     let fit = MemoryFit { free_bytes, unknown_bytes: state.config.max_job_memory_bytes };
-    let Some(job) = state.repo.claim_fitting(claimant, now_ms(), lease_ms, fit).await? else {
+    let now = now_ms();
+    let batch_open = state.config.batch_window.is_open(now);
+    let Some(job) = state.repo.claim_fitting(claimant, now, lease_ms, fit, batch_open).await? else {
         return Ok(None);
     };
     // Under the lock reservations only shrink, so what fitted the free bytes is still free.
@@ -244,6 +291,10 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
     hb.abort();
     state.cancels.lock().map(|mut m| m.remove(&id)).ok();
     if lost.load(Ordering::Relaxed) {
+        return;
+    }
+    if state.releasing.load(Ordering::Relaxed) && !matches!(finish, Finish::Succeeded(_)) {
+        release(state, worker, &job).await;
         return;
     }
     let finish = match finish {

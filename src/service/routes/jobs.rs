@@ -12,16 +12,20 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use utoipa::{IntoParams, ToSchema};
 
+use super::job_request::{
+    callback_url, estimate, find_atlas, find_subject, resolve_params, IdempotencyKey, JobLabel, NewJob,
+    NotBefore,
+};
 use crate::fe::folder::Solver;
 use crate::fe::package::FeModelJob;
-use crate::registration::params::{Preset, RegistrationParams};
+use crate::registration::params::Preset;
 use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
-use crate::service::job_limits::{JobCost, JobLimitError, JobSize};
-use crate::service::jobs::callback_url::CallbackUrl;
+use crate::service::job_limits::JobCost;
 use crate::service::openapi::PresetName;
 use crate::service::store::{
-    now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Priority, Progress, QueueLimits,
+    now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Lineage, Priority, Progress,
+    QueueLimits,
 };
 use crate::service::AppState;
 
@@ -55,9 +59,13 @@ pub struct CreateJob {
     /// "<t>.<body>")>`.
     pub callback_url: Option<String>,
     /// A free label (at most 200 characters).
+    #[schema(max_length = 200)]
     pub label: Option<String>,
     /// Make an FE model of the morphed mesh with the job (and solve it): `GET /v1/jobs/{id}/fe-model`.
     pub fe_model: Option<FeModelOption>,
+    /// Not to be started before this time (RFC 3339, e.g. `2026-12-18T20:00:00Z`).
+    #[schema(format = DateTime)]
+    pub not_before: Option<String>,
 }
 
 /// Most `activate` or `passive` entries of an FE model option.
@@ -93,7 +101,7 @@ pub struct FeModelOption {
 impl FeModelOption {
     /// The job's model, checked against the atlas (its element sets, whether it has fibres) and this
     /// server (whether it can solve).
-    fn resolve(&self, atlas: &crate::service::store::AtlasInfo) -> ApiResult<FeModelJob> {
+    pub(crate) fn resolve(&self, atlas: &crate::service::store::AtlasInfo) -> ApiResult<FeModelJob> {
         if self.activate.len() > MAX_FE_SELECTORS || self.passive.len() > MAX_FE_SELECTORS {
             return Err(ApiError::InvalidParams(format!(
                 "fe_model: at most {MAX_FE_SELECTORS} activate and {MAX_FE_SELECTORS} passive entries"
@@ -149,6 +157,8 @@ pub struct JobLinks {
     pub events: String,
     /// Cancel.
     pub cancel: String,
+    /// Retry (once failed or cancelled).
+    pub retry: String,
     /// Results (exist once `succeeded`).
     pub mesh: String,
     /// Quality (paper Tables 1–2).
@@ -213,6 +223,15 @@ pub struct JobView {
     pub started_at: Option<String>,
     /// Ended.
     pub finished_at: Option<String>,
+    /// Not started before (a client's `not_before`, or a retry's back-off after a transient
+    /// failure); absent when it may start at once.
+    pub not_before: Option<String>,
+    /// The batch this job is an item of.
+    pub batch_id: Option<String>,
+    /// Its place in the batch (0-based).
+    pub batch_item: Option<u64>,
+    /// The job this one retries (`POST /v1/jobs/{id}/retry`).
+    pub retry_of: Option<String>,
     /// Where to go next.
     pub links: JobLinks,
 }
@@ -262,9 +281,14 @@ impl JobView {
             created_at: rfc3339(j.created_ms),
             started_at: j.started_ms.map(rfc3339),
             finished_at: j.finished_ms.map(rfc3339),
+            not_before: (j.not_before_ms > j.created_ms).then(|| rfc3339(j.not_before_ms)),
+            batch_id: j.lineage.batch.as_ref().map(|(b, _)| b.clone()),
+            batch_item: j.lineage.batch.as_ref().map(|(_, i)| *i),
+            retry_of: j.lineage.retry_of.clone(),
             links: JobLinks {
                 events: format!("{base}/events"),
                 cancel: format!("{base}/cancel"),
+                retry: format!("{base}/retry"),
                 mesh: format!("{base}/mesh?format=vtk"),
                 quality: format!("{base}/quality"),
                 registration: format!("{base}/registration"),
@@ -326,145 +350,145 @@ pub async fn create(
     headers: HeaderMap,
     body: axum::body::Body,
 ) -> ApiResult<Response> {
+    let body = read_json_body(&headers, body).await?;
+    let req: CreateJob =
+        serde_json::from_slice(&body).map_err(|e| ApiError::InvalidRequest(format!("job request: {e}")))?;
+    let request_hash = hex(&Sha256::digest(&body));
+    let key = IdempotencyKey::from_headers(&headers)?;
+    let not_before = NotBefore::parse(req.not_before.as_deref())?;
+    let atlas = find_atlas(&state, &tenant.0, &req.atlas_id).await?;
+    let subject =
+        find_subject(&state, &tenant.0, &req.subject_volume_id, req.subject_mask_volume_id.as_deref())
+            .await?;
+    let (preset, params) = resolve_params(&atlas, req.preset, req.params.as_ref())?;
+    let estimate = estimate(&state, &params, &subject, &atlas)?;
+    let callback_url = callback_url(&state, req.callback_url.as_deref())?;
+    let label = JobLabel::parse(req.label, "label")?.map(JobLabel::into_inner);
+    let fe_model = req.fe_model.as_ref().map(|o| o.resolve(&atlas.info)).transpose()?;
+    let spec = JobSpec {
+        atlas_id: req.atlas_id,
+        subject_volume_id: req.subject_volume_id,
+        subject_mask_volume_id: req.subject_mask_volume_id,
+        preset,
+        params,
+        callback_url,
+        label,
+        fe_model,
+    };
+    let new = NewJob {
+        tenant: tenant.0.clone(),
+        priority: req.priority.unwrap_or_default(),
+        estimate,
+        idempotency_key: key,
+        request_hash: request_hash.clone(),
+        not_before,
+        lineage: Lineage::default(),
+    };
+    let job = queue(&state, new.record(spec, state.config.max_attempts), Some(&request_hash)).await?;
+    Ok(accepted(&job))
+}
+
+/// A small JSON request body (`application/json`, at most [`JSON_BODY_LIMIT`]).
+pub(crate) async fn read_json_body(headers: &HeaderMap, body: axum::body::Body) -> ApiResult<bytes::Bytes> {
     // A JSON body only: a browser cannot send application/json cross-origin without a preflight.
-    let mt = crate::service::upload::media_type(&headers);
+    let mt = crate::service::upload::media_type(headers);
     if mt != "application/json" {
         return Err(ApiError::UnsupportedMediaType {
             got: if mt.is_empty() { "(none)".into() } else { mt },
             expected: "application/json",
         });
     }
-    let body = crate::service::upload::read_small(body, JSON_BODY_LIMIT).await?;
-    let req: CreateJob =
-        serde_json::from_slice(&body).map_err(|e| ApiError::InvalidRequest(format!("job request: {e}")))?;
-    let request_hash = hex(&Sha256::digest(&body));
-    let key = headers.get("idempotency-key").map(|v| v.to_str().map(str::to_string));
-    let key = match key {
-        Some(Ok(k)) if !k.is_empty() && k.len() <= 200 => Some(k),
-        Some(_) => {
-            return Err(ApiError::InvalidRequest(
-                "Idempotency-Key must be 1–200 visible ASCII characters".into(),
-            ))
-        }
-        None => None,
-    };
-    let atlas = state
-        .repo
-        .atlas(&tenant.0, &req.atlas_id)
-        .await?
-        .ok_or_else(|| ApiError::NotFound { what: "atlas", id: req.atlas_id.clone() })?;
-    let mut subject = None;
-    for id in std::iter::once(&req.subject_volume_id).chain(req.subject_mask_volume_id.iter()) {
-        match state.repo.volume(&tenant.0, id).await? {
-            Some(v) => {
-                subject.get_or_insert(v);
-            }
-            None => return Err(ApiError::NotFound { what: "volume", id: id.clone() }),
-        }
-    }
-    let subject = subject.ok_or_else(|| ApiError::Internal("no subject volume record".into()))?;
-    let preset = req.preset.unwrap_or(atlas.info.default_preset);
-    let mut params = RegistrationParams::preset(preset);
-    for patch in [atlas.info.default_params.as_ref().filter(|_| req.params.is_none()), req.params.as_ref()]
-        .into_iter()
-        .flatten()
-    {
-        params =
-            crate::registration::params::apply_override(&params, patch).map_err(ApiError::InvalidParams)?;
-    }
-    params.validate().map_err(ApiError::InvalidParams)?;
-    let shape = &subject.info.shape;
-    let size = JobSize {
-        subject_shape: [0, 1, 2].map(|a| shape.get(a).copied().unwrap_or(1).max(1)),
-        subject_spacing: subject.info.spacing,
-        atlas_shape: atlas.info.image_shape.map(|d| d.max(1)),
-        atlas_spacing: atlas.info.image_spacing,
-        mesh_nodes: atlas.info.nodes as u64,
-        mesh_elements: atlas.info.elements as u64,
-    };
-    let estimate = state.job_limits().check(&params, &size).map_err(|e| {
-        let detail = e.to_string();
-        match e {
-            JobLimitError::Param(m) => ApiError::InvalidParams(m),
-            JobLimitError::TooLarge { estimate, .. } => {
-                ApiError::JobTooLarge { detail, estimate: estimate.cost }
-            }
-        }
-    })?;
-    let callback_url = match &req.callback_url {
-        Some(url) => Some(
-            CallbackUrl::parse(url, &state.callback_policy())
-                .map_err(|e| ApiError::InvalidParams(e.to_string()))?
-                .as_str()
-                .to_string(),
-        ),
-        None => None,
-    };
-    if req.label.as_ref().is_some_and(|l| l.chars().count() > 200) {
-        return Err(ApiError::InvalidParams("label must be at most 200 characters".into()));
-    }
-    let fe_model = req.fe_model.as_ref().map(|o| o.resolve(&atlas.info)).transpose()?;
-    let job = JobRecord {
-        id: format!("job_{}", uuid::Uuid::new_v4().simple()),
-        tenant: tenant.0.clone(),
-        state: JobState::Queued,
-        priority: req.priority.unwrap_or_default(),
-        spec: JobSpec {
-            atlas_id: req.atlas_id,
-            subject_volume_id: req.subject_volume_id,
-            subject_mask_volume_id: req.subject_mask_volume_id,
-            preset,
-            params,
-            callback_url,
-            label: req.label,
-            fe_model,
-        },
-        idempotency_key: key,
-        request_hash: request_hash.clone(),
-        estimate: estimate.cost,
-        attempts: 0,
-        max_attempts: state.config.max_attempts,
-        lease_owner: None,
-        lease_until_ms: None,
-        not_before_ms: 0,
-        cancel_requested: false,
-        progress: Progress { stage: "queued".into(), ..Progress::default() },
-        summary: None,
-        error: None,
-        created_ms: now_ms(),
-        started_ms: None,
-        finished_ms: None,
-    };
+    crate::service::upload::read_small(body, JSON_BODY_LIMIT).await
+}
+
+/// Insert a new job under the queue bounds; with an idempotency key already used, the job it made
+/// (when `request_hash` matches the earlier request's) or 409.
+async fn queue(state: &AppState, job: JobRecord, request_hash: Option<&str>) -> ApiResult<JobRecord> {
     let limits = QueueLimits {
         max_queued: state.config.max_queued_jobs,
         max_queued_per_tenant: state.config.max_queued_jobs_per_tenant,
     };
-    let job = match state.repo.insert_job_limited(&job, limits).await? {
+    match state.repo.insert_job_limited(&job, limits).await? {
         Inserted::Created(j) => {
             tracing::info!(job = %j.id, "job queued");
             state.job_notify.notify_one();
-            j
+            Ok(j)
         }
-        Inserted::Existing(j) if j.request_hash == request_hash => j,
+        Inserted::Existing(j) if Some(j.request_hash.as_str()) == request_hash => Ok(j),
         Inserted::Existing(_) => {
-            return Err(ApiError::Conflict("this Idempotency-Key was used with another request body".into()))
+            Err(ApiError::Conflict("this Idempotency-Key was used with another request body".into()))
         }
         Inserted::QueueFull => {
-            return Err(ApiError::QueueFull { limit: state.config.max_queued_jobs, retry_after_s: 30 })
+            Err(ApiError::QueueFull { limit: state.config.max_queued_jobs, retry_after_s: 30 })
         }
         Inserted::TenantQuota => {
-            return Err(ApiError::TenantQuota {
-                limit: state.config.max_queued_jobs_per_tenant,
-                retry_after_s: 30,
-            })
+            Err(ApiError::TenantQuota { limit: state.config.max_queued_jobs_per_tenant, retry_after_s: 30 })
         }
-    };
-    let view = JobView::of(&job);
+    }
+}
+
+/// 202 with the job and its `Location`.
+fn accepted(job: &JobRecord) -> Response {
+    let view = JobView::of(job);
     let mut resp = (StatusCode::ACCEPTED, Json(&view)).into_response();
     if let Ok(v) = HeaderValue::from_str(&view.links.self_) {
         resp.headers_mut().insert(header::LOCATION, v);
     }
-    Ok(resp)
+    resp
+}
+
+/// Retry a job.
+///
+/// A failed or cancelled job is queued again as a new job with the same request (atlas, volumes,
+/// parameters, priority, callback, label); the new job's `retry_of` names the old one. The new
+/// job is not part of the old one's batch.
+#[utoipa::path(post, path = "/v1/jobs/{id}/retry", operation_id = "retry_job", tag = "jobs",
+    params(("id" = String, Path, description = "Job id of a failed or cancelled job")),
+    responses(
+        (status = 202, description = "The new job", body = JobView,
+         headers(("Location" = String, description = "The new job's URL"))),
+        (status = 401, description = "Missing or unknown token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job for this tenant, or its atlas or volumes are gone", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The job has not failed and was not cancelled", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "A body that is not `application/json`", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Queue full or the tenant's quota of waiting jobs reached; see Retry-After", body = Problem, content_type = "application/problem+json"),
+    ))]
+pub async fn retry(
+    State(state): State<AppState>,
+    tenant: Tenant,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let mt = crate::service::upload::media_type(&headers);
+    if !mt.is_empty() && mt != "application/json" {
+        return Err(ApiError::UnsupportedMediaType { got: mt, expected: "no body, or application/json" });
+    }
+    let old = state
+        .repo
+        .job(&tenant.0, &id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
+    if !matches!(old.state, JobState::Failed | JobState::Cancelled) {
+        return Err(ApiError::Conflict(format!(
+            "job '{id}' is {}: only a failed or cancelled job can be retried",
+            old.state.as_str()
+        )));
+    }
+    // Its inputs may have been deleted since it ended.
+    find_atlas(&state, &tenant.0, &old.spec.atlas_id).await?;
+    find_subject(&state, &tenant.0, &old.spec.subject_volume_id, old.spec.subject_mask_volume_id.as_deref())
+        .await?;
+    let new = NewJob {
+        tenant: tenant.0.clone(),
+        priority: old.priority,
+        estimate: old.estimate,
+        idempotency_key: None,
+        request_hash: old.request_hash.clone(),
+        not_before: NotBefore::default(),
+        lineage: Lineage { batch: None, retry_of: Some(old.id.clone()) },
+    };
+    let job = queue(&state, new.record(old.spec.clone(), state.config.max_attempts), None).await?;
+    Ok(accepted(&job))
 }
 
 /// List jobs.

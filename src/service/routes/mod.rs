@@ -1,7 +1,10 @@
 //! The HTTP routes, one file per resource, and the router that wires them with their layers.
 
 pub mod atlases;
+pub mod batch_report;
+pub mod batches;
 pub mod edge;
+pub mod job_request;
 pub mod jobs;
 pub mod ops;
 pub mod results;
@@ -35,6 +38,11 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs", post(jobs::create).get(jobs::list))
         .route("/v1/jobs/{id}", get(jobs::get))
         .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
+        .route("/v1/jobs/{id}/retry", post(jobs::retry))
+        .route("/v1/batches", post(batches::create).get(batches::list))
+        .route("/v1/batches/{id}", get(batches::get))
+        .route("/v1/batches/{id}/cancel", post(batches::cancel))
+        .route("/v1/batches/{id}/report", get(batches::report))
         .route("/v1/jobs/{id}/events", get(jobs::events))
         .route("/v1/jobs/{id}/mesh", get(results::mesh))
         .route("/v1/jobs/{id}/quality", get(results::quality))

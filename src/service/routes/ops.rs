@@ -46,7 +46,7 @@ pub async fn readyz(State(state): State<AppState>) -> ApiResult<Json<Health>> {
     Ok(Json(Health { status: "ok".into(), version: env!("CARGO_PKG_VERSION").into() }))
 }
 
-/// Prometheus metrics: queue depth, jobs by state, job and stage durations, HTTP latency, resident
+/// Prometheus metrics: queue depth (in all and by priority), whether the batch window is open, jobs by state, job and stage durations, HTTP latency, resident
 /// memory and the allocator's in-use and free bytes. A server with `metrics_listen` serves them
 /// there (without a token) and answers 404 here.
 #[utoipa::path(get, path = "/metrics", operation_id = "metrics", tag = "operations",
@@ -74,6 +74,19 @@ async fn render_metrics(state: &AppState) -> ApiResult<Response> {
             metrics::gauge!("atlasmorph_queue_depth").set(n as f64);
         }
     }
+    let by_priority = state.repo.queued_by_priority().await.map_err(|e| {
+        tracing::warn!(error = %e, "metrics: job store unreachable");
+        ApiError::Unavailable("the job store is unreachable".into())
+    })?;
+    for (p, n) in by_priority {
+        let name = match p {
+            crate::service::store::Priority::Interactive => "interactive",
+            crate::service::store::Priority::Batch => "batch",
+        };
+        metrics::gauge!("atlasmorph_queue_depth_by_priority", "priority" => name).set(n as f64);
+    }
+    let window_open = state.config.batch_window.is_open(crate::service::store::now_ms());
+    metrics::gauge!("atlasmorph_batch_window_open").set(if window_open { 1.0 } else { 0.0 });
     if let Some(rss) = crate::service::process_memory::resident_bytes() {
         metrics::gauge!("atlasmorph_process_resident_bytes").set(rss as f64);
     }

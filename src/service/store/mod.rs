@@ -49,6 +49,19 @@ pub enum Inserted {
     TenantQuota,
 }
 
+/// What inserting a batch did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum BatchInserted {
+    /// The batch and all its jobs were recorded.
+    Created,
+    /// A batch with this tenant's idempotency key exists (nothing was recorded).
+    Existing(BatchRecord),
+    /// The queue has no room for all of its jobs (nothing was recorded).
+    QueueFull,
+    /// The tenant's quota of waiting jobs has no room for all of them (nothing was recorded).
+    TenantQuota,
+}
+
 /// Bounds on waiting (queued) jobs, checked atomically with the insert.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct QueueLimits {
@@ -205,21 +218,28 @@ pub trait Repo: Send + Sync {
     /// is oldest first), then oldest first. Jobs whose lease expired with no attempts left are
     /// failed first.
     async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError> {
-        self.claim_fitting(worker, now_ms, lease_ms, MemoryFit::ANY).await
+        self.claim_fitting(worker, now_ms, lease_ms, MemoryFit::ANY, true).await
     }
     /// [`claim`](Self::claim) among the jobs whose estimated memory fits `fit` (others are passed
-    /// over and stay queued).
+    /// over and stay queued), and among `interactive` jobs only unless `batch_open` (the
+    /// `batch_window` is open).
     async fn claim_fitting(
         &self,
         worker: &str,
         now_ms: i64,
         lease_ms: i64,
         fit: MemoryFit,
+        batch_open: bool,
     ) -> Result<Option<JobRecord>, StoreError>;
     /// When the next job becomes claimable by time alone (Unix ms), after `now_ms`: the earliest
-    /// `not_before` of a queued job (a retry's back-off) or lease end of a running one. `None`:
-    /// nothing is due without a new event.
-    async fn next_due(&self, now_ms: i64) -> Result<Option<i64>, StoreError>;
+    /// `not_before` of a queued job (a retry's back-off, a client's `not_before`) or lease end of a
+    /// running one, of `interactive` jobs only unless `batch_open`. `None`: nothing is due without
+    /// a new event.
+    async fn next_due(&self, now_ms: i64, batch_open: bool) -> Result<Option<i64>, StoreError>;
+    /// Put a held job back in the queue (a draining worker): the attempt is not counted; a job
+    /// whose cancellation was asked is cancelled instead. `false` when the lease is no longer
+    /// `worker`'s (nothing changes).
+    async fn release(&self, id: &str, worker: &str, now_ms: i64) -> Result<bool, StoreError>;
     /// Extend a lease.
     async fn heartbeat(&self, id: &str, worker: &str, until_ms: i64) -> Result<Heartbeat, StoreError>;
     /// Record progress of a held job.
@@ -228,6 +248,33 @@ pub trait Repo: Send + Sync {
     async fn finish(&self, id: &str, worker: &str, how: &Finish, now_ms: i64) -> Result<bool, StoreError>;
     /// Count of jobs per state.
     async fn job_counts(&self) -> Result<Vec<(JobState, u64)>, StoreError>;
+    /// Queued jobs per priority (claimable now or later).
+    async fn queued_by_priority(&self) -> Result<Vec<(Priority, u64)>, StoreError>;
+
+    /// Record a batch and its jobs in one transaction, unless the queue or the tenant's quota of
+    /// waiting jobs has no room for all of them (then nothing is recorded).
+    async fn insert_batch(
+        &self,
+        batch: &BatchRecord,
+        jobs: &[JobRecord],
+        limits: QueueLimits,
+    ) -> Result<BatchInserted, StoreError>;
+    /// A tenant's batch.
+    async fn batch(&self, tenant: &str, id: &str) -> Result<Option<BatchRecord>, StoreError>;
+    /// A page of a tenant's batches, newest first, after a cursor (`created_ms:id`).
+    async fn batches(
+        &self,
+        tenant: &str,
+        after: Option<&str>,
+        limit: u32,
+    ) -> Result<Vec<BatchRecord>, StoreError>;
+    /// The jobs of a batch, in item order.
+    async fn batch_jobs(&self, batch_id: &str) -> Result<Vec<JobRecord>, StoreError>;
+    /// Count of a batch's jobs per state.
+    async fn batch_counts(&self, batch_id: &str) -> Result<Vec<(JobState, u64)>, StoreError>;
+    /// Mark a batch ended, once: `true` for the one call that finds every job of the batch ended
+    /// and the batch not yet marked (its callback is then sent by that caller).
+    async fn mark_batch_ended(&self, batch_id: &str) -> Result<bool, StoreError>;
     /// Every blob key and folder the rows point at, and every job's state.
     async fn blob_references(&self) -> Result<BlobReferences, StoreError>;
 }

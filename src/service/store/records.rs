@@ -372,6 +372,51 @@ pub struct JobRecord {
     pub started_ms: Option<i64>,
     /// Ended (Unix ms).
     pub finished_ms: Option<i64>,
+    /// The batch it belongs to and the job it retries.
+    pub lineage: Lineage,
+}
+
+/// Where a job came from besides its request: its batch (and item), the job it is a retry of.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Lineage {
+    /// The batch's id and the job's place in it (0-based), for a job of a batch.
+    pub batch: Option<(String, u64)>,
+    /// The failed or cancelled job that `POST /v1/jobs/{id}/retry` made this one from.
+    pub retry_of: Option<String>,
+}
+
+/// What a batch was asked for, resolved (stored with the batch; each item is also a job).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BatchSpec {
+    /// Atlas id of every item.
+    pub atlas_id: String,
+    /// Priority of every item.
+    pub priority: Priority,
+    /// Not to be started before (Unix ms; 0: at once).
+    pub not_before_ms: i64,
+    /// Client label.
+    pub label: Option<String>,
+    /// Receives the batch (POST, JSON) once, when every item has ended.
+    pub callback_url: Option<String>,
+}
+
+/// A stored batch.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchRecord {
+    /// Batch id.
+    pub id: String,
+    /// Owner.
+    pub tenant: String,
+    /// The resolved request.
+    pub spec: BatchSpec,
+    /// Number of items (jobs).
+    pub items: u64,
+    /// Client idempotency key.
+    pub idempotency_key: Option<String>,
+    /// SHA-256 of the request body (to tell a reused key with another body).
+    pub request_hash: String,
+    /// Created (Unix ms).
+    pub created_ms: i64,
 }
 
 /// Unix time in milliseconds.
@@ -401,9 +446,94 @@ pub fn rfc3339(ms: i64) -> String {
     format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{milli:03}Z", tod / 3600, (tod % 3600) / 60, tod % 60)
 }
 
+/// Unix ms of an RFC 3339 date-time (`2026-12-18T20:00:00Z`, `…T20:00:00.250+01:00`; `t` and `z`
+/// in lower case too). `None` for anything else, including out-of-range fields.
+pub fn parse_rfc3339(s: &str) -> Option<i64> {
+    let b = s.as_bytes();
+    let num = |r: std::ops::Range<usize>| -> Option<i64> {
+        let part = b.get(r)?;
+        part.iter().all(u8::is_ascii_digit).then(|| part.iter().fold(0i64, |n, d| n * 10 + (d - b'0') as i64))
+    };
+    let sep = |i: usize, c: &[u8]| b.get(i).is_some_and(|x| c.contains(x));
+    if !(sep(4, b"-") && sep(7, b"-") && sep(10, b"Tt") && sep(13, b":") && sep(16, b":")) {
+        return None;
+    }
+    let (y, mo, d) = (num(0..4)?, num(5..7)?, num(8..10)?);
+    let (h, mi, sec) = (num(11..13)?, num(14..16)?, num(17..19)?);
+    let mut i = 19;
+    let mut milli = 0;
+    if sep(i, b".") {
+        let start = i + 1;
+        let end = (start..b.len()).find(|&k| !b[k].is_ascii_digit()).unwrap_or(b.len());
+        if end == start {
+            return None;
+        }
+        // Milliseconds: the first three digits, the rest dropped.
+        let digits = &s[start..end.min(start + 3)];
+        milli = digits.parse::<i64>().ok()? * 10i64.pow(3 - digits.len() as u32);
+        i = end;
+    }
+    let offset_min = match b.get(i)? {
+        b'Z' | b'z' if i + 1 == b.len() => 0,
+        c @ (b'+' | b'-') if i + 6 == b.len() && sep(i + 3, b":") => {
+            let m = num(i + 1..i + 3)? * 60 + num(i + 4..i + 6)?;
+            if *c == b'-' {
+                -m
+            } else {
+                m
+            }
+        }
+        _ => return None,
+    };
+    let leap = (y % 4 == 0 && y % 100 != 0) || y % 400 == 0;
+    let month_days = [31, if leap { 29 } else { 28 }, 31, 30, 31, 30, 31, 31, 30, 31, 30, 31];
+    if !(1..=12).contains(&mo) || d < 1 || d > month_days[(mo - 1) as usize] || h > 23 || mi > 59 || sec > 60
+    {
+        return None;
+    }
+    // Days since 1970-01-01 of a civil date (H. Hinnant's algorithm, the inverse of `rfc3339`'s).
+    let (yy, mm) = if mo <= 2 { (y - 1, mo + 9) } else { (y, mo - 3) };
+    let era = yy.div_euclid(400);
+    let yoe = yy - era * 400;
+    let doy = (153 * mm + 2) / 5 + d - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    let days = era * 146_097 + doe - 719_468;
+    let secs = days * 86_400 + h * 3600 + mi * 60 + sec.min(59) - offset_min * 60;
+    Some(secs * 1000 + milli)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn parse_rfc3339_inverts_rfc3339_and_reads_offsets() {
+        for ms in [0, 951_782_400_123, 1_796_774_400_000, 1_797_624_000_250] {
+            assert_eq!(parse_rfc3339(&rfc3339(ms)), Some(ms));
+        }
+        // 2026-12-18T20:00:00+01:00 is 19:00 UTC.
+        assert_eq!(parse_rfc3339("2026-12-18T20:00:00+01:00"), parse_rfc3339("2026-12-18T19:00:00Z"));
+        assert_eq!(
+            parse_rfc3339("2026-12-18t19:00:00.5z"),
+            Some(parse_rfc3339("2026-12-18T19:00:00Z").unwrap() + 500)
+        );
+        assert_eq!(parse_rfc3339("1969-12-31T23:59:59Z"), Some(-1000));
+        for bad in [
+            "",
+            "2026-12-18",
+            "2026-12-18T19:00:00",
+            "2026-02-29T00:00:00Z",
+            "2026-13-01T00:00:00Z",
+            "2026-12-18T24:00:00Z",
+            "2026-12-18T19:00:00+0100",
+            "2026-12-18T19:00:00.Z",
+            "2026-12-18 19:00:00Z",
+            "+2026-12-18T19:00:00Z",
+            "2026-12-18T19:00:00Zjunk",
+        ] {
+            assert_eq!(parse_rfc3339(bad), None, "{bad}");
+        }
+    }
 
     #[test]
     fn rfc3339_of_known_instants() {

@@ -21,7 +21,20 @@ pub struct SqlRepo {
 
 const JOB_COLUMNS: &str = "id, tenant, state, priority, spec, idempotency_key, request_hash, attempts, \
     max_attempts, lease_owner, lease_until, not_before, cancel_requested, progress, summary, error, \
-    created_at, started_at, finished_at, estimated_memory_bytes, estimated_seconds";
+    created_at, started_at, finished_at, estimated_memory_bytes, estimated_seconds, batch_id, batch_item, \
+    retry_of";
+
+/// Insert one job row, if the queue bounds `$14` (all tenants) and `$15` (this tenant) leave room.
+const INSERT_JOB: &str =
+    "INSERT INTO jobs (id, tenant, state, priority, spec, idempotency_key, request_hash, \
+    attempts, max_attempts, not_before, cancel_requested, progress, created_at, subject_volume_id, \
+    subject_mask_volume_id, estimated_memory_bytes, estimated_seconds, batch_id, batch_item, retry_of) \
+    SELECT $1, $2, $3, $4, $5, $6, $7, 0, $8, $9, 0, $10, $11, $12, $13, $16, $17, $18, $19, $20 \
+    WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $14 \
+    AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant = $2) < $15";
+
+/// The batch columns, in [`SqlRepo::batch_from_row`]'s order.
+const BATCH_COLUMNS: &str = "id, tenant, spec, items, idempotency_key, request_hash, created_at";
 
 impl SqlRepo {
     /// Connect (creating a SQLite file if missing) and run the migrations.
@@ -93,8 +106,95 @@ impl SqlRepo {
             created_ms: row.try_get("created_at")?,
             started_ms: row.try_get("started_at")?,
             finished_ms: row.try_get("finished_at")?,
+            lineage: Lineage {
+                batch: match row.try_get::<Option<String>, _>("batch_id")? {
+                    Some(b) => {
+                        Some((b, row.try_get::<Option<i64>, _>("batch_item")?.unwrap_or(0).max(0) as u64))
+                    }
+                    None => None,
+                },
+                retry_of: row.try_get("retry_of")?,
+            },
             id,
         })
+    }
+
+    fn batch_from_row(row: &AnyRow) -> Result<BatchRecord, StoreError> {
+        let id: String = row.try_get("id")?;
+        Ok(BatchRecord {
+            tenant: row.try_get("tenant")?,
+            spec: serde_json::from_str(&row.try_get::<String, _>("spec")?)
+                .map_err(|e| StoreError::Corrupt(format!("batch {id}"), e.to_string()))?,
+            items: row.try_get::<i64, _>("items")?.max(0) as u64,
+            idempotency_key: row.try_get("idempotency_key")?,
+            request_hash: row.try_get("request_hash")?,
+            created_ms: row.try_get("created_at")?,
+            id,
+        })
+    }
+
+    /// Insert `job` within `tx` under the queue bounds `limits`; whether it was inserted.
+    async fn insert_job_row(
+        tx: &mut sqlx::Transaction<'_, sqlx::Any>,
+        job: &JobRecord,
+        limits: QueueLimits,
+    ) -> Result<bool, sqlx::Error> {
+        let (batch_id, batch_item) = match &job.lineage.batch {
+            Some((b, i)) => (Some(b.clone()), Some(clamp_i64(*i))),
+            None => (None, None),
+        };
+        let r = sqlx::query(INSERT_JOB)
+            .bind(&job.id)
+            .bind(&job.tenant)
+            .bind(job.state.as_str())
+            .bind(job.priority.rank())
+            .bind(to_json(&job.spec))
+            .bind(&job.idempotency_key)
+            .bind(&job.request_hash)
+            .bind(job.max_attempts as i64)
+            .bind(job.not_before_ms)
+            .bind(to_json(&job.progress))
+            .bind(job.created_ms)
+            .bind(&job.spec.subject_volume_id)
+            .bind(&job.spec.subject_mask_volume_id)
+            .bind(clamp_i64(limits.max_queued))
+            .bind(clamp_i64(limits.max_queued_per_tenant))
+            .bind(clamp_i64(job.estimate.memory_bytes))
+            .bind(clamp_i64(job.estimate.seconds))
+            .bind(batch_id)
+            .bind(batch_item)
+            .bind(&job.lineage.retry_of)
+            .execute(&mut **tx)
+            .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    /// Take the queue lock (PostgreSQL; SQLite's writer lock serialises writes anyway).
+    async fn lock_queue(&self, tx: &mut sqlx::Transaction<'_, sqlx::Any>) -> Result<(), sqlx::Error> {
+        if self.postgres {
+            // READ COMMITTED gives each statement its own snapshot: without one lock, two inserts
+            // could both see room for one more. Held until commit.
+            sqlx::query("SELECT 1 AS locked FROM (SELECT pg_advisory_xact_lock($1)) AS l")
+                .bind(QUEUE_LOCK_KEY)
+                .execute(&mut **tx)
+                .await?;
+        }
+        Ok(())
+    }
+
+    /// Queued jobs of all tenants and of `tenant`.
+    async fn queued_counts(
+        tx: &mut sqlx::Transaction<'_, sqlx::Any>,
+        tenant: &str,
+    ) -> Result<(u64, u64), sqlx::Error> {
+        let row = sqlx::query(
+            "SELECT (SELECT COUNT(*) FROM jobs WHERE state = 'queued') AS total, \
+             (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant = $1) AS mine",
+        )
+        .bind(tenant)
+        .fetch_one(&mut **tx)
+        .await?;
+        Ok((row.try_get::<i64, _>("total")? as u64, row.try_get::<i64, _>("mine")? as u64))
     }
 }
 
@@ -113,6 +213,16 @@ const STORED_BYTES_LOCK_KEY: i64 = 0x6174_6c61_7362_7974;
 const STORED_BY_TENANT: &str =
     "(CAST((SELECT COALESCE(SUM(stored_bytes), 0) FROM volumes WHERE tenant = $1) \
     AS BIGINT) + CAST((SELECT COALESCE(SUM(stored_bytes), 0) FROM atlases WHERE tenant = $1) AS BIGINT))";
+
+/// The largest priority rank a claim may take: every job while the batch window is open,
+/// `interactive` ones only otherwise.
+fn lowest_priority(batch_open: bool) -> i64 {
+    if batch_open {
+        Priority::Batch.rank()
+    } else {
+        Priority::Interactive.rank()
+    }
+}
 
 /// A count bound as an SQL integer (`u64::MAX`: no bound).
 fn clamp_i64(n: u64) -> i64 {
@@ -338,45 +448,12 @@ impl Repo for SqlRepo {
             }
         }
         let mut tx = self.pool.begin().await?;
-        if self.postgres {
-            // READ COMMITTED gives each statement its own snapshot: without one lock, two inserts
-            // could both see room for one more. Held until commit.
-            sqlx::query("SELECT 1 AS locked FROM (SELECT pg_advisory_xact_lock($1)) AS l")
-                .bind(QUEUE_LOCK_KEY)
-                .execute(&mut *tx)
-                .await?;
-        }
+        self.lock_queue(&mut tx).await?;
         // SQLite: one writer at a time, and a write statement takes the write lock before it reads,
         // so the counts and the insert are one atomic step.
-        let result = sqlx::query(
-            "INSERT INTO jobs (id, tenant, state, priority, spec, idempotency_key, request_hash, attempts, \
-             max_attempts, not_before, cancel_requested, progress, created_at, subject_volume_id, \
-             subject_mask_volume_id, estimated_memory_bytes, estimated_seconds) \
-             SELECT $1, $2, $3, $4, $5, $6, $7, 0, $8, $9, 0, $10, $11, $12, $13, $16, $17 \
-             WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $14 \
-             AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant = $2) < $15",
-        )
-        .bind(&job.id)
-        .bind(&job.tenant)
-        .bind(job.state.as_str())
-        .bind(job.priority.rank())
-        .bind(to_json(&job.spec))
-        .bind(&job.idempotency_key)
-        .bind(&job.request_hash)
-        .bind(job.max_attempts as i64)
-        .bind(job.not_before_ms)
-        .bind(to_json(&job.progress))
-        .bind(job.created_ms)
-        .bind(&job.spec.subject_volume_id)
-        .bind(&job.spec.subject_mask_volume_id)
-        .bind(clamp_i64(limits.max_queued))
-        .bind(clamp_i64(limits.max_queued_per_tenant))
-        .bind(clamp_i64(job.estimate.memory_bytes))
-        .bind(clamp_i64(job.estimate.seconds))
-        .execute(&mut *tx)
-        .await;
+        let result = Self::insert_job_row(&mut tx, job, limits).await;
         match result {
-            Ok(r) if r.rows_affected() == 1 => {
+            Ok(true) => {
                 if self.postgres {
                     // Delivered at commit to every listening process (service::wakeup).
                     sqlx::query(NOTIFY).bind(wakeup::JOBS_CHANNEL).bind("").execute(&mut *tx).await?;
@@ -384,7 +461,7 @@ impl Repo for SqlRepo {
                 tx.commit().await?;
                 Ok(Inserted::Created(job.clone()))
             }
-            Ok(_) => {
+            Ok(false) => {
                 // Which bound: read under the same lock, for the answer only.
                 let row =
                     sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE state = 'queued' AND tenant = $1")
@@ -484,6 +561,7 @@ impl Repo for SqlRepo {
         now: i64,
         lease_ms: i64,
         fit: MemoryFit,
+        batch_open: bool,
     ) -> Result<Option<JobRecord>, StoreError> {
         // Expired leases first: cancelled on request, failed when out of attempts.
         sqlx::query(
@@ -512,6 +590,7 @@ impl Repo for SqlRepo {
              WHERE j.cancel_requested = 0 AND ((j.state = 'queued' AND j.not_before <= $3) OR \
              (j.state = 'running' AND j.lease_until < $3 AND j.attempts < j.max_attempts)) \
              AND (CASE WHEN j.estimated_memory_bytes > 0 THEN j.estimated_memory_bytes ELSE $5 END) <= $4 \
+             AND j.priority <= $6 \
              ORDER BY j.priority, COALESCE(t.last_claim, 0), j.created_at, j.id LIMIT 1 {lock}) \
              RETURNING {JOB_COLUMNS}"
         );
@@ -521,6 +600,7 @@ impl Repo for SqlRepo {
             .bind(now)
             .bind(clamp_i64(fit.free_bytes))
             .bind(clamp_i64(fit.unknown_bytes))
+            .bind(lowest_priority(batch_open))
             .fetch_optional(&self.pool)
             .await?;
         let job = row.as_ref().map(Self::job_from_row).transpose()?;
@@ -545,16 +625,18 @@ impl Repo for SqlRepo {
         Ok(job)
     }
 
-    async fn next_due(&self, now: i64) -> Result<Option<i64>, StoreError> {
+    async fn next_due(&self, now: i64, batch_open: bool) -> Result<Option<i64>, StoreError> {
         // A lease is claimable once `lease_until < now`: one millisecond after it.
         let row = sqlx::query(
             "SELECT MIN(due) AS due FROM (\
              SELECT not_before AS due FROM jobs WHERE state = 'queued' AND cancel_requested = 0 \
-             AND not_before > $1 \
-             UNION ALL SELECT lease_until + 1 AS due FROM jobs WHERE state = 'running' AND lease_until >= $1\
+             AND not_before > $1 AND priority <= $2 \
+             UNION ALL SELECT lease_until + 1 AS due FROM jobs WHERE state = 'running' AND lease_until >= $1 \
+             AND priority <= $2\
              ) AS d",
         )
         .bind(now)
+        .bind(lowest_priority(batch_open))
         .fetch_one(&self.pool)
         .await?;
         Ok(row.try_get::<Option<i64>, _>("due")?)
@@ -659,6 +741,175 @@ impl Repo for SqlRepo {
         }
         Ok(out)
     }
+
+    async fn queued_by_priority(&self) -> Result<Vec<(Priority, u64)>, StoreError> {
+        let rows =
+            sqlx::query("SELECT priority, COUNT(*) AS n FROM jobs WHERE state = 'queued' GROUP BY priority")
+                .fetch_all(&self.pool)
+                .await?;
+        let mut out = vec![(Priority::Interactive, 0), (Priority::Batch, 0)];
+        for r in rows {
+            let p = Priority::from_rank(r.try_get("priority")?);
+            let n = r.try_get::<i64, _>("n")?.max(0) as u64;
+            if let Some(e) = out.iter_mut().find(|(q, _)| *q == p) {
+                e.1 += n;
+            }
+        }
+        Ok(out)
+    }
+
+    async fn release(&self, id: &str, worker: &str, now: i64) -> Result<bool, StoreError> {
+        let released = sqlx::query(
+            "UPDATE jobs SET state = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'queued' END, \
+             finished_at = CASE WHEN cancel_requested = 1 THEN $4 ELSE finished_at END, \
+             lease_owner = NULL, lease_until = NULL, \
+             attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END, progress = $3 \
+             WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
+        )
+        .bind(id)
+        .bind(worker)
+        .bind(to_json(&Progress { stage: "queued".into(), ..Progress::default() }))
+        .bind(now)
+        .execute(&self.pool)
+        .await?
+        .rows_affected()
+            == 1;
+        if released && self.postgres {
+            self.notify_jobs().await?;
+            self.notify_change(id).await?;
+        }
+        Ok(released)
+    }
+
+    async fn insert_batch(
+        &self,
+        batch: &BatchRecord,
+        jobs: &[JobRecord],
+        limits: QueueLimits,
+    ) -> Result<BatchInserted, StoreError> {
+        if let Some(existing) = self.batch_by_key(batch).await? {
+            return Ok(BatchInserted::Existing(existing));
+        }
+        let mut tx = self.pool.begin().await?;
+        self.lock_queue(&mut tx).await?;
+        // Under the lock: a request with the same key that got here first has committed.
+        if let Some(existing) = self.batch_by_key(batch).await? {
+            tx.rollback().await?;
+            return Ok(BatchInserted::Existing(existing));
+        }
+        let n = jobs.len() as u64;
+        let (total, mine) = Self::queued_counts(&mut tx, &batch.tenant).await?;
+        if mine.saturating_add(n) > limits.max_queued_per_tenant {
+            tx.rollback().await?;
+            return Ok(BatchInserted::TenantQuota);
+        }
+        if total.saturating_add(n) > limits.max_queued {
+            tx.rollback().await?;
+            return Ok(BatchInserted::QueueFull);
+        }
+        let inserted = sqlx::query(
+            "INSERT INTO batches (id, tenant, spec, items, idempotency_key, request_hash, created_at) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7)",
+        )
+        .bind(&batch.id)
+        .bind(&batch.tenant)
+        .bind(to_json(&batch.spec))
+        .bind(clamp_i64(batch.items))
+        .bind(&batch.idempotency_key)
+        .bind(&batch.request_hash)
+        .bind(batch.created_ms)
+        .execute(&mut *tx)
+        .await;
+        match inserted {
+            Ok(_) => {}
+            // SQLite: two requests with one key at once, the other one committed first.
+            Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
+                drop(tx);
+                return match self.batch_by_key(batch).await? {
+                    Some(existing) => Ok(BatchInserted::Existing(existing)),
+                    None => Err(StoreError::Corrupt(format!("batch {}", batch.id), "duplicate id".into())),
+                };
+            }
+            Err(e) => return Err(e.into()),
+        }
+        let unbounded = QueueLimits { max_queued: u64::MAX, max_queued_per_tenant: u64::MAX };
+        for job in jobs {
+            // Checked above for all of them under the same lock.
+            if !Self::insert_job_row(&mut tx, job, unbounded).await? {
+                return Err(StoreError::Corrupt(format!("job {}", job.id), "not inserted".into()));
+            }
+        }
+        if self.postgres {
+            sqlx::query(NOTIFY).bind(wakeup::JOBS_CHANNEL).bind("").execute(&mut *tx).await?;
+        }
+        tx.commit().await?;
+        Ok(BatchInserted::Created)
+    }
+
+    async fn batch(&self, tenant: &str, id: &str) -> Result<Option<BatchRecord>, StoreError> {
+        let q = format!("SELECT {BATCH_COLUMNS} FROM batches WHERE id = $1 AND tenant = $2");
+        let row =
+            sqlx::query(sqlx::AssertSqlSafe(q)).bind(id).bind(tenant).fetch_optional(&self.pool).await?;
+        row.as_ref().map(Self::batch_from_row).transpose()
+    }
+
+    async fn batches(
+        &self,
+        tenant: &str,
+        after: Option<&str>,
+        limit: u32,
+    ) -> Result<Vec<BatchRecord>, StoreError> {
+        let (c_ms, c_id) = match after.and_then(|c| c.split_once(':')) {
+            Some((ms, id)) => (ms.parse::<i64>().unwrap_or(i64::MAX), id.to_string()),
+            None => (i64::MAX, String::new()),
+        };
+        let q = format!(
+            "SELECT {BATCH_COLUMNS} FROM batches WHERE tenant = $1 \
+             AND (created_at < $2 OR (created_at = $2 AND id < $3) OR $3 = '') \
+             ORDER BY created_at DESC, id DESC LIMIT $4"
+        );
+        let rows = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(tenant)
+            .bind(c_ms)
+            .bind(c_id)
+            .bind(limit as i64)
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter().map(Self::batch_from_row).collect()
+    }
+
+    async fn batch_jobs(&self, batch_id: &str) -> Result<Vec<JobRecord>, StoreError> {
+        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE batch_id = $1 ORDER BY batch_item");
+        let rows = sqlx::query(sqlx::AssertSqlSafe(q)).bind(batch_id).fetch_all(&self.pool).await?;
+        rows.iter().map(Self::job_from_row).collect()
+    }
+
+    async fn batch_counts(&self, batch_id: &str) -> Result<Vec<(JobState, u64)>, StoreError> {
+        let rows = sqlx::query("SELECT state, COUNT(*) AS n FROM jobs WHERE batch_id = $1 GROUP BY state")
+            .bind(batch_id)
+            .fetch_all(&self.pool)
+            .await?;
+        let mut out: Vec<(JobState, u64)> = JobState::ALL.iter().map(|&s| (s, 0)).collect();
+        for r in rows {
+            let s: String = r.try_get("state")?;
+            let k = JobState::parse(&s).ok_or_else(|| StoreError::Corrupt(format!("batch {batch_id}"), s))?;
+            if let Some(e) = out.iter_mut().find(|(st, _)| *st == k) {
+                e.1 = r.try_get::<i64, _>("n")?.max(0) as u64;
+            }
+        }
+        Ok(out)
+    }
+
+    async fn mark_batch_ended(&self, batch_id: &str) -> Result<bool, StoreError> {
+        let r = sqlx::query(
+            "UPDATE batches SET callback_sent = 1 WHERE id = $1 AND callback_sent = 0 AND NOT EXISTS \
+             (SELECT 1 FROM jobs WHERE batch_id = $1 AND state IN ('queued', 'running'))",
+        )
+        .bind(batch_id)
+        .execute(&self.pool)
+        .await?;
+        Ok(r.rows_affected() == 1)
+    }
 }
 
 impl SqlRepo {
@@ -692,6 +943,18 @@ impl SqlRepo {
         let used = row.try_get::<i64, _>("n")?.max(0) as u64;
         tx.rollback().await?;
         Ok(Stored::OverQuota { used })
+    }
+
+    /// The tenant's batch with `batch`'s idempotency key (none without a key).
+    async fn batch_by_key(&self, batch: &BatchRecord) -> Result<Option<BatchRecord>, StoreError> {
+        let Some(key) = &batch.idempotency_key else { return Ok(None) };
+        let q = format!("SELECT {BATCH_COLUMNS} FROM batches WHERE tenant = $1 AND idempotency_key = $2");
+        let row = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(&batch.tenant)
+            .bind(key)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.as_ref().map(Self::batch_from_row).transpose()
     }
 
     async fn job_by_key(&self, tenant: &str, key: &str) -> Result<Option<JobRecord>, StoreError> {
