@@ -332,7 +332,7 @@ fn the_helm_chart_renders_locked_down_pods_whose_memory_covers_the_service_budge
         assert_eq!(w["containers"][0]["ports"][0]["containerPort"].as_i64(), Some(metrics));
 
         // SIGKILL only after the drain: the grace period is longer than drain_seconds.
-        let drain = settings.number("drain_seconds", 60);
+        let drain = settings.number("drain_seconds", Config::default().drain_seconds);
         let grace = w["terminationGracePeriodSeconds"].as_i64().expect("a grace period") as u64;
         assert!(grace > drain, "{sets:?}: grace {grace} s ≤ drain_seconds {drain}");
         // KEDA owns the worker count when it is on.
@@ -408,6 +408,7 @@ fn record(
         created_ms,
         started_ms: None,
         finished_ms: None,
+        lineage: Default::default(),
     }
 }
 
