@@ -25,6 +25,10 @@ pub struct ServiceArgs {
     /// Job store URL, `sqlite://…` or `postgres://…` (key `database_url`).
     #[arg(long)]
     pub database_url: Option<String>,
+    /// Blob store: `s3://bucket/prefix` (credentials and endpoint from `AWS_*`; key `blob_url`);
+    /// default the data folder's `blobs/`.
+    #[arg(long)]
+    pub blob_url: Option<String>,
     /// Jobs run at once in this process (key `workers`; default 1).
     #[arg(long, visible_alias = "concurrency")]
     pub workers: Option<usize>,
@@ -54,6 +58,9 @@ impl ServiceArgs {
         }
         if let Some(v) = &self.database_url {
             o.push(("database_url", v.clone()));
+        }
+        if let Some(v) = &self.blob_url {
+            o.push(("blob_url", v.clone()));
         }
         if let Some(v) = self.workers {
             o.push(("workers", v.to_string()));

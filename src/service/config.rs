@@ -24,8 +24,15 @@ pub struct Config {
     /// scraper reaches, e.g. a pod-internal port). Set, `/metrics` is not served on `listen`.
     /// Empty: `/metrics` is served on `listen` and takes the token like the API.
     pub metrics_listen: String,
-    /// Folder of the embedded store: `atlasmorph.db` (SQLite) and `blobs/`.
+    /// Folder of the embedded store: `atlasmorph.db` (SQLite) and `blobs/`; with `blob_url`, the
+    /// scratch space and the download cache only.
     pub data_dir: PathBuf,
+    /// Where blobs live: empty for `DATA_DIR/blobs`, or `s3://bucket/prefix` (endpoint, region and
+    /// credentials from the `AWS_*` variables: [`crate::service::store::s3`]).
+    pub blob_url: String,
+    /// Bytes the S3 download cache (`DATA_DIR/blob-cache`) may hold; the least recently used
+    /// downloads are removed beyond it.
+    pub blob_cache_bytes: u64,
     /// Job store URL: `sqlite://…` or `postgres://…`. Empty: `sqlite://DATA_DIR/atlasmorph.db`.
     pub database_url: String,
     /// Jobs run at the same time by this process (each uses every rayon thread); 0 for an API-only
@@ -158,6 +165,8 @@ impl Default for Config {
             listen: "127.0.0.1:8080".into(),
             metrics_listen: String::new(),
             data_dir: PathBuf::from("atlasmorph-data"),
+            blob_url: String::new(),
+            blob_cache_bytes: 20 << 30,
             database_url: String::new(),
             workers: 1,
             threads: 0,
@@ -313,6 +322,10 @@ impl Config {
             return Err(ConfigError::Invalid(format!(
                 "worker_poll_ms must be {MIN_WORKER_POLL_MS} to {MAX_WORKER_POLL_MS}"
             )));
+        }
+        if !self.blob_url.is_empty() {
+            crate::service::store::s3::S3Location::parse(&self.blob_url)
+                .map_err(|e| ConfigError::Invalid(e.to_string()))?;
         }
         let Ok(listen) = self.listen.parse::<std::net::SocketAddr>() else {
             return bad("listen must be an address and port such as 127.0.0.1:8080");

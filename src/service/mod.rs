@@ -39,7 +39,7 @@ use tokio::net::TcpListener;
 use tokio::sync::{watch, Notify};
 
 pub use config::Config;
-use store::{blob::LocalBlobs, sql::SqlRepo, BlobStore, Repo};
+use store::{blob::LocalBlobs, s3::S3Blobs, sql::SqlRepo, BlobStore, Repo};
 
 /// What every handler and worker shares.
 #[derive(Clone)]
@@ -158,7 +158,11 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         .map_err(|e| store::StoreError::Blob { key: config.data_dir.display().to_string(), source: e })?;
     let callback_roots = jobs::callback_tls::CallbackRoots::load(&config.callback_ca_file)?;
     let repo = SqlRepo::connect(&config.database_url()).await?;
-    let blobs = LocalBlobs::open(&config.data_dir)?;
+    let blobs: Arc<dyn BlobStore> = if config.blob_url.is_empty() {
+        Arc::new(LocalBlobs::open(&config.data_dir)?)
+    } else {
+        Arc::new(S3Blobs::open(&config.blob_url, &config.data_dir, config.blob_cache_bytes)?)
+    };
     let require_auth = config.require_auth || !config.is_loopback();
     let config_cache_ms = config.job_cache_ms;
     let ingest_budget = budget::MemoryBudget::new(config.max_ingest_memory_bytes);
@@ -175,7 +179,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     Ok(AppState {
         config: Arc::new(config),
         repo: Arc::new(repo),
-        blobs: Arc::new(blobs),
+        blobs,
         cancels: Arc::default(),
         job_notify: Arc::new(Notify::new()),
         metrics: prometheus(),

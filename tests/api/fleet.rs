@@ -1,8 +1,9 @@
 //! A worker fleet on PostgreSQL (issue 12, items 4 and 6), all real processes: an API process
-//! (`serve --workers 0`) and `atlasmorph worker` processes sharing the database and the blob folder.
+//! (`serve --workers 0`) and `atlasmorph worker` processes sharing the database, and the blobs in
+//! S3 (moto on loopback; each process with a data folder of its own) or in one shared folder.
 //! A batch of 20 survives a worker killed with SIGKILL mid-job (every job succeeds exactly once and
-//! every result is readable); SIGTERM drains (a running job ends, or goes back to the queue when
-//! `drain_seconds` is over, and the process exits 0).
+//! every result is readable from S3); SIGTERM drains (a running job ends, or goes back to the queue
+//! when `drain_seconds` is over, and the process exits 0).
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -12,6 +13,8 @@ use serde_json::{json, Value};
 
 use crate::helpers::*;
 use crate::postgres::fresh_database;
+use crate::s3::Moto;
+use atlasmorph::service::store::BlobStore;
 
 /// A lease short enough that a killed worker's job is taken again within seconds.
 const LEASE_SECONDS: &str = "3";
@@ -31,10 +34,15 @@ impl Drop for Worker {
 
 impl Worker {
     fn start(dir: &Path, url: &str, name: &str, drain_seconds: u64) -> Worker {
+        Self::start_with(dir, url, name, drain_seconds, &[])
+    }
+
+    /// A worker with extra environment (the S3 settings); `dir` holds its log.
+    fn start_with(dir: &Path, url: &str, name: &str, drain_seconds: u64, env: &[(&str, &str)]) -> Worker {
         let log = dir.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).unwrap();
-        let child = Command::new(env!("CARGO_BIN_EXE_atlasmorph"))
-            .args(["worker", "--concurrency", "1", "--threads", "1", "--data-dir"])
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_atlasmorph"));
+        cmd.args(["worker", "--concurrency", "1", "--threads", "1", "--data-dir"])
             .arg(dir)
             .args(["--database-url", url, "--drain-seconds", &drain_seconds.to_string()])
             .env("ATLASMORPH_LEASE_SECONDS", LEASE_SECONDS)
@@ -42,10 +50,11 @@ impl Worker {
             .env("ATLASMORPH_STARTUP_SWEEP", "false")
             .env("RUST_LOG", "info,sqlx=warn")
             .stdout(Stdio::null())
-            .stderr(file)
-            .spawn()
-            .expect("start worker");
-        Worker { child, log }
+            .stderr(file);
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        Worker { child: cmd.spawn().expect("start worker"), log }
     }
 
     fn log_text(&self) -> String {
@@ -89,15 +98,17 @@ fn job_in(line: &str) -> String {
 }
 
 async fn api(dir: &Path, url: &str) -> TestApp {
-    spawn_app_with(
-        dir,
-        &[
-            ("ATLASMORPH_DATABASE_URL", url),
-            ("ATLASMORPH_WORKERS", "0"),
-            ("ATLASMORPH_LEASE_SECONDS", LEASE_SECONDS),
-        ],
-    )
-    .await
+    api_with(dir, url, &[]).await
+}
+
+async fn api_with(dir: &Path, url: &str, env: &[(&str, &str)]) -> TestApp {
+    let mut vars = vec![
+        ("ATLASMORPH_DATABASE_URL", url),
+        ("ATLASMORPH_WORKERS", "0"),
+        ("ATLASMORPH_LEASE_SECONDS", LEASE_SECONDS),
+    ];
+    vars.extend_from_slice(env);
+    spawn_app_with(dir, &vars).await
 }
 
 async fn wait_batch_end(app: &TestApp, id: &str, timeout: Duration) -> Value {
@@ -114,9 +125,14 @@ async fn wait_batch_end(app: &TestApp, id: &str, timeout: Duration) -> Value {
 
 #[tokio::test]
 async fn a_batch_of_20_on_two_workers_survives_a_sigkill_and_every_job_succeeds_once() {
+    let Some(moto) = Moto::start().await else { return };
+    let blob_url = moto.url("fleet");
+    let s3_env = moto.env();
+    let mut env: Vec<(&str, &str)> = s3_env.iter().map(|(k, v)| (*k, v.as_str())).collect();
+    env.push(("ATLASMORPH_BLOB_URL", &blob_url));
     let url = fresh_database().await;
     let dir = fresh_dir("fleet");
-    let app = api(&dir, &url).await;
+    let app = api_with(&dir, &url, &env).await;
     let v = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
     let items: Vec<Value> =
         (0..20).map(|i| json!({"subject_volume_id": v["id"], "label": format!("s{i}")})).collect();
@@ -132,8 +148,12 @@ async fn a_batch_of_20_on_two_workers_survives_a_sigkill_and_every_job_succeeds_
     assert_eq!(s, 202, "{b}");
     let id = b["id"].as_str().unwrap().to_string();
 
-    let mut a = Worker::start(&dir, &url, "worker-a", 60);
-    let b_worker = Worker::start(&dir, &url, "worker-b", 60);
+    // No shared folder: each worker has its own, the blobs are in S3.
+    let (dir_a, dir_b) = (dir.join("a"), dir.join("b"));
+    std::fs::create_dir_all(&dir_a).unwrap();
+    std::fs::create_dir_all(&dir_b).unwrap();
+    let mut a = Worker::start_with(&dir_a, &url, "worker-a", 60, &env);
+    let b_worker = Worker::start_with(&dir_b, &url, "worker-b", 60, &env);
     // Kill A in the middle of its first job.
     let started = a.wait_log(&["job started"], Duration::from_secs(120)).await;
     let killed_job = job_in(&started);
@@ -159,10 +179,21 @@ async fn a_batch_of_20_on_two_workers_survives_a_sigkill_and_every_job_succeeds_
         assert!(!a.log_text().lines().any(|l| l.contains("job ended") && l.contains(jid)));
         let attempts = j["attempts"].as_u64().unwrap();
         assert_eq!(attempts, if jid == killed_job { 2 } else { 1 }, "{j}");
-        // Its results are readable.
+        // Its results are readable, from S3 (no process has a blobs folder).
         let r = app.get(&format!("/v1/jobs/{jid}/mesh?format=vtk")).await;
         assert_eq!(r.status(), 200, "job {jid}");
         assert!(r.bytes().await.unwrap().starts_with(b"# vtk DataFile"));
+    }
+    for d in [&dir, &dir_a, &dir_b] {
+        assert!(!d.join("blobs").exists(), "{} has a blobs folder", d.display());
+    }
+    let stored = moto.blobs(&blob_url, &dir.join("reader"));
+    let keys: Vec<String> = stored.list().await.unwrap().into_iter().map(|e| e.key).collect();
+    for j in &jobs {
+        let jid = j["id"].as_str().unwrap();
+        let meshes =
+            keys.iter().filter(|k| k.starts_with(&format!("results/{jid}/")) && k.ends_with("/mesh.vtk"));
+        assert_eq!(meshes.count(), 1, "job {jid}: {keys:?}");
     }
     let report: Value = app.get(&format!("/v1/batches/{id}/report?format=json")).await.json().await.unwrap();
     let rows = report["rows"].as_array().unwrap();

@@ -20,6 +20,7 @@ mod memory;
 mod postgres;
 mod queue_bound;
 mod rate_limit;
+mod s3;
 mod storage_quota;
 mod sweep;
 mod tenants;

@@ -4,6 +4,7 @@
 
 pub mod blob;
 pub mod records;
+pub mod s3;
 pub mod sql;
 
 use std::collections::{HashMap, HashSet};
@@ -34,6 +35,9 @@ pub enum StoreError {
     /// A blob key that names no safe path.
     #[error("invalid blob key '{0}'")]
     BadKey(String),
+    /// The blob store's configuration is unusable (`blob_url`).
+    #[error("{0}")]
+    Config(String),
 }
 
 /// What inserting a job did.
