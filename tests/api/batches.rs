@@ -297,3 +297,30 @@ async fn not_before_and_the_batch_window_hold_jobs_and_retry_makes_a_linked_job(
     // The batch item is still waiting for its window.
     assert_eq!(app.job(&batch_job).await["state"], "queued");
 }
+
+#[tokio::test]
+async fn a_batch_with_not_before_in_the_future_stays_queued_and_then_runs() {
+    let dir = fresh_dir("batch-later");
+    let app = spawn_app_with(&dir, &[]).await;
+    let v = app.upload_nifti(&demo_inputs().join("subject.nii.gz")).await;
+    let now_ms =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis() as i64;
+    let start_ms = now_ms + 4000;
+    let not_before = atlasmorph::service::store::rfc3339(start_ms);
+    let body = json!({"atlas_id": "demo-tongue", "params": quick_params(), "not_before": not_before,
+                      "items": [{"subject_volume_id": v["id"]}, {"subject_volume_id": v["id"]}]});
+    let (s, b) = post_batch(&app, &body).await;
+    assert_eq!(s, 202, "{b}");
+    assert_eq!(b["not_before"], json!(not_before));
+    let id = b["id"].as_str().unwrap();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let waiting: Value = app.get(&format!("/v1/batches/{id}")).await.json().await.unwrap();
+    assert_eq!(waiting["counts"]["queued"], 2, "{waiting}");
+    let done = wait_batch(&app, id, Duration::from_secs(300)).await;
+    assert_eq!(done["counts"]["succeeded"], 2, "{done}");
+    for j in done["job_ids"].as_array().unwrap() {
+        let j = app.job(j.as_str().unwrap()).await;
+        let started = atlasmorph::service::store::parse_rfc3339(j["started_at"].as_str().unwrap()).unwrap();
+        assert!(started >= start_ms, "started {} before not_before {not_before}", j["started_at"]);
+    }
+}
