@@ -90,15 +90,19 @@ impl BatchCounts {
     fn of(counts: &[(JobState, u64)]) -> Self {
         let mut c = Self::default();
         for &(s, n) in counts {
-            *match s {
-                JobState::Queued => &mut c.queued,
-                JobState::Running => &mut c.running,
-                JobState::Succeeded => &mut c.succeeded,
-                JobState::Failed => &mut c.failed,
-                JobState::Cancelled => &mut c.cancelled,
-            } += n;
+            c.add(s, n);
         }
         c
+    }
+
+    fn add(&mut self, state: JobState, n: u64) {
+        *match state {
+            JobState::Queued => &mut self.queued,
+            JobState::Running => &mut self.running,
+            JobState::Succeeded => &mut self.succeeded,
+            JobState::Failed => &mut self.failed,
+            JobState::Cancelled => &mut self.cancelled,
+        } += n;
     }
 
     /// Jobs that have ended.
@@ -163,13 +167,7 @@ impl BatchView {
         let mut counts = BatchCounts::default();
         let mut done = 0.0;
         for j in jobs {
-            counts = BatchCounts {
-                queued: counts.queued + (j.state == JobState::Queued) as u64,
-                running: counts.running + (j.state == JobState::Running) as u64,
-                succeeded: counts.succeeded + (j.state == JobState::Succeeded) as u64,
-                failed: counts.failed + (j.state == JobState::Failed) as u64,
-                cancelled: counts.cancelled + (j.state == JobState::Cancelled) as u64,
-            };
+            counts.add(j.state, 1);
             done += match j.state {
                 JobState::Running => j.progress.fraction.clamp(0.0, 1.0),
                 s if s.is_terminal() => 1.0,

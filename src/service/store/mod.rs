@@ -75,6 +75,11 @@ pub struct QueueLimits {
     pub max_queued_per_tenant: u64,
 }
 
+impl QueueLimits {
+    /// No bound.
+    pub const UNBOUNDED: QueueLimits = QueueLimits { max_queued: u64::MAX, max_queued_per_tenant: u64::MAX };
+}
+
 /// The memory a claimed job may need: only jobs whose estimate fits `free_bytes` are claimed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct MemoryFit {

@@ -24,14 +24,16 @@ const JOB_COLUMNS: &str = "id, tenant, state, priority, spec, idempotency_key, r
     created_at, started_at, finished_at, estimated_memory_bytes, estimated_seconds, batch_id, batch_item, \
     retry_of";
 
-/// Insert one job row, if the queue bounds `$14` (all tenants) and `$15` (this tenant) leave room.
+/// Insert one job row, if the queue bounds `$14` (all tenants) and `$15` (this tenant) leave room;
+/// with `$21 = 0` unchecked (a batch's rows, checked once for all of them: counting the queue per
+/// row would make a batch quadratic in its size).
 const INSERT_JOB: &str =
     "INSERT INTO jobs (id, tenant, state, priority, spec, idempotency_key, request_hash, \
     attempts, max_attempts, not_before, cancel_requested, progress, created_at, subject_volume_id, \
     subject_mask_volume_id, estimated_memory_bytes, estimated_seconds, batch_id, batch_item, retry_of) \
     SELECT $1, $2, $3, $4, $5, $6, $7, 0, $8, $9, 0, $10, $11, $12, $13, $16, $17, $18, $19, $20 \
-    WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $14 \
-    AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant = $2) < $15";
+    WHERE $21 = 0 OR ((SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $14 \
+    AND (SELECT COUNT(*) FROM jobs WHERE state = 'queued' AND tenant = $2) < $15)";
 
 /// The batch columns, in [`SqlRepo::batch_from_row`]'s order.
 const BATCH_COLUMNS: &str = "id, tenant, spec, items, idempotency_key, request_hash, created_at";
@@ -164,6 +166,7 @@ impl SqlRepo {
             .bind(batch_id)
             .bind(batch_item)
             .bind(&job.lineage.retry_of)
+            .bind(i64::from(limits != QueueLimits::UNBOUNDED))
             .execute(&mut **tx)
             .await?;
         Ok(r.rows_affected() == 1)
@@ -832,10 +835,9 @@ impl Repo for SqlRepo {
             }
             Err(e) => return Err(e.into()),
         }
-        let unbounded = QueueLimits { max_queued: u64::MAX, max_queued_per_tenant: u64::MAX };
         for job in jobs {
             // Checked above for all of them under the same lock.
-            if !Self::insert_job_row(&mut tx, job, unbounded).await? {
+            if !Self::insert_job_row(&mut tx, job, QueueLimits::UNBOUNDED).await? {
                 return Err(StoreError::Corrupt(format!("job {}", job.id), "not inserted".into()));
             }
         }
