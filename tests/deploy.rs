@@ -377,39 +377,10 @@ fn record(
     created_ms: i64,
 ) -> atlasmorph::service::store::JobRecord {
     use atlasmorph::registration::params::{Preset, RegistrationParams};
-    use atlasmorph::service::store::{JobRecord, JobSpec, JobState, Progress};
-    JobRecord {
-        id: id.into(),
-        tenant: "t".into(),
-        state: JobState::Queued,
-        priority,
-        spec: JobSpec {
-            atlas_id: "a".into(),
-            subject_volume_id: "v".into(),
-            subject_mask_volume_id: None,
-            preset: Preset::Tongue,
-            params: RegistrationParams::tongue(),
-            callback_url: None,
-            label: None,
-            fe_model: None,
-        },
-        idempotency_key: None,
-        request_hash: String::new(),
-        estimate: Default::default(),
-        attempts: 0,
-        max_attempts: 3,
-        lease_owner: None,
-        lease_until_ms: None,
-        not_before_ms: 0,
-        cancel_requested: false,
-        progress: Progress::default(),
-        summary: None,
-        error: None,
-        created_ms,
-        started_ms: None,
-        finished_ms: None,
-        lineage: Default::default(),
-    }
+    use atlasmorph::service::store::{JobRecord, JobSpec, Progress};
+    let spec = JobSpec::new("a", "v", Preset::Tongue, RegistrationParams::tongue());
+    let job = JobRecord::queued(id.into(), "t".into(), priority, spec, created_ms, 3);
+    JobRecord { progress: Progress::default(), ..job }
 }
 
 /// A fresh PostgreSQL database (127.0.0.1:5432, trust auth; `.ci/run` starts it); its URL.

@@ -16,8 +16,7 @@ use atlasmorph::service::store::blob::LocalBlobs;
 use atlasmorph::service::store::s3::S3Blobs;
 use atlasmorph::service::store::sql::SqlRepo;
 use atlasmorph::service::store::{
-    BatchRecord, BatchSpec, BlobStore, JobRecord, JobSpec, JobState, Lineage, MemoryFit, Priority, Progress,
-    QueueLimits, Repo,
+    BatchRecord, BatchSpec, BlobStore, JobRecord, JobSpec, Lineage, MemoryFit, Priority, QueueLimits, Repo,
 };
 
 fn flag<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
@@ -29,38 +28,11 @@ fn flag<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
 }
 
 fn job(i: usize, batch: &str) -> JobRecord {
-    JobRecord {
-        id: format!("job_{i:06}"),
-        tenant: format!("t{}", i % 50),
-        state: JobState::Queued,
-        priority: if i % 4 == 0 { Priority::Interactive } else { Priority::Batch },
-        spec: JobSpec {
-            atlas_id: "demo-tongue".into(),
-            subject_volume_id: format!("vol_{i}"),
-            subject_mask_volume_id: None,
-            preset: Preset::Tongue,
-            params: RegistrationParams::tongue(),
-            callback_url: None,
-            label: None,
-            fe_model: None,
-        },
-        idempotency_key: None,
-        request_hash: String::new(),
-        estimate: Default::default(),
-        attempts: 0,
-        max_attempts: 3,
-        lease_owner: None,
-        lease_until_ms: None,
-        not_before_ms: 0,
-        cancel_requested: false,
-        progress: Progress::default(),
-        summary: None,
-        error: None,
-        created_ms: 1_000 + i as i64,
-        started_ms: None,
-        finished_ms: None,
-        lineage: Lineage { batch: Some((batch.to_string(), i as u64)), retry_of: None },
-    }
+    let priority = if i % 4 == 0 { Priority::Interactive } else { Priority::Batch };
+    let spec = JobSpec::new("demo-tongue", &format!("vol_{i}"), Preset::Tongue, RegistrationParams::tongue());
+    let job =
+        JobRecord::queued(format!("job_{i:06}"), format!("t{}", i % 50), priority, spec, 1_000 + i as i64, 3);
+    JobRecord { lineage: Lineage { batch: Some((batch.to_string(), i as u64)), retry_of: None }, ..job }
 }
 
 async fn fresh_database() -> String {

@@ -18,6 +18,7 @@ use super::job_request::{
     NotBefore,
 };
 use super::jobs::{read_json_body, FeModelOption};
+use super::paging::{page, page_limit};
 use crate::registration::params::Preset;
 use crate::service::auth::{hex, Tenant};
 use crate::service::error::{ApiError, ApiResult, Problem};
@@ -411,14 +412,9 @@ pub async fn list(
     query: Result<Query<BatchQuery>, axum::extract::rejection::QueryRejection>,
 ) -> ApiResult<Json<BatchList>> {
     let Query(q) = query.map_err(|e| ApiError::InvalidRequest(e.body_text()))?;
-    let limit = q.limit.unwrap_or(50);
-    if !(1..=200).contains(&limit) {
-        return Err(ApiError::InvalidRequest("limit must be 1 to 200".into()));
-    }
-    let page = state.repo.batches(&tenant.0, q.cursor.as_deref(), limit + 1).await?;
-    let more = page.len() > limit as usize;
-    let page: Vec<BatchRecord> = page.into_iter().take(limit as usize).collect();
-    let next_cursor = if more { page.last().map(|b| format!("{}:{}", b.created_ms, b.id)) } else { None };
+    let limit = page_limit(q.limit)?;
+    let found = state.repo.batches(&tenant.0, q.cursor.as_deref(), limit + 1).await?;
+    let (page, next_cursor) = page(found, limit, |b| (b.created_ms, b.id.as_str()));
     let mut batches = Vec::with_capacity(page.len());
     for b in &page {
         let counts = BatchCounts::of(&state.repo.batch_counts(&b.id).await?);

@@ -10,8 +10,7 @@ use crate::service::error::{ApiError, ApiResult};
 use crate::service::job_limits::{JobCost, JobLimitError, JobSize};
 use crate::service::jobs::callback_url::CallbackUrl;
 use crate::service::store::{
-    now_ms, parse_rfc3339, AtlasRecord, JobRecord, JobSpec, JobState, Lineage, Priority, Progress,
-    VolumeRecord,
+    now_ms, parse_rfc3339, AtlasRecord, JobRecord, JobSpec, Lineage, Priority, VolumeRecord,
 };
 use crate::service::AppState;
 
@@ -193,28 +192,14 @@ pub struct NewJob {
 impl NewJob {
     /// The queued job record.
     pub fn record(self, spec: JobSpec, max_attempts: u64) -> JobRecord {
+        let id = format!("job_{}", uuid::Uuid::new_v4().simple());
         JobRecord {
-            id: format!("job_{}", uuid::Uuid::new_v4().simple()),
-            tenant: self.tenant,
-            state: JobState::Queued,
-            priority: self.priority,
-            spec,
             idempotency_key: self.idempotency_key.map(IdempotencyKey::into_inner),
             request_hash: self.request_hash,
             estimate: self.estimate,
-            attempts: 0,
-            max_attempts,
-            lease_owner: None,
-            lease_until_ms: None,
             not_before_ms: self.not_before.0,
-            cancel_requested: false,
-            progress: Progress { stage: "queued".into(), ..Progress::default() },
-            summary: None,
-            error: None,
-            created_ms: now_ms(),
-            started_ms: None,
-            finished_ms: None,
             lineage: self.lineage,
+            ..JobRecord::queued(id, self.tenant, self.priority, spec, now_ms(), max_attempts)
         }
     }
 }

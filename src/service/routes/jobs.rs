@@ -504,14 +504,9 @@ pub async fn list(
     query: Result<Query<JobQuery>, axum::extract::rejection::QueryRejection>,
 ) -> ApiResult<Json<JobList>> {
     let Query(q) = query.map_err(|e| ApiError::InvalidRequest(e.body_text()))?;
-    let limit = q.limit.unwrap_or(50);
-    if !(1..=200).contains(&limit) {
-        return Err(ApiError::InvalidRequest("limit must be 1 to 200".into()));
-    }
-    let jobs = state.repo.jobs(&tenant.0, q.state, q.cursor.as_deref(), limit + 1).await?;
-    let more = jobs.len() > limit as usize;
-    let jobs: Vec<JobRecord> = jobs.into_iter().take(limit as usize).collect();
-    let next_cursor = if more { jobs.last().map(|j| format!("{}:{}", j.created_ms, j.id)) } else { None };
+    let limit = super::paging::page_limit(q.limit)?;
+    let found = state.repo.jobs(&tenant.0, q.state, q.cursor.as_deref(), limit + 1).await?;
+    let (jobs, next_cursor) = super::paging::page(found, limit, |j| (j.created_ms, j.id.as_str()));
     Ok(Json(JobList { jobs: jobs.iter().map(JobView::of).collect(), next_cursor }))
 }
 

@@ -7,6 +7,7 @@ pub mod edge;
 pub mod job_request;
 pub mod jobs;
 pub mod ops;
+pub mod paging;
 pub mod results;
 pub mod volumes;
 

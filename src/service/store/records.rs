@@ -376,6 +376,64 @@ pub struct JobRecord {
     pub lineage: Lineage,
 }
 
+impl JobSpec {
+    /// A job of `atlas_id` on `subject_volume_id` with `params`: no mask, callback, label or FE model.
+    pub fn new(
+        atlas_id: &str,
+        subject_volume_id: &str,
+        preset: crate::registration::params::Preset,
+        params: crate::registration::params::RegistrationParams,
+    ) -> Self {
+        JobSpec {
+            atlas_id: atlas_id.into(),
+            subject_volume_id: subject_volume_id.into(),
+            subject_mask_volume_id: None,
+            preset,
+            params,
+            callback_url: None,
+            label: None,
+            fe_model: None,
+        }
+    }
+}
+
+impl JobRecord {
+    /// A job just queued: no attempt, lease, progress, result or lineage yet; at most
+    /// `max_attempts` starts; no estimate (set [`JobRecord::estimate`] when there is one).
+    pub fn queued(
+        id: String,
+        tenant: String,
+        priority: Priority,
+        spec: JobSpec,
+        created_ms: i64,
+        max_attempts: u64,
+    ) -> Self {
+        JobRecord {
+            id,
+            tenant,
+            state: JobState::Queued,
+            priority,
+            spec,
+            idempotency_key: None,
+            request_hash: String::new(),
+            estimate: Default::default(),
+            attempts: 0,
+            max_attempts,
+            lease_owner: None,
+            lease_until_ms: None,
+            not_before_ms: 0,
+            cancel_requested: false,
+            progress: Progress { stage: "queued".into(), ..Progress::default() },
+            summary: None,
+            error: None,
+            created_ms,
+            started_ms: None,
+            finished_ms: None,
+            lineage: Lineage::default(),
+        }
+    }
+}
+
 /// Where a job came from besides its request: its batch (and item), the job it is a retry of.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Lineage {
