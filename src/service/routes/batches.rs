@@ -17,7 +17,7 @@ use super::job_request::{
     callback_url, estimate, find_atlas, find_subject, resolve_params, IdempotencyKey, JobLabel, NewJob,
     NotBefore,
 };
-use super::jobs::{read_json_body, FeModelOption};
+use super::jobs::{no_body_or_json, read_json_body, FeModelOption};
 use super::paging::{page, page_limit};
 use crate::registration::params::Preset;
 use crate::service::auth::{hex, Tenant};
@@ -358,6 +358,15 @@ pub async fn create(
     Ok(resp)
 }
 
+/// The tenant's batch.
+async fn find_batch(state: &AppState, tenant: &str, id: &str) -> ApiResult<BatchRecord> {
+    state
+        .repo
+        .batch(tenant, id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound { what: "batch", id: id.to_string() })
+}
+
 /// An item's error, naming the item.
 fn item_error(i: usize, e: ApiError) -> ApiError {
     match e {
@@ -458,15 +467,8 @@ pub async fn cancel(
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> ApiResult<(StatusCode, Json<BatchView>)> {
-    let mt = crate::service::upload::media_type(&headers);
-    if !mt.is_empty() && mt != "application/json" {
-        return Err(ApiError::UnsupportedMediaType { got: mt, expected: "no body, or application/json" });
-    }
-    let batch = state
-        .repo
-        .batch(&tenant.0, &id)
-        .await?
-        .ok_or_else(|| ApiError::NotFound { what: "batch", id: id.clone() })?;
+    no_body_or_json(&headers)?;
+    let batch = find_batch(&state, &tenant.0, &id).await?;
     let jobs = state.repo.batch_jobs(&batch.id).await?;
     if jobs.iter().all(|j| j.state.is_terminal()) {
         return Err(ApiError::Conflict(format!("every item of batch '{id}' has already ended")));
@@ -508,11 +510,7 @@ pub async fn report(
     query: Result<Query<ReportQuery>, axum::extract::rejection::QueryRejection>,
 ) -> ApiResult<Response> {
     let Query(q) = query.map_err(|e| ApiError::InvalidRequest(e.body_text()))?;
-    let batch = state
-        .repo
-        .batch(&tenant.0, &id)
-        .await?
-        .ok_or_else(|| ApiError::NotFound { what: "batch", id: id.clone() })?;
+    let batch = find_batch(&state, &tenant.0, &id).await?;
     let jobs = state.repo.batch_jobs(&batch.id).await?;
     let nodes = state.repo.atlas(&tenant.0, &batch.spec.atlas_id).await?.map(|a| a.info.nodes as u64);
     let report = BatchReport::of(BatchView::of(&batch, &jobs), &jobs, nodes);

@@ -388,6 +388,16 @@ pub async fn create(
     Ok(accepted(&job))
 }
 
+/// An action's body: none, or JSON (ignored). A form or text/plain post is refused (415), so a
+/// page cannot send one without a CORS preflight.
+pub(crate) fn no_body_or_json(headers: &HeaderMap) -> ApiResult<()> {
+    let mt = crate::service::upload::media_type(headers);
+    if !mt.is_empty() && mt != "application/json" {
+        return Err(ApiError::UnsupportedMediaType { got: mt, expected: "no body, or application/json" });
+    }
+    Ok(())
+}
+
 /// A small JSON request body (`application/json`, at most [`JSON_BODY_LIMIT`]).
 pub(crate) async fn read_json_body(headers: &HeaderMap, body: axum::body::Body) -> ApiResult<bytes::Bytes> {
     // A JSON body only: a browser cannot send application/json cross-origin without a preflight.
@@ -459,10 +469,7 @@ pub async fn retry(
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> ApiResult<Response> {
-    let mt = crate::service::upload::media_type(&headers);
-    if !mt.is_empty() && mt != "application/json" {
-        return Err(ApiError::UnsupportedMediaType { got: mt, expected: "no body, or application/json" });
-    }
+    no_body_or_json(&headers)?;
     let old = state
         .repo
         .job(&tenant.0, &id)
@@ -565,11 +572,7 @@ pub async fn cancel(
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> ApiResult<(StatusCode, Json<JobView>)> {
-    // No body, or JSON (ignored): a form or text/plain post is refused.
-    let mt = crate::service::upload::media_type(&headers);
-    if !mt.is_empty() && mt != "application/json" {
-        return Err(ApiError::UnsupportedMediaType { got: mt, expected: "no body, or application/json" });
-    }
+    no_body_or_json(&headers)?;
     let j = state
         .repo
         .job(&tenant.0, &id)
