@@ -101,7 +101,10 @@ fn network_policies_deny_by_default_and_keep_callbacks_off_private_ranges() {
     let deny = policies.iter().find(|p| p.contains("name: atlasmorph-default-deny")).expect("a default deny");
     assert!(has(deny, "policyTypes: [Ingress, Egress]"), "{deny}");
     assert!(!deny.contains("ingress:") && !deny.contains("egress:"), "the default deny allows something");
-    let callbacks = policies.iter().find(|p| p.contains("app: atlasmorph-worker")).expect("worker egress");
+    // API pods send callbacks too (a cancel that ends a queued job or a batch), not only workers.
+    let callbacks =
+        policies.iter().find(|p| p.contains("name: atlasmorph-callbacks")).expect("callback egress");
+    assert!(callbacks.contains("podSelector: { matchLabels: { part-of: atlasmorph } }"), "{callbacks}");
     for cidr in ["10.0.0.0/8", "172.16.0.0/12", "192.168.0.0/16", "169.254.0.0/16", "100.64.0.0/10"] {
         assert!(callbacks.contains(cidr), "callbacks may reach {cidr}");
     }
@@ -291,6 +294,23 @@ fn the_helm_chart_renders_locked_down_pods_whose_memory_covers_the_service_budge
             assert_eq!(kinds.get(kind), Some(&n), "{sets:?}: {kinds:?}");
         }
         assert!(kinds.get("NetworkPolicy").is_some_and(|&n| n >= 1), "{sets:?}: {kinds:?}");
+        // Callbacks leave API pods too (a cancel that ends a queued job or a batch), to public
+        // addresses only.
+        let callbacks = named(&docs, "NetworkPolicy", "-callbacks");
+        let selected = &callbacks["spec"]["podSelector"]["matchLabels"];
+        assert!(
+            selected["app.kubernetes.io/component"].is_badvalue(),
+            "{sets:?}: callbacks from one role only"
+        );
+        let except: Vec<&str> = callbacks["spec"]["egress"][0]["to"][0]["ipBlock"]["except"]
+            .as_vec()
+            .unwrap()
+            .iter()
+            .filter_map(|c| c.as_str())
+            .collect();
+        for cidr in ["10.0.0.0/8", "172.16.0.0/12", "192.168.0.0/16", "169.254.0.0/16", "100.64.0.0/10"] {
+            assert!(except.contains(&cidr), "{sets:?}: callbacks may reach {cidr}");
+        }
         assert!(!kinds.contains_key("Secret"), "{sets:?}: the chart creates a Secret");
         let keda = sets.contains(&"keda.enabled=true");
         assert_eq!(kinds.contains_key("ScaledObject"), keda, "{sets:?}");

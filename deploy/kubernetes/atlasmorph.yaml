@@ -12,7 +12,7 @@
 # Security: non-root (uid 10001, the image's user), read-only root file system (the service
 # writes only under /data; /tmp is an emptyDir), no privilege escalation, every capability
 # dropped, no service-account token. The NetworkPolicies deny everything but DNS, PostgreSQL,
-# the API port, and the workers' callbacks to public addresses (callback_allowed_hosts still
+# the API port, and callbacks (workers' and the API's) to public addresses (callback_allowed_hosts still
 # decides which hosts).
 apiVersion: v1
 kind: Secret
@@ -152,13 +152,14 @@ spec:
   ingress:
     - ports: [{ protocol: TCP, port: 8080 }]
 ---
-# Worker pods send job callbacks (after a job ends): HTTP(S) to public addresses only, never to
-# the cluster, the node network or the cloud metadata address. No ingress.
+# Callbacks: worker pods send a job's when it ends, API pods when a cancel ends a queued job or a
+# batch. HTTP(S) to public addresses only, never to the cluster, the node network or the cloud
+# metadata address. No ingress.
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
-metadata: { name: atlasmorph-worker-callbacks }
+metadata: { name: atlasmorph-callbacks }
 spec:
-  podSelector: { matchLabels: { app: atlasmorph-worker } }
+  podSelector: { matchLabels: { part-of: atlasmorph } }
   policyTypes: [Egress]
   egress:
     - to:

@@ -65,20 +65,19 @@ spec:
         {{- toYaml . | nindent 8 }}
       {{- end }}
 ---
-# Worker pods send job callbacks (after a job ends): HTTP(S) to public addresses only, never to
-# the cluster, the node network or the cloud metadata address (callback_allowed_hosts still
-# decides which hosts).
+# Callbacks: worker pods send a job's when it ends, API pods when a cancel ends a queued job or a
+# batch. HTTP(S) to public addresses only, never to the cluster, the node network or the cloud
+# metadata address (callback_allowed_hosts still decides which hosts).
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
 metadata:
-  name: {{ include "atlasmorph.fullname" . }}-worker-callbacks
+  name: {{ include "atlasmorph.fullname" . }}-callbacks
   labels:
     {{- include "atlasmorph.labels" . | nindent 4 }}
 spec:
   podSelector:
     matchLabels:
       {{- include "atlasmorph.selectorLabels" . | nindent 6 }}
-      app.kubernetes.io/component: worker
   policyTypes: [Egress]
   egress:
     - to:
