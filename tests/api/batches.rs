@@ -324,3 +324,53 @@ async fn a_batch_with_not_before_in_the_future_stays_queued_and_then_runs() {
         assert!(started >= start_ms, "started {} before not_before {not_before}", j["started_at"]);
     }
 }
+
+/// A batch whose last job fails by an expired lease (the claim fails it, no worker's end step runs)
+/// is still found ended, and is marked (its callback sent) once: on SQLite and PostgreSQL.
+#[tokio::test]
+async fn a_batch_whose_last_job_fails_by_an_expired_lease_is_found_ended_and_marked_once() {
+    use atlasmorph::registration::params::{Preset, RegistrationParams};
+    use atlasmorph::service::store::sql::SqlRepo;
+    use atlasmorph::service::store::{
+        BatchInserted, BatchRecord, BatchSpec, JobRecord, JobSpec, JobState, Lineage, Priority, QueueLimits,
+        Repo,
+    };
+    let sqlite = format!("sqlite://{}?mode=rwc", fresh_dir("batch-expired").join("q.db").display());
+    for url in [crate::postgres::fresh_database().await, sqlite] {
+        let repo = SqlRepo::connect(&url).await.unwrap();
+        let spec = BatchSpec {
+            atlas_id: "a".into(),
+            priority: Priority::Batch,
+            not_before_ms: 0,
+            label: None,
+            callback_url: None,
+        };
+        let batch = BatchRecord {
+            id: "batch_x".into(),
+            tenant: "t".into(),
+            spec,
+            items: 1,
+            idempotency_key: None,
+            request_hash: String::new(),
+            created_ms: 0,
+        };
+        let job_spec = JobSpec::new("a", "v", Preset::Tongue, RegistrationParams::tongue());
+        let job = JobRecord {
+            lineage: Lineage { batch: Some(("batch_x".into(), 0)), retry_of: None },
+            ..JobRecord::queued("job_x".into(), "t".into(), Priority::Batch, job_spec, 1000, 1)
+        };
+        assert_eq!(
+            repo.insert_batch(&batch, &[job], QueueLimits::UNBOUNDED).await.unwrap(),
+            BatchInserted::Created
+        );
+        assert!(repo.claim("w", 10_000, 1_000).await.unwrap().is_some());
+        assert!(repo.unmarked_ended_batches().await.unwrap().is_empty(), "running, not ended ({url})");
+        // The lease ran out at 11 000 with no attempt left: the next claim fails the job.
+        assert!(repo.claim("w2", 20_000, 1_000).await.unwrap().is_none());
+        assert_eq!(repo.job("t", "job_x").await.unwrap().unwrap().state, JobState::Failed);
+        assert_eq!(repo.unmarked_ended_batches().await.unwrap(), [("t".to_string(), "batch_x".to_string())]);
+        assert!(repo.mark_batch_ended("batch_x").await.unwrap());
+        assert!(!repo.mark_batch_ended("batch_x").await.unwrap(), "marked twice ({url})");
+        assert!(repo.unmarked_ended_batches().await.unwrap().is_empty());
+    }
+}

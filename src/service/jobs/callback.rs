@@ -59,6 +59,20 @@ pub async fn after_end(state: &AppState, id: &str) {
     }
 }
 
+/// Mark and announce every batch whose jobs have all ended without a worker's end step marking it
+/// ([`Repo::unmarked_ended_batches`](crate::service::store::Repo::unmarked_ended_batches)); run by
+/// idle workers.
+pub async fn sweep_ended_batches(state: &AppState) {
+    match state.repo.unmarked_ended_batches().await {
+        Ok(batches) => {
+            for (tenant, id) in batches {
+                after_batch_job_end(state, &tenant, &id).await;
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "ended batches could not be read"),
+    }
+}
+
 /// Send a batch's callback if its jobs have all ended and nobody has sent it yet.
 pub async fn after_batch_job_end(state: &AppState, tenant: &str, batch_id: &str) {
     match state.repo.mark_batch_ended(batch_id).await {

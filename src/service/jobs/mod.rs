@@ -110,6 +110,9 @@ async fn worker_loop(state: AppState, worker: String, mut shutdown: watch::Recei
                     tracing::info!(%worker, "worker idle, waiting for a job");
                     idle = true;
                 }
+                // Batches whose last job ended without an end step here (an expired lease with no
+                // attempts left is failed by the claim itself): their callback goes now.
+                callback::sweep_ended_batches(&state).await;
                 // Announced jobs wake it at once (a notification sent after the claim above is
                 // kept by the `Notify`); time-due ones when they are due; the poll is a fallback.
                 let now = now_ms();
@@ -169,7 +172,15 @@ async fn release(state: &AppState, worker: &str, job: &JobRecord) {
         tracing::warn!(job = %job.id, error = %e, "results of a released attempt not removed");
     }
     match state.repo.release(&job.id, worker, now_ms()).await {
-        Ok(true) => tracing::info!(job = %job.id, "job put back in the queue"),
+        Ok(true) => {
+            tracing::info!(job = %job.id, "job put back in the queue (or cancelled, if that was asked)");
+            // A cancellation that was asked ends the job here: its callbacks go.
+            if let Ok(Some(j)) = state.repo.job_any_tenant(&job.id).await {
+                if j.state.is_terminal() {
+                    callback::after_end(state, &job.id).await;
+                }
+            }
+        }
         Ok(false) => tracing::warn!(job = %job.id, "lease lost before the job could be put back"),
         Err(e) => tracing::error!(job = %job.id, error = %e, "job not put back; its lease will expire"),
     }

@@ -284,6 +284,10 @@ pub trait Repo: Send + Sync {
     /// Mark a batch ended, once: `true` for the one call that finds every job of the batch ended
     /// and the batch not yet marked (its callback is then sent by that caller).
     async fn mark_batch_ended(&self, batch_id: &str) -> Result<bool, StoreError>;
+    /// Batches (tenant, id) whose jobs have all ended but that are not marked ended: their last
+    /// job ended without a worker's end step (a lease that expired with no attempts left, a
+    /// process that died between recording the end and marking the batch).
+    async fn unmarked_ended_batches(&self) -> Result<Vec<(String, String)>, StoreError>;
     /// Every blob key and folder the rows point at, and every job's state.
     async fn blob_references(&self) -> Result<BlobReferences, StoreError>;
 }

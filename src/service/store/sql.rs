@@ -902,6 +902,16 @@ impl Repo for SqlRepo {
         Ok(out)
     }
 
+    async fn unmarked_ended_batches(&self) -> Result<Vec<(String, String)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT b.tenant AS tenant, b.id AS id FROM batches b WHERE b.callback_sent = 0 AND NOT EXISTS \
+             (SELECT 1 FROM jobs j WHERE j.batch_id = b.id AND j.state IN ('queued', 'running'))",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(|r| Ok((r.try_get("tenant")?, r.try_get("id")?))).collect()
+    }
+
     async fn mark_batch_ended(&self, batch_id: &str) -> Result<bool, StoreError> {
         let r = sqlx::query(
             "UPDATE batches SET callback_sent = 1 WHERE id = $1 AND callback_sent = 0 AND NOT EXISTS \
