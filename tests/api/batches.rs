@@ -365,7 +365,11 @@ async fn a_batch_whose_last_job_fails_by_an_expired_lease_is_found_ended_and_mar
         );
         assert!(repo.claim("w", 10_000, 1_000).await.unwrap().is_some());
         assert!(repo.unmarked_ended_batches().await.unwrap().is_empty(), "running, not ended ({url})");
-        // The lease ran out at 11 000 with no attempt left: the next claim fails the job.
+        // The lease ran out at 11 000 with no attempt left: ended (once) for its callbacks, and a
+        // claim finds nothing to run.
+        assert!(repo.end_expired(10_500).await.unwrap().is_empty(), "ended before its lease ran out");
+        assert_eq!(repo.end_expired(20_000).await.unwrap(), ["job_x"]);
+        assert!(repo.end_expired(20_000).await.unwrap().is_empty());
         assert!(repo.claim("w2", 20_000, 1_000).await.unwrap().is_none());
         assert_eq!(repo.job("t", "job_x").await.unwrap().unwrap().state, JobState::Failed);
         assert_eq!(repo.unmarked_ended_batches().await.unwrap(), [("t".to_string(), "batch_x".to_string())]);

@@ -196,6 +196,13 @@ async fn claim_within_budget(
     lease_ms: i64,
 ) -> Result<Option<(JobRecord, Option<Reservation>)>, StoreError> {
     let _turn = state.claim_lock.lock().await;
+    // Jobs whose worker stopped answering and that cannot run again end here, with their
+    // callbacks (the claim below would end them too, silently).
+    for id in state.repo.end_expired(now_ms()).await? {
+        tracing::warn!(job = %id, "lease expired with no attempt left (or cancelled): job ended");
+        state.job_cache.invalidate(&id);
+        callback::after_end(state, &id).await;
+    }
     let budget = &state.job_budget;
     let free_bytes = if budget.is_idle() { u64::MAX } else { budget.available() };
     let fit = MemoryFit { free_bytes, unknown_bytes: state.config.max_job_memory_bytes };

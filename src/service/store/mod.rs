@@ -245,6 +245,10 @@ pub trait Repo: Send + Sync {
     /// running one, of `interactive` jobs only unless `batch_open`. `None`: nothing is due without
     /// a new event.
     async fn next_due(&self, now_ms: i64, batch_open: bool) -> Result<Option<i64>, StoreError>;
+    /// End the running jobs whose lease expired and that cannot run again: cancelled when a
+    /// client asked, failed (`lease_expired`) when out of attempts. Their ids (the caller sends
+    /// their callbacks). [`claim_fitting`](Self::claim_fitting) does this first too.
+    async fn end_expired(&self, now_ms: i64) -> Result<Vec<String>, StoreError>;
     /// Put a held job back in the queue (a draining worker): the attempt is not counted; a job
     /// whose cancellation was asked is cancelled instead. `false` when the lease is no longer
     /// `worker`'s (nothing changes).

@@ -567,23 +567,7 @@ impl Repo for SqlRepo {
         batch_open: bool,
     ) -> Result<Option<JobRecord>, StoreError> {
         // Expired leases first: cancelled on request, failed when out of attempts.
-        sqlx::query(
-            "UPDATE jobs SET state = 'cancelled', finished_at = $1, lease_owner = NULL \
-             WHERE state = 'running' AND lease_until < $1 AND cancel_requested = 1",
-        )
-        .bind(now)
-        .execute(&self.pool)
-        .await?;
-        let abandoned = JobFailureCode::LeaseExpired
-            .failure("the worker running this job stopped answering and no attempts are left");
-        sqlx::query(
-            "UPDATE jobs SET state = 'failed', finished_at = $1, lease_owner = NULL, error = $2 \
-             WHERE state = 'running' AND lease_until < $1 AND attempts >= max_attempts",
-        )
-        .bind(now)
-        .bind(to_json(&abandoned))
-        .execute(&self.pool)
-        .await?;
+        self.end_expired(now).await?;
         // Within a priority, the tenant whose last claim is oldest (or who never had one) goes
         // first, so one tenant's backlog cannot starve another's job; then oldest first.
         let lock = if self.postgres { "FOR UPDATE OF j SKIP LOCKED" } else { "" };
@@ -900,6 +884,32 @@ impl Repo for SqlRepo {
             }
         }
         Ok(out)
+    }
+
+    async fn end_expired(&self, now: i64) -> Result<Vec<String>, StoreError> {
+        let cancelled = sqlx::query(
+            "UPDATE jobs SET state = 'cancelled', finished_at = $1, lease_owner = NULL \
+             WHERE state = 'running' AND lease_until < $1 AND cancel_requested = 1 RETURNING id",
+        )
+        .bind(now)
+        .fetch_all(&self.pool)
+        .await?;
+        let abandoned = JobFailureCode::LeaseExpired
+            .failure("the worker running this job stopped answering and no attempts are left");
+        let failed = sqlx::query(
+            "UPDATE jobs SET state = 'failed', finished_at = $1, lease_owner = NULL, error = $2 \
+             WHERE state = 'running' AND lease_until < $1 AND attempts >= max_attempts RETURNING id",
+        )
+        .bind(now)
+        .bind(to_json(&abandoned))
+        .fetch_all(&self.pool)
+        .await?;
+        let ids: Vec<String> =
+            cancelled.iter().chain(&failed).map(|r| r.try_get("id")).collect::<Result<_, _>>()?;
+        for id in &ids {
+            self.notify_change(id).await?;
+        }
+        Ok(ids)
     }
 
     async fn unmarked_ended_batches(&self) -> Result<Vec<(String, String)>, StoreError> {
