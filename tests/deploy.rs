@@ -18,6 +18,10 @@ use std::path::{Path, PathBuf};
 use atlasmorph::service::Config;
 use yaml_rust2::{Yaml, YamlLoader};
 
+#[path = "support/fresh_database.rs"]
+mod support;
+use support::fresh_database;
+
 const GIB: u64 = 1 << 30;
 const MIB: u64 = 1 << 20;
 
@@ -401,19 +405,6 @@ fn record(
     let spec = JobSpec::new("a", "v", Preset::Tongue, RegistrationParams::tongue());
     let job = JobRecord::queued(id.into(), "t".into(), priority, spec, created_ms, 3);
     JobRecord { progress: Progress::default(), ..job }
-}
-
-/// A fresh PostgreSQL database (127.0.0.1:5432, trust auth; `.ci/run` starts it); its URL.
-async fn fresh_database() -> String {
-    use sqlx::Connection;
-    let admin = std::env::var("ATLASMORPH_TEST_POSTGRES")
-        .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());
-    let mut conn = sqlx::PgConnection::connect(&admin)
-        .await
-        .expect("PostgreSQL on 127.0.0.1:5432 (run .ci/run, which starts it)");
-    let name = format!("atlasmorph_{}", uuid::Uuid::new_v4().simple());
-    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&mut conn).await.unwrap();
-    format!("{}/{name}", admin.rsplit_once('/').unwrap().0)
 }
 
 async fn count(pool: &sqlx::PgPool, query: &str) -> i64 {

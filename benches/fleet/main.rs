@@ -15,9 +15,13 @@ use atlasmorph::registration::params::{Preset, RegistrationParams};
 use atlasmorph::service::store::blob::LocalBlobs;
 use atlasmorph::service::store::s3::S3Blobs;
 use atlasmorph::service::store::sql::SqlRepo;
+
+#[path = "../../tests/support/fresh_database.rs"]
+mod support;
 use atlasmorph::service::store::{
     BatchRecord, BatchSpec, BlobStore, JobRecord, JobSpec, Lineage, MemoryFit, Priority, QueueLimits, Repo,
 };
+use support::fresh_database;
 
 fn flag<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
     args.iter()
@@ -33,16 +37,6 @@ fn job(i: usize, batch: &str) -> JobRecord {
     let job =
         JobRecord::queued(format!("job_{i:06}"), format!("t{}", i % 50), priority, spec, 1_000 + i as i64, 3);
     JobRecord { lineage: Lineage { batch: Some((batch.to_string(), i as u64)), retry_of: None }, ..job }
-}
-
-async fn fresh_database() -> String {
-    use sqlx::Connection;
-    let admin = std::env::var("ATLASMORPH_TEST_POSTGRES")
-        .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());
-    let mut conn = sqlx::PgConnection::connect(&admin).await.expect("PostgreSQL");
-    let name = format!("atlasmorph_bench_{}", uuid::Uuid::new_v4().simple());
-    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&mut conn).await.unwrap();
-    format!("{}/{name}", admin.rsplit_once('/').unwrap().0)
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -85,8 +79,11 @@ async fn claim_latency(args: &[String]) {
             for k in 0..per {
                 let t = Instant::now();
                 let now = 10_000_000 + (c * per + k) as i64;
-                let got =
-                    repo.claim_fitting(&format!("w{c}"), now, 3_600_000, MemoryFit::ANY, true).await.unwrap();
+                let got = repo
+                    .claim_fitting(&format!("w{c}"), now, 3_600_000, MemoryFit::ANY, true)
+                    .await
+                    .unwrap()
+                    .job;
                 ms.push(t.elapsed().as_secs_f64() * 1000.0);
                 assert!(got.is_some(), "the queue ran dry");
             }

@@ -103,12 +103,12 @@ async fn claims_pass_over_jobs_that_do_not_fit(url: &str) {
     // 200 MiB free; a job without an estimate counts as 500 MiB: only "small" fits, though
     // "big" is older.
     let fit = MemoryFit { free_bytes: 200 << 20, unknown_bytes: 500 << 20 };
-    let claimed = repo.claim_fitting("w", 10_000, 60_000, fit, true).await.unwrap().unwrap();
+    let claimed = repo.claim_fitting("w", 10_000, 60_000, fit, true).await.unwrap().job.unwrap();
     assert_eq!((claimed.id.as_str(), claimed.estimate.memory_bytes), ("small", 100 << 20), "({url})");
-    assert!(repo.claim_fitting("w", 10_000, 60_000, fit, true).await.unwrap().is_none(), "({url})");
+    assert!(repo.claim_fitting("w", 10_000, 60_000, fit, true).await.unwrap().job.is_none(), "({url})");
     // With 550 MiB free the job without an estimate fits (500 MiB), "big" still does not.
     let fit = MemoryFit { free_bytes: 550 << 20, ..fit };
-    assert_eq!(repo.claim_fitting("w", 10_000, 60_000, fit, true).await.unwrap().unwrap().id, "unknown");
+    assert_eq!(repo.claim_fitting("w", 10_000, 60_000, fit, true).await.unwrap().job.unwrap().id, "unknown");
     assert_eq!(repo.claim("w", 10_000, 60_000).await.unwrap().unwrap().id, "big", "({url})");
 }
 

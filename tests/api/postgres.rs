@@ -9,19 +9,9 @@ use crate::helpers::*;
 use atlasmorph::service::store::sql::SqlRepo;
 use atlasmorph::service::store::{JobRecord, JobState, Priority, Repo};
 
-/// A fresh database; its URL.
-pub async fn fresh_database() -> String {
-    use sqlx::Connection;
-    let admin = std::env::var("ATLASMORPH_TEST_POSTGRES")
-        .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/test".into());
-    let mut conn = sqlx::PgConnection::connect(&admin)
-        .await
-        .expect("PostgreSQL on 127.0.0.1:5432 (run .ci/run, which starts it)");
-    let name = format!("atlasmorph_{}", uuid::Uuid::new_v4().simple());
-    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}"))).execute(&mut conn).await.unwrap();
-    let base = admin.rsplit_once('/').unwrap().0;
-    format!("{base}/{name}")
-}
+#[path = "../support/fresh_database.rs"]
+mod support;
+pub use support::fresh_database;
 
 fn job(i: usize) -> JobRecord {
     let priority = if i % 2 == 0 { Priority::Batch } else { Priority::Interactive };

@@ -172,16 +172,14 @@ async fn release(state: &AppState, worker: &str, job: &JobRecord) {
         tracing::warn!(job = %job.id, error = %e, "results of a released attempt not removed");
     }
     match state.repo.release(&job.id, worker, now_ms()).await {
-        Ok(true) => {
+        Ok(Some(after)) => {
             tracing::info!(job = %job.id, "job put back in the queue (or cancelled, if that was asked)");
             // A cancellation that was asked ends the job here: its callbacks go.
-            if let Ok(Some(j)) = state.repo.job_any_tenant(&job.id).await {
-                if j.state.is_terminal() {
-                    callback::after_end(state, &job.id).await;
-                }
+            if after.is_terminal() {
+                callback::after_end(state, &job.id).await;
             }
         }
-        Ok(false) => tracing::warn!(job = %job.id, "lease lost before the job could be put back"),
+        Ok(None) => tracing::warn!(job = %job.id, "lease lost before the job could be put back"),
         Err(e) => tracing::error!(job = %job.id, error = %e, "job not put back; its lease will expire"),
     }
     state.job_cache.invalidate(&job.id);
@@ -196,19 +194,20 @@ async fn claim_within_budget(
     lease_ms: i64,
 ) -> Result<Option<(JobRecord, Option<Reservation>)>, StoreError> {
     let _turn = state.claim_lock.lock().await;
-    // Jobs whose worker stopped answering and that cannot run again end here, with their
-    // callbacks (the claim below would end them too, silently).
-    for id in state.repo.end_expired(now_ms()).await? {
-        tracing::warn!(job = %id, "lease expired with no attempt left (or cancelled): job ended");
-        state.job_cache.invalidate(&id);
-        callback::after_end(state, &id).await;
-    }
     let budget = &state.job_budget;
     let free_bytes = if budget.is_idle() { u64::MAX } else { budget.available() };
     let fit = MemoryFit { free_bytes, unknown_bytes: state.config.max_job_memory_bytes };
     let now = now_ms();
     let batch_open = state.config.batch_window.is_open(now);
-    let Some(job) = state.repo.claim_fitting(claimant, now, lease_ms, fit, batch_open).await? else {
+    let claim = state.repo.claim_fitting(claimant, now, lease_ms, fit, batch_open).await?;
+    // Jobs whose worker stopped answering and that cannot run again were ended by the claim:
+    // their callbacks go now.
+    for id in &claim.ended {
+        tracing::warn!(job = %id, "lease expired with no attempt left (or cancelled): job ended");
+        state.job_cache.invalidate(id);
+        callback::after_end(state, id).await;
+    }
+    let Some(job) = claim.job else {
         return Ok(None);
     };
     // Under the lock reservations only shrink, so what fitted the free bytes is still free.

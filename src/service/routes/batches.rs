@@ -347,10 +347,7 @@ pub async fn create(
         };
         jobs.push(new.record(spec, state.config.max_attempts));
     }
-    let batch = insert(&state, batch, &jobs).await?;
-    let view = BatchView::load(&state, &tenant.0, &batch.id)
-        .await?
-        .ok_or_else(|| ApiError::Internal("a recorded batch is not found".into()))?;
+    let view = insert(&state, batch, &jobs).await?;
     let mut resp = (StatusCode::ACCEPTED, Json(&view)).into_response();
     if let Ok(v) = HeaderValue::from_str(&view.links.self_) {
         resp.headers_mut().insert(header::LOCATION, v);
@@ -380,7 +377,8 @@ fn item_error(i: usize, e: ApiError) -> ApiError {
 }
 
 /// Record the batch and its jobs under the queue bounds (or find the one its key made).
-async fn insert(state: &AppState, batch: BatchRecord, jobs: &[JobRecord]) -> ApiResult<BatchRecord> {
+/// The view of the new batch is made from what was recorded; the one of an existing batch is read.
+async fn insert(state: &AppState, batch: BatchRecord, jobs: &[JobRecord]) -> ApiResult<BatchView> {
     let limits = QueueLimits {
         max_queued: state.config.max_queued_jobs,
         max_queued_per_tenant: state.config.max_queued_jobs_per_tenant,
@@ -391,9 +389,13 @@ async fn insert(state: &AppState, batch: BatchRecord, jobs: &[JobRecord]) -> Api
             tracing::info!(batch = %batch.id, items, "batch queued");
             state.job_notify.notify_waiters();
             state.job_notify.notify_one();
-            Ok(batch)
+            Ok(BatchView::of(&batch, jobs))
         }
-        BatchInserted::Existing(b) if b.request_hash == batch.request_hash => Ok(b),
+        BatchInserted::Existing(b) if b.request_hash == batch.request_hash => {
+            BatchView::load(state, &b.tenant, &b.id)
+                .await?
+                .ok_or_else(|| ApiError::Internal("a recorded batch is not found".into()))
+        }
         BatchInserted::Existing(_) => {
             Err(ApiError::Conflict("this Idempotency-Key was used with another request body".into()))
         }

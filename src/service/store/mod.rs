@@ -125,6 +125,15 @@ pub struct BlobEntry {
     pub modified: SystemTime,
 }
 
+/// What a claim did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Claim {
+    /// The job claimed, if any fitted.
+    pub job: Option<JobRecord>,
+    /// The jobs it ended first ([`Repo::end_expired`]): their callbacks are the caller's to send.
+    pub ended: Vec<String>,
+}
+
 /// What a heartbeat found.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Heartbeat {
@@ -227,11 +236,11 @@ pub trait Repo: Send + Sync {
     /// is oldest first), then oldest first. Jobs whose lease expired with no attempts left are
     /// failed first.
     async fn claim(&self, worker: &str, now_ms: i64, lease_ms: i64) -> Result<Option<JobRecord>, StoreError> {
-        self.claim_fitting(worker, now_ms, lease_ms, MemoryFit::ANY, true).await
+        Ok(self.claim_fitting(worker, now_ms, lease_ms, MemoryFit::ANY, true).await?.job)
     }
     /// [`claim`](Self::claim) among the jobs whose estimated memory fits `fit` (others are passed
     /// over and stay queued), and among `interactive` jobs only unless `batch_open` (the
-    /// `batch_window` is open).
+    /// `batch_window` is open). It [ends the expired jobs](Self::end_expired) first and says which.
     async fn claim_fitting(
         &self,
         worker: &str,
@@ -239,7 +248,7 @@ pub trait Repo: Send + Sync {
         lease_ms: i64,
         fit: MemoryFit,
         batch_open: bool,
-    ) -> Result<Option<JobRecord>, StoreError>;
+    ) -> Result<Claim, StoreError>;
     /// When the next job becomes claimable by time alone (Unix ms), after `now_ms`: the earliest
     /// `not_before` of a queued job (a retry's back-off, a client's `not_before`) or lease end of a
     /// running one, of `interactive` jobs only unless `batch_open`. `None`: nothing is due without
@@ -247,12 +256,12 @@ pub trait Repo: Send + Sync {
     async fn next_due(&self, now_ms: i64, batch_open: bool) -> Result<Option<i64>, StoreError>;
     /// End the running jobs whose lease expired and that cannot run again: cancelled when a
     /// client asked, failed (`lease_expired`) when out of attempts. Their ids (the caller sends
-    /// their callbacks). [`claim_fitting`](Self::claim_fitting) does this first too.
+    /// their callbacks). [`claim_fitting`](Self::claim_fitting) does this first.
     async fn end_expired(&self, now_ms: i64) -> Result<Vec<String>, StoreError>;
     /// Put a held job back in the queue (a draining worker): the attempt is not counted; a job
-    /// whose cancellation was asked is cancelled instead. `false` when the lease is no longer
-    /// `worker`'s (nothing changes).
-    async fn release(&self, id: &str, worker: &str, now_ms: i64) -> Result<bool, StoreError>;
+    /// whose cancellation was asked is cancelled instead. The job's state now, or `None` when the
+    /// lease is no longer `worker`'s (nothing changes).
+    async fn release(&self, id: &str, worker: &str, now_ms: i64) -> Result<Option<JobState>, StoreError>;
     /// Extend a lease.
     async fn heartbeat(&self, id: &str, worker: &str, until_ms: i64) -> Result<Heartbeat, StoreError>;
     /// Record progress of a held job.

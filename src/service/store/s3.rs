@@ -106,10 +106,6 @@ impl S3Blobs {
         // Every AWS_* variable object_store knows (AWS_ENDPOINT_URL, AWS_REGION, AWS_ALLOW_HTTP, …).
         let mut builder = AmazonS3Builder::from_env().with_bucket_name(&loc.bucket);
         for (k, v) in settings {
-            if *k == "aws_allow_http" {
-                builder = builder.with_allow_http(*v == "true");
-                continue;
-            }
             let key = k.parse().map_err(|e: object_store::Error| StoreError::Config(e.to_string()))?;
             builder = builder.with_config(key, *v);
         }

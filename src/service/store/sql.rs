@@ -565,9 +565,9 @@ impl Repo for SqlRepo {
         lease_ms: i64,
         fit: MemoryFit,
         batch_open: bool,
-    ) -> Result<Option<JobRecord>, StoreError> {
+    ) -> Result<Claim, StoreError> {
         // Expired leases first: cancelled on request, failed when out of attempts.
-        self.end_expired(now).await?;
+        let ended = self.end_expired(now).await?;
         // Within a priority, the tenant whose last claim is oldest (or who never had one) goes
         // first, so one tenant's backlog cannot starve another's job; then oldest first.
         let lock = if self.postgres { "FOR UPDATE OF j SKIP LOCKED" } else { "" };
@@ -609,7 +609,7 @@ impl Repo for SqlRepo {
                 self.notify_change(&j.id).await?;
             }
         }
-        Ok(job)
+        Ok(Claim { job, ended })
     }
 
     async fn next_due(&self, now: i64, batch_open: bool) -> Result<Option<i64>, StoreError> {
@@ -745,27 +745,28 @@ impl Repo for SqlRepo {
         Ok(out)
     }
 
-    async fn release(&self, id: &str, worker: &str, now: i64) -> Result<bool, StoreError> {
-        let released = sqlx::query(
+    async fn release(&self, id: &str, worker: &str, now: i64) -> Result<Option<JobState>, StoreError> {
+        let row = sqlx::query(
             "UPDATE jobs SET state = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'queued' END, \
              finished_at = CASE WHEN cancel_requested = 1 THEN $4 ELSE finished_at END, \
              lease_owner = NULL, lease_until = NULL, \
              attempts = CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END, progress = $3 \
-             WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
+             WHERE id = $1 AND lease_owner = $2 AND state = 'running' RETURNING state",
         )
         .bind(id)
         .bind(worker)
         .bind(to_json(&Progress { stage: "queued".into(), ..Progress::default() }))
         .bind(now)
-        .execute(&self.pool)
-        .await?
-        .rows_affected()
-            == 1;
-        if released && self.postgres {
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some(row) = row else { return Ok(None) };
+        let state: String = row.try_get("state")?;
+        let state = JobState::parse(&state).ok_or_else(|| StoreError::Corrupt(format!("job {id}"), state))?;
+        if self.postgres {
             self.notify_jobs().await?;
             self.notify_change(id).await?;
         }
-        Ok(released)
+        Ok(Some(state))
     }
 
     async fn insert_batch(
