@@ -43,10 +43,10 @@ fn every_operation_has_a_summary_and_its_error_responses() {
             assert!(!errors.is_empty(), "{what} documents no error response");
             for code in errors {
                 let content = &responses[code]["content"];
-                assert!(
-                    content.get("application/problem+json").is_some(),
-                    "{what} {code} is not application/problem+json"
-                );
+                // STOW-RS answers "none stored" as PS3.18 says: a dicom+json FailedSOPSequence.
+                let stow_failure = path.starts_with("/dicomweb/") && code == "409";
+                let media = if stow_failure { "application/dicom+json" } else { "application/problem+json" };
+                assert!(content.get(media).is_some(), "{what} {code} is not {media}");
             }
             for p in path.split('/').filter(|s| s.starts_with('{')) {
                 let name = p.trim_matches(|c| c == '{' || c == '}');

@@ -128,8 +128,11 @@ pub fn run(args: DemoArgs) -> Result<(), CliError> {
     for (k, v) in &summary.timings {
         println!("  {k:<20} {v:>7.3}");
     }
+    let warped_mask = crate::io::nifti::read_nifti(&args.out.join("warped_atlas_mask.nii.gz"))
+        .ok()
+        .map(crate::io::LoadedImage::into_volume);
     for plane in [Plane::Sagittal, Plane::Coronal, Plane::Axial] {
-        let png = preview_png(&subject, &morphed, plane).map_err(CliError::internal)?;
+        let png = preview_png(&subject, &morphed, warped_mask.as_ref(), plane).map_err(CliError::internal)?;
         let name = format!("preview_{}.png", format!("{plane:?}").to_lowercase());
         std::fs::write(args.out.join(&name), png).map_err(CliError::internal)?;
     }

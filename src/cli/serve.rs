@@ -163,6 +163,9 @@ pub fn serve(args: ServiceArgs) -> Result<(), CliError> {
         if let Some(metrics) = app.metrics_addr() {
             println!("atlasmorph metrics on http://{}/metrics", metrics.map_err(CliError::internal)?);
         }
+        if let Some(dicom) = app.dicom_addr() {
+            println!("atlasmorph dicom on {}", dicom.map_err(CliError::internal)?);
+        }
         println!("atlasmorph listening on http://{addr}");
         let _ = std::io::stdout().flush();
         app.run().await.map_err(CliError::internal)

@@ -11,6 +11,7 @@ pub mod morph;
 pub mod overlap;
 pub mod quality;
 pub mod repair;
+pub mod surface;
 
 use std::collections::BTreeMap;
 

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::batch_window::BatchWindow;
+use super::pacs::config::DicomConfig;
 
 /// Least `worker_poll_ms` (a busier poll is a load on the store, not a faster pick-up: queued jobs
 /// wake workers at once).
@@ -157,6 +158,9 @@ pub struct Config {
     /// nothing new, and jobs still running at the end are put back in the queue (their attempt not
     /// counted) for another worker. Then it exits 0.
     pub drain_seconds: u64,
+    /// DICOM intake and export: the DIMSE listener, series completion, peers and routing rules
+    /// (`[dicom]`; its scalar keys are also read from `ATLASMORPH_DICOM_<KEY>`).
+    pub dicom: DicomConfig,
 }
 
 impl Default for Config {
@@ -214,6 +218,7 @@ impl Default for Config {
             batch_window: BatchWindow::ALWAYS,
             max_batch_items: 1000,
             drain_seconds: 60,
+            dicom: DicomConfig::default(),
         }
     }
 }
@@ -252,6 +257,10 @@ impl Config {
         let keys: Vec<String> = table.keys().cloned().collect();
         for k in keys {
             let var = format!("ATLASMORPH_{}", k.to_ascii_uppercase());
+            if let Some(toml::Value::Table(section)) = table.get_mut(&k) {
+                env_into_section(section, &var)?;
+                continue;
+            }
             if let Ok(text) = std::env::var(&var) {
                 let v = parse_value(&table[&k], &text)
                     .map_err(|e| ConfigError::Invalid(format!("{var}: {e}")))?;
@@ -292,6 +301,7 @@ impl Config {
         if self.max_attempts == 0 {
             return bad("max_attempts must be at least 1");
         }
+        self.dicom.compile().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         for (key, value) in [
             ("max_connections", self.max_connections),
             ("max_batch_items", self.max_batch_items),
@@ -364,6 +374,27 @@ impl Config {
 }
 
 /// Parse `text` as a value of the same type as `like` (strings are taken as they are).
+/// `PREFIX_<KEY>` variables into a section's scalar and list keys (its arrays of tables, such as
+/// `[[dicom.routes]]`, come from the file only).
+fn env_into_section(section: &mut toml::Table, prefix: &str) -> Result<(), ConfigError> {
+    let keys: Vec<String> = section.keys().cloned().collect();
+    for k in keys {
+        let var = format!("{prefix}_{}", k.to_ascii_uppercase());
+        let Ok(text) = std::env::var(&var) else { continue };
+        let old = &section[&k];
+        let tables = matches!(old, toml::Value::Array(a) if a.iter().any(toml::Value::is_table))
+            || matches!(old, toml::Value::Table(_));
+        let v = if tables {
+            Err("set in the configuration file only".to_string())
+        } else {
+            parse_value(old, &text)
+        }
+        .map_err(|e| ConfigError::Invalid(format!("{var}: {e}")))?;
+        section.insert(k, v);
+    }
+    Ok(())
+}
+
 fn parse_value(like: &toml::Value, text: &str) -> Result<toml::Value, String> {
     use toml::Value;
     Ok(match like {

@@ -145,6 +145,9 @@ pub enum ApiError {
     /// Not ready (starting up, store unreachable).
     #[error("{0}")]
     Unavailable(String),
+    /// A configured peer (a PACS) failed or answered what it should not.
+    #[error("{0}")]
+    BadGateway(String),
     /// Anything else: logged, sent as a generic sentence.
     #[error("internal error: {0}")]
     Internal(String),
@@ -187,6 +190,7 @@ impl ApiError {
             UnknownHost(_) => ("unknown_host", StatusCode::MISDIRECTED_REQUEST),
             CrossOrigin(_) => ("cross_origin", StatusCode::FORBIDDEN),
             Unavailable(_) => ("unavailable", StatusCode::SERVICE_UNAVAILABLE),
+            BadGateway(_) => ("peer_failed", StatusCode::BAD_GATEWAY),
             Internal(_) => ("internal", StatusCode::INTERNAL_SERVER_ERROR),
         }
     }

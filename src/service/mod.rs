@@ -20,6 +20,7 @@ pub mod ingest;
 pub mod job_limits;
 pub mod jobs;
 pub mod openapi;
+pub mod pacs;
 pub mod priority;
 pub mod process_memory;
 pub mod rate_limit;
@@ -78,6 +79,8 @@ pub struct AppState {
     pub callback_roots: jobs::callback_tls::CallbackRoots,
     /// Set when a drain's `drain_seconds` are over: running jobs stop and go back to the queue.
     pub releasing: Arc<AtomicBool>,
+    /// DICOM intake: this node's spool and the routing rules (`[dicom]`).
+    pub intake: Arc<pacs::Intake>,
 }
 
 impl AppState {
@@ -131,6 +134,9 @@ pub enum ServiceError {
     /// `callback_ca_file` is unusable.
     #[error(transparent)]
     CallbackTls(#[from] jobs::callback_tls::CallbackTlsError),
+    /// The DICOM intake could not be set up.
+    #[error(transparent)]
+    Intake(#[from] pacs::IntakeError),
 }
 
 fn prometheus() -> PrometheusHandle {
@@ -157,6 +163,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
     std::fs::create_dir_all(&config.data_dir)
         .map_err(|e| store::StoreError::Blob { key: config.data_dir.display().to_string(), source: e })?;
     let callback_roots = jobs::callback_tls::CallbackRoots::load(&config.callback_ca_file)?;
+    let intake = Arc::new(pacs::Intake::open(&config.data_dir, &config.dicom)?);
     let repo = SqlRepo::connect(&config.database_url()).await?;
     let blobs: Arc<dyn BlobStore> = if config.blob_url.is_empty() {
         Arc::new(LocalBlobs::open(&config.data_dir)?)
@@ -193,6 +200,7 @@ pub async fn open_state(config: Config) -> Result<AppState, ServiceError> {
         sse_slots,
         rate_limiter,
         callback_roots,
+        intake,
     })
 }
 
@@ -201,6 +209,8 @@ pub struct Application {
     listener: TcpListener,
     /// The separate `/metrics` listener (`metrics_listen`).
     metrics_listener: Option<TcpListener>,
+    /// The DIMSE listener (`[dicom] listen`).
+    dicom_listener: Option<TcpListener>,
     state: AppState,
     workers: usize,
 }
@@ -231,7 +241,15 @@ impl Application {
             ),
             None => None,
         };
-        Ok(Self { listener, metrics_listener, state, workers })
+        let dicom_listener = pacs::dimse::bind(&state)
+            .await
+            .map_err(|source| ServiceError::Bind { addr: state.config.dicom.listen.clone(), source })?;
+        Ok(Self { listener, metrics_listener, dicom_listener, state, workers })
+    }
+
+    /// The bound address of the DIMSE listener, if `[dicom] listen` is set.
+    pub fn dicom_addr(&self) -> Option<std::io::Result<SocketAddr>> {
+        self.dicom_listener.as_ref().map(TcpListener::local_addr)
     }
 
     /// The bound address.
@@ -267,6 +285,12 @@ impl Application {
             self.state.job_cache.clone(),
         )
         .await?;
+        let completion = pacs::completion::spawn(self.state.clone(), rx.clone());
+        let exporter = pacs::export::spawn(self.state.clone(), rx.clone());
+        let dimse = self.dicom_listener.map(|l| {
+            tracing::info!(addr = ?l.local_addr().ok(), ae_title = %self.state.config.dicom.ae_title, "DICOM listening");
+            pacs::dimse::spawn(self.state.clone(), l, rx.clone())
+        });
         let workers = jobs::spawn_workers(&self.state, self.workers, rx);
         let app = routes::router(self.state.clone());
         http::serve(self.listener, app, limits, async move {
@@ -276,6 +300,11 @@ impl Application {
         .await
         .map_err(ServiceError::Serve)?;
         jobs::drain(&self.state, workers).await;
+        let _ = completion.await;
+        let _ = exporter.await;
+        if let Some(d) = dimse {
+            let _ = d.await;
+        }
         if let Some(w) = listener {
             w.abort();
         }

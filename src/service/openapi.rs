@@ -5,8 +5,12 @@ use utoipa::OpenApi;
 
 use super::error::Problem;
 use super::job_limits::JobCost;
-use super::routes::{atlases, batch_report, batches, jobs, ops, results, volumes};
-use super::store::{AtlasInfo, JobFailure, JobState, Priority, Progress, VolumeInfo};
+use super::routes::{
+    atlases, batch_report, batches, dicomweb, jobs, ops, results, retrieve, series, volumes,
+};
+use super::store::{
+    AtlasInfo, ExportState, JobFailure, JobSource, JobState, Priority, Progress, SeriesState, Via, VolumeInfo,
+};
 
 // A file's raw bytes as a request or response body: `{"type": "string", "format": "binary"}`, which
 // client generators map to a file or bytes type. Documentation only; handlers stream the bytes.
@@ -83,6 +87,7 @@ impl Default for FeMaterial {
         results::mesh, results::quality, results::registration, results::overlap,
         results::displacement, results::warped_atlas, results::preview, results::fe_model,
         results::simulation,
+        dicomweb::store, dicomweb::store_study, series::list, retrieve::retrieve,
         ops::healthz, ops::readyz, ops::metrics, ops::openapi,
     ),
     components(schemas(
@@ -92,6 +97,7 @@ impl Default for FeMaterial {
         FeMaterial, batches::CreateBatch, batches::BatchItem, batches::BatchView, batches::BatchList,
         batches::BatchCounts, batches::BatchLinks, batch_report::BatchReport, batch_report::ReportRow,
         batch_report::ReportSummary, batch_report::FigureSummary,
+        series::SeriesView, series::SeriesList, retrieve::RetrieveRequest, SeriesState, Via, JobSource, jobs::ExportView, ExportState,
     )),
     modifiers(&BearerAuth, &RateLimited),
     security(("bearer" = [])),
@@ -101,6 +107,7 @@ impl Default for FeMaterial {
         (name = "jobs", description = "Registration and morphing jobs"),
         (name = "batches", description = "Many subjects against one atlas: one job per item, followed and reported as one"),
         (name = "results", description = "Results of a succeeded job"),
+        (name = "dicomweb", description = "DICOM in: STOW-RS, and the series received by it and by C-STORE"),
         (name = "operations", description = "Health, metrics, this document"),
     )
 )]

@@ -64,6 +64,9 @@ pub struct TestApp {
     pub base: String,
     /// `http://127.0.0.1:PORT/metrics` of the separate metrics listener (`metrics_listen`).
     pub metrics_url: Option<String>,
+    /// `127.0.0.1:PORT` of the DIMSE listener (`[dicom] listen`; read by tests/pacs).
+    #[allow(dead_code)]
+    pub dicom_addr: Option<String>,
     /// Its data folder.
     pub dir: PathBuf,
     /// The process.
@@ -88,10 +91,16 @@ pub async fn spawn_app() -> TestApp {
 
 /// Start a server on `dir` with extra environment (`ATLASMORPH_*` keys, failpoints).
 pub async fn spawn_app_with(dir: &Path, env: &[(&str, &str)]) -> TestApp {
+    spawn_app_args(dir, env, &[]).await
+}
+
+/// Start a server on `dir` with extra environment and `serve` arguments (e.g. `--config FILE`).
+pub async fn spawn_app_args(dir: &Path, env: &[(&str, &str)], args: &[&str]) -> TestApp {
     let log = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("server.log")).unwrap();
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_atlasmorph"));
     cmd.args(["serve", "--listen", "127.0.0.1:0", "--threads", "2", "--data-dir"])
         .arg(dir)
+        .args(args)
         .env("RUST_LOG", "info,sqlx=warn")
         .stdout(Stdio::piped())
         .stderr(log);
@@ -124,9 +133,12 @@ pub async fn spawn_app_with(dir: &Path, env: &[(&str, &str)]) -> TestApp {
         .to_string();
     let metrics_url =
         lines.iter().find_map(|l| l.trim().strip_prefix("atlasmorph metrics on ").map(String::from));
+    let dicom_addr =
+        lines.iter().find_map(|l| l.trim().strip_prefix("atlasmorph dicom on ").map(String::from));
     let app = TestApp {
         base,
         metrics_url,
+        dicom_addr,
         dir: dir.to_path_buf(),
         child,
         client: http_client(reqwest::Client::builder()),

@@ -26,18 +26,22 @@
 //! # Ok::<(), atlasmorph::io::dicom::DicomError>(())
 //! ```
 //!
-//! Patient identity attributes (names, IDs, birth dates) are never read, so they can never reach a
-//! listing, a log line or an error message.
+//! Patient identity attributes (names, IDs, birth dates) are never read by the series assembly, so
+//! they can never reach a listing, a log line or an error message. [`identity`] reads the few that a
+//! result sent back into a PACS must copy, into a type that never prints them.
 
 mod codecs;
+pub mod derived;
 mod enhanced;
 mod error;
 mod header;
+pub mod identity;
 mod jpeg12;
 pub mod pixels;
 pub(crate) mod preflight;
 mod scan;
 pub mod series;
+pub mod syntaxes;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

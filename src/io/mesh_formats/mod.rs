@@ -28,6 +28,7 @@ pub mod febio;
 pub mod gmsh;
 pub mod json;
 pub mod muscles;
+pub mod stl;
 pub(crate) mod text;
 pub mod vtk;
 pub mod vtu;

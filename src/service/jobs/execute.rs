@@ -260,12 +260,15 @@ fn compute(
             other => fail(JobFailureCode::WriteFailed, &other),
         })?;
     progress.send_replace(Progress { stage: "storing".into(), level: 0, cycle: 0, fraction: 0.95 });
+    let warped_mask = crate::io::nifti::read_nifti(&work.join("warped_atlas_mask.nii.gz"))
+        .ok()
+        .map(crate::io::LoadedImage::into_volume);
     for plane in [Plane::Sagittal, Plane::Coronal, Plane::Axial] {
         let name = format!(
             "preview_{}.png",
             serde_json::to_value(plane).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
         );
-        if let Ok(png) = preview_png(&subject, &morphed, plane) {
+        if let Ok(png) = preview_png(&subject, &morphed, warped_mask.as_ref(), plane) {
             std::fs::write(work.join(name), png).map_err(|e| fail(JobFailureCode::WriteFailed, &e))?;
         }
     }

@@ -29,7 +29,7 @@
 pub mod callback;
 pub mod callback_tls;
 pub mod callback_url;
-mod execute;
+pub mod execute;
 pub mod failure;
 
 pub use execute::{result_prefix, RESULT_FILES};
@@ -325,6 +325,13 @@ async fn run_one(state: &AppState, worker: &str, job: JobRecord) {
     state.job_cache.invalidate(&id);
     match ended {
         Ok(true) => {
+            if matches!(finish, Finish::Succeeded(_)) && !job.spec.send_results_to.is_empty() {
+                if let Err(e) =
+                    state.repo.queue_exports(&id, &job.tenant, &job.spec.send_results_to, now_ms()).await
+                {
+                    tracing::error!(job = %id, error = %e, "the job's results were not queued for its peers");
+                }
+            }
             if matches!(finish, Finish::Succeeded(_)) {
                 crate::service::failpoint::stall_at(&format!(
                     "{}:finished",

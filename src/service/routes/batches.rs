@@ -335,6 +335,8 @@ pub async fn create(
             callback_url: None,
             label,
             fe_model: fe_model.clone(),
+            source: None,
+            send_results_to: Vec::new(),
         };
         let new = NewJob {
             tenant: tenant.0.clone(),

@@ -67,6 +67,12 @@ impl IdempotencyKey {
     pub fn into_inner(self) -> String {
         self.0
     }
+
+    /// The key of a job the service queues itself for `what` (e.g. a received series revision),
+    /// so that doing it again (after a crash) finds the job instead of queueing a second.
+    pub fn internal(what: &str) -> Self {
+        Self(format!("atlasmorph:{what}"))
+    }
 }
 
 /// A `not_before` field: an RFC 3339 date-time, as Unix ms (0 when absent: at once).

@@ -24,8 +24,8 @@ use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::job_limits::JobCost;
 use crate::service::openapi::PresetName;
 use crate::service::store::{
-    now_ms, rfc3339, Inserted, JobFailure, JobRecord, JobSpec, JobState, Lineage, Priority, Progress,
-    QueueLimits,
+    now_ms, rfc3339, ExportRecord, ExportState, Inserted, JobFailure, JobRecord, JobSource, JobSpec,
+    JobState, Lineage, Priority, Progress, QueueLimits,
 };
 use crate::service::AppState;
 
@@ -177,6 +177,40 @@ pub struct JobLinks {
     pub fe_model: String,
 }
 
+/// The results of a job on their way to one peer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ExportView {
+    /// The peer (`[[dicom.peers]]` name).
+    pub peer: String,
+    /// `pending` (the job has not succeeded yet, or the next attempt is due at `next_attempt_at`),
+    /// `sending` or `sent`.
+    pub state: ExportState,
+    /// Attempts so far.
+    pub attempts: u64,
+    /// Instances delivered.
+    pub instances: u64,
+    /// Delivered (RFC 3339).
+    pub sent_at: Option<String>,
+    /// The next attempt (RFC 3339), while pending.
+    pub next_attempt_at: Option<String>,
+    /// Why the last attempt failed.
+    pub error: Option<String>,
+}
+
+impl ExportView {
+    fn of(e: &ExportRecord) -> Self {
+        ExportView {
+            peer: e.peer.clone(),
+            state: e.state,
+            attempts: e.attempts,
+            instances: e.instances,
+            sent_at: e.sent_ms.map(rfc3339),
+            next_attempt_at: (e.state == ExportState::Pending).then(|| rfc3339(e.next_ms)),
+            error: e.error.clone(),
+        }
+    }
+}
+
 /// A job as the API shows it.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct JobView {
@@ -232,6 +266,12 @@ pub struct JobView {
     pub batch_item: Option<u64>,
     /// The job this one retries (`POST /v1/jobs/{id}/retry`).
     pub retry_of: Option<String>,
+    /// Where the subject came from when it arrived as DICOM (a routing rule queued the job).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source: Option<JobSource>,
+    /// The peers the results go to (`send_results_to` of the routing rule) and how far each is.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub exports: Option<Vec<ExportView>>,
     /// Where to go next.
     pub links: JobLinks,
 }
@@ -285,6 +325,8 @@ impl JobView {
             batch_id: j.lineage.batch.as_ref().map(|(b, _)| b.clone()),
             batch_item: j.lineage.batch.as_ref().map(|(_, i)| *i),
             retry_of: j.lineage.retry_of.clone(),
+            source: j.spec.source.clone(),
+            exports: None,
             links: JobLinks {
                 events: format!("{base}/events"),
                 cancel: format!("{base}/cancel"),
@@ -374,6 +416,8 @@ pub async fn create(
         callback_url,
         label,
         fe_model,
+        source: None,
+        send_results_to: Vec::new(),
     };
     let new = NewJob {
         tenant: tenant.0.clone(),
@@ -413,7 +457,11 @@ pub(crate) async fn read_json_body(headers: &HeaderMap, body: axum::body::Body) 
 
 /// Insert a new job under the queue bounds; with an idempotency key already used, the job it made
 /// (when `request_hash` matches the earlier request's) or 409.
-async fn queue(state: &AppState, job: JobRecord, request_hash: Option<&str>) -> ApiResult<JobRecord> {
+pub(crate) async fn queue(
+    state: &AppState,
+    job: JobRecord,
+    request_hash: Option<&str>,
+) -> ApiResult<JobRecord> {
     let limits = QueueLimits {
         max_queued: state.config.max_queued_jobs,
         max_queued_per_tenant: state.config.max_queued_jobs_per_tenant,
@@ -547,9 +595,29 @@ pub async fn get(
         .job(&tenant.0, &id)
         .await?
         .ok_or_else(|| ApiError::NotFound { what: "job", id: id.clone() })?;
-    let bytes = bytes::Bytes::from(
-        serde_json::to_vec(&JobView::of(&j)).map_err(|e| ApiError::Internal(e.to_string()))?,
-    );
+    let mut view = JobView::of(&j);
+    if !j.spec.send_results_to.is_empty() {
+        let exports = state.repo.job_exports(&j.id).await?;
+        // Before the job succeeds, each peer shows as pending.
+        view.exports = Some(if exports.is_empty() {
+            j.spec
+                .send_results_to
+                .iter()
+                .map(|p| ExportView {
+                    peer: p.clone(),
+                    state: ExportState::Pending,
+                    attempts: 0,
+                    instances: 0,
+                    sent_at: None,
+                    next_attempt_at: None,
+                    error: None,
+                })
+                .collect()
+        } else {
+            exports.iter().map(ExportView::of).collect()
+        });
+    }
+    let bytes = bytes::Bytes::from(serde_json::to_vec(&view).map_err(|e| ApiError::Internal(e.to_string()))?);
     state.job_cache.put(&tenant.0, &id, bytes.clone());
     Ok(respond(bytes))
 }

@@ -3,12 +3,15 @@
 pub mod atlases;
 pub mod batch_report;
 pub mod batches;
+pub mod dicomweb;
 pub mod edge;
 pub mod job_request;
 pub mod jobs;
 pub mod ops;
 pub mod paging;
 pub mod results;
+pub mod retrieve;
+pub mod series;
 pub mod volumes;
 
 use std::time::{Duration, Instant};
@@ -32,6 +35,8 @@ pub fn router(state: AppState) -> Router {
     let uploads = Router::new()
         .route("/v1/volumes", post(volumes::upload))
         .route("/v1/atlases", post(atlases::upload).get(atlases::list))
+        .route("/dicomweb/studies", post(dicomweb::store))
+        .route("/dicomweb/studies/{study}", post(dicomweb::store_study))
         .layer(DefaultBodyLimit::disable());
     let api = Router::new()
         .route("/v1/volumes/{id}", get(volumes::get).delete(volumes::delete))
@@ -44,6 +49,8 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/batches/{id}", get(batches::get))
         .route("/v1/batches/{id}/cancel", post(batches::cancel))
         .route("/v1/batches/{id}/report", get(batches::report))
+        .route("/v1/dicom/series", get(series::list))
+        .route("/v1/volumes/retrieve", post(retrieve::retrieve))
         .route("/v1/jobs/{id}/events", get(jobs::events))
         .route("/v1/jobs/{id}/mesh", get(results::mesh))
         .route("/v1/jobs/{id}/quality", get(results::quality))

@@ -216,7 +216,7 @@ pub async fn blocking<T: Send + 'static>(f: impl FnOnce() -> ApiResult<T> + Send
         .map_err(|_| ApiError::Internal("decoder panicked".into()))?
 }
 
-async fn store_volume(
+pub(crate) async fn store_volume(
     state: &AppState,
     tenant: &Tenant,
     item: Ingested,

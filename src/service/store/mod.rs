@@ -5,6 +5,7 @@
 pub mod blob;
 pub mod records;
 pub mod s3;
+pub mod series;
 pub mod sql;
 
 use std::collections::{HashMap, HashSet};
@@ -16,6 +17,7 @@ use async_trait::async_trait;
 use tokio::io::AsyncRead;
 
 pub use records::*;
+pub use series::*;
 
 /// Errors of the stores (all internal to the client: mapped to 500 / 503).
 #[derive(Debug, thiserror::Error)]
@@ -303,6 +305,55 @@ pub trait Repo: Send + Sync {
     async fn unmarked_ended_batches(&self) -> Result<Vec<(String, String)>, StoreError>;
     /// Every blob key and folder the rows point at, and every job's state.
     async fn blob_references(&self) -> Result<BlobReferences, StoreError>;
+
+    // DICOM intake ([`series`]).
+    /// Record a received instance (its file already in the spool): nothing when the same SOP
+    /// Instance UID with the same bytes is recorded; else the instance row (new, or its bytes
+    /// replaced) and the series' open revision, opened when none is.
+    async fn record_instance(&self, i: &InstanceArrival, now_ms: i64)
+        -> Result<InstanceRecorded, StoreError>;
+    /// Claim (`closing`) the open revisions of `node` whose last new instance is before
+    /// `quiet_before_ms`, and its `closing` ones claimed before `stale_before_ms` (a process that
+    /// died while making the volume).
+    async fn claim_quiet_series(
+        &self,
+        node: &str,
+        quiet_before_ms: i64,
+        stale_before_ms: i64,
+        now_ms: i64,
+    ) -> Result<Vec<SeriesRecord>, StoreError>;
+    /// End a claimed revision.
+    async fn end_series(&self, id: &str, end: &SeriesEnd, now_ms: i64) -> Result<(), StoreError>;
+    /// One of a tenant's revisions.
+    async fn series(&self, tenant: &str, id: &str) -> Result<Option<SeriesRecord>, StoreError>;
+    /// A tenant's revisions, newest first.
+    async fn list_series(&self, tenant: &str, limit: u32) -> Result<Vec<SeriesRecord>, StoreError>;
+    /// The series of `node` with no open or closing revision whose last revision ended before
+    /// `before_ms`, each with all its revisions.
+    async fn expired_series(&self, node: &str, before_ms: i64) -> Result<Vec<Vec<SeriesRecord>>, StoreError>;
+    /// Forget a series: its instance rows and its revisions.
+    async fn forget_series(&self, tenant: &str, series_instance_uid: &str) -> Result<(), StoreError>;
+    /// Queue the results of a succeeded job for each of `peers` (once per job and peer).
+    async fn queue_exports(
+        &self,
+        job_id: &str,
+        tenant: &str,
+        peers: &[String],
+        now_ms: i64,
+    ) -> Result<(), StoreError>;
+    /// Claim (`sending`) the pending exports due by `now_ms`, and the sending ones claimed before
+    /// `stale_before_ms`.
+    async fn claim_due_exports(
+        &self,
+        now_ms: i64,
+        stale_before_ms: i64,
+    ) -> Result<Vec<ExportRecord>, StoreError>;
+    /// Record an export attempt's end.
+    async fn end_export(&self, id: &str, end: &ExportEnd, now_ms: i64) -> Result<(), StoreError>;
+    /// A job's exports.
+    async fn job_exports(&self, job_id: &str) -> Result<Vec<ExportRecord>, StoreError>;
+    /// The earliest `next_at` of the pending exports (for the exporter's sleep).
+    async fn next_export_due(&self) -> Result<Option<i64>, StoreError>;
 }
 
 /// A readable blob.

@@ -327,6 +327,12 @@ pub struct JobSpec {
     /// The FE model to make (and solve) with the job's mesh.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fe_model: Option<crate::fe::package::FeModelJob>,
+    /// Where the subject came from when it arrived as DICOM and a routing rule queued the job.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<super::JobSource>,
+    /// Peers (`[[dicom.peers]]`) the results are sent to once the job succeeded.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub send_results_to: Vec<String>,
 }
 
 /// A stored job.
@@ -393,6 +399,8 @@ impl JobSpec {
             callback_url: None,
             label: None,
             fe_model: None,
+            source: None,
+            send_results_to: Vec::new(),
         }
     }
 }

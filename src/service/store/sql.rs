@@ -11,6 +11,8 @@ use crate::service::job_limits::JobCost;
 use crate::service::jobs::failure::JobFailureCode;
 use crate::service::wakeup;
 
+mod series;
+
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
 /// The SQL job store.
@@ -932,6 +934,74 @@ impl Repo for SqlRepo {
         .execute(&self.pool)
         .await?;
         Ok(r.rows_affected() == 1)
+    }
+
+    async fn record_instance(
+        &self,
+        i: &InstanceArrival,
+        now_ms: i64,
+    ) -> Result<InstanceRecorded, StoreError> {
+        series::record_instance(&self.pool, i, now_ms).await
+    }
+
+    async fn claim_quiet_series(
+        &self,
+        node: &str,
+        quiet_before_ms: i64,
+        stale_before_ms: i64,
+        now_ms: i64,
+    ) -> Result<Vec<SeriesRecord>, StoreError> {
+        series::claim_quiet_series(&self.pool, node, quiet_before_ms, stale_before_ms, now_ms).await
+    }
+
+    async fn end_series(&self, id: &str, end: &SeriesEnd, now_ms: i64) -> Result<(), StoreError> {
+        series::end_series(&self.pool, id, end, now_ms).await
+    }
+
+    async fn series(&self, tenant: &str, id: &str) -> Result<Option<SeriesRecord>, StoreError> {
+        series::series(&self.pool, tenant, id).await
+    }
+
+    async fn list_series(&self, tenant: &str, limit: u32) -> Result<Vec<SeriesRecord>, StoreError> {
+        series::list_series(&self.pool, tenant, limit).await
+    }
+
+    async fn expired_series(&self, node: &str, before_ms: i64) -> Result<Vec<Vec<SeriesRecord>>, StoreError> {
+        series::expired_series(&self.pool, node, before_ms).await
+    }
+
+    async fn forget_series(&self, tenant: &str, series_instance_uid: &str) -> Result<(), StoreError> {
+        series::forget_series(&self.pool, tenant, series_instance_uid).await
+    }
+
+    async fn queue_exports(
+        &self,
+        job_id: &str,
+        tenant: &str,
+        peers: &[String],
+        now_ms: i64,
+    ) -> Result<(), StoreError> {
+        series::queue_exports(&self.pool, job_id, tenant, peers, now_ms).await
+    }
+
+    async fn claim_due_exports(
+        &self,
+        now_ms: i64,
+        stale_before_ms: i64,
+    ) -> Result<Vec<ExportRecord>, StoreError> {
+        series::claim_due_exports(&self.pool, now_ms, stale_before_ms).await
+    }
+
+    async fn end_export(&self, id: &str, end: &ExportEnd, now_ms: i64) -> Result<(), StoreError> {
+        series::end_export(&self.pool, id, end, now_ms).await
+    }
+
+    async fn job_exports(&self, job_id: &str) -> Result<Vec<ExportRecord>, StoreError> {
+        series::job_exports(&self.pool, job_id).await
+    }
+
+    async fn next_export_due(&self) -> Result<Option<i64>, StoreError> {
+        series::next_export_due(&self.pool).await
     }
 }
 
