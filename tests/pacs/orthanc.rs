@@ -50,8 +50,7 @@ impl Drop for Orthanc {
 }
 
 impl Orthanc {
-    fn start(bin: PathBuf, dir: &Path, us: &TestApp, token: &str, http: u16) -> Orthanc {
-        let dicom = free_port();
+    fn start(bin: PathBuf, dir: &Path, us: &TestApp, token: &str, (http, dicom): (u16, u16)) -> Orthanc {
         let (host, port) = dimse(us);
         let config = json!({
             "Name": "atlasmorph-test",
@@ -140,7 +139,8 @@ async fn wait_export(app: &TestApp, token: &str, job: &str, want: &str, timeout:
         let r = app.client.get(app.url(&format!("/v1/jobs/{job}"))).bearer_auth(token).send().await.unwrap();
         let j: Value = r.json().await.unwrap();
         assert_ne!(j["state"], "failed", "{j}");
-        if j["exports"][0]["state"] == want {
+        let exports = j["exports"].as_array().cloned().unwrap_or_default();
+        if exports.len() == 2 && exports.iter().all(|e| e["state"] == want) {
             return j;
         }
         assert!(
@@ -204,17 +204,19 @@ async fn orthanc_pushes_by_c_store_and_stow_and_receives_each_jobs_surface_even_
     let (pacs_token, web_token) = (create_token(&dir, "pacs"), create_token(&dir, "web"));
     let orthanc_dir = dir.join("orthanc");
     std::fs::create_dir_all(&orthanc_dir).unwrap();
-    // Our peer "orthanc" is the Orthanc below (its DICOMweb side), known before it starts.
-    let orthanc_http = free_port();
+    // Our peers are the Orthanc below, by its DICOMweb side ("orthanc") and by its DIMSE side
+    // ("orthanc-dimse": C-STORE for the results, C-GET for retrieval); ports known before it starts.
+    let (orthanc_http, orthanc_dicom) = (free_port(), free_port());
     let peers = format!(
-        "[[dicom.peers]]\nname = \"orthanc\"\ndicomweb_url = \"http://127.0.0.1:{orthanc_http}/dicom-web/\"\n"
+        "[[dicom.peers]]\nname = \"orthanc\"\ndicomweb_url = \"http://127.0.0.1:{orthanc_http}/dicom-web/\"\n\
+         [[dicom.peers]]\nname = \"orthanc-dimse\"\nae_title = \"ORTHANC\"\nhost = \"127.0.0.1\"\nport = {orthanc_dicom}\n"
     );
-    let config = dicom_config(2, "")
-        .replace("tenant = \"local\"", "tenant = \"pacs\"")
-        .replace("priority = \"interactive\"", "priority = \"interactive\"\nsend_results_to = [\"orthanc\"]")
-        + &peers;
+    let config = dicom_config(2, "").replace("tenant = \"local\"", "tenant = \"pacs\"").replace(
+        "priority = \"interactive\"",
+        "priority = \"interactive\"\nsend_results_to = [\"orthanc\", \"orthanc-dimse\"]",
+    ) + &peers;
     let app = spawn_pacs_in(&dir, &config).await;
-    let mut o = Orthanc::start(bin, &orthanc_dir, &app, &web_token, orthanc_http);
+    let mut o = Orthanc::start(bin, &orthanc_dir, &app, &web_token, (orthanc_http, orthanc_dicom));
 
     // The MR series into Orthanc, then from Orthanc to us by C-STORE.
     let mr = files(&series_dir("mr_siemens_t1_sag_35sl"));
@@ -233,14 +235,18 @@ async fn orthanc_pushes_by_c_store_and_stow_and_receives_each_jobs_surface_even_
     assert_eq!(j["source"]["via"], "dimse");
     assert_eq!(j["source"]["calling_ae"], "ORTHANC");
     assert_eq!(j["source"]["study_instance_uid"], study_uid.as_str());
-    assert_eq!(j["exports"][0]["instances"], 4, "the surface and three previews: {j}");
+    // Both peers (STOW-RS and C-STORE) got the surface and three previews.
+    assert_eq!(j["exports"][0]["peer"], "orthanc");
+    assert_eq!(j["exports"][1]["peer"], "orthanc-dimse");
+    for e in j["exports"].as_array().unwrap() {
+        assert_eq!(e["instances"], 4, "the surface and three previews: {j}");
+    }
     let m3d = m3d_series(&o, &study_uid).await;
-    assert_eq!(m3d.len(), 1, "one M3D series in the source study");
-    assert_eq!(
-        stl_in_orthanc(&o, &m3d[0]).await,
-        our_stl(&app, &pacs_token, job).await,
-        "the STL is our surface"
-    );
+    assert_eq!(m3d.len(), 2, "one M3D series in the source study per peer");
+    let ours = our_stl(&app, &pacs_token, job).await;
+    for s in &m3d {
+        assert_eq!(stl_in_orthanc(&o, s).await, ours, "the STL is our surface");
+    }
 
     // Pull: the same series fetched from Orthanc by WADO-RS is one volume of 35 slices.
     let series_uid = atlasmorph::io::dicom::identity::read_identity(&mr[0]).unwrap().series_instance_uid;
@@ -266,6 +272,19 @@ async fn orthanc_pushes_by_c_store_and_stow_and_receives_each_jobs_surface_even_
         .await
         .unwrap();
     assert_eq!(r.status(), 404, "only configured peers can be named");
+    // The same by C-GET from the peer's DIMSE side.
+    let r = app
+        .client
+        .post(app.url("/v1/volumes/retrieve"))
+        .bearer_auth(&pacs_token)
+        .json(&json!({"peer": "orthanc-dimse", "study_instance_uid": study_uid, "series_instance_uid": series_uid}))
+        .send()
+        .await
+        .unwrap();
+    let s = r.status();
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(s, 201, "{v}");
+    assert_eq!(v["volumes"][0]["shape"][2], 35, "{v}");
 
     // The same series by STOW-RS (another tenant's token, so it is a series of its own); Orthanc
     // checks the 00081199 count. Then Orthanc goes down before the job's results are ready.
@@ -291,8 +310,12 @@ async fn orthanc_pushes_by_c_store_and_stow_and_receives_each_jobs_surface_even_
             .await
             .unwrap();
         let j: Value = r.json().await.unwrap();
-        if j["exports"][0]["attempts"].as_u64().unwrap_or(0) >= 1 && j["exports"][0]["state"] == "pending" {
-            assert!(j["exports"][0]["error"].as_str().unwrap_or("").contains("STOW-RS"), "{j}");
+        let e = j["exports"].as_array().cloned().unwrap_or_default();
+        if e.len() == 2
+            && e.iter().all(|x| x["attempts"].as_u64().unwrap_or(0) >= 1 && x["state"] == "pending")
+        {
+            assert!(e[0]["error"].as_str().unwrap_or("").contains("STOW-RS"), "{j}");
+            assert!(e[1]["error"].as_str().unwrap_or("").contains("C-STORE"), "{j}");
             break;
         }
         assert_ne!(j["exports"][0]["state"], "sent", "sent to a stopped Orthanc: {j}");
@@ -304,8 +327,8 @@ async fn orthanc_pushes_by_c_store_and_stow_and_receives_each_jobs_surface_even_
     assert_eq!(j["source"]["via"], "stow");
     assert_eq!(
         m3d_series(&o, &study_uid).await.len(),
-        2,
-        "the second job's surface arrived after the restart"
+        4,
+        "the second job's surfaces arrived after the restart"
     );
     let all: Vec<PathBuf> = mr.clone();
     log_has_none(&app, &patient_values(&all));

@@ -131,7 +131,7 @@ async fn make_volume(state: &AppState, s: &SeriesRecord) -> ApiResult<VolumeInfo
 }
 
 /// One digest for a series folder: SHA-256 of its files' digests in name order, and their bytes.
-fn series_digest(dir: &std::path::Path) -> ApiResult<Spooled> {
+pub(crate) fn series_digest(dir: &std::path::Path) -> ApiResult<Spooled> {
     let mut names: Vec<_> = std::fs::read_dir(dir)
         .map_err(|e| ApiError::Internal(e.to_string()))?
         .filter_map(|e| e.ok().map(|e| e.path()))

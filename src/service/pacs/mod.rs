@@ -8,6 +8,7 @@
 //! revision in the store; a volume per closed revision. Patient attributes are kept only as the
 //! series' pass-through ([`crate::io::dicom::identity::PatientStudy`]), which no log line prints.
 
+pub mod cget;
 pub mod completion;
 pub mod config;
 pub mod dimse;

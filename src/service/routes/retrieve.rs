@@ -1,8 +1,9 @@
 //! `POST /v1/volumes/retrieve`: fetch a series from a configured peer by WADO-RS (PS3.18 10.4,
 //! `GET {dicomweb_url}/studies/{study}/series/{series}` as `multipart/related;
-//! type="application/dicom"`), each part spooled to disk under the upload limits, then made into
-//! volumes like an upload (201 `{"volumes": […]}`). Only peers of `[[dicom.peers]]` can be named,
-//! so a request never chooses where the service connects.
+//! type="application/dicom"`) or, for a peer without DICOMweb, by C-GET
+//! ([`crate::service::pacs::cget`]); each instance spooled to disk under the upload limits, then
+//! made into volumes like an upload (201 `{"volumes": […]}`). Only peers of `[[dicom.peers]]` can
+//! be named, so a request never chooses where the service connects.
 
 use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode};
@@ -16,6 +17,7 @@ use crate::io::dicom::identity::is_valid_uid;
 use crate::service::auth::Tenant;
 use crate::service::error::{ApiError, ApiResult, Problem};
 use crate::service::ingest;
+use crate::service::pacs::cget::{c_get, CGetError};
 use crate::service::upload::{spool, Budget, ScratchDir, Spooled};
 use crate::service::AppState;
 
@@ -36,8 +38,8 @@ pub struct RetrieveRequest {
 
 /// Fetch a series from a PACS.
 ///
-/// The series is retrieved from the named peer by WADO-RS and stored as volumes (one per series,
-/// as an upload). C-GET is not implemented: the peer needs a `dicomweb_url`.
+/// The series is retrieved from the named peer by WADO-RS (when it has a `dicomweb_url`) or else by
+/// C-GET, and stored as volumes (one per series, as an upload).
 #[utoipa::path(post, path = "/v1/volumes/retrieve", operation_id = "retrieve_volume", tag = "volumes",
     request_body(content = RetrieveRequest, content_type = "application/json"),
     responses(
@@ -69,21 +71,50 @@ pub async fn retrieve(
         .config
         .peer(&req.peer)
         .ok_or_else(|| ApiError::NotFound { what: "peer", id: req.peer.clone() })?;
-    let base = peer.dicomweb_url.clone().ok_or_else(|| {
-        ApiError::InvalidRequest(format!(
-            "peer '{}' has no dicomweb_url (C-GET is not implemented)",
-            req.peer
-        ))
-    })?;
     check_room(&state, &tenant).await?;
     let scratch = ScratchDir::new(&state.blobs.scratch())?;
-    let url = format!(
-        "{}/studies/{}/series/{}",
-        base.trim_end_matches('/'),
-        req.study_instance_uid,
-        req.series_instance_uid
-    );
-    let upload = fetch(&url, &scratch, state.config.max_body_bytes).await?;
+    let limit = state.config.max_body_bytes;
+    let upload = match (&peer.dicomweb_url, &peer.ae_title, &peer.host, peer.port) {
+        (Some(base), ..) => {
+            let url = format!(
+                "{}/studies/{}/series/{}",
+                base.trim_end_matches('/'),
+                req.study_instance_uid,
+                req.series_instance_uid
+            );
+            fetch(&url, &scratch, limit).await?
+        }
+        (None, Some(ae), Some(host), Some(port)) => {
+            let dir = scratch.0.join("parts");
+            tokio::fs::create_dir_all(&dir).await.map_err(|e| ApiError::Internal(e.to_string()))?;
+            let ours = state.intake.config.ae_title.as_str();
+            let (n, bytes) = c_get(
+                &peer.name,
+                (ours, ae),
+                (host, port),
+                &req.study_instance_uid,
+                &req.series_instance_uid,
+                &dir,
+                limit,
+            )
+            .await
+            .map_err(|e| match e {
+                CGetError::TooLarge { limit } => ApiError::BodyTooLarge { limit },
+                other => ApiError::BadGateway(other.to_string()),
+            })?;
+            if n == 0 {
+                return Err(ApiError::NotFound { what: "series", id: req.series_instance_uid.clone() });
+            }
+            let _ = bytes;
+            blocking(move || crate::service::pacs::completion::series_digest(&dir)).await?
+        }
+        _ => {
+            return Err(ApiError::InvalidRequest(format!(
+                "peer '{}' has neither DICOMweb nor DIMSE",
+                req.peer
+            )))
+        }
+    };
     let (limits, budget, dir, out) =
         (state.limits(), state.ingest_budget.clone(), scratch.0.join("parts"), scratch.0.clone());
     let items = blocking(move || ingest::dicom(&dir, &out, &limits, &budget)).await?;
