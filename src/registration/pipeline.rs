@@ -371,7 +371,8 @@ pub fn register_region(
                     criterion,
                 };
                 if let Some((ffd, rep)) = refine_level(&input, &stage.refine, refine_iterations) {
-                    disp = compose_cache(&ffd, &work, &disp, &transform);
+                    // No cache update: the level ends here, and the next one rebuilds its cache from
+                    // the parts.
                     transform.elementary.push(ffd);
                     cycles.push(CycleReport {
                         ffd_stage: si,
