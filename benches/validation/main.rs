@@ -122,7 +122,17 @@ fn diagnose(set: &Path, case: &str, params: Option<&Path>) -> Result<(), Error> 
     let (r, m) = errors(&prefix);
     println!("{case}: registered in {secs:.2} s");
     println!("  affine                         node RMS {r:.3} max {m:.3} mm");
-    for (c, e) in reg.cycles.iter().zip(&reg.transform.elementary) {
+    // A refinement replaces its level's last labelled transform: that cycle's report has no
+    // transform of its own left (the refinement's report, next, has it).
+    let refined = |n: usize| {
+        reg.cycles.get(n + 1).is_some_and(|r| {
+            let c = &reg.cycles[n];
+            (r.ffd_stage, r.level, r.cycle) == (c.ffd_stage, c.level, c.cycle + 1)
+                && r.solver.starts_with("continuous refinement")
+        })
+    };
+    let reports = reg.cycles.iter().enumerate().filter(|(n, _)| !refined(*n)).map(|(_, c)| c);
+    for (c, e) in reports.zip(&reg.transform.elementary) {
         prefix.elementary.push(e.clone());
         let (r, m) = errors(&prefix);
         println!(

@@ -276,6 +276,10 @@ pub fn register_region(
                 .applies_at(level)
                 .then(|| outliers::find(&work, fixed_l.as_slice(), &level_start, &stage.outliers));
             let outlier_fraction = outliers.as_ref().map_or(0.0, |o| o.fraction);
+            let refine_iterations = stage.refine.iterations_at(level + 1 == stage.levels);
+            // The atlas through the transform before the level's last cycle, kept for the refinement
+            // of that cycle's transform (below).
+            let mut before_last = Vec::new();
             for cycle in 0..stage.cycles {
                 if cancel.load(Ordering::Relaxed) {
                     return Err(RegistrationError::Cancelled);
@@ -333,7 +337,13 @@ pub fn register_region(
                     grid: grid.clone(),
                     coefficients: lab.labels.iter().map(|&l| labels[l as usize]).collect(),
                 };
-                disp = compose_cache(&ffd, &work, &disp, &transform);
+                if refine_iterations > 0 && cycle + 1 == stage.cycles {
+                    // Refined below, in place: no cache after it (the next level rebuilds its own
+                    // from the parts).
+                    before_last = warped;
+                } else {
+                    disp = compose_cache(&ffd, &work, &disp, &transform);
+                }
                 transform.elementary.push(ffd);
                 cycles.push(CycleReport {
                     ffd_stage: si,
@@ -355,10 +365,12 @@ pub fn register_region(
                 });
                 done += 1;
             }
-            let refine_iterations = stage.refine.iterations_at(level + 1 == stage.levels);
-            if refine_iterations > 0 {
+            // The level's last labelled transform refined in place (its control displacements the
+            // starting point, see [`super::refine`]): one elementary transform fewer per level for
+            // every later evaluation of the transform than a refinement of its own.
+            let last = transform.elementary.last_mut().filter(|_| refine_iterations > 0);
+            if let Some(last) = last {
                 let tc = Instant::now();
-                let warped = warp(&moving_l, &transform, &work, &disp);
                 let criterion = match stage.similarity {
                     Similarity::Sad | Similarity::Ssd => RefineCriterion::Ssd,
                     Similarity::Ncc | Similarity::Mi => RefineCriterion::Lncc,
@@ -366,14 +378,13 @@ pub fn register_region(
                 let input = RefineInput {
                     geometry: &work,
                     fixed: fixed_l.as_slice(),
-                    warped: &warped,
+                    warped: &before_last,
                     grid: &grid,
                     criterion,
+                    start: &last.coefficients,
                 };
                 if let Some((ffd, rep)) = refine_level(&input, &stage.refine, refine_iterations) {
-                    // No cache update: the level ends here, and the next one rebuilds its cache from
-                    // the parts.
-                    transform.elementary.push(ffd);
+                    *last = ffd;
                     cycles.push(CycleReport {
                         ffd_stage: si,
                         level,
@@ -385,11 +396,15 @@ pub fn register_region(
                         energy_zero: rep.cost_before,
                         energy: rep.cost_after,
                         lower_bound: None,
-                        solver: format!("continuous refinement ({} steps)", rep.accepted),
+                        solver: format!(
+                            "continuous refinement of cycle {} ({} steps)",
+                            stage.cycles - 1,
+                            rep.accepted
+                        ),
                         unary_seconds: 0.0,
                         solver_seconds: tc.elapsed().as_secs_f64(),
                         seconds: tc.elapsed().as_secs_f64(),
-                        similarity_before: mean_cost(&fixed_l, &warped, stage),
+                        similarity_before: mean_cost(&fixed_l, &before_last, stage),
                         outlier_fraction,
                     });
                 }

@@ -1,18 +1,23 @@
-//! Continuous refinement of a level: after a level's discrete MRF cycles, one more elementary
-//! B-spline transform on the same control grid, its control displacements found by gradient descent
-//! on the similarity instead of by labelling.
+//! Continuous refinement of a level: after a level's discrete MRF cycles, the control displacements
+//! of the level's last elementary B-spline transform are moved by gradient descent on the
+//! similarity, starting from its labels (the transform is replaced, not followed by another one).
 //!
 //! The labelling reaches a level's optimum only as precisely as its labels allow: 6n + 1 displacements
 //! along the axes (one axis per control point and cycle), steps of `max/n`, and the paper's unary
 //! simplification (the whole support moved by the label). A continuous step on the same grid removes
 //! that quantisation, which is what lets a 20 mm grid fit smooth large-scale deformations as closely
-//! as a continuous optimiser does. It is composed like every cycle (`T ← T ∘ E`), and each control
-//! displacement is kept below `0.4·δ`, so the diffeomorphism guarantee is unchanged.
+//! as a continuous optimiser does. The refined transform takes the last cycle's place in the
+//! composition (`T = T_prev ∘ E`, `T_prev` the transform before that cycle, through which the atlas
+//! was warped for it), so it is exactly what gradient steps on one more transform on the same grid
+//! would find to first order, without a further elementary transform in every later evaluation of
+//! `T` (level caches, compositions, dense outputs, inversions). Each control displacement — label plus
+//! refinement — is kept below `0.4·δ` (clamped to [`MAX_FRACTION`]`·δ`), so the diffeomorphism
+//! guarantee is unchanged.
 //!
 //! The criterion is local normalised cross-correlation (box windows of `2r + 1` working voxels; robust
 //! to another scanner's scale, offset and bias, as the NCC unary is) or, for the SAD/SSD stages, SSD
-//! of the normalised intensities, plus a membrane penalty on the refinement's own control
-//! displacements. The gradient with respect to the control displacements is the B-spline projection
+//! of the normalised intensities, plus a membrane penalty on the refinement's own change of the
+//! control displacements (from the labels). The gradient with respect to the control displacements is the B-spline projection
 //! of `∂S/∂J · ∇J`, computed separably on the working grid (which shares the control grid's axes).
 
 use rayon::prelude::*;
@@ -37,7 +42,8 @@ pub struct RefineParams {
     pub iterations: usize,
     /// Half-width `r` of the LNCC box window, in working voxels.
     pub window_radius: usize,
-    /// Weight of the membrane penalty: mean over control-grid edges of `|c_p − c_q|² / δ²`.
+    /// Weight of the membrane penalty: mean over control-grid edges of `|c_p − c_q|² / δ²`, `c` the
+    /// refinement's change of the control displacements.
     pub smoothness: f64,
     /// First step: largest control displacement change of the first iteration, as a fraction of δ.
     pub initial_step_fraction: f64,
@@ -109,8 +115,9 @@ pub const DEFAULT_FINEST_LEVEL_ITERATIONS: usize = 8;
 /// Most gradient iterations a level may ask for.
 const MAX_ITERATIONS: usize = 500;
 
-/// Largest control displacement of the refinement, as a fraction of δ (below the 0.4 bound).
-const MAX_FRACTION: f64 = 0.39;
+/// Largest control displacement of a refined transform (labels and refinement together), as a
+/// fraction of δ (below the 0.4 bound).
+pub const MAX_FRACTION: f64 = 0.39;
 /// Variance floor of LNCC windows (normalised intensity²).
 const LNCC_EPS: f64 = 1e-5;
 
@@ -123,7 +130,7 @@ pub struct RefineReport {
     pub cost_after: f64,
     /// Iterations that lowered the cost.
     pub accepted: usize,
-    /// Largest control displacement (mm).
+    /// Largest control displacement of the refined transform (mm).
     pub max_displacement_mm: f64,
 }
 
@@ -261,12 +268,15 @@ pub struct RefineInput<'a> {
     pub geometry: &'a Geometry,
     /// Fixed intensities on the working grid.
     pub fixed: &'a [f32],
-    /// `J ∘ T` on the working grid (the atlas through the transform so far).
+    /// `J ∘ T_prev` on the working grid: the atlas through the transform before the one refined.
     pub warped: &'a [f32],
     /// The level's control grid.
     pub grid: &'a ControlGrid,
     /// Criterion.
     pub criterion: RefineCriterion,
+    /// The control displacements the refinement starts from, one per control point of `grid` (mm):
+    /// the labels of the transform it replaces; all zero for a new transform.
+    pub start: &'a [[f64; 3]],
 }
 
 /// The similarity part of the cost and its derivative with respect to each warped intensity.
@@ -386,8 +396,9 @@ fn sample_clamped(f: &[f32], shape: [usize; 3], q: [f64; 3]) -> (f64, [f64; 3]) 
     (v, [gx, gy, gz])
 }
 
-/// Refine one level: the elementary transform (on `input.grid`) that lowers the criterion, or `None`
-/// when no iteration lowered it.
+/// Refine one level: the elementary transform (on `input.grid`, in place of the one whose control
+/// displacements are `input.start`) that lowers the criterion, or `None` when no iteration lowered
+/// it (the transform at `input.start` stays).
 pub fn refine_level(
     input: &RefineInput,
     params: &RefineParams,
@@ -398,6 +409,8 @@ pub fn refine_level(
     }
     let g = input.geometry;
     let grid = input.grid;
+    let start = input.start;
+    assert_eq!(start.len(), grid.len(), "one starting displacement per control point");
     let splines = Splines::new(g, grid);
     let criterion = Criterion::new(input, params.window_radius);
     let to_idx = g.world_to_index_map();
@@ -417,7 +430,8 @@ pub fn refine_level(
         for [p, q] in &edges {
             let (p, q) = (*p as usize, *q as usize);
             for r in 0..3 {
-                let d = c[p][r] - c[q][r];
+                // The change from the labels, edge by edge.
+                let d = (c[p][r] - start[p][r]) - (c[q][r] - start[q][r]);
                 e += w * d * d;
                 grad[p][r] += 2.0 * w * d;
                 grad[q][r] -= 2.0 * w * d;
@@ -469,7 +483,7 @@ pub fn refine_level(
         (cost + pe, Some(grad))
     };
     let limit = MAX_FRACTION * delta;
-    let mut c = vec![[0.0; 3]; grid.len()];
+    let mut c = start.to_vec();
     let mut buffers = Buffers::default();
     let (cost_before, grad) = evaluate(&c, true, &mut buffers);
     let mut grad = grad.unwrap_or_default();
@@ -562,7 +576,15 @@ mod tests {
         }
         let grid = ControlGrid::covering(&g, 10.0);
         for criterion in [RefineCriterion::Lncc, RefineCriterion::Ssd] {
-            let input = RefineInput { geometry: &g, fixed: &fixed, warped: &warped, grid: &grid, criterion };
+            let start = vec![[0.0; 3]; grid.len()];
+            let input = RefineInput {
+                geometry: &g,
+                fixed: &fixed,
+                warped: &warped,
+                grid: &grid,
+                criterion,
+                start: &start,
+            };
             let params = RefineParams { iterations: 200, smoothness: 0.0, ..RefineParams::default() };
             let (ffd, rep) =
                 refine_level(&input, &params, params.iterations).expect("the cost can be lowered");
@@ -574,5 +596,59 @@ mod tests {
             let tol = if criterion == RefineCriterion::Ssd { 0.25 } else { 0.1 };
             assert!((d[0] - 1.2).abs() < tol && d[1].abs() < 0.1 && d[2].abs() < 0.1, "{criterion:?}: {d:?}");
         }
+    }
+
+    #[test]
+    fn refinement_continues_from_the_labels_it_replaces() {
+        // The shift of `refinement_recovers_a_smooth_shift`, half of it already in the labels: the
+        // refined transform carries the whole shift, and its first cost is the labels' own.
+        let g = Geometry::new([40, 40, 30], [1.0, 1.0, 1.0], [-20.0, -20.0, -15.0]).unwrap();
+        let blob = |x: f64, y: f64, z: f64| (-(x * x + y * y + z * z) / 60.0).exp() + 0.3 * (x / 3.0).sin();
+        let mut fixed = vec![0f32; g.len()];
+        let mut warped = vec![0f32; g.len()];
+        for k in 0..30 {
+            for j in 0..40 {
+                for i in 0..40 {
+                    let p = g.index_to_world([i as f64, j as f64, k as f64]);
+                    fixed[g.offset(i, j, k)] = blob(p[0], p[1], p[2]) as f32;
+                    warped[g.offset(i, j, k)] = blob(p[0] - 1.2, p[1], p[2]) as f32;
+                }
+            }
+        }
+        let grid = ControlGrid::covering(&g, 10.0);
+        let zero = vec![[0.0; 3]; grid.len()];
+        let half = vec![[0.6, 0.0, 0.0]; grid.len()];
+        let params = RefineParams { iterations: 200, smoothness: 0.05, ..RefineParams::default() };
+        let run = |start: &[[f64; 3]]| {
+            let input = RefineInput {
+                geometry: &g,
+                fixed: &fixed,
+                warped: &warped,
+                grid: &grid,
+                criterion: RefineCriterion::Lncc,
+                start,
+            };
+            refine_level(&input, &params, params.iterations).expect("the cost can be lowered")
+        };
+        let (from_zero, rep_zero) = run(&zero);
+        let (from_half, rep_half) = run(&half);
+        assert!(rep_half.cost_before < rep_zero.cost_before, "{rep_half:?} vs {rep_zero:?}");
+        for ffd in [&from_zero, &from_half] {
+            let d = ffd.displacement([0.0, 0.0, 0.0]);
+            assert!((d[0] - 1.2).abs() < 0.1 && d[1].abs() < 0.1 && d[2].abs() < 0.1, "{d:?}");
+        }
+        // Never beyond the bound, labels and refinement together: from labels just above it, every
+        // accepted step is clamped to it.
+        let far = vec![[3.85, 1.0, 0.0]; grid.len()];
+        let input = RefineInput {
+            geometry: &g,
+            fixed: &fixed,
+            warped: &warped,
+            grid: &grid,
+            criterion: RefineCriterion::Lncc,
+            start: &far,
+        };
+        let (ffd, _) = refine_level(&input, &params, params.iterations).expect("the cost can be lowered");
+        assert!(ffd.max_coefficient() <= MAX_FRACTION * 10.0 + 1e-12, "{}", ffd.max_coefficient());
     }
 }
