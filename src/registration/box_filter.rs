@@ -45,25 +45,54 @@ pub fn box_axis_fields_into(f: &[f64], out: &mut [f64], m: usize, shape: [usize;
         1 => out.par_chunks_mut(w * ny).zip(f.par_chunks(w * ny)).for_each(|(o, slice)| {
             lines_window(slice, w, ny, r, o);
         }),
-        // Along k: the same over slices, one row j at a time so each task writes its own rows.
+        // Along k: the same over slices, a band of each slice per task (every band through all the
+        // slices, its running sums in cache), written in place: the same additions in the same
+        // order for every value as one line of slices at a time.
         _ => {
-            let nz = shape[2];
-            let rows: Vec<(usize, Vec<f64>)> = (0..ny)
-                .into_par_iter()
-                .map(|j| {
-                    let col: Vec<f64> =
-                        (0..nz).flat_map(|k| &f[w * (j + ny * k)..w * (j + ny * k) + w]).copied().collect();
-                    let mut o = vec![0.0; w * nz];
-                    lines_window(&col, w, nz, r, &mut o);
-                    (j, o)
-                })
-                .collect();
-            for (j, o) in rows {
-                for k in 0..nz {
-                    out[w * (j + ny * k)..w * (j + ny * k) + w].copy_from_slice(&o[w * k..w * k + w]);
+            let (nz, plane) = (shape[2], w * ny);
+            let out = SharedOut(out.as_mut_ptr(), out.len());
+            (0..plane.div_ceil(K_BAND)).into_par_iter().for_each(|b| {
+                let (a, e) = (b * K_BAND, ((b + 1) * K_BAND).min(plane));
+                let line = |t: usize| &f[plane * t + a..plane * t + e];
+                let mut acc = vec![0.0; e - a];
+                for t in 0..(r + 1).min(nz) {
+                    acc.iter_mut().zip(line(t)).for_each(|(s, v)| *s += v);
                 }
-            }
+                for t in 0..nz {
+                    // SAFETY: the bands `a..e` of the slices are disjoint between tasks, and within
+                    // `out` (`plane · nz` values, as `f`).
+                    unsafe { out.band(plane * t + a, e - a) }.copy_from_slice(&acc);
+                    if t + r + 1 < nz {
+                        acc.iter_mut().zip(line(t + r + 1)).for_each(|(s, v)| *s += v);
+                    }
+                    if t >= r {
+                        acc.iter_mut().zip(line(t - r)).for_each(|(s, v)| *s -= v);
+                    }
+                }
+            });
         }
+    }
+}
+
+/// Values per band of a slice in the k pass of [`box_axis_fields_into`] (32 KiB of `f64`).
+const K_BAND: usize = 4096;
+
+/// `out` of the k pass, shared between the tasks that write its disjoint bands.
+struct SharedOut(*mut f64, usize);
+
+// SAFETY: the tasks write disjoint parts of the buffer (see its use), which outlives them.
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// `len` values from `start`.
+    ///
+    /// # Safety
+    /// Within the buffer, and no other task touches these values meanwhile.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn band(&self, start: usize, len: usize) -> &mut [f64] {
+        assert!(start + len <= self.1);
+        // SAFETY: in bounds (checked), exclusive (the caller's contract).
+        unsafe { std::slice::from_raw_parts_mut(self.0.add(start), len) }
     }
 }
 
@@ -152,6 +181,35 @@ mod tests {
                             );
                         }
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_k_pass_in_bands_is_the_running_sum_of_each_column_to_the_bit() {
+        // Slices of 2 × 4800 values: two bands and a part of a third; the reference is the running
+        // sum of each (i, j) column on its own, the same additions in the same order.
+        let shape = [80, 60, 7];
+        let (m, r) = (2, 2);
+        let n = m * shape.iter().product::<usize>();
+        let f: Vec<f64> = (0..n).map(|o| ((o * 7919) % 1009) as f64 * 0.37 - 150.0).collect();
+        let mut got = vec![f64::NAN; n];
+        box_axis_fields_into(&f, &mut got, m, shape, 2, r);
+        let plane = m * shape[0] * shape[1];
+        for c in 0..plane {
+            let at = |t: usize| f[c + plane * t];
+            let mut acc = 0.0;
+            for t in 0..=r {
+                acc += at(t);
+            }
+            for t in 0..shape[2] {
+                assert_eq!(got[c + plane * t].to_bits(), acc.to_bits(), "column {c}, slice {t}");
+                if t + r + 1 < shape[2] {
+                    acc += at(t + r + 1);
+                }
+                if t >= r {
+                    acc -= at(t - r);
                 }
             }
         }

@@ -168,17 +168,18 @@ impl Splines {
     /// `u(x) = Σ_q β_q(x) c_q` at every working voxel.
     #[cfg(test)]
     fn evaluate(&self, c: &[[f64; 3]]) -> Vec<[f64; 3]> {
-        let mut out = Vec::new();
-        self.evaluate_into(c, &mut out);
+        let (mut out, mut along_k) = (Vec::new(), Vec::new());
+        self.evaluate_into(c, &mut out, &mut along_k);
         out
     }
 
-    /// [`Self::evaluate`] into `out` (resized; its allocation is reused).
-    fn evaluate_into(&self, c: &[[f64; 3]], out: &mut Vec<[f64; 3]>) {
+    /// [`Self::evaluate`] into `out`, through `along_k` (both resized; their allocations are reused).
+    fn evaluate_into(&self, c: &[[f64; 3]], out: &mut Vec<[f64; 3]>, along_k: &mut Vec<[f64; 3]>) {
         let [nx, ny, nz] = self.shape;
         let [dx, dy, _] = self.dims;
-        // Along k: (cx, cy, k).
-        let mut a = vec![[0.0; 3]; dx * dy * nz];
+        // Along k: (cx, cy, k); every value is written.
+        along_k.resize(dx * dy * nz, [0.0; 3]);
+        let a = &mut *along_k;
         a.par_chunks_mut(dx * dy).enumerate().for_each(|(k, s)| {
             let (k0, wk) = (self.axes[2].first[k], self.axes[2].w[k]);
             for (t, o) in s.iter_mut().enumerate() {
@@ -322,8 +323,14 @@ impl<'a> Criterion<'a> {
                 let shape = self.input.geometry.shape;
                 // Σ J, Σ J² and Σ I·J over every window, interleaved and boxed together.
                 let (sums, scratch, cc) = (&mut b.sums, &mut b.scratch, &mut b.cc);
-                sums.clear();
-                sums.extend(j.iter().zip(fixed).flat_map(|(&a, &f)| [a, a * a, a * f as f64]));
+                sums.resize(3 * j.len(), 0.0);
+                sums.par_chunks_mut(3 * FILL_CHUNK)
+                    .zip(j.par_chunks(FILL_CHUNK).zip(fixed.par_chunks(FILL_CHUNK)))
+                    .for_each(|(s, (j, fixed))| {
+                        for ((s, &a), &f) in s.chunks_exact_mut(3).zip(j).zip(fixed) {
+                            s.copy_from_slice(&[a, a * a, a * f as f64]);
+                        }
+                    });
                 scratch.resize(sums.len(), 0.0);
                 for axis in 0..3 {
                     box_axis_fields_into(sums, scratch, 3, shape, axis, self.r);
@@ -349,6 +356,9 @@ impl<'a> Criterion<'a> {
     }
 }
 
+/// Voxels per task when the LNCC's interleaved sums are filled.
+const FILL_CHUNK: usize = 1 << 14;
+
 /// The criterion's buffers, kept across a level's iterations.
 #[derive(Default)]
 struct CriterionBuffers {
@@ -363,6 +373,7 @@ struct CriterionBuffers {
 #[derive(Default)]
 struct Buffers {
     u: Vec<[f64; 3]>,
+    along_k: Vec<[f64; 3]>,
     j: Vec<f64>,
     gidx: Vec<[f64; 3]>,
     criterion: CriterionBuffers,
@@ -440,8 +451,8 @@ pub fn refine_level(
         (e, grad)
     };
     let evaluate = |c: &[[f64; 3]], want_grad: bool, b: &mut Buffers| -> (f64, Option<Vec<[f64; 3]>>) {
-        let Buffers { u, j, gidx, criterion: cb } = b;
-        splines.evaluate_into(c, u);
+        let Buffers { u, along_k, j, gidx, criterion: cb } = b;
+        splines.evaluate_into(c, u, along_k);
         let u = &*u;
         let [nx, ny, _] = g.shape;
         // The warped intensity at x + u(x) and its index gradient, one slice per task.
