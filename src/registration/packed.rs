@@ -335,8 +335,15 @@ mod avx2 {
         wy: [[f32; 4]; 2],
         wz: [[f32; 4]; 2],
     ) -> [[f32; 4]; 2] {
-        let w01 = wx.map(|w| _mm256_setr_ps(w[0], w[0], w[0], w[0], w[1], w[1], w[1], w[1]));
-        let w23 = wx.map(|w| _mm256_setr_ps(w[2], w[2], w[2], w[2], w[3], w[3], w[3], w[3]));
+        // No closures here: they would not inherit this function's target features.
+        let w01 = [
+            _mm256_setr_ps(wx[0][0], wx[0][0], wx[0][0], wx[0][0], wx[0][1], wx[0][1], wx[0][1], wx[0][1]),
+            _mm256_setr_ps(wx[1][0], wx[1][0], wx[1][0], wx[1][0], wx[1][1], wx[1][1], wx[1][1], wx[1][1]),
+        ];
+        let w23 = [
+            _mm256_setr_ps(wx[0][2], wx[0][2], wx[0][2], wx[0][2], wx[0][3], wx[0][3], wx[0][3], wx[0][3]),
+            _mm256_setr_ps(wx[1][2], wx[1][2], wx[1][2], wx[1][2], wx[1][3], wx[1][3], wx[1][3], wx[1][3]),
+        ];
         let p = c.as_ptr() as *const f32;
         let mut acc = [[_mm256_setzero_ps(); 2]; 2];
         for zc in 0..4 {
@@ -352,14 +359,14 @@ mod avx2 {
                 }
             }
         }
-        acc.map(|acc| {
-            let a = _mm256_add_ps(acc[0], acc[1]);
+        let mut out = [[0f32; 4]; 2];
+        for n in 0..2 {
+            let a = _mm256_add_ps(acc[n][0], acc[n][1]);
             let v = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
-            let mut out = [0f32; 4];
-            // SAFETY: `out` holds four `f32`.
-            unsafe { _mm_storeu_ps(out.as_mut_ptr(), v) };
-            out
-        })
+            // SAFETY: `out[n]` holds four `f32`.
+            unsafe { _mm_storeu_ps(out[n].as_mut_ptr(), v) };
+        }
+        out
     }
 
     /// The sum of [`super::PackedFfd::inside`] with AVX2 + FMA: each row of four control points

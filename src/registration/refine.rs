@@ -450,7 +450,8 @@ pub fn refine_level(
         }
         (e, grad)
     };
-    let evaluate = |c: &[[f64; 3]], want_grad: bool, b: &mut Buffers| -> (f64, Option<Vec<[f64; 3]>>) {
+    // The cost at `c`, leaving in `b` what its gradient needs (see `gradient`).
+    let evaluate = |c: &[[f64; 3]], b: &mut Buffers| -> f64 {
         let Buffers { u, along_k, j, gidx, criterion: cb } = b;
         splines.evaluate_into(c, u, along_k);
         let u = &*u;
@@ -475,11 +476,13 @@ pub fn refine_level(
             }
         });
         let cost = criterion.eval(j, cb);
-        let dj = &cb.dj;
-        let (pe, pg) = penalty(c);
-        if !want_grad {
-            return (cost + pe, None);
-        }
+        cost + penalty(c).0
+    };
+    // The gradient at `c`, from what `evaluate(c)` left in `b` (only for the points kept: a rejected
+    // trial's is never needed).
+    let gradient = |c: &[[f64; 3]], b: &mut Buffers| -> Vec<[f64; 3]> {
+        let (gidx, dj) = (&mut b.gidx, &b.criterion.dj);
+        let pg = penalty(c).1;
         // ∂cost/∂J · ∇J in world coordinates, in place of the index gradients.
         gidx.par_iter_mut().zip(dj.par_iter()).for_each(|(gi, d)| {
             // World gradient = D · (index gradient / spacing).
@@ -491,13 +494,13 @@ pub fn refine_level(
         for (gq, pq) in grad.iter_mut().zip(&pg) {
             add(gq, 1.0, *pq);
         }
-        (cost + pe, Some(grad))
+        grad
     };
     let limit = MAX_FRACTION * delta;
     let mut c = start.to_vec();
     let mut buffers = Buffers::default();
-    let (cost_before, grad) = evaluate(&c, true, &mut buffers);
-    let mut grad = grad.unwrap_or_default();
+    let cost_before = evaluate(&c, &mut buffers);
+    let mut grad = gradient(&c, &mut buffers);
     let mut cost = cost_before;
     let mut step = params.initial_step_fraction * delta;
     let mut accepted = 0;
@@ -519,11 +522,11 @@ pub fn refine_level(
                 }
             })
             .collect();
-        let (tc, tg) = evaluate(&trial, true, &mut buffers);
+        let tc = evaluate(&trial, &mut buffers);
         if tc < cost {
+            grad = gradient(&trial, &mut buffers);
             c = trial;
             cost = tc;
-            grad = tg.unwrap_or_default();
             accepted += 1;
             step *= 1.2;
         } else {
