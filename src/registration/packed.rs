@@ -327,6 +327,7 @@ mod avx2 {
     /// # Safety
     /// The CPU supports AVX2 and FMA, and `base[n] + 3·(steps[0] + steps[1]) + 4 ≤ c.len()` for both.
     #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::needless_range_loop)] // `zc`, `b` and `n` index several arrays each
     pub(super) unsafe fn taps2(
         c: &[[f32; 4]],
         base: [usize; 2],
