@@ -142,9 +142,9 @@ impl PackedFfd {
         wy: [f32; 4],
         wz: [f32; 4],
     ) -> [f64; 3] {
-        let base = self.base([i, j, k]);
+        let base = (i - 1) + self.steps[0] * (j - 1) + self.steps[1] * (k - 1);
         #[cfg(target_arch = "x86_64")]
-        if SIMD && self.taps_fit(base) {
+        if SIMD && base + 3 * (self.steps[0] + self.steps[1]) + 4 <= self.coefficients.len() {
             // SAFETY: `SIMD` is only set by `avx2::apply_grid`, which runs on a CPU with AVX2 and
             // FMA; the 4×4 rows of four control points at `base` lie in `coefficients` (checked
             // just above).
@@ -165,19 +165,6 @@ impl PackedFfd {
             }
         }
         [acc[0] as f64, acc[1] as f64, acc[2] as f64]
-    }
-
-    /// Linear index of the first of the 4×4 rows of four control points of the cell `[i, j, k]`
-    /// (the floors of grid coordinates inside the support).
-    #[inline(always)]
-    fn base(&self, [i, j, k]: [usize; 3]) -> usize {
-        (i - 1) + self.steps[0] * (j - 1) + self.steps[1] * (k - 1)
-    }
-
-    /// Whether the 4×4 rows of four control points from `base` lie in the coefficients.
-    #[inline(always)]
-    fn taps_fit(&self, base: usize) -> bool {
-        base + 3 * (self.steps[0] + self.steps[1]) + 4 <= self.coefficients.len()
     }
 
     /// Anywhere: the grid's own weights and beyond-support rule.
@@ -226,8 +213,7 @@ mod avx2 {
     /// [`super::apply_grid`] compiled for AVX2 + FMA, the sums in [`taps`] inlined, and the B-spline
     /// weights of eight points at a time computed in the eight lanes of a vector ([`weights8`]: the
     /// same operations in the same order as [`super::bspline_weights_f32`], so the same numbers) when
-    /// all eight lie inside the support, their sums two points at a time ([`taps2`]); other points go
-    /// one by one.
+    /// all eight lie inside the support; other points go one by one.
     ///
     /// # Safety
     /// The CPU supports AVX2 and FMA.
@@ -247,35 +233,10 @@ mod avx2 {
             // SAFETY: the CPU has AVX2 (this function's contract).
             let (wx, wy, wz) =
                 unsafe { (weights8(fraction(0)), weights8(fraction(1)), weights8(fraction(2))) };
-            let pick = |w: &[[f32; 8]; 4], q: usize| [w[0][q], w[1][q], w[2][q], w[3][q]];
-            // Two points at a time through [`taps2`] (their sums interleaved, each the same as
-            // [`taps`]'), where both rows of taps lie in the coefficients.
-            for (n, pair) in block.chunks_exact_mut(2).enumerate() {
-                let q = [2 * n, 2 * n + 1];
-                let base = q.map(|q| e.base(cell[q]));
-                if base.iter().all(|&b| e.taps_fit(b)) {
-                    // SAFETY: the CPU has AVX2 and FMA (this function's contract), and both rows
-                    // of taps lie in the coefficients (checked just above).
-                    let acc = unsafe {
-                        taps2(
-                            &e.coefficients,
-                            base,
-                            e.steps,
-                            q.map(|q| pick(&wx, q)),
-                            q.map(|q| pick(&wy, q)),
-                            q.map(|q| pick(&wz, q)),
-                        )
-                    };
-                    for (p, a) in pair.iter_mut().zip(acc) {
-                        let d = [a[0] as f64, a[1] as f64, a[2] as f64];
-                        *p = [p[0] + d[0], p[1] + d[1], p[2] + d[2]];
-                    }
-                } else {
-                    for (p, q) in pair.iter_mut().zip(q) {
-                        let d = e.inside_sum::<true>(cell[q], pick(&wx, q), pick(&wy, q), pick(&wz, q));
-                        *p = [p[0] + d[0], p[1] + d[1], p[2] + d[2]];
-                    }
-                }
+            for (q, p) in block.iter_mut().enumerate() {
+                let pick = |w: &[[f32; 8]; 4]| [w[0][q], w[1][q], w[2][q], w[3][q]];
+                let d = e.inside_sum::<true>(cell[q], pick(&wx), pick(&wy), pick(&wz));
+                *p = [p[0] + d[0], p[1] + d[1], p[2] + d[2]];
             }
         }
         super::apply_grid::<true>(e, blocks.into_remainder());
@@ -316,56 +277,6 @@ mod avx2 {
         for (o, v) in out.iter_mut().zip(w) {
             // SAFETY: `o` holds eight `f32`.
             unsafe { _mm256_storeu_ps(o.as_mut_ptr(), v) };
-        }
-        out
-    }
-
-    /// [`taps`] of two points, their operations interleaved: each point's sums are the same
-    /// operations in the same order as [`taps`]' (so the same numbers), and the two points' chains
-    /// of dependent fused multiply-adds overlap.
-    ///
-    /// # Safety
-    /// The CPU supports AVX2 and FMA, and `base[n] + 3·(steps[0] + steps[1]) + 4 ≤ c.len()` for both.
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::needless_range_loop)] // `zc`, `b` and `n` index several arrays each
-    pub(super) unsafe fn taps2(
-        c: &[[f32; 4]],
-        base: [usize; 2],
-        steps: [usize; 2],
-        wx: [[f32; 4]; 2],
-        wy: [[f32; 4]; 2],
-        wz: [[f32; 4]; 2],
-    ) -> [[f32; 4]; 2] {
-        // No closures here: they would not inherit this function's target features.
-        let w01 = [
-            _mm256_setr_ps(wx[0][0], wx[0][0], wx[0][0], wx[0][0], wx[0][1], wx[0][1], wx[0][1], wx[0][1]),
-            _mm256_setr_ps(wx[1][0], wx[1][0], wx[1][0], wx[1][0], wx[1][1], wx[1][1], wx[1][1], wx[1][1]),
-        ];
-        let w23 = [
-            _mm256_setr_ps(wx[0][2], wx[0][2], wx[0][2], wx[0][2], wx[0][3], wx[0][3], wx[0][3], wx[0][3]),
-            _mm256_setr_ps(wx[1][2], wx[1][2], wx[1][2], wx[1][2], wx[1][3], wx[1][3], wx[1][3], wx[1][3]),
-        ];
-        let p = c.as_ptr() as *const f32;
-        let mut acc = [[_mm256_setzero_ps(); 2]; 2];
-        for zc in 0..4 {
-            for b in 0..4 {
-                for n in 0..2 {
-                    let row = base[n] + b * steps[0] + zc * steps[1];
-                    // SAFETY: row + 4 ≤ c.len() (the caller's bound), and a row of four `[f32; 4]`
-                    // is 16 contiguous `f32`.
-                    let (r01, r23) =
-                        unsafe { (_mm256_loadu_ps(p.add(4 * row)), _mm256_loadu_ps(p.add(4 * row + 8))) };
-                    let s = _mm256_fmadd_ps(r01, w01[n], _mm256_mul_ps(r23, w23[n]));
-                    acc[n][b & 1] = _mm256_fmadd_ps(s, _mm256_set1_ps(wz[n][zc] * wy[n][b]), acc[n][b & 1]);
-                }
-            }
-        }
-        let mut out = [[0f32; 4]; 2];
-        for n in 0..2 {
-            let a = _mm256_add_ps(acc[n][0], acc[n][1]);
-            let v = _mm_add_ps(_mm256_castps256_ps128(a), _mm256_extractf128_ps::<1>(a));
-            // SAFETY: `out[n]` holds four `f32`.
-            unsafe { _mm_storeu_ps(out[n].as_mut_ptr(), v) };
         }
         out
     }
