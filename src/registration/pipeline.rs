@@ -547,7 +547,8 @@ fn trilinear3(f: &[[f32; 3]], shape: [usize; 3], q: [f64; 3]) -> [f32; 3] {
     for a in 0..3 {
         let n = shape[a];
         let b = if q[a].is_finite() { q[a].clamp(0.0, (n - 1) as f64) } else { 0.0 };
-        lo[a] = b.floor() as usize;
+        // `b ≥ 0`: the cast truncates, the floor.
+        lo[a] = b as usize;
         hi[a] = (lo[a] + 1).min(n - 1);
         t[a] = (b - lo[a] as f64) as f32;
     }

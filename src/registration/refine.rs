@@ -387,7 +387,8 @@ fn sample_clamped(f: &[f32], shape: [usize; 3], q: [f64; 3]) -> (f64, [f64; 3]) 
     for a in 0..3 {
         let n = shape[a];
         let b = if q[a].is_finite() { q[a].clamp(0.0, (n - 1) as f64) } else { 0.0 };
-        lo[a] = (b.floor() as usize).min(n.saturating_sub(2));
+        // `b ≥ 0`: the cast truncates, the floor.
+        lo[a] = (b as usize).min(n.saturating_sub(2));
         t[a] = if n > 1 { b - lo[a] as f64 } else { 0.0 };
     }
     let at = |i: usize, j: usize, k: usize| {

@@ -282,7 +282,8 @@ fn shifted_row(w: &[f32], shape: [usize; 3], j: usize, k: usize, off: Offset, ou
     let row = |j: usize, k: usize| &w[nx * (j + ny * k)..nx * (j + ny * k) + nx];
     let split = |x: f64, n: usize| {
         let b = x.clamp(0.0, (n - 1) as f64);
-        let lo = b.floor() as usize;
+        // `b ≥ 0` (or NaN: 0 either way): the cast truncates, the floor.
+        let lo = b as usize;
         (lo, (lo + 1).min(n - 1), (b - lo as f64) as f32)
     };
     match off {

@@ -36,7 +36,8 @@ impl Volume {
                 return None;
             }
             let xc = x.clamp(0.0, (n - 1) as f64);
-            let fl = xc.floor();
+            // `xc ≥ 0`: the cast truncates, the floor (without a call to `floor`).
+            let fl = (xc as usize) as f64;
             i0[a] = fl as usize;
             i1[a] = (i0[a] + 1).min(n - 1);
             f[a] = xc - fl;
