@@ -217,25 +217,44 @@ mod avx2 {
     ///
     /// # Safety
     /// The CPU supports AVX2 and FMA.
+    ///
+    /// Plain loops, no closures: whether the compiler inlined the closures here varied from build to
+    /// build (the brain's dense field took 20 % longer where it called them).
     #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::needless_range_loop)] // `q` and `a` index several arrays each
     pub(super) unsafe fn apply_grid(e: &super::PackedFfd, points: &mut [[f64; 3]]) {
         let mut blocks = points.chunks_exact_mut(8);
         for block in &mut blocks {
-            let u: [[f64; 3]; 8] = std::array::from_fn(|q| e.grid_coordinates(block[q]));
-            if !u.iter().all(|&u| e.is_inside(u)) {
+            let mut u = [[0f64; 3]; 8];
+            let mut inside = true;
+            for q in 0..8 {
+                u[q] = e.grid_coordinates(block[q]);
+                inside &= e.is_inside(u[q]);
+            }
+            if !inside {
                 super::apply_grid::<true>(e, block);
                 continue;
             }
-            // The casts truncate, the floor of these positive coordinates.
-            let cell: [[usize; 3]; 8] = u.map(|u| u.map(|v| v as usize));
-            let fraction =
-                |a: usize| -> [f32; 8] { std::array::from_fn(|q| (u[q][a] - cell[q][a] as f64) as f32) };
+            let mut cell = [[0usize; 3]; 8];
+            let mut fraction = [[0f32; 8]; 3];
+            for q in 0..8 {
+                for a in 0..3 {
+                    // The cast truncates, the floor of these positive coordinates.
+                    cell[q][a] = u[q][a] as usize;
+                    fraction[a][q] = (u[q][a] - cell[q][a] as f64) as f32;
+                }
+            }
             // SAFETY: the CPU has AVX2 (this function's contract).
             let (wx, wy, wz) =
-                unsafe { (weights8(fraction(0)), weights8(fraction(1)), weights8(fraction(2))) };
-            for (q, p) in block.iter_mut().enumerate() {
-                let pick = |w: &[[f32; 8]; 4]| [w[0][q], w[1][q], w[2][q], w[3][q]];
-                let d = e.inside_sum::<true>(cell[q], pick(&wx), pick(&wy), pick(&wz));
+                unsafe { (weights8(fraction[0]), weights8(fraction[1]), weights8(fraction[2])) };
+            for q in 0..8 {
+                let d = e.inside_sum::<true>(
+                    cell[q],
+                    [wx[0][q], wx[1][q], wx[2][q], wx[3][q]],
+                    [wy[0][q], wy[1][q], wy[2][q], wy[3][q]],
+                    [wz[0][q], wz[1][q], wz[2][q], wz[3][q]],
+                );
+                let p = &mut block[q];
                 *p = [p[0] + d[0], p[1] + d[1], p[2] + d[2]];
             }
         }
