@@ -213,7 +213,8 @@ fn oblique_with_a_lesion() {
 }
 
 /// Irregular elements after repair on the small oblique lesion case: measured 0 (11 before; 10
-/// corner-angle errors before, 2 after, the 2 the atlas has). Before the repair also took Table 2
+/// corner-angle errors before, 2 after, the 2 the atlas has; with the refinement in place,
+/// `f73e5e7`: 8 before, corner-angle errors 3 before and 1 after). Before the repair also took Table 2
 /// errors into account (its moves now keep the cells around a node free of new errors, and its undo
 /// step counts them) one hex stayed irregular here (1 since `Beyond::Extend`, commit b643ad1); which
 /// of the changes fixed it was not isolated.
@@ -229,17 +230,21 @@ const KNOWN_IRREGULAR_OBLIQUE: usize = 0;
 const KNOWN_CORNER_ERRORS_MIXED_CORONAL: usize = 0;
 /// Largest node move of a repair on these cases (mm): measured 1.115 (coronal) and 1.146 (oblique)
 /// on the hexahedral atlas, 1.304 (coronal) and 0.578 (oblique) on the mixed one — interior nodes,
-/// bounded by 0.3 × their shortest edge; surface nodes at most 0.458 mm.
+/// bounded by 0.3 × their shortest edge; surface nodes at most 0.458 mm. With the refinement in
+/// place of each level's last labelled transform (`f73e5e7`): 0.997 and 0.452 (hexahedral), 0.862
+/// and 0.329 (mixed), surface nodes at most 0.551 mm.
 const MAX_REPAIR_MOVE_MM: f64 = 1.5;
-/// Node RMS bound (mm) of the small coronal case; measured 0.970 (affine alone 2.925; Dice 0.9706);
-/// 1.178 (Dice 0.9714) before outlier weighting, line sweeps and continuous refinement.
+/// Node RMS bound (mm) of the small coronal case; measured 0.973 (affine alone 2.925; Dice 0.9705)
+/// with the refinement in place (`f73e5e7`), 0.970 (Dice 0.9706) with a refinement transform of its
+/// own; 1.178 (Dice 0.9714) before outlier weighting, line sweeps and continuous refinement.
 const RMS_CORONAL: f64 = 1.10;
-/// Node RMS bound (mm) of the small oblique lesion case; measured 0.739 (affine alone 3.036; Dice
-/// 0.9798); 0.951 (Dice 0.9792), then 0.960 with extended grids, before outlier weighting, line
+/// Node RMS bound (mm) of the small oblique lesion case; measured 0.732 (affine alone 3.036; Dice
+/// 0.9801) with the refinement in place (`f73e5e7`), 0.739 (Dice 0.9798) with a refinement transform
+/// of its own; 0.951 (Dice 0.9792), then 0.960 with extended grids, before outlier weighting, line
 /// sweeps and continuous refinement.
 const RMS_OBLIQUE: f64 = 0.85;
-/// Dice bounds of the warped atlas mask against the subject's: measured 0.9706 (coronal) and 0.9798
-/// (oblique; 0.9714 and 0.9792 earlier); the bounds allow a quarter more disagreement (1 − Dice).
+/// Dice bounds of the warped atlas mask against the subject's: measured 0.9705 (coronal) and 0.9801
+/// (oblique; 0.9706 and 0.9798, 0.9714 and 0.9792 earlier); the bounds allow a quarter more disagreement (1 − Dice).
 const DICE_CORONAL: f64 = 0.964;
 const DICE_OBLIQUE: f64 = 0.974;
 /// `dense_field_error_mm` bound (the dense outputs against the exact transform at 4000 voxels);
@@ -248,13 +253,14 @@ const DICE_OBLIQUE: f64 = 0.974;
 /// the f32 sums of `registration::packed` (b643ad1) 1.29e-6 (coronal) and 1.41e-6 (oblique); with
 /// its AVX2 sums (fused multiply-adds, two accumulators) 2.77e-6 (oblique), three f32 ulps of a
 /// 16–32 mm displacement; with the refinement's three more elementary transforms 4.46e-6 (coronal)
-/// and 3.67e-6 (oblique). The bound, 6e-6, fails an interpolation error of 6 nm, where the job
+/// and 3.67e-6 (oblique), with the refinement in place (`f73e5e7`) 4.25e-6 and 3.84e-6. The bound, 6e-6, fails an interpolation error of 6 nm, where the job
 /// accepts up to `DENSE_TOLERANCE_MM` = 5 µm.
 const DENSE_ERROR_MM: f64 = 6e-6;
 /// The written `displacement.nii.gz` against the exact transform at every 997th voxel, the voxel
 /// positions taken from the geometry read back (f32 in the header) and the field stored as f32;
 /// measured 3.11e-6 (coronal) and 5.38e-6 (oblique; 1.16e-5 with the interpolated lattice of
 /// commit 915b150; 4.17e-6 and 1.38e-5 at b643ad1; 1.55e-5 on the oblique case at 1c31b19, whose packed
-/// evaluation sums with `f32` B-spline weights; 1.65e-5 and 1.90e-5 with the refinement). Bound: 30 nm; a displacement off by a voxel, an axis
+/// evaluation sums with `f32` B-spline weights; 1.65e-5 and 1.90e-5 with the refinement, 1.58e-5 and
+/// 2.03e-5 with it in place). Bound: 30 nm; a displacement off by a voxel, an axis
 /// or a sign is off by millimetres.
 const WRITTEN_ERROR_MM: f64 = 3e-5;
