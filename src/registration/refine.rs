@@ -34,7 +34,10 @@ use crate::volume::Geometry;
 /// 25 iterations at the coarser levels and 8 at the finest (0.778 with 25 everywhere, at 1.4× the
 /// registration time; 0.859 without the finest level's); the brain pair's mean Dice 0.781 → 0.788,
 /// the lung's landmark error 2.04 → 2.01 mm. The finest level gets fewer iterations because its
-/// working grid dominates the time (16 of 27 s on the whole brain with 25).
+/// working grid dominates the time (16 of 27 s on the whole brain with 25). Those figures are of the
+/// refinement as a further elementary transform per level; in place of the last labelled one (now)
+/// `compare.sh` gives node RMS 0.00–0.03 mm higher per case (0.68–0.94 mm), brain mean Dice 0.788,
+/// lung 2.02 mm, with 15 elementary transforms instead of 18 to evaluate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RefineParams {
