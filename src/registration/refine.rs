@@ -1,18 +1,23 @@
-//! Continuous refinement of a level: after a level's discrete MRF cycles, one more elementary
-//! B-spline transform on the same control grid, its control displacements found by gradient descent
-//! on the similarity instead of by labelling.
+//! Continuous refinement of a level: after a level's discrete MRF cycles, the control displacements
+//! of the level's last elementary B-spline transform are moved by gradient descent on the
+//! similarity, starting from its labels (the transform is replaced, not followed by another one).
 //!
 //! The labelling reaches a level's optimum only as precisely as its labels allow: 6n + 1 displacements
 //! along the axes (one axis per control point and cycle), steps of `max/n`, and the paper's unary
 //! simplification (the whole support moved by the label). A continuous step on the same grid removes
 //! that quantisation, which is what lets a 20 mm grid fit smooth large-scale deformations as closely
-//! as a continuous optimiser does. It is composed like every cycle (`T ← T ∘ E`), and each control
-//! displacement is kept below `0.4·δ`, so the diffeomorphism guarantee is unchanged.
+//! as a continuous optimiser does. The refined transform takes the last cycle's place in the
+//! composition (`T = T_prev ∘ E`, `T_prev` the transform before that cycle, through which the atlas
+//! was warped for it), so it is exactly what gradient steps on one more transform on the same grid
+//! would find to first order, without a further elementary transform in every later evaluation of
+//! `T` (level caches, compositions, dense outputs, inversions). Each control displacement — label plus
+//! refinement — is kept below `0.4·δ` (clamped to [`MAX_FRACTION`]`·δ`), so the diffeomorphism
+//! guarantee is unchanged.
 //!
 //! The criterion is local normalised cross-correlation (box windows of `2r + 1` working voxels; robust
 //! to another scanner's scale, offset and bias, as the NCC unary is) or, for the SAD/SSD stages, SSD
-//! of the normalised intensities, plus a membrane penalty on the refinement's own control
-//! displacements. The gradient with respect to the control displacements is the B-spline projection
+//! of the normalised intensities, plus a membrane penalty on the refinement's own change of the
+//! control displacements (from the labels). The gradient with respect to the control displacements is the B-spline projection
 //! of `∂S/∂J · ∇J`, computed separably on the working grid (which shares the control grid's axes).
 
 use rayon::prelude::*;
@@ -29,7 +34,10 @@ use crate::volume::Geometry;
 /// 25 iterations at the coarser levels and 8 at the finest (0.778 with 25 everywhere, at 1.4× the
 /// registration time; 0.859 without the finest level's); the brain pair's mean Dice 0.781 → 0.788,
 /// the lung's landmark error 2.04 → 2.01 mm. The finest level gets fewer iterations because its
-/// working grid dominates the time (16 of 27 s on the whole brain with 25).
+/// working grid dominates the time (16 of 27 s on the whole brain with 25). Those figures are of the
+/// refinement as a further elementary transform per level; in place of the last labelled one (now)
+/// `compare.sh` gives node RMS 0.00–0.03 mm higher per case (0.68–0.94 mm), brain mean Dice 0.788,
+/// lung 2.02 mm, with 15 elementary transforms instead of 18 to evaluate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RefineParams {
@@ -37,7 +45,8 @@ pub struct RefineParams {
     pub iterations: usize,
     /// Half-width `r` of the LNCC box window, in working voxels.
     pub window_radius: usize,
-    /// Weight of the membrane penalty: mean over control-grid edges of `|c_p − c_q|² / δ²`.
+    /// Weight of the membrane penalty: mean over control-grid edges of `|c_p − c_q|² / δ²`, `c` the
+    /// refinement's change of the control displacements.
     pub smoothness: f64,
     /// First step: largest control displacement change of the first iteration, as a fraction of δ.
     pub initial_step_fraction: f64,
@@ -109,8 +118,9 @@ pub const DEFAULT_FINEST_LEVEL_ITERATIONS: usize = 8;
 /// Most gradient iterations a level may ask for.
 const MAX_ITERATIONS: usize = 500;
 
-/// Largest control displacement of the refinement, as a fraction of δ (below the 0.4 bound).
-const MAX_FRACTION: f64 = 0.39;
+/// Largest control displacement of a refined transform (labels and refinement together), as a
+/// fraction of δ (below the 0.4 bound).
+pub const MAX_FRACTION: f64 = 0.39;
 /// Variance floor of LNCC windows (normalised intensity²).
 const LNCC_EPS: f64 = 1e-5;
 
@@ -123,7 +133,7 @@ pub struct RefineReport {
     pub cost_after: f64,
     /// Iterations that lowered the cost.
     pub accepted: usize,
-    /// Largest control displacement (mm).
+    /// Largest control displacement of the refined transform (mm).
     pub max_displacement_mm: f64,
 }
 
@@ -161,17 +171,18 @@ impl Splines {
     /// `u(x) = Σ_q β_q(x) c_q` at every working voxel.
     #[cfg(test)]
     fn evaluate(&self, c: &[[f64; 3]]) -> Vec<[f64; 3]> {
-        let mut out = Vec::new();
-        self.evaluate_into(c, &mut out);
+        let (mut out, mut along_k) = (Vec::new(), Vec::new());
+        self.evaluate_into(c, &mut out, &mut along_k);
         out
     }
 
-    /// [`Self::evaluate`] into `out` (resized; its allocation is reused).
-    fn evaluate_into(&self, c: &[[f64; 3]], out: &mut Vec<[f64; 3]>) {
+    /// [`Self::evaluate`] into `out`, through `along_k` (both resized; their allocations are reused).
+    fn evaluate_into(&self, c: &[[f64; 3]], out: &mut Vec<[f64; 3]>, along_k: &mut Vec<[f64; 3]>) {
         let [nx, ny, nz] = self.shape;
         let [dx, dy, _] = self.dims;
-        // Along k: (cx, cy, k).
-        let mut a = vec![[0.0; 3]; dx * dy * nz];
+        // Along k: (cx, cy, k); every value is written.
+        along_k.resize(dx * dy * nz, [0.0; 3]);
+        let a = &mut *along_k;
         a.par_chunks_mut(dx * dy).enumerate().for_each(|(k, s)| {
             let (k0, wk) = (self.axes[2].first[k], self.axes[2].w[k]);
             for (t, o) in s.iter_mut().enumerate() {
@@ -261,12 +272,15 @@ pub struct RefineInput<'a> {
     pub geometry: &'a Geometry,
     /// Fixed intensities on the working grid.
     pub fixed: &'a [f32],
-    /// `J ∘ T` on the working grid (the atlas through the transform so far).
+    /// `J ∘ T_prev` on the working grid: the atlas through the transform before the one refined.
     pub warped: &'a [f32],
     /// The level's control grid.
     pub grid: &'a ControlGrid,
     /// Criterion.
     pub criterion: RefineCriterion,
+    /// The control displacements the refinement starts from, one per control point of `grid` (mm):
+    /// the labels of the transform it replaces; all zero for a new transform.
+    pub start: &'a [[f64; 3]],
 }
 
 /// The similarity part of the cost and its derivative with respect to each warped intensity.
@@ -312,8 +326,14 @@ impl<'a> Criterion<'a> {
                 let shape = self.input.geometry.shape;
                 // Σ J, Σ J² and Σ I·J over every window, interleaved and boxed together.
                 let (sums, scratch, cc) = (&mut b.sums, &mut b.scratch, &mut b.cc);
-                sums.clear();
-                sums.extend(j.iter().zip(fixed).flat_map(|(&a, &f)| [a, a * a, a * f as f64]));
+                sums.resize(3 * j.len(), 0.0);
+                sums.par_chunks_mut(3 * FILL_CHUNK)
+                    .zip(j.par_chunks(FILL_CHUNK).zip(fixed.par_chunks(FILL_CHUNK)))
+                    .for_each(|(s, (j, fixed))| {
+                        for ((s, &a), &f) in s.chunks_exact_mut(3).zip(j).zip(fixed) {
+                            s.copy_from_slice(&[a, a * a, a * f as f64]);
+                        }
+                    });
                 scratch.resize(sums.len(), 0.0);
                 for axis in 0..3 {
                     box_axis_fields_into(sums, scratch, 3, shape, axis, self.r);
@@ -339,6 +359,9 @@ impl<'a> Criterion<'a> {
     }
 }
 
+/// Voxels per task when the LNCC's interleaved sums are filled.
+const FILL_CHUNK: usize = 1 << 14;
+
 /// The criterion's buffers, kept across a level's iterations.
 #[derive(Default)]
 struct CriterionBuffers {
@@ -353,6 +376,7 @@ struct CriterionBuffers {
 #[derive(Default)]
 struct Buffers {
     u: Vec<[f64; 3]>,
+    along_k: Vec<[f64; 3]>,
     j: Vec<f64>,
     gidx: Vec<[f64; 3]>,
     criterion: CriterionBuffers,
@@ -366,7 +390,8 @@ fn sample_clamped(f: &[f32], shape: [usize; 3], q: [f64; 3]) -> (f64, [f64; 3]) 
     for a in 0..3 {
         let n = shape[a];
         let b = if q[a].is_finite() { q[a].clamp(0.0, (n - 1) as f64) } else { 0.0 };
-        lo[a] = (b.floor() as usize).min(n.saturating_sub(2));
+        // `b ≥ 0`: the cast truncates, the floor.
+        lo[a] = (b as usize).min(n.saturating_sub(2));
         t[a] = if n > 1 { b - lo[a] as f64 } else { 0.0 };
     }
     let at = |i: usize, j: usize, k: usize| {
@@ -386,8 +411,9 @@ fn sample_clamped(f: &[f32], shape: [usize; 3], q: [f64; 3]) -> (f64, [f64; 3]) 
     (v, [gx, gy, gz])
 }
 
-/// Refine one level: the elementary transform (on `input.grid`) that lowers the criterion, or `None`
-/// when no iteration lowered it.
+/// Refine one level: the elementary transform (on `input.grid`, in place of the one whose control
+/// displacements are `input.start`) that lowers the criterion, or `None` when no iteration lowered
+/// it (the transform at `input.start` stays).
 pub fn refine_level(
     input: &RefineInput,
     params: &RefineParams,
@@ -398,6 +424,8 @@ pub fn refine_level(
     }
     let g = input.geometry;
     let grid = input.grid;
+    let start = input.start;
+    assert_eq!(start.len(), grid.len(), "one starting displacement per control point");
     let splines = Splines::new(g, grid);
     let criterion = Criterion::new(input, params.window_radius);
     let to_idx = g.world_to_index_map();
@@ -417,7 +445,8 @@ pub fn refine_level(
         for [p, q] in &edges {
             let (p, q) = (*p as usize, *q as usize);
             for r in 0..3 {
-                let d = c[p][r] - c[q][r];
+                // The change from the labels, edge by edge.
+                let d = (c[p][r] - start[p][r]) - (c[q][r] - start[q][r]);
                 e += w * d * d;
                 grad[p][r] += 2.0 * w * d;
                 grad[q][r] -= 2.0 * w * d;
@@ -425,9 +454,10 @@ pub fn refine_level(
         }
         (e, grad)
     };
-    let evaluate = |c: &[[f64; 3]], want_grad: bool, b: &mut Buffers| -> (f64, Option<Vec<[f64; 3]>>) {
-        let Buffers { u, j, gidx, criterion: cb } = b;
-        splines.evaluate_into(c, u);
+    // The cost at `c`, leaving in `b` what its gradient needs (see `gradient`).
+    let evaluate = |c: &[[f64; 3]], b: &mut Buffers| -> f64 {
+        let Buffers { u, along_k, j, gidx, criterion: cb } = b;
+        splines.evaluate_into(c, u, along_k);
         let u = &*u;
         let [nx, ny, _] = g.shape;
         // The warped intensity at x + u(x) and its index gradient, one slice per task.
@@ -450,11 +480,13 @@ pub fn refine_level(
             }
         });
         let cost = criterion.eval(j, cb);
-        let dj = &cb.dj;
-        let (pe, pg) = penalty(c);
-        if !want_grad {
-            return (cost + pe, None);
-        }
+        cost + penalty(c).0
+    };
+    // The gradient at `c`, from what `evaluate(c)` left in `b` (only for the points kept: a rejected
+    // trial's is never needed).
+    let gradient = |c: &[[f64; 3]], b: &mut Buffers| -> Vec<[f64; 3]> {
+        let (gidx, dj) = (&mut b.gidx, &b.criterion.dj);
+        let pg = penalty(c).1;
         // ∂cost/∂J · ∇J in world coordinates, in place of the index gradients.
         gidx.par_iter_mut().zip(dj.par_iter()).for_each(|(gi, d)| {
             // World gradient = D · (index gradient / spacing).
@@ -466,13 +498,13 @@ pub fn refine_level(
         for (gq, pq) in grad.iter_mut().zip(&pg) {
             add(gq, 1.0, *pq);
         }
-        (cost + pe, Some(grad))
+        grad
     };
     let limit = MAX_FRACTION * delta;
-    let mut c = vec![[0.0; 3]; grid.len()];
+    let mut c = start.to_vec();
     let mut buffers = Buffers::default();
-    let (cost_before, grad) = evaluate(&c, true, &mut buffers);
-    let mut grad = grad.unwrap_or_default();
+    let cost_before = evaluate(&c, &mut buffers);
+    let mut grad = gradient(&c, &mut buffers);
     let mut cost = cost_before;
     let mut step = params.initial_step_fraction * delta;
     let mut accepted = 0;
@@ -494,11 +526,11 @@ pub fn refine_level(
                 }
             })
             .collect();
-        let (tc, tg) = evaluate(&trial, true, &mut buffers);
+        let tc = evaluate(&trial, &mut buffers);
         if tc < cost {
+            grad = gradient(&trial, &mut buffers);
             c = trial;
             cost = tc;
-            grad = tg.unwrap_or_default();
             accepted += 1;
             step *= 1.2;
         } else {
@@ -562,7 +594,15 @@ mod tests {
         }
         let grid = ControlGrid::covering(&g, 10.0);
         for criterion in [RefineCriterion::Lncc, RefineCriterion::Ssd] {
-            let input = RefineInput { geometry: &g, fixed: &fixed, warped: &warped, grid: &grid, criterion };
+            let start = vec![[0.0; 3]; grid.len()];
+            let input = RefineInput {
+                geometry: &g,
+                fixed: &fixed,
+                warped: &warped,
+                grid: &grid,
+                criterion,
+                start: &start,
+            };
             let params = RefineParams { iterations: 200, smoothness: 0.0, ..RefineParams::default() };
             let (ffd, rep) =
                 refine_level(&input, &params, params.iterations).expect("the cost can be lowered");
@@ -574,5 +614,59 @@ mod tests {
             let tol = if criterion == RefineCriterion::Ssd { 0.25 } else { 0.1 };
             assert!((d[0] - 1.2).abs() < tol && d[1].abs() < 0.1 && d[2].abs() < 0.1, "{criterion:?}: {d:?}");
         }
+    }
+
+    #[test]
+    fn refinement_continues_from_the_labels_it_replaces() {
+        // The shift of `refinement_recovers_a_smooth_shift`, half of it already in the labels: the
+        // refined transform carries the whole shift, and its first cost is the labels' own.
+        let g = Geometry::new([40, 40, 30], [1.0, 1.0, 1.0], [-20.0, -20.0, -15.0]).unwrap();
+        let blob = |x: f64, y: f64, z: f64| (-(x * x + y * y + z * z) / 60.0).exp() + 0.3 * (x / 3.0).sin();
+        let mut fixed = vec![0f32; g.len()];
+        let mut warped = vec![0f32; g.len()];
+        for k in 0..30 {
+            for j in 0..40 {
+                for i in 0..40 {
+                    let p = g.index_to_world([i as f64, j as f64, k as f64]);
+                    fixed[g.offset(i, j, k)] = blob(p[0], p[1], p[2]) as f32;
+                    warped[g.offset(i, j, k)] = blob(p[0] - 1.2, p[1], p[2]) as f32;
+                }
+            }
+        }
+        let grid = ControlGrid::covering(&g, 10.0);
+        let zero = vec![[0.0; 3]; grid.len()];
+        let half = vec![[0.6, 0.0, 0.0]; grid.len()];
+        let params = RefineParams { iterations: 200, smoothness: 0.05, ..RefineParams::default() };
+        let run = |start: &[[f64; 3]]| {
+            let input = RefineInput {
+                geometry: &g,
+                fixed: &fixed,
+                warped: &warped,
+                grid: &grid,
+                criterion: RefineCriterion::Lncc,
+                start,
+            };
+            refine_level(&input, &params, params.iterations).expect("the cost can be lowered")
+        };
+        let (from_zero, rep_zero) = run(&zero);
+        let (from_half, rep_half) = run(&half);
+        assert!(rep_half.cost_before < rep_zero.cost_before, "{rep_half:?} vs {rep_zero:?}");
+        for ffd in [&from_zero, &from_half] {
+            let d = ffd.displacement([0.0, 0.0, 0.0]);
+            assert!((d[0] - 1.2).abs() < 0.1 && d[1].abs() < 0.1 && d[2].abs() < 0.1, "{d:?}");
+        }
+        // Never beyond the bound, labels and refinement together: from labels just above it, every
+        // accepted step is clamped to it.
+        let far = vec![[3.85, 1.0, 0.0]; grid.len()];
+        let input = RefineInput {
+            geometry: &g,
+            fixed: &fixed,
+            warped: &warped,
+            grid: &grid,
+            criterion: RefineCriterion::Lncc,
+            start: &far,
+        };
+        let (ffd, _) = refine_level(&input, &params, params.iterations).expect("the cost can be lowered");
+        assert!(ffd.max_coefficient() <= MAX_FRACTION * 10.0 + 1e-12, "{}", ffd.max_coefficient());
     }
 }
