@@ -28,11 +28,14 @@ pub const RETRIEVE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RetrieveRequest {
-    /// A `[[dicom.peers]]` name with a `dicomweb_url`.
+    /// A `[[dicom.peers]]` name.
+    #[schema(min_length = 1)]
     pub peer: String,
     /// StudyInstanceUID.
+    #[schema(min_length = 1, max_length = 64, pattern = r"^[0-9]+(\.[0-9]+)*$")]
     pub study_instance_uid: String,
     /// SeriesInstanceUID.
+    #[schema(min_length = 1, max_length = 64, pattern = r"^[0-9]+(\.[0-9]+)*$")]
     pub series_instance_uid: String,
 }
 
