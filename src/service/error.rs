@@ -261,7 +261,9 @@ impl IntoResponse for ApiError {
             ApiError::BatchNoRoom { .. } => {
                 resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("60"));
             }
-            ApiError::BodyTimeout => {
+            // The rest of the body may still be on its way: the connection is not reused (a
+            // client that sent the next request on it would see it closed under that request).
+            ApiError::BodyTimeout | ApiError::BodyTooLarge { .. } => {
                 resp.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
             }
             ApiError::Unauthorized(_) => {
