@@ -9,12 +9,15 @@ use std::time::Duration;
 
 use dicom_core::{dicom_value, DataElement, PrimitiveValue, VR};
 use dicom_dictionary_std::tags;
-use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
+use dicom_object::InMemDicomObject;
 use dicom_transfer_syntax_registry::entries::{EXPLICIT_VR_LITTLE_ENDIAN, IMPLICIT_VR_LITTLE_ENDIAN};
 use dicom_ul::pdu::{PDataValue, PDataValueType, PresentationContextResultReason};
 use dicom_ul::{ClientAssociationOptions, Pdu};
 use tokio::io::AsyncWriteExt;
 
+use super::message::{
+    command_pdu, part10_head, response_pdu, C_GET_RQ, C_GET_RSP, C_STORE_RQ, C_STORE_RSP, DATA_SET,
+};
 use crate::io::dicom::syntaxes::{DECODED_TRANSFER_SYNTAXES, IMAGE_STORAGE_SOP_CLASSES};
 
 /// Study Root Query/Retrieve Information Model – GET.
@@ -41,25 +44,7 @@ pub enum CGetError {
     },
 }
 
-const C_STORE_RQ: u16 = 0x0001;
-const C_STORE_RSP: u16 = 0x8001;
-const C_GET_RQ: u16 = 0x0010;
-const C_GET_RSP: u16 = 0x8010;
-const NO_DATA_SET: u16 = 0x0101;
 const PENDING: [u16; 2] = [0xFF00, 0xFF01];
-
-fn command_pdu(pc: u8, obj: &InMemDicomObject) -> Result<Pdu, String> {
-    let mut data = Vec::new();
-    obj.write_dataset_with_ts(&mut data, &IMPLICIT_VR_LITTLE_ENDIAN.erased()).map_err(|e| e.to_string())?;
-    Ok(Pdu::PData {
-        data: vec![PDataValue {
-            presentation_context_id: pc,
-            value_type: PDataValueType::Command,
-            is_last: true,
-            data,
-        }],
-    })
-}
 
 /// Fetch the series into `dir`; the number of instances and their bytes.
 #[allow(clippy::too_many_arguments)]
@@ -106,7 +91,7 @@ pub async fn c_get(
         DataElement::new(tags::COMMAND_FIELD, VR::US, dicom_value!(U16, [C_GET_RQ])),
         DataElement::new(tags::MESSAGE_ID, VR::US, dicom_value!(U16, [1])),
         DataElement::new(tags::PRIORITY, VR::US, dicom_value!(U16, [0])),
-        DataElement::new(tags::COMMAND_DATA_SET_TYPE, VR::US, dicom_value!(U16, [0x0000])),
+        DataElement::new(tags::COMMAND_DATA_SET_TYPE, VR::US, dicom_value!(U16, [DATA_SET])),
     ]);
     let identifier = InMemDicomObject::from_element_iter([
         DataElement::new(tags::QUERY_RETRIEVE_LEVEL, VR::CS, PrimitiveValue::from("SERIES")),
@@ -118,7 +103,7 @@ pub async fn c_get(
         .ok_or_else(|| fail("unknown transfer syntax".into()))?;
     let mut id_bytes = Vec::new();
     identifier.write_dataset_with_ts(&mut id_bytes, ts).map_err(|e| fail(e.to_string()))?;
-    a.send(&command_pdu(get_pc.0, &rq).map_err(fail)?).await.map_err(|e| fail(e.to_string()))?;
+    a.send(&command_pdu(get_pc.0, &rq)).await.map_err(|e| fail(e.to_string()))?;
     a.send(&Pdu::PData {
         data: vec![PDataValue {
             presentation_context_id: get_pc.0,
@@ -214,15 +199,7 @@ async fn receive_sub_operations(
                             let mut file = tokio::io::BufWriter::new(
                                 tokio::fs::File::create(&path).await.map_err(|e| Ok(e.to_string()))?,
                             );
-                            let meta = FileMetaTableBuilder::new()
-                                .media_storage_sop_class_uid(class.as_str())
-                                .media_storage_sop_instance_uid(instance.as_str())
-                                .transfer_syntax(pc_ts.as_str())
-                                .build()
-                                .map_err(|e| Ok(e.to_string()))?;
-                            let mut head = vec![0u8; 128];
-                            head.extend_from_slice(b"DICM");
-                            meta.write(&mut head).map_err(|e| Ok(e.to_string()))?;
+                            let head = part10_head(&class, &instance, &pc_ts).map_err(Ok)?;
                             file.write_all(&head).await.map_err(|e| Ok(e.to_string()))?;
                             arriving = Some(Arriving {
                                 file,
@@ -248,33 +225,15 @@ async fn receive_sub_operations(
                         let Some(mut arr) = arriving.take() else { continue };
                         arr.file.flush().await.map_err(|e| Ok(e.to_string()))?;
                         n += 1;
-                        let rsp = InMemDicomObject::command_from_element_iter([
-                            DataElement::new(
-                                tags::AFFECTED_SOP_CLASS_UID,
-                                VR::UI,
-                                dicom_value!(Str, arr.class.as_str()),
-                            ),
-                            DataElement::new(tags::COMMAND_FIELD, VR::US, dicom_value!(U16, [C_STORE_RSP])),
-                            DataElement::new(
-                                tags::MESSAGE_ID_BEING_RESPONDED_TO,
-                                VR::US,
-                                dicom_value!(U16, [arr.message_id]),
-                            ),
-                            DataElement::new(
-                                tags::COMMAND_DATA_SET_TYPE,
-                                VR::US,
-                                dicom_value!(U16, [NO_DATA_SET]),
-                            ),
-                            DataElement::new(tags::STATUS, VR::US, dicom_value!(U16, [0])),
-                            DataElement::new(
-                                tags::AFFECTED_SOP_INSTANCE_UID,
-                                VR::UI,
-                                dicom_value!(Str, arr.instance.as_str()),
-                            ),
-                        ]);
-                        a.send(&command_pdu(arr.pc, &rsp).map_err(Ok)?)
-                            .await
-                            .map_err(|e| Ok(e.to_string()))?;
+                        let rsp = response_pdu(
+                            arr.pc,
+                            C_STORE_RSP,
+                            arr.message_id,
+                            &arr.class,
+                            Some(&arr.instance),
+                            0,
+                        );
+                        a.send(&rsp).await.map_err(|e| Ok(e.to_string()))?;
                     }
                 }
             }

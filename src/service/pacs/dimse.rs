@@ -15,9 +15,8 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use dicom_core::{dicom_value, DataElement, VR};
 use dicom_dictionary_std::tags;
-use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
+use dicom_object::InMemDicomObject;
 use dicom_transfer_syntax_registry::entries::IMPLICIT_VR_LITTLE_ENDIAN;
 use dicom_ul::association::server::{AccessControl, DefaultNegotiation, ServerAssociationOptions};
 use dicom_ul::association::AsyncServerAssociation;
@@ -30,6 +29,7 @@ use tokio::io::AsyncWriteExt;
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{watch, Semaphore};
 
+use super::message::{part10_head, response_pdu, C_ECHO_RQ, C_ECHO_RSP, C_STORE_RQ, C_STORE_RSP};
 use super::receive::{receive, Expected, Sender, STATUS_CANNOT_UNDERSTAND, STATUS_OUT_OF_RESOURCES};
 use crate::io::dicom::syntaxes::{
     DECODED_TRANSFER_SYNTAXES, IMAGE_STORAGE_SOP_CLASSES, VERIFICATION_SOP_CLASS,
@@ -39,16 +39,6 @@ use crate::service::AppState;
 
 /// Most bytes of one command set (a C-STORE-RQ is a few hundred).
 pub const MAX_COMMAND_BYTES: usize = 64 << 10;
-
-/// DIMSE command fields (PS3.7 E.1).
-mod command {
-    pub const C_STORE_RQ: u16 = 0x0001;
-    pub const C_STORE_RSP: u16 = 0x8001;
-    pub const C_ECHO_RQ: u16 = 0x0030;
-    pub const C_ECHO_RSP: u16 = 0x8030;
-    /// CommandDataSetType: no data set follows.
-    pub const NO_DATA_SET: u16 = 0x0101;
-}
 
 /// The called AE must be ours; the calling one in the allow-list (when there is one).
 #[derive(Debug, Clone)]
@@ -275,15 +265,15 @@ async fn on_command(
     let Some(field) = u16_of(tags::COMMAND_FIELD) else { return Step::Abort("command without CommandField") };
     let message_id = u16_of(tags::MESSAGE_ID).unwrap_or(0);
     match field {
-        command::C_ECHO_RQ => Step::Reply(response(
+        C_ECHO_RQ => Step::Reply(response_pdu(
             pv.presentation_context_id,
-            command::C_ECHO_RSP,
+            C_ECHO_RSP,
             message_id,
             VERIFICATION_SOP_CLASS,
             None,
             0,
         )),
-        command::C_STORE_RQ => {
+        C_STORE_RQ => {
             if incoming.is_some() {
                 return Step::Abort("a second C-STORE-RQ before the first one's data set");
             }
@@ -305,15 +295,12 @@ async fn on_command(
                 bytes: 0,
                 failed: None,
             };
-            match (ts, start_file(&path, &sop_class_uid, &sop_instance_uid).await) {
-                (Some(ts), Ok(mut f)) => {
-                    match write_meta(&mut f, &sop_class_uid, &sop_instance_uid, &ts).await {
-                        Ok(()) => inc.file = Some(f),
-                        Err(_) => inc.failed = Some(STATUS_CANNOT_UNDERSTAND),
-                    }
-                }
-                (None, _) => inc.failed = Some(STATUS_CANNOT_UNDERSTAND),
-                (_, Err(_)) => inc.failed = Some(STATUS_OUT_OF_RESOURCES),
+            match ts.map(|ts| part10_head(&sop_class_uid, &sop_instance_uid, &ts)) {
+                Some(Ok(head)) => match create_with(&path, &head).await {
+                    Ok(f) => inc.file = Some(f),
+                    Err(_) => inc.failed = Some(STATUS_OUT_OF_RESOURCES),
+                },
+                _ => inc.failed = Some(STATUS_CANNOT_UNDERSTAND),
             }
             *incoming = Some(inc);
             Step::Continue
@@ -322,31 +309,14 @@ async fn on_command(
     }
 }
 
-async fn start_file(
+/// A spool file for an arriving instance, its Part 10 head written.
+async fn create_with(
     path: &std::path::Path,
-    _class: &str,
-    _instance: &str,
+    head: &[u8],
 ) -> std::io::Result<tokio::io::BufWriter<tokio::fs::File>> {
-    Ok(tokio::io::BufWriter::with_capacity(1 << 16, tokio::fs::File::create(path).await?))
-}
-
-/// The preamble, `DICM` and the file meta group of the arriving instance.
-async fn write_meta(
-    f: &mut tokio::io::BufWriter<tokio::fs::File>,
-    sop_class_uid: &str,
-    sop_instance_uid: &str,
-    ts: &str,
-) -> Result<(), String> {
-    let meta = FileMetaTableBuilder::new()
-        .media_storage_sop_class_uid(sop_class_uid)
-        .media_storage_sop_instance_uid(sop_instance_uid)
-        .transfer_syntax(ts)
-        .build()
-        .map_err(|e| e.to_string())?;
-    let mut head = vec![0u8; 128];
-    head.extend_from_slice(b"DICM");
-    meta.write(&mut head).map_err(|e| e.to_string())?;
-    f.write_all(&head).await.map_err(|e| e.to_string())
+    let mut f = tokio::io::BufWriter::with_capacity(1 << 16, tokio::fs::File::create(path).await?);
+    f.write_all(head).await?;
+    Ok(f)
 }
 
 async fn on_data(
@@ -399,45 +369,12 @@ async fn on_data(
             }
         }
     };
-    Step::Reply(response(
+    Step::Reply(response_pdu(
         inc.context,
-        command::C_STORE_RSP,
+        C_STORE_RSP,
         inc.message_id,
         &inc.sop_class_uid,
         Some(&inc.sop_instance_uid),
         status,
     ))
-}
-
-/// A response command set in one P-DATA PDU.
-fn response(
-    context: u8,
-    field: u16,
-    message_id: u16,
-    sop_class: &str,
-    sop_instance: Option<&str>,
-    status: u16,
-) -> Pdu {
-    let mut elements = vec![
-        DataElement::new(tags::AFFECTED_SOP_CLASS_UID, VR::UI, dicom_value!(Str, sop_class)),
-        DataElement::new(tags::COMMAND_FIELD, VR::US, dicom_value!(U16, [field])),
-        DataElement::new(tags::MESSAGE_ID_BEING_RESPONDED_TO, VR::US, dicom_value!(U16, [message_id])),
-        DataElement::new(tags::COMMAND_DATA_SET_TYPE, VR::US, dicom_value!(U16, [command::NO_DATA_SET])),
-        DataElement::new(tags::STATUS, VR::US, dicom_value!(U16, [status])),
-    ];
-    if let Some(uid) = sop_instance {
-        elements.push(DataElement::new(tags::AFFECTED_SOP_INSTANCE_UID, VR::UI, dicom_value!(Str, uid)));
-    }
-    let obj = InMemDicomObject::command_from_element_iter(elements);
-    let mut data = Vec::new();
-    // An in-memory write of a few elements in the command syntax cannot fail.
-    let _ = obj.write_dataset_with_ts(&mut data, &IMPLICIT_VR_LITTLE_ENDIAN.erased());
-    Pdu::PData {
-        data: vec![PDataValue {
-            presentation_context_id: context,
-            value_type: PDataValueType::Command,
-            is_last: true,
-            data,
-        }],
-    }
 }

@@ -13,6 +13,7 @@ pub mod completion;
 pub mod config;
 pub mod dimse;
 pub mod export;
+pub mod message;
 pub mod receive;
 pub mod send;
 pub mod spool;

@@ -7,11 +7,12 @@ use dicom_core::{dicom_value, DataElement, VR};
 use dicom_dictionary_std::tags;
 use dicom_object::InMemDicomObject;
 use dicom_transfer_syntax_registry::entries::IMPLICIT_VR_LITTLE_ENDIAN;
-use dicom_ul::pdu::{PDataValue, PDataValueType, PresentationContextResultReason};
+use dicom_ul::pdu::{PDataValueType, PresentationContextResultReason};
 use dicom_ul::{ClientAssociationOptions, Pdu};
 use tokio::io::AsyncWriteExt;
 
 use super::config::Peer;
+use super::message::{command_pdu, C_STORE_RQ, DATA_SET};
 use crate::io::dicom::derived::EXPLICIT_VR_LE;
 
 /// One object to send: its SOP class, SOP instance and Part 10 bytes (Explicit VR Little Endian).
@@ -159,31 +160,17 @@ async fn store_one(
         .ok_or_else(|| format!("the peer accepted no presentation context for {}", o.sop_class_uid))?;
     let command = InMemDicomObject::command_from_element_iter([
         DataElement::new(tags::AFFECTED_SOP_CLASS_UID, VR::UI, dicom_value!(Str, o.sop_class_uid.as_str())),
-        DataElement::new(tags::COMMAND_FIELD, VR::US, dicom_value!(U16, [0x0001])),
+        DataElement::new(tags::COMMAND_FIELD, VR::US, dicom_value!(U16, [C_STORE_RQ])),
         DataElement::new(tags::MESSAGE_ID, VR::US, dicom_value!(U16, [message_id])),
         DataElement::new(tags::PRIORITY, VR::US, dicom_value!(U16, [0x0000])),
-        DataElement::new(tags::COMMAND_DATA_SET_TYPE, VR::US, dicom_value!(U16, [0x0000])),
+        DataElement::new(tags::COMMAND_DATA_SET_TYPE, VR::US, dicom_value!(U16, [DATA_SET])),
         DataElement::new(
             tags::AFFECTED_SOP_INSTANCE_UID,
             VR::UI,
             dicom_value!(Str, o.sop_instance_uid.as_str()),
         ),
     ]);
-    let mut data = Vec::new();
-    command
-        .write_dataset_with_ts(&mut data, &IMPLICIT_VR_LITTLE_ENDIAN.erased())
-        .map_err(|e| e.to_string())?;
-    association
-        .send(&Pdu::PData {
-            data: vec![PDataValue {
-                presentation_context_id: pc,
-                value_type: PDataValueType::Command,
-                is_last: true,
-                data,
-            }],
-        })
-        .await
-        .map_err(|e| e.to_string())?;
+    association.send(&command_pdu(pc, &command)).await.map_err(|e| e.to_string())?;
     // The data set: the Part 10 bytes after the preamble, magic and file meta group.
     let dataset = dataset_of(&o.bytes).ok_or("not a Part 10 file")?;
     {
