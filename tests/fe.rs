@@ -13,7 +13,7 @@ use atlasmorph::fe::boundary::{ensure_fixed_node_sets, fixed_node_sets, Boundary
 use atlasmorph::fe::folder::{simulate_folder, write_calculix_model};
 use atlasmorph::fe::results::{cell_deformation_gradient, von_mises_strain};
 use atlasmorph::fe::run::find_ccx;
-use atlasmorph::fe::{Activation, Axes, FeSpec, FixedSet, HexElement, MooneyRivlin};
+use atlasmorph::fe::{Activation, Axes, ElementOrder, FeSpec, FixedSet, HexElement, MooneyRivlin};
 use atlasmorph::io::mesh_formats::muscles::{attach_muscles_bytes, parse_muscle_file, MuscleFile};
 use atlasmorph::io::mesh_formats::vtu::read_vtu;
 use atlasmorph::io::mesh_formats::{read_mesh, ReadOptions};
@@ -66,7 +66,8 @@ fn displacement(m: &Mesh) -> Vec<[f64; 3]> {
 /// (CalculiX's thermal stretch `1 + α`), volume kept, the contracted direction along the fibre. The
 /// direction is off by a little, measured 2.5° (principal values 0.8101, 1.1111, 1.1112; det F
 /// 1.0001): CalculiX's expansion axes do not follow the small rigid rotation that the 3-2-1 supports
-/// let the cube make (2.4° for a fibre along a face diagonal).
+/// let the cube make (2.4° for a fibre along a face diagonal). Linear: a single reduced-integration
+/// `C3D20R` has spurious zero-energy modes (they do not spread through a mesh of several elements).
 #[test]
 fn one_element_contracts_along_its_fibre_isochorically() {
     if ccx().is_none() {
@@ -87,6 +88,7 @@ fn one_element_contracts_along_its_fibre_isochorically() {
             FixedSet { set: "b".into(), dofs: [false, true, true] },
             FixedSet { set: "c".into(), dofs: [false, false, true] },
         ],
+        element_order: ElementOrder::Linear,
         ..FeSpec::default()
     };
     let (s, r) = solve("one_element", &m, &muscles, &spec);
@@ -115,9 +117,10 @@ fn one_element_contracts_along_its_fibre_isochorically() {
 
 /// A 10 × 10 × 50 mm column of the tongue's material, its base fixed, under gravity: the top sags by
 /// about ρgH²/(2E) = 1050 · 9.81 · 0.05² / (2 · 6221.8) m = 2.07 mm (uniaxial stress growing linearly
-/// downwards). With C3D8I hexahedra: measured 1.82 mm (the fixed base stiffens the bottom). With the
-/// default C3D8 the column locks volumetrically at K = 2·10⁷ Pa: measured 0.169 mm, a known limit
-/// of the default element stated here so that a change shows.
+/// downwards; the clamped base, which the estimate ignores, stiffens the bottom). The two element
+/// formulations that do not lock agree: quadratic `C3D20R` (the default) measured 1.854 mm, linear
+/// `C3D8I` 1.824 mm — both about 11 % under the estimate. The linear `C3D8` locks volumetrically at
+/// K = 2·10⁷ Pa: measured 0.169 mm, a known limit stated here so that a change shows.
 #[test]
 fn a_column_under_its_own_weight_sags_as_the_analytic_estimate() {
     if ccx().is_none() {
@@ -128,17 +131,29 @@ fn a_column_under_its_own_weight_sags_as_the_analytic_estimate() {
     let top: Vec<usize> = (0..m.points.len()).filter(|&n| m.points[n][2] == 50.0).collect();
     m.node_sets.insert("base".into(), base);
     let muscles = parse_muscle_file(br#"{"muscles":[]}"#, "none.json").unwrap();
-    let sag = |hex_element: HexElement| {
-        let spec =
-            FeSpec { gravity: true, fixed: vec![FixedSet::all("base")], hex_element, ..FeSpec::default() };
-        let (_, r) = solve(&format!("column_{hex_element:?}"), &m, &muscles, &spec);
+    let sag = |element_order: ElementOrder, hex_element: HexElement| {
+        let spec = FeSpec {
+            gravity: true,
+            fixed: vec![FixedSet::all("base")],
+            element_order,
+            hex_element,
+            ..FeSpec::default()
+        };
+        let (_, r) = solve(&format!("column_{element_order:?}_{hex_element:?}"), &m, &muscles, &spec);
         let u = displacement(&r);
         -top.iter().map(|&n| u[n][2]).sum::<f64>() / top.len() as f64
     };
     let e = MooneyRivlin::default().youngs_modulus_pa();
     let want_mm = 1050.0 * 9.81 * 0.05f64.powi(2) / (2.0 * e) * 1000.0;
-    let (good, locked) = (sag(HexElement::C3d8i), sag(HexElement::C3d8));
-    assert!((good / want_mm - 1.0).abs() < 0.2, "C3D8I sag {good} mm, analytic {want_mm} mm");
+    let quadratic = sag(ElementOrder::Quadratic, HexElement::C3d8);
+    let good = sag(ElementOrder::Linear, HexElement::C3d8i);
+    let locked = sag(ElementOrder::Linear, HexElement::C3d8);
+    eprintln!(
+        "column sag: quadratic {quadratic} mm, C3D8I {good} mm, C3D8 {locked} mm, analytic {want_mm} mm"
+    );
+    assert!((quadratic / want_mm - 1.0).abs() < 0.15, "C3D20R sag {quadratic} mm, analytic {want_mm} mm");
+    assert!((good / want_mm - 1.0).abs() < 0.15, "C3D8I sag {good} mm, analytic {want_mm} mm");
+    assert!((quadratic / good - 1.0).abs() < 0.03, "C3D20R {quadratic} mm and C3D8I {good} mm disagree");
     assert!(locked < 0.1 * want_mm, "C3D8 sag {locked} mm: no longer locked? update the docs");
 }
 
@@ -171,11 +186,13 @@ fn the_fixed_sets_of_the_atlas_cover_the_jaw_attachments() {
     assert_eq!((&m2, &b2), (mandible, base));
 }
 
-/// The atlas with its GGp contracted by 10 %: CalculiX converges, the 172 fixed nodes stay put, and
-/// the front of the tongue moves frontwards (paper: the GGp "propels the tongue frontwards and upwards
-/// in its front part"); measured front mean 0.201 mm forwards. The vertical part is not asserted: it
-/// is +0.012 mm with the default (locking) C3D8 and −0.24 mm with C3D8I at K = 10⁶ Pa, so "upwards"
-/// is not reproduced by this model.
+/// The atlas with its GGp contracted by 10 % (quadratic elements): CalculiX converges, the 172 fixed
+/// nodes stay put, and the front of the tongue moves frontwards (paper: the GGp "propels the tongue
+/// frontwards and upwards in its front part"); measured front mean 0.513 mm forwards (0.201 mm with
+/// the locking linear C3D8). The vertical part is not asserted: it is −0.307 mm (downwards; the upper
+/// tongue turns forwards about the top of the fixed mandible contact, and the tip, in front of it,
+/// drops), so "upwards" is not reproduced by this model. The largest displacement (0.973 mm) is on
+/// the dorsum above the GGp's fan, forwards and upwards (−0.904, 0, +0.362 mm).
 #[test]
 fn ggp_activation_of_the_atlas_moves_the_front_forwards() {
     if ccx().is_none() {
@@ -184,21 +201,22 @@ fn ggp_activation_of_the_atlas_moves_the_front_forwards() {
     let (m, muscles) = hex_atlas();
     let spec = FeSpec { activations: vec![Activation::parse("GGP=0.1").unwrap()], ..FeSpec::default() };
     let (s, _) = solve("atlas_ggp", &m, &muscles, &spec);
+    eprintln!("atlas GGp: {s}");
     assert_eq!(s["max_fixed_displacement_mm"].as_f64(), Some(0.0), "{s}");
     let front = &s["displacement"]["front_mean_mm"];
     let (fwd, lateral) = (front[0].as_f64().unwrap(), front[2].as_f64().unwrap());
-    assert!(fwd > 0.1, "front mean forwards {fwd} mm");
+    assert!(fwd > 0.4, "front mean forwards {fwd} mm");
     assert!(lateral.abs() < 0.01 * fwd, "a symmetric activation moves the front straight: {front}");
     // Both sides alike, up to the atlas' own asymmetry (36 of its nodes have no mirror image within
-    // 0.001 mm, and the fixed sets differ by 8 nodes): right/left mean displacement measured 1.13.
+    // 0.001 mm, and the fixed sets differ by 8 nodes): right/left mean displacement measured 1.017.
     let rl = &s["displacement"]["right_left_mean_mm"];
     let (r, l) = (rl[0].as_f64().unwrap(), rl[1].as_f64().unwrap());
     assert!((r / l - 1.0).abs() < 0.2, "right {r} left {l}");
 }
 
 /// The atlas under gravity alone, fixed at the mandible and base: the sag is bounded by the free
-/// column's ρgH²/(2E) over the tongue's 59 mm height (2.9 mm) and of its order of magnitude at most
-/// 20× below; measured 0.172 mm (most of the underside is fixed).
+/// column's ρgH²/(2E) over the tongue's 59 mm height (2.9 mm) and of its order; measured 1.752 mm
+/// with quadratic elements (0.172 mm with the locking linear C3D8), at the tip, downwards.
 #[test]
 fn gravity_on_the_atlas_is_of_the_analytic_order() {
     if ccx().is_none() {
@@ -207,11 +225,12 @@ fn gravity_on_the_atlas_is_of_the_analytic_order() {
     let (m, muscles) = hex_atlas();
     let spec = FeSpec { gravity: true, ..FeSpec::default() };
     let (s, _) = solve("atlas_gravity", &m, &muscles, &spec);
+    eprintln!("atlas gravity: {s}");
     let (lo, hi) = m.bounds().unwrap();
     let h = (hi[2] - lo[2]) / 1000.0;
     let column_mm = 1050.0 * 9.81 * h * h / (2.0 * spec.material.youngs_modulus_pa()) * 1000.0;
     let max = s["displacement"]["max_displacement_mm"].as_f64().unwrap();
-    assert!(max < column_mm && max > column_mm / 20.0, "max {max} mm, column estimate {column_mm} mm");
+    assert!(max < column_mm && max > 0.4 * column_mm, "max {max} mm, column estimate {column_mm} mm");
     let v = &s["displacement"]["max_vector_mm"];
     assert!(v[2].as_f64().unwrap() < 0.0, "the largest displacement points down: {v}");
     assert_eq!(s["max_fixed_displacement_mm"].as_f64(), Some(0.0));
@@ -242,6 +261,8 @@ fn a_morphed_mixed_element_atlas_solves() {
     let spec = FeSpec {
         activations: vec![Activation::parse("GGP=0.1").unwrap()],
         gravity: true,
+        // Linear: the quadratic deck of the mixed atlas (9,554 nodes) takes about 5 minutes.
+        element_order: ElementOrder::Linear,
         ..FeSpec::default()
     };
     let (s, r) = solve("mixed_morphed", &morphed, &muscles, &spec);
@@ -283,12 +304,15 @@ fn simulate_json(dir: &Path) -> Value {
 
 /// The paper's experiment (its Fig. 9, qualitatively) through the two commands, on the demo
 /// subject's tongue (the atlas through the demo's known deformation, the mesh the registration
-/// approximates): GGp contracted by 10 %, before and after a hemiglossectomy that leaves the right
-/// half of the GGp (GGP_R) passive. After it, the response is asymmetric — the passive right side
-/// moves less — and the front moves less far forwards. Measured: right/left mean displacement
-/// 0.117 / 0.136 mm before (ratio 0.86), 0.060 / 0.120 mm after (0.50); front mean forwards
-/// 0.221 mm before, 0.201 mm after. The front's vertical motion (−0.005 / −0.004 mm) is not the
-/// paper's "upwards" and is not asserted (see `ggp_activation_of_the_atlas_moves_the_front_forwards`).
+/// approximates), with the default quadratic elements: GGp contracted by 10 %, before and after a
+/// hemiglossectomy that leaves the right half of the GGp (GGP_R) passive. After it, the response is
+/// asymmetric — the passive right side moves less, and the front turns towards the passive side (the
+/// deviation of the protruded tongue towards the operated side seen after hemiglossectomy) — and the
+/// front moves less far forwards. Measured: right/left mean displacement 0.298 / 0.338 mm before
+/// (ratio 0.881), 0.134 / 0.181 mm after (0.739); front mean forwards 0.528 mm before, 0.284 mm after;
+/// front mean to the right −0.055 mm before, +0.046 mm after. The front's vertical motion
+/// (−0.334 / −0.154 mm) is not the paper's "upwards" and is not asserted (see
+/// `ggp_activation_of_the_atlas_moves_the_front_forwards`).
 #[test]
 fn the_ggp_experiment_on_the_demo_subject() {
     if ccx().is_none() {
@@ -328,10 +352,11 @@ fn the_ggp_experiment_on_the_demo_subject() {
         let rl = &s["displacement"]["right_left_mean_mm"];
         rl[0].as_f64().unwrap() / rl[1].as_f64().unwrap()
     };
-    assert!(f(&a, 0) > 0.1 && f(&b, 0) > 0.1, "the front moves forwards before and after: {a} {b}");
-    assert!(f(&b, 0) < f(&a, 0), "after surgery the front moves less far forwards: {a} {b}");
+    assert!(f(&a, 0) > 0.4 && f(&b, 0) > 0.2, "the front moves forwards before and after: {a} {b}");
+    assert!(f(&b, 0) < 0.7 * f(&a, 0), "after surgery the front moves less far forwards: {a} {b}");
+    assert!(f(&b, 2) - f(&a, 2) > 0.05, "after surgery the front turns towards the passive side: {a} {b}");
     assert!(
-        ratio(&b) < 0.7 * ratio(&a),
+        ratio(&b) < 0.9 * ratio(&a),
         "after: the passive right side moves less, {} vs {}",
         ratio(&b),
         ratio(&a)

@@ -15,7 +15,7 @@ use super::CliError;
 use crate::demo::TONGUE_MUSCLES_JSON;
 use crate::fe::boundary::{ensure_fixed_node_sets, BoundaryParams};
 use crate::fe::folder::{write_model, Solver};
-use crate::fe::{Activation, FeSpec, HexElement, MuscleSelector};
+use crate::fe::{Activation, ElementOrder, FeSpec, HexElement, MuscleSelector};
 use crate::io::mesh_formats::muscles::{attach_muscles_bytes, parse_muscle_file};
 use crate::io::mesh_formats::{read_mesh, ReadOptions};
 
@@ -40,7 +40,12 @@ pub struct FeModelArgs {
     /// Apply gravity (9.81 m/s², downwards).
     #[arg(long)]
     pub gravity: bool,
-    /// The element for hexahedra: c3d8 (converges at the paper's bulk modulus, locks) or c3d8i.
+    /// The element order (CalculiX): quadratic (C3D10/C3D15/C3D20R; no volumetric locking) or linear
+    /// (the mesh's own elements; about 15× faster, but C3D8 locks).
+    #[arg(long, value_enum, default_value = "quadratic")]
+    pub element_order: ElementOrder,
+    /// The element for hexahedra of a linear deck: c3d8 (converges at the paper's bulk modulus, locks)
+    /// or c3d8i.
     #[arg(long, value_enum, default_value = "c3d8")]
     pub hex_element: HexElement,
     /// Muscle file (`tongue_muscles.json` layout); default: the embedded atlas muscles.
@@ -64,6 +69,7 @@ pub fn run(args: FeModelArgs) -> Result<(), CliError> {
             .collect::<Result<_, _>>()
             .map_err(CliError::input)?,
         gravity: args.gravity,
+        element_order: args.element_order,
         hex_element: args.hex_element,
         ..FeSpec::default()
     };
@@ -82,12 +88,20 @@ pub fn run(args: FeModelArgs) -> Result<(), CliError> {
     let solver = args.solver;
     let summary = write_model(&args.out, &mesh, &muscles, &spec, solver)
         .map_err(|e| CliError::input(format!("{}: {e}", args.mesh.display())))?;
-    let pyramids = match solver {
-        Solver::Calculix => format!(" ({} pyramids as collapsed C3D8)", summary.pyramids_as_collapsed_c3d8),
+    let elements_note = match solver {
+        Solver::Calculix => match summary.element_order {
+            ElementOrder::Quadratic => format!(
+                ", quadratic: {} midside nodes, {} pyramids as collapsed C3D20R",
+                summary.midside_nodes, summary.pyramids_collapsed
+            ),
+            ElementOrder::Linear => {
+                format!(", linear: {} pyramids as collapsed C3D8", summary.pyramids_collapsed)
+            }
+        },
         Solver::Febio => String::new(),
     };
     println!(
-        "wrote {}: {} deck {}, {} nodes, {} elements{pyramids}, {} active, {} fixed nodes ({}){}",
+        "wrote {}: {} deck {}, {} nodes, {} elements{elements_note}, {} active, {} fixed nodes ({}){}",
         args.out.display(),
         match solver {
             Solver::Calculix => "CalculiX",

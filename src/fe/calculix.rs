@@ -1,14 +1,17 @@
-//! The CalculiX input deck (`model.inp`) of an FE model: the mesh part from the Abaqus writer (with
-//! pyramids as collapsed `C3D8`: CalculiX has no 5-node pyramid), the Mooney–Rivlin material, one
-//! `*ORIENTATION` and section per activated element, the fixed node sets, and one static step with
-//! nonlinear geometry. Units: mm, N, tonne, s (MPa).
+//! The CalculiX input deck (`model.inp`) of an FE model: the mesh part from the Abaqus writer, the
+//! Mooney–Rivlin material, one `*ORIENTATION` and section per activated element, the fixed node sets,
+//! and one static step with nonlinear geometry. Units: mm, N, tonne, s (MPa).
 //!
-//! Element types: tetrahedra `C3D4`, wedges `C3D6`, hexahedra `C3D8` (or `C3D8I`, [`super::HexElement`]),
-//! pyramids `C3D8` with nodes `0,1,2,3,4,4,4,4`. The fully integrated linear elements lock
-//! volumetrically at the quasi-incompressible bulk modulus (2·10⁷ Pa): displacements come out about
-//! ten times too small (the column test: 0.17 mm for an analytic 2.07 mm). `C3D8I` does not lock
-//! there (1.82 mm) but does not converge on the atlas' GGp activation at that bulk modulus; `C3D8R`
-//! (reduced integration) needs hourglass control and is not offered.
+//! Element types ([`super::ElementOrder`]):
+//! - **quadratic** (the default): `C3D10`, `C3D15`, `C3D20R`, and pyramids as collapsed `C3D20R`
+//!   (CalculiX has no pyramid), midside nodes at the edge midpoints. No volumetric locking at the
+//!   quasi-incompressible bulk modulus (2·10⁷ Pa): the 50 mm column under gravity sags as the
+//!   analytic estimate (`tests/fe.rs`). About 15× slower to solve than linear.
+//! - **linear**: tetrahedra `C3D4`, wedges `C3D6`, hexahedra `C3D8` (or `C3D8I`,
+//!   [`super::HexElement`]), pyramids `C3D8` with nodes `0,1,2,3,4,4,4,4`. The fully integrated
+//!   linear elements lock volumetrically: gravity displacements come out about ten times too small
+//!   (the column: 0.17 mm for an analytic 2.07 mm). `C3D8I` does not lock there (1.82 mm) but does
+//!   not converge on the atlas' GGp activation at that bulk modulus.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -16,9 +19,10 @@ use std::fmt::Write as _;
 use serde::Serialize;
 
 use super::fibres::{active_expansions, ActiveExpansion};
-use super::{FeError, FeSpec};
+use super::{ElementOrder, FeError, FeSpec};
 use crate::io::mesh_formats::abaqus::{abaqus_text, write_labels, AbaqusWriteOptions};
 use crate::io::mesh_formats::muscles::MuscleFile;
+use crate::mesh::quadratic::QuadraticCells;
 use crate::mesh::{CellKind, Mesh};
 
 /// The deck's file name in a model folder.
@@ -35,8 +39,12 @@ pub struct DeckSummary {
     pub nodes: usize,
     /// Elements of each kind.
     pub elements: BTreeMap<CellKind, usize>,
-    /// Pyramids written as collapsed C3D8.
-    pub pyramids_as_collapsed_c3d8: usize,
+    /// The element order of the deck.
+    pub element_order: ElementOrder,
+    /// Midside nodes added after the mesh's nodes (quadratic decks).
+    pub midside_nodes: usize,
+    /// Pyramids written as collapsed hexahedra (`C3D8` or `C3D20R`).
+    pub pyramids_collapsed: usize,
     /// Elements with an active contraction.
     pub active_elements: usize,
     /// Distinct active materials (expansion coefficient triples).
@@ -48,7 +56,7 @@ pub struct DeckSummary {
 }
 
 impl DeckSummary {
-    /// The summary of a deck of `mesh` (no pyramids collapsed).
+    /// The summary of a deck of `mesh` (no pyramids collapsed, linear).
     pub fn of(
         mesh: &Mesh,
         active_elements: usize,
@@ -59,7 +67,9 @@ impl DeckSummary {
         Self {
             nodes: mesh.points.len(),
             elements: mesh.count_by_kind(),
-            pyramids_as_collapsed_c3d8: 0,
+            element_order: ElementOrder::Linear,
+            midside_nodes: 0,
+            pyramids_collapsed: 0,
             active_elements,
             active_materials,
             fixed_nodes,
@@ -106,6 +116,7 @@ pub fn calculix_deck(
         collapsed_pyramids: true,
         all_sets: true,
         hexahedron_type: Some(spec.hex_element.calculix_type()),
+        quadratic: spec.element_order == ElementOrder::Quadratic,
     };
     let mut s = abaqus_text(mesh, "model.inp", &opts)?;
     let fixed_nodes = spec.fixed_node_count(mesh)?;
@@ -171,6 +182,10 @@ pub fn calculix_deck(
     }
     s.push_str("*NODE FILE\nU\n*EL FILE\nE\n*END STEP\n");
     let mut summary = DeckSummary::of(mesh, active.len(), materials.len(), fixed_nodes, spec.gravity);
-    summary.pyramids_as_collapsed_c3d8 = summary.elements.get(&CellKind::Pyramid).copied().unwrap_or(0);
+    summary.pyramids_collapsed = summary.elements.get(&CellKind::Pyramid).copied().unwrap_or(0);
+    summary.element_order = spec.element_order;
+    if spec.element_order == ElementOrder::Quadratic {
+        summary.midside_nodes = QuadraticCells::of(mesh).midside.len();
+    }
     Ok((s, summary))
 }

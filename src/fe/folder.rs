@@ -18,11 +18,13 @@ use super::calculix::{calculix_deck, DeckSummary, DECK_FILE};
 use super::febio::{febio_deck, FEBIO_DECK_FILE};
 use super::fibres::active_expansions;
 use super::picture::displacement_png;
-use super::run::{run_calculix, SolveSummary};
+use super::run::{run_calculix, CalculixRun, SolveSummary};
+use super::ElementOrder;
 use super::{FeError, FeSpec};
 use crate::io::mesh_formats::muscles::MuscleFile;
 use crate::io::mesh_formats::vtu::{read_vtu, write_vtu};
 use crate::io::mesh_formats::ReadOptions;
+use crate::mesh::quadratic::QuadraticCells;
 use crate::mesh::{DataArray, Mesh, ScalarType};
 
 /// The model description file of a folder.
@@ -163,7 +165,12 @@ pub fn simulate_folder(dir: &Path, ccx: &Path, threads: usize) -> Result<SolveSu
         fixed.extend(mesh.node_sets.get(&f.set).ok_or_else(|| FeError::UnknownNodeSet(f.set.clone()))?);
     }
     let job = file.deck.trim_end_matches(".inp");
-    let (summary, result) = run_calculix(ccx, dir, job, &mesh, &fixed, &file.spec.axes, threads)?;
+    let midside_nodes = match file.spec.element_order {
+        ElementOrder::Quadratic => QuadraticCells::of(&mesh).midside.len(),
+        ElementOrder::Linear => 0,
+    };
+    let run = CalculixRun { dir, job, mesh: &mesh, midside_nodes, fixed: &fixed, axes: &file.spec.axes };
+    let (summary, result) = run_calculix(ccx, &run, threads)?;
     if let Some(r) = result {
         write_vtu(&dir.join(RESULT_FILE), &r)?;
         if let Some(a) = r.point_data.iter().find(|a| a.name == "displacement") {

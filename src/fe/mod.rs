@@ -37,7 +37,9 @@ pub mod results;
 pub mod run;
 pub mod spec;
 
-pub use spec::{Activation, Axes, FeSpec, FixedSet, HexElement, MooneyRivlin, MuscleSelector, Side};
+pub use spec::{
+    Activation, Axes, ElementOrder, FeSpec, FixedSet, HexElement, MooneyRivlin, MuscleSelector, Side,
+};
 
 use crate::io::mesh_formats::MeshFormatError;
 

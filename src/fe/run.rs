@@ -44,18 +44,32 @@ pub struct SolveSummary {
     pub displacement: Option<DisplacementSummary>,
 }
 
-/// Run `ccx` on `dir/<job>.inp` for `mesh` (the mesh the deck was written from), with `fixed` the
-/// fixed nodes; returns the solve's summary and the mesh with results ([`attach_results`]) when the
-/// `.frd` file has a displacement block.
+/// A deck to run: `dir/<job>.inp`, written from `mesh`, whose nodes are the mesh's followed by
+/// `midside_nodes` midside nodes (a quadratic deck), with `fixed` the nodes fixed in all components.
+#[derive(Debug, Clone, Copy)]
+pub struct CalculixRun<'a> {
+    /// The model folder.
+    pub dir: &'a Path,
+    /// The deck's file stem.
+    pub job: &'a str,
+    /// The mesh the deck was written from.
+    pub mesh: &'a Mesh,
+    /// Midside nodes after the mesh's (0 for a linear deck); their results are not kept.
+    pub midside_nodes: usize,
+    /// Nodes that must not move.
+    pub fixed: &'a [u32],
+    /// Anatomical axes of the mesh frame.
+    pub axes: &'a Axes,
+}
+
+/// Run `ccx` on a deck with `threads` threads; returns the solve's summary and the mesh with results
+/// ([`attach_results`]) when the `.frd` file has a displacement block.
 pub fn run_calculix(
     ccx: &Path,
-    dir: &Path,
-    job: &str,
-    mesh: &Mesh,
-    fixed: &[u32],
-    axes: &Axes,
+    run: &CalculixRun,
     threads: usize,
 ) -> Result<(SolveSummary, Option<Mesh>), FeError> {
+    let CalculixRun { dir, job, mesh, midside_nodes, fixed, axes } = *run;
     let log_path = dir.join("ccx.log");
     let log = std::fs::File::create(&log_path).map_err(|e| FeError::io(&log_path, e))?;
     let err_log = log.try_clone().map_err(|e| FeError::io(&log_path, e))?;
@@ -80,7 +94,11 @@ pub fn run_calculix(
     let converged = status.success() && log_text.contains("Job finished") && time_reached >= 1.0 - 1e-9;
     let frd_name = format!("{job}.frd");
     let results = match read("frd") {
-        Ok(text) => Some(read_frd_displacements(&text, &frd_name, mesh.points.len())?),
+        Ok(text) => {
+            let mut r = read_frd_displacements(&text, &frd_name, mesh.points.len() + midside_nodes)?;
+            r.displacement.truncate(mesh.points.len());
+            Some(r)
+        }
         Err(_) => None,
     };
     let max_fixed = results.as_ref().map_or(0.0, |r| {

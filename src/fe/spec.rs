@@ -281,6 +281,20 @@ impl HexElement {
     }
 }
 
+/// The interpolation order of the CalculiX deck's elements.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum ElementOrder {
+    /// Quadratic elements with straight-edged midside nodes ([`crate::mesh::quadratic`]): `C3D10`,
+    /// `C3D15`, `C3D20R`, pyramids as collapsed `C3D20R` — no volumetric locking at the paper's bulk
+    /// modulus (the 50 mm column sags within a few per cent of the analytic estimate).
+    #[default]
+    Quadratic,
+    /// The mesh's own linear elements: `C3D4`, `C3D6`, hexahedra as [`HexElement`], pyramids as
+    /// collapsed `C3D8`; an order of magnitude faster to solve, but the default `C3D8` locks.
+    Linear,
+}
+
 /// Everything of an FE model but the mesh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FeSpec {
@@ -296,7 +310,11 @@ pub struct FeSpec {
     pub fixed: Vec<FixedSet>,
     /// Anatomical axes of the mesh frame.
     pub axes: Axes,
-    /// The element for hexahedra (tetrahedra, wedges and pyramids are always C3D4, C3D6, C3D8).
+    /// The element order of the CalculiX deck.
+    #[serde(default)]
+    pub element_order: ElementOrder,
+    /// The element for hexahedra in a linear deck (tetrahedra, wedges and pyramids are C3D4, C3D6,
+    /// C3D8 there).
     #[serde(default)]
     pub hex_element: HexElement,
 }
@@ -328,6 +346,7 @@ impl Default for FeSpec {
             gravity: false,
             fixed: vec![FixedSet::all(super::boundary::MANDIBLE), FixedSet::all(super::boundary::BASE)],
             axes: Axes::default(),
+            element_order: ElementOrder::default(),
             hex_element: HexElement::default(),
         }
     }

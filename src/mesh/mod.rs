@@ -9,6 +9,7 @@
 pub mod edt;
 pub mod morph;
 pub mod overlap;
+pub mod quadratic;
 pub mod quality;
 pub mod repair;
 pub mod surface;

@@ -25,6 +25,7 @@ use std::path::Path;
 
 use super::text::{clip, fmt_f64, parse_real};
 use super::{check_writable, read_file, write_file, Location, MeshFormatError, ReadOptions};
+use crate::mesh::quadratic::QuadraticCells;
 use crate::mesh::{Cell, CellKind, Mesh};
 
 /// Read an Abaqus `.inp` file's mesh.
@@ -374,8 +375,31 @@ pub struct AbaqusWriteOptions {
     pub collapsed_pyramids: bool,
     /// Put every node in the set `NALL` and every element in `ELSET=EALL` (for loads and sections).
     pub all_sets: bool,
-    /// The element type written for hexahedra (e.g. CalculiX's `C3D8I`); `None`: `C3D8`.
+    /// The element type written for hexahedra (e.g. CalculiX's `C3D8I`); `None`: `C3D8`. Linear
+    /// output only.
     pub hexahedron_type: Option<&'static str>,
+    /// Write every cell as its quadratic counterpart ([`crate::mesh::quadratic`]): `C3D10`, `C3D15`,
+    /// `C3D20R` (reduced integration), pyramids as collapsed `C3D20R`; the midside nodes follow the
+    /// mesh's nodes, and a node set takes the midside nodes of the edges it holds both ends of.
+    pub quadratic: bool,
+}
+
+/// The quadratic element type of a kind (see [`AbaqusWriteOptions::quadratic`]).
+fn quadratic_type(k: CellKind) -> &'static str {
+    match k {
+        CellKind::Tetra => "C3D10",
+        CellKind::Wedge => "C3D15",
+        CellKind::Pyramid | CellKind::Hexahedron => "C3D20R",
+    }
+}
+
+/// One element's data line(s): label and nodes (1-based), at most 16 entries on a line, a line that
+/// continues ending in a comma.
+fn write_element(s: &mut String, label: usize, nodes: &[u32]) {
+    let entries: Vec<String> =
+        std::iter::once(label.to_string()).chain(nodes.iter().map(|n| (n + 1).to_string())).collect();
+    let lines: Vec<String> = entries.chunks(16).map(|l| l.join(", ")).collect();
+    let _ = writeln!(s, "{}", lines.join(",\n"));
 }
 
 /// The `.inp` text of a mesh; `name` labels errors.
@@ -386,15 +410,18 @@ pub fn abaqus_bytes(mesh: &Mesh, file: &str) -> Result<Vec<u8>, MeshFormatError>
 /// The mesh part of an `.inp` (from `*HEADING` to the last `*ELSET`) with `opts`; `file` labels errors.
 pub fn abaqus_text(mesh: &Mesh, file: &str, opts: &AbaqusWriteOptions) -> Result<String, MeshFormatError> {
     check_writable(file, mesh)?;
+    let quadratic = opts.quadratic.then(|| QuadraticCells::of(mesh));
     let nall = if opts.all_sets { ", NSET=NALL" } else { "" };
     let mut s = format!("*HEADING\natlasmorph mesh, LPS mm\n*NODE{nall}\n");
-    for (i, p) in mesh.points.iter().enumerate() {
+    let midside = quadratic.as_ref().map(|q| q.midside_points(mesh)).unwrap_or_default();
+    for (i, p) in mesh.points.iter().chain(&midside).enumerate() {
         let _ = writeln!(s, "{}, {}, {}, {}", i + 1, fmt_f64(p[0]), fmt_f64(p[1]), fmt_f64(p[2]));
     }
     let collapse = |k: CellKind| opts.collapsed_pyramids && k == CellKind::Pyramid;
     let mut kind = None;
     for (ci, c) in mesh.cells.iter().enumerate() {
         let written = match c.kind {
+            k if quadratic.is_some() => quadratic_type(k),
             CellKind::Pyramid if collapse(c.kind) => "C3D8",
             CellKind::Hexahedron => opts.hexahedron_type.unwrap_or("C3D8"),
             k => abaqus_type(k),
@@ -404,19 +431,21 @@ pub fn abaqus_text(mesh: &Mesh, file: &str, opts: &AbaqusWriteOptions) -> Result
             let _ = writeln!(s, "*ELEMENT, TYPE={written}{eall}");
             kind = Some(written);
         }
-        let _ = write!(s, "{}", ci + 1);
-        for &n in c.nodes() {
-            let _ = write!(s, ", {}", n + 1);
+        match &quadratic {
+            Some(q) => write_element(&mut s, ci + 1, &q.cells[ci]),
+            None if collapse(c.kind) => {
+                let n = c.nodes();
+                write_element(&mut s, ci + 1, &[n[0], n[1], n[2], n[3], n[4], n[4], n[4], n[4]]);
+            }
+            None => write_element(&mut s, ci + 1, c.nodes()),
         }
-        if collapse(c.kind) {
-            let apex = c.nodes()[4] + 1;
-            let _ = write!(s, ", {apex}, {apex}, {apex}");
-        }
-        s.push('\n');
     }
     for (n, ids) in &mesh.node_sets {
         let _ = writeln!(s, "*NSET, NSET={}", set_name(file, n)?);
-        write_labels(&mut s, ids);
+        match &quadratic {
+            Some(q) => write_labels(&mut s, &q.extend_node_set(mesh, ids)),
+            None => write_labels(&mut s, ids),
+        }
     }
     for (n, ids) in &mesh.element_sets {
         let _ = writeln!(s, "*ELSET, ELSET={}", set_name(file, n)?);
