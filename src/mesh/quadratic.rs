@@ -33,13 +33,17 @@ pub const fn quadratic_edges(kind: CellKind) -> &'static [(usize, usize)] {
     }
 }
 
-/// The corner list of a cell as its quadratic element takes it: the cell's nodes, except a pyramid,
-/// which is a hexahedron whose top face is collapsed onto the apex.
+/// A pyramid's nodes as a hexahedron whose top face is collapsed onto the apex: `0, 1, 2, 3, 4, 4, 4, 4`
+/// (for solvers without a pyramid element, linear or quadratic).
+pub fn collapsed_pyramid(nodes: &[u32]) -> [u32; 8] {
+    [nodes[0], nodes[1], nodes[2], nodes[3], nodes[4], nodes[4], nodes[4], nodes[4]]
+}
+
+/// The corner list of a cell as its quadratic element takes it: the cell's nodes, a pyramid's
+/// collapsed ([`collapsed_pyramid`]).
 fn corners(kind: CellKind, nodes: &[u32]) -> Vec<u32> {
     match kind {
-        CellKind::Pyramid => {
-            vec![nodes[0], nodes[1], nodes[2], nodes[3], nodes[4], nodes[4], nodes[4], nodes[4]]
-        }
+        CellKind::Pyramid => collapsed_pyramid(nodes).to_vec(),
         _ => nodes.to_vec(),
     }
 }

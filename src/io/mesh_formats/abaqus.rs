@@ -25,7 +25,7 @@ use std::path::Path;
 
 use super::text::{clip, fmt_f64, parse_real};
 use super::{check_writable, read_file, write_file, Location, MeshFormatError, ReadOptions};
-use crate::mesh::quadratic::QuadraticCells;
+use crate::mesh::quadratic::{collapsed_pyramid, QuadraticCells};
 use crate::mesh::{Cell, CellKind, Mesh};
 
 /// Read an Abaqus `.inp` file's mesh.
@@ -433,10 +433,7 @@ pub fn abaqus_text(mesh: &Mesh, file: &str, opts: &AbaqusWriteOptions) -> Result
         }
         match &quadratic {
             Some(q) => write_element(&mut s, ci + 1, &q.cells[ci]),
-            None if collapse(c.kind) => {
-                let n = c.nodes();
-                write_element(&mut s, ci + 1, &[n[0], n[1], n[2], n[3], n[4], n[4], n[4], n[4]]);
-            }
+            None if collapse(c.kind) => write_element(&mut s, ci + 1, &collapsed_pyramid(c.nodes())),
             None => write_element(&mut s, ci + 1, c.nodes()),
         }
     }
