@@ -233,6 +233,29 @@ pub(crate) mod tests {
         }
     }
 
+    /// The residual is `|T(x) − y|` for the point returned, also where the inversion fails: a field
+    /// of 30 mm amplitude on a 5 mm control grid folds, the fixed-point iteration does not settle at
+    /// some points, and the miss must be reported as it is (a job summary reports the worst).
+    #[test]
+    fn the_inverse_reports_its_residual_exactly_where_it_fails() {
+        let (g, mut t) = transform();
+        t.elementary.push(wavy_with(&g, 5.0, 30.0, 0.7, [0.3, 0.25, 0.2, 0.35]));
+        let mut failed = 0;
+        for ijk in [[2.0, 3.0, 1.0], [12.5, 3.2, 4.0], [7.0, 15.0, 6.0], [20.0, 9.0, 2.0]] {
+            let y = t.apply(g.index_to_world(ijk));
+            let inv = t.inverse(y).unwrap();
+            let back = t.apply(inv.point);
+            let miss =
+                ((back[0] - y[0]).powi(2) + (back[1] - y[1]).powi(2) + (back[2] - y[2]).powi(2)).sqrt();
+            assert!((inv.residual_mm - miss).abs() <= 1e-12 * miss.max(1.0), "{} vs {miss}", inv.residual_mm);
+            if miss > 0.1 {
+                failed += 1;
+            }
+        }
+        // Measured: 2 of the 4 points miss (by 39.5 and 42.0 mm), the other two settle to 1e-7 mm.
+        assert!(failed >= 1, "the folding field was inverted at every point: the check above is vacuous");
+    }
+
     #[test]
     fn jacobian_is_positive_and_matches_finite_differences() {
         let (g, t) = transform();
@@ -344,24 +367,40 @@ pub(crate) mod tests {
 
     #[test]
     fn a_dense_translation_by_whole_voxels_shifts_the_atlas() {
-        // T(x) = x + (2, 0, -5) mm on a 1 × 1 × 5 mm grid: two voxels along i, one back along k.
-        // J ∘ T at voxel (i, j, k) is the atlas at (i + 2, j, k − 1), 0 outside.
+        // T(x) = x + (2, -1, -5) mm on a 1 × 1 × 5 mm grid: two voxels along i, one back along j
+        // and k. J ∘ T at voxel (i, j, k) is the atlas at (i + 2, j − 1, k − 1), 0 outside.
         let g = Geometry::new([6, 3, 4], [1.0, 1.0, 5.0], [-3.0, 2.0, 10.0]).unwrap();
         let mut m = Matrix4::identity();
         m[(0, 3)] = 2.0;
+        m[(1, 3)] = -1.0;
         m[(2, 3)] = -5.0;
         let dense = DenseTransform::new(&Transform::from_affine(m), &g);
-        assert!(dense.displacement.iter().all(|d| *d == [2.0, 0.0, -5.0]));
+        assert!(dense.displacement.iter().all(|d| *d == [2.0, -1.0, -5.0]));
         let s = dense.jacobian_stats();
         assert_eq!((s.min, s.max, s.non_positive, s.count), (1.0, 1.0, 0, g.len()));
         let atlas = crate::volume::Volume::from_fn(g.clone(), |i, j, k| (1 + i + 10 * j + 100 * k) as f32);
         for interp in [crate::volume::Interpolation::Nearest, crate::volume::Interpolation::Linear] {
             let w = dense.warp(&atlas, interp);
             for ((i, j, k), v) in w.data.indexed_iter() {
-                let want =
-                    if i + 2 < 6 && k >= 1 { (1 + (i + 2) + 10 * j + 100 * (k - 1)) as f32 } else { 0.0 };
+                let inside = i + 2 < 6 && j >= 1 && k >= 1;
+                let want = if inside { (1 + (i + 2) + 10 * (j - 1) + 100 * (k - 1)) as f32 } else { 0.0 };
                 assert_eq!(*v, want, "{interp:?} at ({i}, {j}, {k})");
             }
+        }
+    }
+
+    /// On a grid of one slice (and two rows) the dense Jacobian differentiates along the axes it
+    /// can and takes the single-voxel axis as undeformed: an in-plane affine has its exact
+    /// determinant there (1.1·0.9 + 0.2·0.15 = 1.02), with no voxel left undefined.
+    #[test]
+    fn the_dense_jacobian_of_a_single_slice_is_the_in_plane_determinant() {
+        let g = Geometry::new([6, 2, 1], [1.0, 1.0, 5.0], [-3.0, 2.0, 10.0]).unwrap();
+        let m =
+            Matrix4::new(1.1, 0.2, 0.0, 4.0, -0.15, 0.9, 0.0, -5.0, 0.0, 0.0, 1.0, 6.5, 0.0, 0.0, 0.0, 1.0);
+        let s = DenseTransform::new(&Transform::from_affine(m), &g).jacobian_stats();
+        assert_eq!((s.non_positive, s.count), (0, 12));
+        for d in [s.min, s.max] {
+            assert!((d - 1.02).abs() < 1e-4, "{s:?}");
         }
     }
 
