@@ -519,4 +519,37 @@ mod tests {
             assert!(v[k].is_null(), "{k}");
         }
     }
+
+    /// Table 2 errors are strict (`>`) against either tolerance, and an element has one when either
+    /// of its two figures has: the boundaries the repair step works to.
+    #[test]
+    fn a_table2_error_is_strictly_above_either_tolerance() {
+        let t = QualityTolerances::default();
+        assert!(
+            !t.is_aspect_ratio_error(1e6)
+                && t.is_aspect_ratio_error(1.000001e6)
+                && !t.is_aspect_ratio_error(20.0)
+        );
+        assert!(
+            !t.is_corner_angle_error(179.9)
+                && t.is_corner_angle_error(179.91)
+                && !t.is_corner_angle_error(165.0)
+        );
+        let element = |aspect_ratio: f64, max_corner_angle_deg: f64| ElementQuality {
+            kind: CellKind::Hexahedron,
+            min_corner_jacobian: 1.0,
+            jacobian_ratio: 1.0,
+            tetra_q: None,
+            scaled_jacobian: 1.0,
+            aspect_ratio,
+            max_corner_angle_deg,
+            min_corner_angle_deg: 90.0,
+            irregular: false,
+        };
+        assert!(!t.is_table2_error(&element(1.0, 90.0)));
+        assert!(t.is_table2_error(&element(2e6, 90.0)), "aspect ratio alone");
+        assert!(t.is_table2_error(&element(1.0, 180.7)), "corner angle alone");
+        assert!(t.is_table2_error(&element(2e6, 180.7)));
+        assert!(!t.is_table2_error(&element(1e6, 179.9)), "both at their tolerance");
+    }
 }

@@ -313,4 +313,21 @@ mod tests {
             assert_close(*g, w, 1e-12, 1e-12, "corner dihedral");
         }
     }
+
+    /// Verdict's cut-off for a flat tetrahedron is strict: at `|det| = 1e-30` exactly the aspect ratio
+    /// is still computed (√6/12 · √2 · 2 · 1 / 1e-30 = 1e30/√3, below the 1e30 cap); only below it is
+    /// the answer the cap itself.
+    #[test]
+    fn the_flat_tetrahedron_cut_off_is_strict_at_verdicts_minimum() {
+        let at = |h: f64| [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, h]];
+        assert_eq!(tetra_jacobian(&at(VERDICT_DBL_MIN)), VERDICT_DBL_MIN);
+        assert_close(
+            tetra_aspect_ratio(&at(VERDICT_DBL_MIN)),
+            1e30 / 3f64.sqrt(),
+            1e-12,
+            0.0,
+            "at the cut-off",
+        );
+        assert_eq!(tetra_aspect_ratio(&at(0.5 * VERDICT_DBL_MIN)), VERDICT_DBL_MAX);
+    }
 }
