@@ -659,4 +659,23 @@ mod tests {
             }
         }
     }
+
+    /// On an oblique grid (every direction cosine non-zero) a control point sits at
+    /// `origin + δ · D · (i, j, k)`, computed here with nalgebra, and `grid_coords` maps it back.
+    #[test]
+    fn control_points_of_an_oblique_grid_are_where_its_directions_put_them() {
+        let (_, mut cg) = grid();
+        let r = nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 0.5).into_inner();
+        cg.direction = [0, 1, 2].map(|row| [0, 1, 2].map(|col| r[(row, col)]));
+        for (i, j, k) in [(0, 0, 0), (1, 2, 3), (4, 0, 2), (2, 3, 1)] {
+            let want = nalgebra::Vector3::from(cg.origin)
+                + r * nalgebra::Vector3::new(i as f64, j as f64, k as f64) * cg.spacing;
+            let got = cg.position(i, j, k);
+            let back = cg.grid_coords(got);
+            for a in 0..3 {
+                assert!((got[a] - want[a]).abs() < 1e-12, "({i}, {j}, {k}): {got:?} vs {want:?}");
+                assert!((back[a] - [i, j, k][a] as f64).abs() < 1e-12, "({i}, {j}, {k}) -> {back:?}");
+            }
+        }
+    }
 }
