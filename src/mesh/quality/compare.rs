@@ -122,4 +122,30 @@ mod tests {
         // Without an atlas: exactly the summary's JSON.
         assert_eq!(serde_json::to_value(QualityReport::new(m, None)).unwrap(), plain);
     }
+
+    /// FE-ready needs all three: no irregular element, and neither Table 2 error count above the
+    /// atlas's (as many is ready); an absent count is no error.
+    #[test]
+    fn fe_ready_fails_on_any_one_of_its_conditions() {
+        let base = summarize(&Mesh::hex_box([2, 1, 1], [1.0, 1.0, 1.0])).unwrap();
+        let counts = |errors| Some(ToleranceCounts { max: 1.0, warnings: errors, errors });
+        let with = |irregular, aspect_ratio, corner_angle| QualitySummary {
+            irregular,
+            aspect_ratio: counts(aspect_ratio),
+            max_corner_angle_deg: counts(corner_angle),
+            ..base.clone()
+        };
+        let atlas = with(0, 2, 3);
+        let ready = |m: &QualitySummary| QualityVsAtlas::of(&atlas, m).fe_ready;
+        assert!(ready(&with(0, 2, 3)), "as many errors as the atlas");
+        assert!(ready(&with(0, 1, 0)));
+        assert!(!ready(&with(1, 0, 0)), "an irregular element");
+        assert!(!ready(&with(0, 3, 0)), "one more aspect-ratio error");
+        assert!(!ready(&with(0, 0, 4)), "one more corner-angle error");
+        let none = QualitySummary { aspect_ratio: None, max_corner_angle_deg: None, ..base.clone() };
+        let v = QualityVsAtlas::of(&atlas, &none);
+        assert_eq!(v.aspect_ratio_errors, SideBySide { atlas: 2, morphed: 0 });
+        assert_eq!(v.corner_angle_errors, SideBySide { atlas: 3, morphed: 0 });
+        assert!(v.fe_ready);
+    }
 }

@@ -107,7 +107,7 @@ pub(crate) fn edge_ratio(p: &[V3], edges: &[[usize; 2]]) -> f64 {
     let mut hi = 0.0f64;
     for &[a, b] in edges {
         let l2 = norm2(sub(p[b], p[a]));
-        lo = lo.min(l2);
+        lo = nan_min(lo, l2);
         hi = hi.max(l2);
     }
     if lo < VERDICT_DBL_MIN || lo.is_nan() {
@@ -234,6 +234,17 @@ pub(crate) fn take<const N: usize>(p: &[V3; 8]) -> [V3; N] {
     std::array::from_fn(|i| p[i])
 }
 
+/// The smaller of two values, NaN when either is (`f64::min` returns the other one): an edge with a
+/// NaN node makes the shortest edge NaN, so the edge ratio is `VERDICT_DBL_MAX`, not the others' ratio.
+#[inline(always)]
+pub(crate) fn nan_min(a: f64, b: f64) -> f64 {
+    if a.is_nan() || b.is_nan() {
+        f64::NAN
+    } else {
+        a.min(b)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -270,5 +281,43 @@ mod tests {
         assert_eq!(jacobian_ratio(&[-8.0, 0.0]), -1.0); // max <= 0
         assert_eq!(jacobian_ratio(&[-8.0, -1.0]), -1.0);
         assert!(jacobian_ratio(&[f64::NAN, 1.0]).is_nan());
+    }
+
+    /// Verdict's zero-length cut-off is strict: an edge with `|e|² = VERDICT_DBL_MIN` exactly (1e-15 mm
+    /// long) still gives its ratio; a shorter one gives `VERDICT_DBL_MAX`, not the ratio (2e15 here).
+    #[test]
+    fn the_edge_ratio_cut_off_is_strict_at_verdicts_minimum() {
+        let edges = [[0, 1], [0, 2]];
+        let at = [[0.0; 3], [1e-15, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        assert_eq!(norm2(at[1]), VERDICT_DBL_MIN);
+        assert!((edge_ratio(&at, &edges) / 1e15 - 1.0).abs() < 1e-12, "{}", edge_ratio(&at, &edges));
+        let below = [[0.0; 3], [0.5e-15, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        assert_eq!(edge_ratio(&below, &edges), VERDICT_DBL_MAX);
+        let nan = [[0.0; 3], [f64::NAN, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        assert_eq!(edge_ratio(&nan, &edges), VERDICT_DBL_MAX);
+    }
+
+    /// Re-entrant corners (`y < 0`) are ordered by their angle too, and a corner with `x = y = 0`
+    /// counts as `atan2(0, 0)` = 0°.
+    #[test]
+    fn reentrant_corners_order_by_angle_and_a_null_corner_is_zero_degrees() {
+        let mut c = CornerAngles::new();
+        for a in [200.0f64, 250.0, 230.0] {
+            c.push(a.to_radians().cos(), a.to_radians().sin());
+        }
+        assert!((c.max_deg() - 250.0).abs() < 1e-9, "{}", c.max_deg());
+        assert!((c.min_deg() - 200.0).abs() < 1e-9, "{}", c.min_deg());
+        let mut z = CornerAngles::new();
+        z.push(0.0, 1.0);
+        z.push(0.0, 0.0);
+        assert_eq!((z.min_deg(), z.max_deg()), (0.0, 90.0));
+    }
+
+    /// A quad with no normal (its four corners on a line) has straight and null corners: 180° and 0°.
+    #[test]
+    fn a_quad_on_a_line_has_straight_and_null_corners() {
+        let mut c = CornerAngles::new();
+        c.quad([0.0; 3], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]);
+        assert_eq!((c.min_deg(), c.max_deg()), (0.0, 180.0));
     }
 }

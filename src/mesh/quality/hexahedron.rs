@@ -224,4 +224,18 @@ mod tests {
         // reference-element volume 8 · 1/8 = 1 matches its volume.
         assert_close(hexahedron_jacobian(&cuboid(2.0, 2.0, 2.0)), 8.0, RTOL, 0.0, "2-cube");
     }
+
+    /// The smallest face corner, as `hexahedron_quality` reports it: 90° for a box, 45° for the 45°
+    /// shear (its sheared faces are 45°/135° parallelograms).
+    #[test]
+    fn min_corner_angles_of_known_hexahedra() {
+        let mut sheared = cuboid(1.0, 1.0, 1.0);
+        for v in &mut sheared[4..] {
+            v[0] += 1.0;
+        }
+        for (name, p, want) in [("box 1x2x3", cuboid(1.0, 2.0, 3.0), 90.0), ("sheared 45°", sheared, 45.0)] {
+            assert_close(hexahedron_min_corner_angle(&p), want, RTOL, 1e-9, name);
+            assert_eq!(hexahedron_quality(&p).min_corner_angle_deg, hexahedron_min_corner_angle(&p));
+        }
+    }
 }

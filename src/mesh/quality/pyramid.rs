@@ -171,4 +171,15 @@ mod tests {
         // Verdict's Jacobian: each of the four sub-tetrahedra has det 2·2·h = 4h.
         assert_close(pyramid_jacobian(&square(h)), 4.0 * h, RTOL, 0.0, "Verdict jacobian");
     }
+
+    /// The smallest face corner, as `pyramid_quality` reports it: 60° for the pyramid with all edges
+    /// equal (equilateral sides), the apex angle `2 asin(1/√18)` of the tall one's sides (base 2, sides √18).
+    #[test]
+    fn min_corner_angles_of_known_pyramids() {
+        let apex = 2.0 * (1.0 / 18f64.sqrt()).asin().to_degrees();
+        for (name, p, want) in [("regular", square(2f64.sqrt()), 60.0), ("tall", square(4.0), apex)] {
+            assert_close(pyramid_min_corner_angle(&p), want, RTOL, 1e-9, name);
+            assert_eq!(pyramid_quality(&p).min_corner_angle_deg, pyramid_min_corner_angle(&p));
+        }
+    }
 }

@@ -535,7 +535,16 @@ mod tests {
                 && t.is_corner_angle_error(179.91)
                 && !t.is_corner_angle_error(165.0)
         );
-        let element = |aspect_ratio: f64, max_corner_angle_deg: f64| ElementQuality {
+        assert!(!t.is_table2_error(&element(1.0, 90.0)));
+        assert!(t.is_table2_error(&element(2e6, 90.0)), "aspect ratio alone");
+        assert!(t.is_table2_error(&element(1.0, 180.7)), "corner angle alone");
+        assert!(t.is_table2_error(&element(2e6, 180.7)));
+        assert!(!t.is_table2_error(&element(1e6, 179.9)), "both at their tolerance");
+    }
+
+    /// A regular hexahedron's record with the given Table 2 figures.
+    fn element(aspect_ratio: f64, max_corner_angle_deg: f64) -> ElementQuality {
+        ElementQuality {
             kind: CellKind::Hexahedron,
             min_corner_jacobian: 1.0,
             jacobian_ratio: 1.0,
@@ -545,11 +554,17 @@ mod tests {
             max_corner_angle_deg,
             min_corner_angle_deg: 90.0,
             irregular: false,
-        };
-        assert!(!t.is_table2_error(&element(1.0, 90.0)));
-        assert!(t.is_table2_error(&element(2e6, 90.0)), "aspect ratio alone");
-        assert!(t.is_table2_error(&element(1.0, 180.7)), "corner angle alone");
-        assert!(t.is_table2_error(&element(2e6, 180.7)));
-        assert!(!t.is_table2_error(&element(1e6, 179.9)), "both at their tolerance");
+        }
+    }
+
+    /// Warnings are strict too: an element at the warning tolerance (aspect ratio 20, corner 165°) is
+    /// not a warning, one above is; an error also counts as a warning (as the reference counts).
+    #[test]
+    fn a_warning_is_strictly_above_its_tolerance() {
+        let records = [element(20.0, 165.0), element(20.5, 166.0), element(2e6, 180.7)];
+        let s = summary_of(&records, &QualityTolerances::default());
+        let (ar, angle) = (s.aspect_ratio.unwrap(), s.max_corner_angle_deg.unwrap());
+        assert_eq!((ar.max, ar.warnings, ar.errors), (2e6, 2, 1));
+        assert_eq!((angle.max, angle.warnings, angle.errors), (180.7, 2, 1));
     }
 }

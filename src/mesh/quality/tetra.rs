@@ -2,8 +2,8 @@
 //! points towards node 3 (positive volume). Coordinates LPS mm.
 
 use super::geom::{
-    cross, det3, edge_ratio, fix_range, jacobian_ratio, norm, norm2, sub, CornerAngles, V3, VERDICT_DBL_MAX,
-    VERDICT_DBL_MIN,
+    cross, det3, edge_ratio, fix_range, jacobian_ratio, nan_min, norm, norm2, sub, CornerAngles, V3,
+    VERDICT_DBL_MAX, VERDICT_DBL_MIN,
 };
 use super::ElementQuality;
 use crate::mesh::CellKind;
@@ -151,7 +151,7 @@ pub fn tetra_quality(p: &[V3; 4]) -> ElementQuality {
         .iter()
         .map(|c| 0.5 * norm(*c))
         .sum::<f64>();
-    let (lo, hi) = l.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+    let (lo, hi) = l.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &x| (nan_min(lo, x), hi.max(x)));
     let lmax = hi.sqrt();
     let q = if s > 0.0 && lmax > 0.0 { 6f64.sqrt() * jac / (s * lmax) } else { 0.0 };
     let prods = [l[0] * l[2] * l[3], l[0] * l[1] * l[4], l[1] * l[2] * l[5], l[3] * l[4] * l[5]];
@@ -329,5 +329,58 @@ mod tests {
             "at the cut-off",
         );
         assert_eq!(tetra_aspect_ratio(&at(0.5 * VERDICT_DBL_MIN)), VERDICT_DBL_MAX);
+    }
+
+    /// Signed volume: 1/6 for the unit corner tetrahedron, 8/6 at twice its size, negative inverted.
+    #[test]
+    fn tetra_volume_is_the_signed_sixth_of_the_jacobian() {
+        let unit = [[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        assert_close(tetra_volume(&unit), 1.0 / 6.0, RTOL, 0.0, "unit");
+        assert_close(tetra_volume(&unit.map(|p| p.map(|v| 2.0 * v))), 8.0 / 6.0, RTOL, 0.0, "doubled");
+        assert_close(tetra_volume(&[unit[0], unit[2], unit[1], unit[3]]), -1.0 / 6.0, RTOL, 0.0, "inverted");
+    }
+
+    /// A tetrahedron on a line (every face of zero area, its longest edge not) has Q = 0, not 0/0;
+    /// so has one collapsed to a point.
+    #[test]
+    fn a_tetrahedron_on_a_line_has_zero_quality() {
+        let line = [[0.0; 3], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]];
+        assert_eq!(tetra_q(&line), 0.0);
+        assert_eq!(tetra_quality(&line).tetra_q, Some(0.0));
+        assert_eq!(tetra_q(&[[1.0; 3]; 4]), 0.0);
+    }
+
+    /// At a zero-length edge the dihedral angle is the angle between the two other nodes, seen from
+    /// the collapsed edge (nothing to project out), not 0/0.
+    #[test]
+    fn the_dihedral_angle_at_a_collapsed_edge_is_the_angle_between_its_opposite_nodes() {
+        let collapsed = [[0.0; 3], [0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        assert_close(tetra_dihedral_angles(&collapsed)[0], 90.0, RTOL, 1e-12, "edge 0-1");
+    }
+
+    /// A node at NaN makes the aspect ratio unbounded, in `tetra_quality` as in `tetra_edge_ratio`
+    /// (`f64::min` would drop the NaN edges and rate the others).
+    #[test]
+    fn a_nan_node_gives_an_unbounded_aspect_ratio() {
+        let p = [[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, f64::NAN]];
+        assert_eq!(tetra_edge_ratio(&p), VERDICT_DBL_MAX);
+        assert_eq!(tetra_quality(&p).aspect_ratio, VERDICT_DBL_MAX);
+        assert!(tetra_quality(&p).irregular);
+    }
+
+    /// Verdict's collapsed cut-off is strict: a sliver whose largest edge-length product is exactly
+    /// `VERDICT_DBL_MIN²` (three 1e-10 mm edges at its apex, the base 1e-19 mm across) still has its
+    /// scaled Jacobian, in `tetra_quality` as in `tetra_scaled_jacobian`; at half its size it is 0.
+    #[test]
+    fn the_scaled_jacobian_cut_off_is_strict_at_verdicts_minimum() {
+        let (d, e) = (1e-10, 1e-19);
+        let sliver = [[d, 0.0, 0.0], [d, 0.0, e], [d, e, 0.0], [0.0; 3]];
+        let want = 2f64.sqrt() * tetra_jacobian(&sliver) / VERDICT_DBL_MIN;
+        assert!(want > 0.0, "{want}");
+        assert_eq!(tetra_scaled_jacobian(&sliver), want);
+        assert_eq!(tetra_quality(&sliver).scaled_jacobian, want);
+        let half = sliver.map(|p| p.map(|v| 0.5 * v));
+        assert_eq!(tetra_scaled_jacobian(&half), 0.0);
+        assert_eq!(tetra_quality(&half).scaled_jacobian, 0.0);
     }
 }

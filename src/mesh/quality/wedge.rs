@@ -181,4 +181,17 @@ mod tests {
         assert_close(wedge_jacobian_ratio(&p), 0.25, RTOL, 0.0, "JR");
         assert_close(wedge_jacobian(&p), 1.0, RTOL, 0.0, "Verdict jacobian");
     }
+
+    /// The smallest face corner, as `wedge_quality` reports it: 45° for the right unit prism (its
+    /// triangles' acute corners), 60° for the equilateral one.
+    #[test]
+    fn min_corner_angles_of_known_wedges() {
+        let right = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+        let equi = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 3f64.sqrt() / 2.0, 0.0]];
+        for (name, base, want) in [("right unit", right, 45.0), ("equilateral", equi, 60.0)] {
+            let p = prism(base, [0.0, 0.0, 1.0]);
+            assert_close(wedge_min_corner_angle(&p), want, RTOL, 1e-9, name);
+            assert_eq!(wedge_quality(&p).min_corner_angle_deg, wedge_min_corner_angle(&p));
+        }
+    }
 }
