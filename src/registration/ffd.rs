@@ -678,4 +678,28 @@ mod tests {
             }
         }
     }
+
+    /// The grid covering an image: ⌈extent/δ⌉ tiles per axis (an exact multiple adds none) plus 3,
+    /// its first control point one δ before voxel 0 along each of the image's axes, so its last one
+    /// at voxel 0 + δ·(tiles + 1).
+    #[test]
+    fn the_covering_grid_has_its_tiles_and_starts_one_spacing_before_the_image() {
+        // Extents 10, 10 and 8 mm; δ = 5: 2, 2 and ⌈1.6⌉ = 2 tiles.
+        let (shape, spacing, origin) = ([11, 21, 5], [1.0, 0.5, 2.0], [1.0, 2.0, 3.0]);
+        let cg = ControlGrid::covering(&Geometry::new(shape, spacing, origin).unwrap(), 5.0);
+        assert_eq!(cg.dims, [5, 5, 5]);
+        assert_eq!(cg.origin, [-4.0, -3.0, -2.0]);
+        assert_eq!(cg.position(4, 4, 4), [16.0, 17.0, 18.0]);
+        assert!(!cg.is_empty() && cg.len() == 125);
+        assert!(ControlGrid { dims: [5, 0, 5], ..cg.clone() }.is_empty());
+        let r = nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 0.5).into_inner();
+        let dir = [0, 1, 2].map(|row| [0, 1, 2].map(|col| r[(row, col)]));
+        let oblique = Geometry::with_direction(shape, spacing, origin, dir).unwrap();
+        let oc = ControlGrid::covering(&oblique, 5.0);
+        let want = nalgebra::Vector3::from(origin) - r * nalgebra::Vector3::new(5.0, 5.0, 5.0);
+        assert_eq!(oc.dims, [5, 5, 5]);
+        for a in 0..3 {
+            assert!((oc.origin[a] - want[a]).abs() < 1e-12, "{:?} vs {want:?}", oc.origin);
+        }
+    }
 }
