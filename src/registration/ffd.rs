@@ -660,13 +660,20 @@ mod tests {
         }
     }
 
+    /// A rotation about all three axes (every direction cosine non-zero), as a matrix and as the
+    /// row-major direction of a grid.
+    fn oblique() -> (nalgebra::Matrix3<f64>, [[f64; 3]; 3]) {
+        let r = nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 0.5).into_inner();
+        (r, [0, 1, 2].map(|row| [0, 1, 2].map(|col| r[(row, col)])))
+    }
+
     /// On an oblique grid (every direction cosine non-zero) a control point sits at
     /// `origin + δ · D · (i, j, k)`, computed here with nalgebra, and `grid_coords` maps it back.
     #[test]
     fn control_points_of_an_oblique_grid_are_where_its_directions_put_them() {
         let (_, mut cg) = grid();
-        let r = nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 0.5).into_inner();
-        cg.direction = [0, 1, 2].map(|row| [0, 1, 2].map(|col| r[(row, col)]));
+        let (r, dir) = oblique();
+        cg.direction = dir;
         for (i, j, k) in [(0, 0, 0), (1, 2, 3), (4, 0, 2), (2, 3, 1)] {
             let want = nalgebra::Vector3::from(cg.origin)
                 + r * nalgebra::Vector3::new(i as f64, j as f64, k as f64) * cg.spacing;
@@ -692,10 +699,8 @@ mod tests {
         assert_eq!(cg.position(4, 4, 4), [16.0, 17.0, 18.0]);
         assert!(!cg.is_empty() && cg.len() == 125);
         assert!(ControlGrid { dims: [5, 0, 5], ..cg.clone() }.is_empty());
-        let r = nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 0.5).into_inner();
-        let dir = [0, 1, 2].map(|row| [0, 1, 2].map(|col| r[(row, col)]));
-        let oblique = Geometry::with_direction(shape, spacing, origin, dir).unwrap();
-        let oc = ControlGrid::covering(&oblique, 5.0);
+        let (r, dir) = oblique();
+        let oc = ControlGrid::covering(&Geometry::with_direction(shape, spacing, origin, dir).unwrap(), 5.0);
         let want = nalgebra::Vector3::from(origin) - r * nalgebra::Vector3::new(5.0, 5.0, 5.0);
         assert_eq!(oc.dims, [5, 5, 5]);
         for a in 0..3 {
