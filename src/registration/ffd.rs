@@ -218,16 +218,14 @@ impl ControlGrid {
         }
         match self.beyond {
             Beyond::Clamp => {
-                let u = if u.is_finite() { u.clamp(1.0, tiles + 1.0) } else { 1.0 };
+                let u = if u.is_nan() { 1.0 } else { u.clamp(1.0, tiles + 1.0) };
                 let i = u.floor().min(tiles);
                 ((i as usize) - 1, u - i, 0)
             }
             Beyond::Decay | Beyond::Extend => {
-                if !u.is_finite() {
-                    return (0, 0.0, NO_SUPPORT);
-                }
-                // Far beyond the grid the point has no support; the clamp keeps the cast exact.
-                let u = u.clamp(-8.0, tiles + 8.0);
+                // Far beyond the grid there is no support; the clamp keeps the cast exact (±∞ too).
+                // NaN is far below, as under Clamp (beyond every side, a fold at 0 would overrun).
+                let u = if u.is_nan() { -8.0 } else { u.clamp(-8.0, tiles + 8.0) };
                 let i = u.floor();
                 let start = i as isize - 1;
                 let last = self.dims[axis] as isize - 4;
@@ -270,7 +268,9 @@ impl ControlGrid {
     pub(crate) fn weights_and_derivatives(&self, u: f64, axis: usize) -> (usize, [f64; 4], [f64; 4]) {
         let (first, t, shift) = self.locate(u, axis);
         let rule = |w| self.beyond_rule(w, first, shift, axis);
-        (first, rule(bspline_weights(t)), rule(bspline_derivatives(t)))
+        // Beyond a clamped grid's support (u outside [1, tiles + 1]) D is constant along the axis.
+        let flat = self.beyond == Beyond::Clamp && !(1.0..=(self.dims[axis] - 2) as f64).contains(&u);
+        (first, rule(bspline_weights(t)), if flat { [0.0; 4] } else { rule(bspline_derivatives(t)) })
     }
 }
 
@@ -705,6 +705,213 @@ mod tests {
         assert_eq!(oc.dims, [5, 5, 5]);
         for a in 0..3 {
             assert!((oc.origin[a] - want[a]).abs() < 1e-12, "{:?} vs {want:?}", oc.origin);
+        }
+    }
+
+    /// The centred cubic B-spline `B(x)` and `B'(x)`: control point i weighs `B(u − i)` at grid
+    /// coordinate u.
+    fn kernel(x: f64) -> (f64, f64) {
+        let (a, s) = (x.abs(), x.signum());
+        if a < 1.0 {
+            (2.0 / 3.0 - a * a + a * a * a / 2.0, s * (1.5 * a * a - 2.0 * a))
+        } else if a < 2.0 {
+            ((2.0 - a).powi(3) / 6.0, -s * (2.0 - a).powi(2) / 2.0)
+        } else {
+            (0.0, 0.0)
+        }
+    }
+
+    /// The control points along an axis of `n` that weigh on grid coordinate `u` under `beyond`,
+    /// each with its weight and the weight's derivative, from the rules' definitions: the
+    /// coordinate clamped to the support `[1, n − 2]` (constant beyond it), control points beyond
+    /// the grid zero, or the border control points replicated.
+    fn taps(u: f64, n: usize, beyond: Beyond) -> Vec<(usize, f64, f64)> {
+        let top = (n - 2) as f64;
+        let (u, flat) = match beyond {
+            Beyond::Clamp => (u.clamp(1.0, top), !(1.0..=top).contains(&u)),
+            Beyond::Decay | Beyond::Extend => (u, false),
+        };
+        let mut out = Vec::new();
+        for i in (u.floor() as i64 - 2)..=(u.floor() as i64 + 2) {
+            let (w, dw) = kernel(u - i as f64);
+            let index = match beyond {
+                Beyond::Extend => i.clamp(0, n as i64 - 1),
+                _ if (0..n as i64).contains(&i) => i,
+                _ => continue,
+            };
+            out.push((index as usize, w, if flat { 0.0 } else { dw }));
+        }
+        out
+    }
+
+    /// `D(p)` and `∇D(p)` (LPS) as sums over the control points of [`taps`]: `∇D = G·Dᵀ/δ` with `G`
+    /// the derivative along the grid axes, since `u = Dᵀ(p − origin)/δ`.
+    fn by_definition(ffd: &BSplineFfd, p: [f64; 3]) -> ([f64; 3], nalgebra::Matrix3<f64>) {
+        let cg = &ffd.grid;
+        let u = cg.grid_coords(p);
+        let [tx, ty, tz] = [0, 1, 2].map(|a| taps(u[a], cg.dims[a], cg.beyond));
+        let (mut d, mut g) = ([0.0; 3], nalgebra::Matrix3::<f64>::zeros());
+        for &(k, wz, dz) in &tz {
+            for &(j, wy, dy) in &ty {
+                for &(i, wx, dx) in &tx {
+                    let q = ffd.coefficients[cg.index(i, j, k)];
+                    for r in 0..3 {
+                        d[r] += wx * wy * wz * q[r];
+                        g[(r, 0)] += dx * wy * wz * q[r];
+                        g[(r, 1)] += wx * dy * wz * q[r];
+                        g[(r, 2)] += wx * wy * dz * q[r];
+                    }
+                }
+            }
+        }
+        let dir = nalgebra::Matrix3::from_fn(|r, c| cg.direction[r][c]);
+        (d, g * dir.transpose() / cg.spacing)
+    }
+
+    fn assert_by_definition(ffd: &BSplineFfd, p: [f64; 3]) {
+        let (want, want_grad) = by_definition(ffd, p);
+        let (d, grad) = ffd.displacement_and_gradient(p);
+        let plain = ffd.displacement(p);
+        let beyond = ffd.grid.beyond;
+        for r in 0..3 {
+            assert!((d[r] - want[r]).abs() < 1e-12, "{beyond:?} at {p:?}: {d:?} vs {want:?}");
+            assert!((plain[r] - want[r]).abs() < 1e-12, "{beyond:?} at {p:?}: {plain:?} vs {want:?}");
+            for c in 0..3 {
+                let w = want_grad[(r, c)];
+                assert!((grad[r][c] - w).abs() < 1e-12, "{beyond:?} at {p:?}: ∇D {grad:?} vs {want_grad}");
+            }
+        }
+    }
+
+    /// Every rule, inside the support and up to three spacings beyond it on both sides, on an
+    /// oblique grid and on a grid whose support faces fall exactly on voxels: the displacement and
+    /// its gradient are the sums of centred cubic B-spline kernels over the control points
+    /// ([`by_definition`]), and a clamped grid's gradient along an axis is zero beyond its support.
+    #[test]
+    fn every_beyond_rule_is_a_sum_of_centred_kernels_over_its_control_points() {
+        let (r, dir) = oblique();
+        let g = Geometry::with_direction([20, 16, 6], [1.0, 1.0, 5.0], [-10.0, 4.0, 2.0], dir).unwrap();
+        let tilted = ControlGrid::covering(&g, 8.0);
+        let mut s = 7u64;
+        let mut rnd = move || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        // δ = 4 mm over 8 mm from the origin: u = 1 + (p + 0)/4, the faces u = 1 and 3 at 0 and 8 mm.
+        let exact = ControlGrid::covering(&Geometry::new([9, 9, 9], [1.0; 3], [0.0; 3]).unwrap(), 4.0);
+        assert_eq!((exact.dims, exact.origin), ([5; 3], [-4.0; 3]));
+        let at = [-9.0, -6.0, -4.5, 0.0, 3.0, 8.0, 9.5, 13.0, 17.5];
+        for beyond in [Beyond::Clamp, Beyond::Decay, Beyond::Extend] {
+            let ffd = random_ffd(tilted.clone().with_beyond(beyond), 2.0);
+            for _ in 0..400 {
+                let u =
+                    nalgebra::Vector3::from([0, 1, 2].map(|a| rnd() * (tilted.dims[a] as f64 + 6.0) - 3.0));
+                let p = nalgebra::Vector3::from(tilted.origin) + r * u * tilted.spacing;
+                assert_by_definition(&ffd, p.into());
+            }
+            let ffd = random_ffd(exact.clone().with_beyond(beyond), 2.0);
+            for (x, y, z) in at.iter().flat_map(|&x| at.iter().flat_map(move |&y| at.map(|z| (x, y, z)))) {
+                assert_by_definition(&ffd, [x, y, z]);
+            }
+        }
+    }
+
+    /// A point with a NaN coordinate (NaN along every grid axis, as 0·NaN is NaN) is taken as far
+    /// below the grid's corner under every rule: the corner's displacement, or none under Decay.
+    /// On an extended (covering) grid such a point once indexed past the B-spline window.
+    #[test]
+    fn a_nan_point_is_far_below_the_grid() {
+        let (g, cg) = grid();
+        for beyond in [Beyond::Clamp, Beyond::Decay, Beyond::Extend] {
+            let ffd = random_ffd(cg.clone().with_beyond(beyond), 2.0);
+            let far = ffd.displacement_and_gradient([-1e9; 3]);
+            for a in 0..3 {
+                let mut nan = g.center();
+                nan[a] = f64::NAN;
+                assert_eq!(ffd.displacement(nan), far.0, "{beyond:?} along {a}");
+                assert_eq!(ffd.displacement_and_gradient(nan), far, "{beyond:?} along {a}");
+            }
+        }
+        let extend = random_ffd(cg.with_beyond(Beyond::Extend), 2.0);
+        let (d, corner) = (extend.displacement([f64::NAN; 3]), extend.coefficients[0]);
+        assert!((0..3).all(|r| (d[r] - corner[r]).abs() < 1e-12), "{d:?} vs {corner:?}");
+    }
+
+    /// Each control point is joined to its next neighbour along each axis, once, lower index first.
+    #[test]
+    fn the_grid_edges_join_each_control_point_to_its_next_neighbours_once() {
+        let (_, cg) = grid();
+        let mut want = Vec::new();
+        for p in 0..cg.len() {
+            for q in p + 1..cg.len() {
+                let (a, b) = ([p % 6, p / 6 % 5, p / 30], [q % 6, q / 6 % 5, q / 30]);
+                let steps: usize = (0..3).map(|x| a[x].abs_diff(b[x])).sum();
+                if steps == 1 {
+                    want.push([p as u32, q as u32]);
+                }
+            }
+        }
+        let mut got = cg.edges();
+        got.sort();
+        assert_eq!(got, want);
+    }
+
+    #[test]
+    fn the_largest_coefficient_is_the_longest_control_displacement() {
+        let (_, cg) = grid();
+        let mut ffd = BSplineFfd::zero(cg);
+        assert_eq!(ffd.max_coefficient(), 0.0);
+        ffd.coefficients[17] = [3.0, -4.0, 0.0];
+        ffd.coefficients[40] = [-2.0, 2.0, -1.0];
+        assert_eq!(ffd.max_coefficient(), 5.0);
+    }
+
+    /// The separable dense evaluation on a lattice with its own origin and spacing, sharing the
+    /// oblique grid's axes: every voxel equals the pointwise displacement (f32).
+    #[test]
+    fn dense_on_an_oblique_lattice_of_its_own_equals_the_pointwise_displacement() {
+        let (_, dir) = oblique();
+        let g = Geometry::with_direction([20, 16, 6], [1.0, 1.0, 5.0], [-10.0, 4.0, 2.0], dir).unwrap();
+        for beyond in [Beyond::Clamp, Beyond::Decay, Beyond::Extend] {
+            let ffd = random_ffd(ControlGrid::covering(&g, 8.0).with_beyond(beyond), 3.0);
+            let lattice = Geometry::with_direction(
+                [13, 11, 9],
+                [2.5, 3.0, 4.5],
+                g.index_to_world([-6.3, -4.1, -2.2]),
+                dir,
+            )
+            .unwrap();
+            let dense = ffd.dense(&lattice);
+            assert_eq!(dense.len(), 13 * 11 * 9);
+            for k in 0..9 {
+                for j in 0..11 {
+                    for i in 0..13 {
+                        let d = ffd.displacement(lattice.index_to_world([i as f64, j as f64, k as f64]));
+                        let q = dense[lattice.offset(i, j, k)];
+                        assert!(
+                            (0..3).all(|r| (d[r] - q[r] as f64).abs() < 1e-5),
+                            "{beyond:?} ({i}, {j}, {k})"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The inverse: no iteration returns the point itself with an infinite residual; otherwise the
+    /// residual is `|E(x) − y|` of the `x` returned, and the iteration stops once it is within
+    /// the tolerance.
+    #[test]
+    fn invert_point_reports_the_residual_of_what_it_returns() {
+        let (g, cg) = grid();
+        let ffd = random_ffd(cg, 0.4 * 8.0 * 0.9);
+        let y = ffd.apply(g.index_to_world([7.3, 3.9, 2.6]));
+        assert_eq!(ffd.invert_point(y, 1e-9, 0), (y, f64::INFINITY));
+        for tol in [1e-2, 1e-6, 1e-10] {
+            let (x, res) = ffd.invert_point(y, tol, 200);
+            let e = ffd.apply(x);
+            let want = ((e[0] - y[0]).powi(2) + (e[1] - y[1]).powi(2) + (e[2] - y[2]).powi(2)).sqrt();
+            assert!(res <= tol && (res - want).abs() < 1e-15, "{tol}: {res} vs {want}");
         }
     }
 }

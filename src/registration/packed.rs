@@ -89,8 +89,9 @@ impl PackedFfd {
     fn extended(&self, u: [f64; 3]) -> [f64; 3] {
         let axis = |a: usize| -> ([usize; 4], [f32; 4], usize) {
             let n = self.grid.dims[a] as isize;
-            // A coordinate far outside (or not finite) behaves as the nearest face's.
-            let v = if u[a].is_finite() { u[a].clamp(-2.0, n as f64 + 1.0) } else { 0.0 };
+            // A coordinate far outside (±∞ too) behaves as two spacings beyond the nearest face,
+            // where every tap is the border control point; NaN as far below (ControlGrid's rule).
+            let v = if u[a].is_nan() { -2.0 } else { u[a].clamp(-2.0, n as f64 + 1.0) };
             let f = v.floor();
             let w = bspline_weights_f32((v - f) as f32);
             let (mut idx, mut wt, mut len) = ([0usize; 4], [0f32; 4], 0usize);
@@ -466,6 +467,14 @@ mod tests {
                     let p = [-50.0 + 110.0 * f, -48.0 + 100.0 * f, -55.0 + 120.0 * f];
                     let (a, b) = (t.apply_nonrigid(p), packed.apply(p));
                     worst = worst.max((0..3).map(|r| (a[r] - b[r]).abs()).fold(0.0, f64::max));
+                }
+                // Not finite: both paths agree (f32 sums, or both NaN) and neither panics.
+                for p in [[f64::NAN, 0.0, 0.0], [f64::INFINITY; 3], [f64::NEG_INFINITY, 1e300, 0.0]] {
+                    let (a, b) = (t.apply_nonrigid(p), packed.apply(p));
+                    let same = (0..3).all(|r| {
+                        a[r] == b[r] || (a[r] - b[r]).abs() < 1e-5 || (a[r].is_nan() && b[r].is_nan())
+                    });
+                    assert!(same, "{beyond:?}, {name} sums at {p:?}: {a:?} vs {b:?}");
                 }
                 // f32 sums of displacements of a few millimetres: micrometres at most.
                 assert!(worst < 1e-5, "{beyond:?}, {name} sums: {worst} mm");
