@@ -864,6 +864,9 @@ mod tests {
         ffd.coefficients[17] = [3.0, -4.0, 0.0];
         ffd.coefficients[40] = [-2.0, 2.0, -1.0];
         assert_eq!(ffd.max_coefficient(), 5.0);
+        // Each component counts: the longest is now one mostly along z, √(1 + 4 + 36).
+        ffd.coefficients[41] = [1.0, -2.0, 6.0];
+        assert_eq!(ffd.max_coefficient(), 41f64.sqrt());
     }
 
     /// The separable dense evaluation on a lattice with its own origin and spacing, sharing the
