@@ -450,12 +450,15 @@ mod tests {
         (g, cg)
     }
 
+    /// The next of a linear congruential sequence, uniform in [0, 1).
+    fn unit(s: &mut u64) -> f64 {
+        *s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (*s >> 11) as f64 / (1u64 << 53) as f64
+    }
+
     fn random_ffd(cg: ControlGrid, amp: f64) -> BSplineFfd {
         let mut s = 12345u64;
-        let mut rnd = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-        };
+        let mut rnd = || unit(&mut s) * 2.0 - 1.0;
         let n = cg.len();
         BSplineFfd {
             grid: cg,
@@ -793,10 +796,7 @@ mod tests {
         let g = Geometry::with_direction([20, 16, 6], [1.0, 1.0, 5.0], [-10.0, 4.0, 2.0], dir).unwrap();
         let tilted = ControlGrid::covering(&g, 8.0);
         let mut s = 7u64;
-        let mut rnd = move || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rnd = move || unit(&mut s);
         // δ = 4 mm over 8 mm from the origin: u = 1 + (p + 0)/4, the faces u = 1 and 3 at 0 and 8 mm.
         let exact = ControlGrid::covering(&Geometry::new([9, 9, 9], [1.0; 3], [0.0; 3]).unwrap(), 4.0);
         assert_eq!((exact.dims, exact.origin), ([5; 3], [-4.0; 3]));
@@ -841,10 +841,12 @@ mod tests {
     #[test]
     fn the_grid_edges_join_each_control_point_to_its_next_neighbours_once() {
         let (_, cg) = grid();
+        let [nx, ny, _] = cg.dims;
+        let ijk = |p: usize| [p % nx, p / nx % ny, p / (nx * ny)];
         let mut want = Vec::new();
         for p in 0..cg.len() {
             for q in p + 1..cg.len() {
-                let (a, b) = ([p % 6, p / 6 % 5, p / 30], [q % 6, q / 6 % 5, q / 30]);
+                let (a, b) = (ijk(p), ijk(q));
                 let steps: usize = (0..3).map(|x| a[x].abs_diff(b[x])).sum();
                 if steps == 1 {
                     want.push([p as u32, q as u32]);
